@@ -1,0 +1,51 @@
+"""The `sft` click group: global options and the one place that turns errors into exit codes."""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+import sft
+from sft_cli.fit import fit_command
+from sft_cli.render import render_command
+
+__all__ = ["cli"]
+
+# Errors that mean "your input is unusable": shown as one line and exit code 2, unless --debug.
+_USER_ERRORS = (ValueError, TypeError, FileNotFoundError, IsADirectoryError, PermissionError)
+
+
+class _Group(click.Group):
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except _USER_ERRORS as exc:
+            if ctx.params.get("debug") or (ctx.obj or {}).get("debug"):
+                raise
+            click.echo(f"Error: {exc}", err=True)
+            sys.exit(2)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(sft.__version__, prog_name="sft")
+@click.option("--debug", is_flag=True, help="Show full tracebacks instead of one-line errors.")
+@click.pass_context
+def cli(ctx: click.Context, debug: bool) -> None:
+    """Recover a deformed cloth's 3D shape from one RGB-D view, as a deformed copy of a template mesh.
+
+    \b
+    Examples:
+      sft fit --example towel --out fit-out
+      sft render cloth.obj --camera camera.json --out obs/
+      sft fit obs/ --method template --out fit-out
+    """
+    ctx.ensure_object(dict)
+    ctx.obj["debug"] = debug
+
+
+cli.add_command(fit_command)
+cli.add_command(render_command)
+
+if __name__ == "__main__":  # pragma: no cover
+    cli()

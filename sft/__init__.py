@@ -1,0 +1,31 @@
+"""sft: shape from template for cloth.
+
+Recover a deformed cloth as a deformed copy of a known template mesh from one RGB-D view.
+
+    >>> import sft
+    >>> obs = sft.Observation.load(sft.example_path("towel"))
+    >>> result = sft.fit(obs, sft.Template.grid(), method="template")
+"""
+
+from sft.camera import Camera
+from sft.errors import InputError
+from sft.estimate import FitResult, available_methods, fit, get_method, register_method
+from sft.examples import example_path
+from sft.observation import Observation
+from sft.template import Template
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Camera",
+    "FitResult",
+    "InputError",
+    "Observation",
+    "Template",
+    "available_methods",
+    "example_path",
+    "fit",
+    "get_method",
+    "register_method",
+    "__version__",
+]

@@ -1,0 +1,16 @@
+"""Small observations shipped with the package, for the README, tests and a first `sft fit`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+__all__ = ["EXAMPLES", "example_path"]
+
+EXAMPLES = ("towel",)
+
+
+def example_path(name: str = "towel") -> Path:
+    """Folder of a bundled observation (with ``gt_mesh.obj``, the true shape)."""
+    if name not in EXAMPLES:
+        raise ValueError(f"unknown example {name!r}; available: {', '.join(EXAMPLES)}")
+    return Path(__file__).resolve().parent / name

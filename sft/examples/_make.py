@@ -1,0 +1,46 @@
+"""Regenerate the bundled examples: ``python -m sft.examples._make``.
+
+``towel``: the default 4 x 6 textured template, its far end rolled isometrically over a cylinder
+(so part of the cloth hides under the curl), turned and shifted on the table, seen obliquely by a
+128 x 128 camera. The true mesh is saved as ``gt_mesh.obj`` beside the observation.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import torch
+
+from sft.camera import Camera
+from sft.render.observe import render_observation
+from sft.template import Template
+
+__all__ = ["make_towel", "rolled_towel"]
+
+
+def rolled_towel(template: Template, *, start: float = 0.5, radius: float = 1.0, angle_deg: float = 20.0,
+                 shift: tuple[float, float] = (0.3, -0.2)) -> torch.Tensor:
+    """(V, 3) vertices: rows with y > ``start`` wrapped onto a cylinder of ``radius`` (an isometry)."""
+    v = template.verts.double()
+    x, y = v[:, 0], v[:, 1]
+    theta = ((y - start) / radius).clamp(min=0.0)
+    bent = y > start
+    y_new = torch.where(bent, start + radius * torch.sin(theta), y)
+    z_new = torch.where(bent, radius * (1.0 - torch.cos(theta)), torch.zeros_like(y))
+    a = math.radians(angle_deg)
+    xr = math.cos(a) * x - math.sin(a) * y_new + shift[0]
+    yr = math.sin(a) * x + math.cos(a) * y_new + shift[1]
+    return torch.stack([xr, yr, z_new], dim=-1).float()
+
+
+def make_towel(out: Path) -> None:
+    template = Template.grid()
+    verts = rolled_towel(template)
+    camera = Camera.look_at(eye=(0.8, -6.5, 8.0), target=(0.0, 0.3, 0.5), width=128, height=128, fov_deg=48.0)
+    render_observation(template.with_verts(verts), camera, out, overwrite=True)
+    template.save(out / "gt_mesh.obj", verts=verts)
+
+
+if __name__ == "__main__":
+    make_towel(Path(__file__).resolve().parent / "towel")

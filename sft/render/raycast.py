@@ -1,0 +1,163 @@
+"""Exact rendering by ray casting (Open3D ``RaycastingScene``): the ground truth of every image.
+
+One ray per pixel centre. Rays are built here rather than with Open3D's ``create_rays_pinhole``,
+which puts pixel centres half a pixel off the OpenCV convention: the ray of pixel (x, y) has
+camera-frame direction ``K^-1 [x, y, 1]^T``, whose z component is 1, so the hit distance ``t_hit`` is
+the z-depth itself.
+
+Outputs per pixel: RGB (texture at the hit's UV, shaded by :func:`sft.render.shading.lambert`),
+z-depth, the face's geometric normal in the camera frame turned to face the camera (the cloth is
+double-sided), a mask and the id of the face hit (-1 for none).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from sft._open3d import o3d
+from sft.camera import Camera
+from sft.render.shading import DEFAULT_AMBIENT, DEFAULT_LIGHT, lambert
+from sft.texture import sample_texture
+
+__all__ = ["RenderOutput", "raycast", "render_template"]
+
+
+@dataclass(frozen=True)
+class RenderOutput:
+    """Images of a batch of B renders, channels first.
+
+    Attributes:
+        rgb: (B, 3, H, W) float in [0, 1]; 0 where nothing is hit.
+        depth: (B, 1, H, W) z-depth; 0 where nothing is hit.
+        normals: (B, 3, H, W) unit camera-frame normals facing the camera; 0 where nothing is hit.
+        mask: (B, 1, H, W) bool, True where the mesh is hit.
+        face_ids: (B, 1, H, W) int64 face index, -1 where nothing is hit.
+    """
+
+    rgb: torch.Tensor
+    depth: torch.Tensor
+    normals: torch.Tensor
+    mask: torch.Tensor
+    face_ids: torch.Tensor
+
+    def __getitem__(self, index: int) -> RenderOutput:
+        sl = slice(index, index + 1 if index != -1 else None)
+        return RenderOutput(self.rgb[sl], self.depth[sl], self.normals[sl], self.mask[sl], self.face_ids[sl])
+
+
+def _camera_rays(camera: Camera, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rays of camera ``index``: (H*W, 6) world origin+direction, and the camera-frame directions."""
+    k = camera.intrinsics[index].double()
+    w2c = camera.world_to_camera[index].double()
+    grid = camera.pixel_grid(dtype=torch.float64).reshape(-1, 2)
+    d_cam = torch.stack(
+        [(grid[:, 0] - k[0, 2]) / k[0, 0], (grid[:, 1] - k[1, 2]) / k[1, 1], torch.ones(len(grid), dtype=torch.float64)],
+        dim=-1,
+    )
+    rot = w2c[:3, :3]
+    centre = -(rot.T @ w2c[:3, 3])
+    d_world = d_cam @ rot  # rows: R^T d
+    rays = torch.cat([centre.expand_as(d_world), d_world], dim=-1)
+    return rays.float().numpy(), d_cam.numpy(), rot.numpy()
+
+
+def raycast(
+    verts: torch.Tensor,
+    faces: torch.Tensor,
+    camera: Camera,
+    *,
+    uvs: torch.Tensor | None = None,
+    texture: torch.Tensor | None = None,
+    light: tuple[float, float, float] = DEFAULT_LIGHT,
+    ambient: float = DEFAULT_AMBIENT,
+) -> RenderOutput:
+    """Render meshes exactly.
+
+    Args:
+        verts: (B, V, 3) or (V, 3) world positions.
+        faces: (F, 3) int64 triangles.
+        camera: B cameras, or one camera used for every mesh (or B cameras for one mesh).
+        uvs: (V, 2) texture coordinates; with ``texture``, RGB is the shaded texture.
+        texture: (3, Ht, Wt) float texture in [0, 1]; without it, the albedo is a uniform 0.8 grey.
+        light: direction towards the light in the camera frame.
+        ambient: ambient fraction of the shading, in [0, 1].
+
+    Returns:
+        :class:`RenderOutput` with float32 images on the device of ``verts``.
+    """
+    if not isinstance(verts, torch.Tensor):
+        raise TypeError(f"verts must be a torch.Tensor, got {type(verts).__name__}")
+    if verts.ndim == 2:
+        verts = verts[None]
+    if verts.ndim != 3 or verts.shape[-1] != 3:
+        raise ValueError(f"verts must have shape (B, V, 3) or (V, 3), got {tuple(verts.shape)}")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"faces must have shape (F, 3), got {tuple(faces.shape)}")
+    if faces.numel() and (int(faces.min()) < 0 or int(faces.max()) >= verts.shape[1]):
+        raise ValueError(f"faces index vertices outside [0, {verts.shape[1]})")
+    if not torch.isfinite(verts).all():
+        raise ValueError("verts must be finite")
+    if (uvs is None) != (texture is None):
+        raise ValueError("uvs and texture must be given together")
+    if uvs is not None and uvs.shape != (verts.shape[1], 2):
+        raise ValueError(f"uvs must have shape ({verts.shape[1]}, 2), got {tuple(uvs.shape)}")
+    if texture is not None and (texture.ndim != 3 or texture.shape[0] != 3):
+        raise ValueError(f"texture must have shape (3, Ht, Wt), got {tuple(texture.shape)}")
+    batch = max(len(verts), len(camera))
+    if len(verts) not in (1, batch) or len(camera) not in (1, batch):
+        raise ValueError(f"cannot pair {len(verts)} meshes with {len(camera)} cameras")
+
+    h, w = camera.height, camera.width
+    faces_np = faces.detach().cpu().numpy().astype(np.uint32)
+    out = {name: [] for name in ("rgb", "depth", "normals", "mask", "face_ids")}
+    for b in range(batch):
+        vb = verts[b if len(verts) > 1 else 0].detach().cpu().float().numpy()
+        rays, d_cam, rot = _camera_rays(camera, b if len(camera) > 1 else 0)
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vb)), o3d.core.Tensor(faces_np))
+        hit = scene.cast_rays(o3d.core.Tensor(rays))
+        t = hit["t_hit"].numpy().astype(np.float64)
+        mask = np.isfinite(t)
+        fid = np.where(mask, hit["primitive_ids"].numpy().astype(np.int64), -1)
+        # Geometric normal of the face hit, in the camera frame, turned towards the camera.
+        n_cam = hit["primitive_normals"].numpy().astype(np.float64) @ rot.T
+        flip = np.sign(np.einsum("ij,ij->i", n_cam, d_cam))
+        n_cam = np.where(mask[:, None], -np.where(flip == 0, 1.0, flip)[:, None] * n_cam, 0.0)
+        depth = np.where(mask, t, 0.0)
+
+        normals_t = torch.from_numpy(n_cam).float()
+        if texture is not None:
+            # Barycentric (a, b) of the hit: p = (1 - a - b) p0 + a p1 + b p2, and likewise for UV.
+            bary = hit["primitive_uvs"].numpy().astype(np.float64)
+            tri = faces_np[np.where(mask, fid, 0)].astype(np.int64)
+            uv_np = uvs.detach().cpu().double().numpy()
+            uv_hit = (
+                (1.0 - bary[:, :1] - bary[:, 1:2]) * uv_np[tri[:, 0]] + bary[:, :1] * uv_np[tri[:, 1]] + bary[:, 1:2] * uv_np[tri[:, 2]]
+            )
+            albedo = sample_texture(texture.detach().cpu().float(), torch.from_numpy(uv_hit).float()[None])[0]
+        else:
+            albedo = torch.full((h * w, 3), 0.8)
+        rgb = lambert(albedo, normals_t, light=light, ambient=ambient) * torch.from_numpy(mask)[:, None]
+
+        out["rgb"].append(rgb.T.reshape(3, h, w))
+        out["depth"].append(torch.from_numpy(depth).float().reshape(1, h, w))
+        out["normals"].append(normals_t.T.reshape(3, h, w))
+        out["mask"].append(torch.from_numpy(mask).reshape(1, h, w))
+        out["face_ids"].append(torch.from_numpy(fid).reshape(1, h, w))
+    device = verts.device
+    return RenderOutput(**{k: torch.stack(v).to(device) for k, v in out.items()})
+
+
+def render_template(template, camera: Camera, verts: torch.Tensor | None = None, **options) -> RenderOutput:
+    """Render a :class:`~sft.Template` (its rest shape, or ``verts`` (B, V, 3) / (V, 3)) with its texture."""
+    return raycast(
+        template.verts if verts is None else verts,
+        template.faces,
+        camera,
+        uvs=template.uvs,
+        texture=template.texture_tensor(),
+        **options,
+    )

@@ -1,0 +1,344 @@
+"""The cloth template: a triangle mesh with per-vertex UVs and a texture, at rest on the table.
+
+The default is the report's 4 x 6 cloth: a regular 21 x 31 vertex grid with spacing 0.2 lying on the
+table plane z = 0, centred at the origin, x along the width and y along the height. Vertex
+``j * nx + i`` sits at column ``i`` and row ``j`` and has ``uv = (i / (nx - 1), j / (ny - 1))``.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from sft.errors import InputError
+from sft.texture import TEXTURE_KINDS, make_texture
+
+__all__ = ["Template"]
+
+_MESH_SUFFIXES = (".obj", ".ply")
+
+
+@dataclass(frozen=True, eq=False)
+class Template:
+    """A template mesh.
+
+    Attributes:
+        verts: (V, 3) float32 rest positions.
+        faces: (F, 3) int64 triangles, counter-clockwise seen from the front (+z for a grid).
+        uvs: (V, 2) float32 texture coordinates in [0, 1], ``v`` up.
+        texture: (Ht, Wt, 3) uint8 RGB image.
+        grid_shape: ``(ny, nx)`` when the vertices form a row-major regular grid, else ``None``.
+        name: a label written into results.
+    """
+
+    verts: torch.Tensor
+    faces: torch.Tensor
+    uvs: torch.Tensor
+    texture: torch.Tensor
+    grid_shape: tuple[int, int] | None = None
+    name: str = "template"
+
+    def __post_init__(self) -> None:
+        for field, value in (("verts", self.verts), ("faces", self.faces), ("uvs", self.uvs), ("texture", self.texture)):
+            if not isinstance(value, torch.Tensor):
+                raise TypeError(f"Template.{field} must be a torch.Tensor, got {type(value).__name__}")
+        if self.verts.ndim != 2 or self.verts.shape[1] != 3 or self.verts.shape[0] < 3:
+            raise ValueError(f"verts must have shape (V, 3) with V >= 3, got {tuple(self.verts.shape)}")
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3 or self.faces.shape[0] < 1:
+            raise ValueError(f"faces must have shape (F, 3) with F >= 1, got {tuple(self.faces.shape)}")
+        if self.faces.dtype != torch.int64:
+            raise TypeError(f"faces must be int64, got {self.faces.dtype}")
+        if int(self.faces.min()) < 0 or int(self.faces.max()) >= self.verts.shape[0]:
+            raise ValueError(f"faces index vertices outside [0, {self.verts.shape[0]})")
+        if self.uvs.shape != (self.verts.shape[0], 2):
+            raise ValueError(f"uvs must have shape ({self.verts.shape[0]}, 2), got {tuple(self.uvs.shape)}")
+        if self.texture.ndim != 3 or self.texture.shape[2] != 3 or self.texture.dtype != torch.uint8:
+            raise ValueError(
+                f"texture must be a (Ht, Wt, 3) uint8 image, got {tuple(self.texture.shape)} {self.texture.dtype}"
+            )
+        if not torch.isfinite(self.verts).all() or not torch.isfinite(self.uvs).all():
+            raise ValueError("verts and uvs must be finite")
+
+    # ----------------------------------------------------------------- construction
+    @classmethod
+    def grid(
+        cls,
+        width: float = 4.0,
+        height: float = 6.0,
+        nx: int = 21,
+        ny: int = 31,
+        *,
+        texture: str | np.ndarray = "textured",
+        texture_seed: int = 0,
+        texture_px_per_unit: float = 128.0,
+    ) -> Template:
+        """A flat rectangular grid on z = 0, centred at the origin.
+
+        Args:
+            width, height: extent along x and y, in template units.
+            nx, ny: vertices along x and y (at least 2 each).
+            texture: {'textured', 'plain'} or an (Ht, Wt, 3) uint8 image.
+            texture_seed: seed of the procedural texture.
+            texture_px_per_unit: resolution of the procedural texture.
+
+        Example:
+            >>> t = Template.grid()
+            >>> tuple(t.verts.shape), tuple(t.faces.shape)
+            ((651, 3), (1200, 3))
+        """
+        if not (width > 0 and height > 0):
+            raise ValueError(f"width and height must be positive, got {width} x {height}")
+        if int(nx) != nx or int(ny) != ny or nx < 2 or ny < 2:
+            raise ValueError(f"nx and ny must be integers >= 2, got nx={nx}, ny={ny}")
+        nx, ny = int(nx), int(ny)
+        u = np.linspace(0.0, 1.0, nx)
+        v = np.linspace(0.0, 1.0, ny)
+        uu, vv = np.meshgrid(u, v)  # (ny, nx), row j = v index
+        uvs = np.stack([uu.ravel(), vv.ravel()], axis=1)
+        verts = np.stack([(uvs[:, 0] - 0.5) * width, (uvs[:, 1] - 0.5) * height, np.zeros(nx * ny)], axis=1)
+        j, i = np.meshgrid(np.arange(ny - 1), np.arange(nx - 1), indexing="ij")
+        v00 = (j * nx + i).ravel()
+        v10, v01, v11 = v00 + 1, v00 + nx, v00 + nx + 1
+        # Two counter-clockwise triangles per quad (normal +z).
+        faces = np.concatenate([np.stack([v00, v10, v11], 1), np.stack([v00, v11, v01], 1)], axis=0)
+        if isinstance(texture, str):
+            tw = max(8, int(round(width * texture_px_per_unit)))
+            th = max(8, int(round(height * texture_px_per_unit)))
+            image = make_texture(texture, width=tw, height=th, seed=texture_seed)
+        else:
+            image = _check_texture_array(texture)
+        return cls(
+            verts=torch.from_numpy(verts).float(),
+            faces=torch.from_numpy(faces).long(),
+            uvs=torch.from_numpy(uvs).float(),
+            texture=torch.from_numpy(np.ascontiguousarray(image)),
+            grid_shape=(ny, nx),
+            name=f"grid{width:g}x{height:g}_{nx}x{ny}",
+        )
+
+    def with_texture(self, texture: str | np.ndarray, *, seed: int = 0) -> Template:
+        """A copy with another texture: {'textured', 'plain'} (same size as now) or an image."""
+        if isinstance(texture, str):
+            h, w = self.texture.shape[:2]
+            image = make_texture(texture, width=w, height=h, seed=seed)
+        else:
+            image = _check_texture_array(texture)
+        return Template(self.verts, self.faces, self.uvs, torch.from_numpy(np.ascontiguousarray(image)), self.grid_shape, self.name)
+
+    def with_verts(self, verts: torch.Tensor) -> Template:
+        """A copy whose rest shape is ``verts`` (V, 3) (same topology, UVs and texture)."""
+        return Template(torch.as_tensor(verts, dtype=torch.float32).cpu(), self.faces, self.uvs, self.texture, self.grid_shape, self.name)
+
+    # ----------------------------------------------------------------- derived quantities
+    @property
+    def num_verts(self) -> int:
+        return int(self.verts.shape[0])
+
+    @property
+    def num_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    @functools.cached_property
+    def edges(self) -> torch.Tensor:
+        """(E, 2) int64 unique undirected edges, ``i < j``."""
+        from sft.geometry import mesh_edges
+
+        return mesh_edges(self.faces)
+
+    @functools.cached_property
+    def rest_edge_lengths(self) -> torch.Tensor:
+        """(E,) float32 edge lengths at rest."""
+        from sft.geometry import edge_lengths
+
+        return edge_lengths(self.verts[None], self.edges)[0]
+
+    @functools.cached_property
+    def neighbors(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """One-ring adjacency padded to the largest valence: ``(idx (V, K) int64, mask (V, K) bool)``."""
+        from sft.geometry import vertex_neighbors
+
+        return vertex_neighbors(self.faces, self.num_verts)
+
+    @property
+    def size(self) -> tuple[float, float]:
+        """Extent of the rest sheet: (width, height) for a grid, else its two principal spans."""
+        if self.grid_shape is not None:
+            return self._grid_size()
+        centred = self.verts.double() - self.verts.double().mean(0)
+        # The two largest principal spans of the rest shape are the sheet's sides.
+        _, _, vt = torch.linalg.svd(centred, full_matrices=False)
+        proj = centred @ vt[:2].T
+        span = (proj.max(0).values - proj.min(0).values).tolist()
+        return float(span[0]), float(span[1])
+
+    def _grid_size(self) -> tuple[float, float]:
+        ny, nx = self.grid_shape
+        grid = self.verts.double().reshape(ny, nx, 3)
+        width = float((grid[:, -1] - grid[:, 0]).norm(dim=-1).mean())
+        height = float((grid[-1] - grid[0]).norm(dim=-1).mean())
+        return width, height
+
+    @property
+    def shorter_side(self) -> float:
+        """The shorter side of the cloth; errors are also reported as a fraction of it."""
+        return float(min(self.size))
+
+    def texture_tensor(self, *, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """Texture as a (3, Ht, Wt) float tensor in [0, 1]."""
+        return (self.texture.permute(2, 0, 1).to(device=device, dtype=dtype) / 255.0).contiguous()
+
+    # ----------------------------------------------------------------- I/O
+    @classmethod
+    def load(cls, path: str | os.PathLike, *, texture: str | np.ndarray | None = None) -> Template:
+        """Load a triangle mesh with UVs (OBJ or PLY) through pymeshlab.
+
+        Per-corner (wedge) UVs that disagree at a vertex (a UV seam) are split into separate vertices,
+        since the template needs one UV per vertex. The texture named by the file (an OBJ's material or
+        a PLY's ``TextureFile`` comment) is read; without one, ``texture`` or the procedural default is
+        used.
+
+        Raises:
+            InputError: the file does not exist, is not a triangle mesh, or has no UVs.
+        """
+        import pymeshlab
+
+        path = Path(path)
+        if not path.is_file():
+            raise InputError(f"{path}: no such mesh file")
+        if path.suffix.lower() not in _MESH_SUFFIXES:
+            raise InputError(f"{path}: unsupported mesh format {path.suffix!r}; expected one of {_MESH_SUFFIXES}")
+        if path.suffix.lower() == ".obj":
+            _check_obj_triangles(path)
+        ms = pymeshlab.MeshSet()
+        try:
+            ms.load_new_mesh(str(path))
+        except pymeshlab.PyMeshLabException as exc:
+            raise InputError(f"{path}: cannot read mesh ({exc})") from None
+        mesh = ms.current_mesh()
+        verts = mesh.vertex_matrix()
+        faces = mesh.face_matrix().astype(np.int64)
+        if faces.shape[0] == 0:
+            raise InputError(f"{path}: the mesh has no faces")
+        if mesh.has_vertex_tex_coord():
+            uvs = mesh.vertex_tex_coord_matrix()
+        elif mesh.has_wedge_tex_coord():
+            verts, faces, uvs = _split_uv_seams(verts, faces, mesh.wedge_tex_coord_matrix().reshape(-1, 3, 2))
+        else:
+            raise InputError(f"{path}: the mesh has no UV coordinates (a template needs one UV per vertex)")
+        image = None
+        if texture is not None:
+            image = make_texture(texture) if isinstance(texture, str) else _check_texture_array(texture)
+        else:
+            for name in mesh.textures():
+                candidate = (path.parent / name) if not Path(name).is_absolute() else Path(name)
+                if candidate.is_file():
+                    bgr = cv2.imread(str(candidate), cv2.IMREAD_COLOR)
+                    if bgr is None:
+                        raise InputError(f"{candidate}: cannot decode the texture image")
+                    image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                    break
+            if image is None:
+                image = make_texture("textured")
+        verts_t = torch.from_numpy(np.ascontiguousarray(verts)).float()
+        uvs_t = torch.from_numpy(np.ascontiguousarray(uvs)).float()
+        return cls(
+            verts=verts_t,
+            faces=torch.from_numpy(np.ascontiguousarray(faces)),
+            uvs=uvs_t,
+            texture=torch.from_numpy(np.ascontiguousarray(image)),
+            grid_shape=_infer_grid(verts_t, uvs_t),
+            name=path.stem,
+        )
+
+    def save(self, path: str | os.PathLike, *, verts: torch.Tensor | None = None) -> Path:
+        """Write the mesh (OBJ with material, or PLY) with UVs and the texture PNG beside it.
+
+        Args:
+            path: ``*.obj`` or ``*.ply``.
+            verts: (V, 3) positions to write instead of the rest shape (a fitted cloth).
+
+        Every file is written to a temporary name and renamed, so a crash leaves no partial file.
+        """
+        import pymeshlab
+
+        path = Path(path)
+        suffix = path.suffix.lower()
+        if suffix not in _MESH_SUFFIXES:
+            raise ValueError(f"mesh path must end in one of {_MESH_SUFFIXES}, got {path.name!r}")
+        positions = self.verts if verts is None else torch.as_tensor(verts)
+        if positions.shape != self.verts.shape:
+            raise ValueError(f"verts must have shape {tuple(self.verts.shape)}, got {tuple(positions.shape)}")
+        if not torch.isfinite(positions).all():
+            raise ValueError("verts must be finite to be saved")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        texture_name = f"{path.stem}_texture.png"
+        with tempfile.TemporaryDirectory(dir=path.parent, prefix=f".{path.stem}.") as tmp:
+            tmp = Path(tmp)
+            cv2.imwrite(str(tmp / texture_name), cv2.cvtColor(self.texture.numpy(), cv2.COLOR_RGB2BGR))
+            faces = self.faces.numpy().astype(np.int32)
+            mesh = pymeshlab.Mesh(
+                vertex_matrix=positions.detach().cpu().double().numpy(),
+                face_matrix=faces,
+                v_tex_coords_matrix=self.uvs.double().numpy(),
+            )
+            ms = pymeshlab.MeshSet()
+            ms.add_mesh(mesh, path.stem)
+            # Wedge UVs through the filter, which also sets the per-face texture index that makes the
+            # OBJ writer emit `map_Kd`; the texture is referenced by its base name, beside the mesh.
+            ms.apply_filter("compute_texcoord_transfer_vertex_to_wedge")
+            ms.set_texture_per_mesh(textname=str(tmp / texture_name))
+            if suffix == ".obj":
+                ms.save_current_mesh(
+                    str(tmp / path.name), save_vertex_color=False, save_vertex_normal=False, save_wedge_texcoord=True
+                )
+            else:
+                ms.save_current_mesh(
+                    str(tmp / path.name), save_vertex_color=False, save_vertex_quality=False, save_wedge_texcoord=False
+                )
+            for produced in sorted(tmp.iterdir()):
+                os.replace(produced, path.parent / produced.name)
+        return path
+
+
+def _check_texture_array(texture: np.ndarray) -> np.ndarray:
+    image = np.asarray(texture)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"texture image must be (Ht, Wt, 3) uint8, got {image.shape} {image.dtype}")
+    return image
+
+
+def _check_obj_triangles(path: Path) -> None:
+    """Refuse polygon faces instead of letting the reader triangulate them silently."""
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        for lineno, line in enumerate(fh, 1):
+            if line.startswith("f ") and len(line.split()) != 4:
+                raise InputError(
+                    f"{path}:{lineno}: face with {len(line.split()) - 1} vertices; the template must be a triangle mesh"
+                )
+
+
+def _split_uv_seams(verts: np.ndarray, faces: np.ndarray, wedge_uv: np.ndarray):
+    """Give every (vertex, UV) pair its own vertex, so UVs become per-vertex."""
+    keys = np.concatenate([faces.reshape(-1, 1).astype(np.float64), wedge_uv.reshape(-1, 2)], axis=1)
+    unique, inverse = np.unique(keys, axis=0, return_inverse=True)
+    new_faces = inverse.reshape(-1, 3).astype(np.int64)
+    return verts[unique[:, 0].astype(np.int64)], new_faces, unique[:, 1:]
+
+
+def _infer_grid(verts: torch.Tensor, uvs: torch.Tensor) -> tuple[int, int] | None:
+    """``(ny, nx)`` when the UVs are a row-major lattice (as :meth:`Template.grid` writes), else None."""
+    u = torch.unique(torch.round(uvs[:, 0].double() * 1e5))
+    v = torch.unique(torch.round(uvs[:, 1].double() * 1e5))
+    nx, ny = len(u), len(v)
+    if nx < 2 or ny < 2 or nx * ny != uvs.shape[0]:
+        return None
+    expected = torch.stack(torch.meshgrid(v, u, indexing="ij")[::-1], -1).reshape(-1, 2)
+    found = torch.round(uvs.double() * 1e5)
+    return (ny, nx) if torch.equal(found, expected) else None

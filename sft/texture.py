@@ -1,0 +1,92 @@
+"""Procedural cloth textures and texture lookup at UV coordinates.
+
+UV convention (the OBJ / OpenGL one): ``u`` runs left to right across the image, ``v`` runs bottom to
+top, so image row 0 is ``v = 1``. Getting this wrong mirrors the texture, after which feature matching
+against the template finds almost nothing; every renderer in ``sft`` samples through
+:func:`sample_texture` so that they all agree.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+__all__ = ["TEXTURE_KINDS", "make_texture", "sample_texture"]
+
+TEXTURE_KINDS = ("textured", "plain")
+
+_PLAIN_RGB = (170, 190, 215)  # a light blue-grey towel
+
+
+def make_texture(kind: str = "textured", *, width: int = 512, height: int = 768, seed: int = 0) -> np.ndarray:
+    """Make a cloth texture image.
+
+    Args:
+        kind: {'textured', 'plain'}. ``'textured'`` is a feature-rich, asymmetric pattern (so that
+            keypoint matching works and a mirrored or rotated copy is distinguishable); ``'plain'`` is one
+            colour, on which matching-based methods must fail gracefully.
+        width, height: image size in pixels.
+        seed: seed of the pattern; the same seed gives the same bytes.
+
+    Returns:
+        uint8 array of shape (height, width, 3), RGB.
+    """
+    if kind not in TEXTURE_KINDS:
+        raise ValueError(f"texture kind must be one of {TEXTURE_KINDS}, got {kind!r}")
+    if width < 8 or height < 8:
+        raise ValueError(f"texture must be at least 8 x 8 pixels, got {width} x {height}")
+    if kind == "plain":
+        return np.broadcast_to(np.array(_PLAIN_RGB, np.uint8), (height, width, 3)).copy()
+
+    rng = np.random.default_rng(seed)
+    # Smooth colour field as the base, so every region has its own hue (helps the ratio test).
+    base = rng.uniform(60, 200, size=(max(2, height // 96), max(2, width // 96), 3)).astype(np.float32)
+    img = cv2.resize(base, (width, height), interpolation=cv2.INTER_CUBIC)
+    scale = min(width, height)
+    for _ in range(int(0.0009 * width * height) + 40):
+        colour = tuple(int(c) for c in rng.integers(0, 256, 3))
+        shape = rng.integers(0, 4)
+        x, y = int(rng.integers(0, width)), int(rng.integers(0, height))
+        size = int(rng.uniform(0.01, 0.06) * scale) + 2
+        if shape == 0:
+            cv2.circle(img, (x, y), size, colour, thickness=int(rng.choice([-1, 2, 3])), lineType=cv2.LINE_AA)
+        elif shape == 1:
+            dx, dy = int(rng.uniform(0.5, 2.0) * size), int(rng.uniform(0.5, 2.0) * size)
+            cv2.rectangle(img, (x, y), (x + dx, y + dy), colour, thickness=int(rng.choice([-1, 2])))
+        elif shape == 2:
+            pts = np.stack([x + rng.normal(0, 2 * size, 4), y + rng.normal(0, 2 * size, 4)], 1).astype(np.int32)
+            cv2.polylines(img, [pts], isClosed=False, color=colour, thickness=2, lineType=cv2.LINE_AA)
+        else:
+            tri = np.stack([x + rng.normal(0, size, 3), y + rng.normal(0, size, 3)], 1).astype(np.int32)
+            cv2.fillConvexPoly(img, tri, colour, lineType=cv2.LINE_AA)
+    # Fine grain, like woven cloth; keeps SIFT busy at small scales too.
+    img += rng.normal(0.0, 6.0, size=img.shape).astype(np.float32)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def sample_texture(texture: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """Bilinearly sample a texture at UV coordinates (differentiable in both).
+
+    Args:
+        texture: (B, C, Ht, Wt) float texture, or (C, Ht, Wt) shared by the batch.
+        uv: (B, N, 2) coordinates in [0, 1]; ``v`` points up (row 0 of the image is ``v = 1``).
+            Values outside [0, 1] clamp to the border.
+
+    Returns:
+        (B, N, C) sampled values.
+    """
+    if uv.ndim != 3 or uv.shape[-1] != 2:
+        raise ValueError(f"uv must have shape (B, N, 2), got {tuple(uv.shape)}")
+    if texture.ndim == 3:
+        texture = texture.unsqueeze(0).expand(uv.shape[0], -1, -1, -1)
+    if texture.ndim != 4 or texture.shape[0] != uv.shape[0]:
+        raise ValueError(
+            f"texture must have shape (C, Ht, Wt) or (B, C, Ht, Wt) with B = {uv.shape[0]}, got {tuple(texture.shape)}"
+        )
+    # align_corners=False maps [-1, 1] to the outer edges of the border texels, which is the
+    # usual OBJ meaning of u in [0, 1]; the v axis is flipped because image rows grow downwards.
+    grid = torch.stack([2.0 * uv[..., 0] - 1.0, 1.0 - 2.0 * uv[..., 1]], dim=-1).unsqueeze(1)
+    out = F.grid_sample(texture.to(uv.dtype), grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return out.squeeze(2).transpose(1, 2)

@@ -1,0 +1,33 @@
+"""Shared fixtures. Tests pin torch to one thread: on small shared machines two threads were seen
+to run 3-10x slower than one."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import pytest
+import torch
+
+torch.set_num_threads(1)
+
+import sft
+
+
+@pytest.fixture
+def small_template() -> sft.Template:
+    """A 2 x 3 cloth with 5 x 7 vertices and a small texture: fast to render and to save."""
+    return sft.Template.grid(2.0, 3.0, 5, 7, texture_px_per_unit=16)
+
+
+@pytest.fixture
+def top_camera() -> sft.Camera:
+    """A 64 x 64 camera 6 units above the origin looking straight down, image up = world +y."""
+    return sft.Camera.look_at(eye=(0.0, 0.0, 6.0), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), width=64, height=64, fov_deg=40.0)
+
+
+@pytest.fixture
+def oblique_camera() -> sft.Camera:
+    return sft.Camera.look_at(eye=(0.5, -5.0, 6.0), target=(0.0, 0.0, 0.0), width=80, height=60, fov_deg=50.0)

@@ -1,0 +1,105 @@
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+import sft
+from sft_cli.main import cli
+
+
+@pytest.fixture
+def mesh_and_camera(tmp_path, small_template, oblique_camera):
+    v = small_template.verts.clone()
+    v[:, 2] = 0.2 * torch.cos(1.5 * v[:, 1])
+    mesh = small_template.save(tmp_path / "cloth.obj", verts=v)
+    camera = oblique_camera.save(tmp_path / "camera.json", extra={"depth_scale": 1000.0})
+    return mesh, camera
+
+
+def test_version_and_help():
+    runner = CliRunner()
+    assert runner.invoke(cli, ["--version"]).output.strip() == f"sft, version {sft.__version__}"
+    out = runner.invoke(cli, ["--help"]).output
+    assert "fit" in out and "render" in out
+
+
+def test_render_then_fit(tmp_path, mesh_and_camera):
+    mesh, camera = mesh_and_camera
+    runner = CliRunner()
+    res = runner.invoke(cli, ["render", str(mesh), "--camera", str(camera), "--out", str(tmp_path / "obs")])
+    assert res.exit_code == 0, res.output
+    assert {p.name for p in (tmp_path / "obs").iterdir()} >= {"rgb.png", "depth.png", "normals.png", "mask.png", "camera.json"}
+    # Make the observation carry its truth so that fit reports an error.
+    sft.Template.load(mesh).save(tmp_path / "obs" / "gt_mesh.obj")
+    res = runner.invoke(cli, ["fit", str(tmp_path / "obs"), "--template", str(mesh), "--out", str(tmp_path / "fit")])
+    assert res.exit_code == 0, res.output
+    record = json.loads((tmp_path / "fit" / "result.json").read_text())
+    assert record["method"] == "template" and record["success"] is True
+    # the template loaded from `mesh` is the truth itself, so the rest-template baseline is exact
+    assert record["mean_vertex_error"] == pytest.approx(0.0, abs=1e-6)
+    back = sft.Template.load(tmp_path / "fit" / "mesh.obj")
+    assert back.verts.shape == (35, 3)
+    assert (tmp_path / "fit" / "comparison.png").stat().st_size > 1000
+    # no overwrite without --overwrite, and nothing is touched
+    before = (tmp_path / "fit" / "result.json").stat().st_mtime_ns
+    res = runner.invoke(cli, ["fit", str(tmp_path / "obs"), "--out", str(tmp_path / "fit")])
+    assert res.exit_code == 2 and "already holds fit results" in res.output
+    assert (tmp_path / "fit" / "result.json").stat().st_mtime_ns == before
+
+
+def test_fit_example(tmp_path):
+    res = CliRunner().invoke(cli, ["fit", "--example", "towel", "--out", str(tmp_path / "out")])
+    assert res.exit_code == 0, res.output
+    assert "mean vertex error" in res.output
+
+
+def test_list_methods():
+    res = CliRunner().invoke(cli, ["fit", "--list-methods"])
+    assert res.exit_code == 0 and res.output.startswith("template")
+
+
+@pytest.mark.parametrize("args, message", [
+    (["fit", "NOPE"], "NOPE: no such observation folder"),
+    (["fit"], "give either OBS_DIR or --example"),
+    (["fit", "--example", "towel", "--method", "magic"], "unknown method 'magic'"),
+    (["render", "missing.obj", "--camera", "c.json", "--out", "o"], "missing.obj: no such mesh file"),
+])
+def test_exception(tmp_path, monkeypatch, args, message):
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 2
+    assert message in res.output
+    assert "Traceback" not in res.output
+
+
+def test_bad_camera_message(tmp_path, mesh_and_camera):
+    mesh, camera = mesh_and_camera
+    data = json.loads(camera.read_text())
+    del data["cy"]
+    camera.write_text(json.dumps(data))
+    res = CliRunner().invoke(cli, ["render", str(mesh), "--camera", str(camera), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "camera.json: missing camera field(s) ['cy']" in res.output
+
+
+def test_debug_raises(tmp_path):
+    res = CliRunner().invoke(cli, ["--debug", "fit", str(tmp_path / "nope")])
+    assert res.exit_code != 0 and isinstance(res.exception, sft.InputError)
+
+
+@pytest.mark.slow
+def test_subprocess(tmp_path, mesh_and_camera):
+    mesh, camera = mesh_and_camera
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    sft_exe = [sys.executable, "-m", "sft_cli.main"]
+    subprocess.run(sft_exe + ["render", str(mesh), "--camera", str(camera), "--out", str(tmp_path / "obs")], check=True, env=env)
+    done = subprocess.run(sft_exe + ["fit", str(tmp_path / "obs"), "--out", str(tmp_path / "fit")], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "fit" / "mesh.obj").is_file()
+    bad = subprocess.run(sft_exe + ["fit", str(tmp_path / "missing")], capture_output=True, text=True, env=env)
+    assert bad.returncode == 2 and "no such observation folder" in bad.stderr and "Traceback" not in bad.stderr

@@ -1,0 +1,40 @@
+from __future__ import annotations
+
+import pytest
+import torch
+
+import sft
+from sft.estimate import FitResult
+
+
+def test_registry_and_fit(small_template):
+    assert "template" in sft.available_methods()
+    obs = sft.Observation.load(sft.example_path("towel"))
+    result = sft.fit(obs, small_template, method="template")
+    assert result and torch.equal(result.vertices, small_template.verts)
+    assert result.info["seconds"] >= 0
+
+
+def test_failed_result_is_falsy():
+    failed = FitResult(vertices=torch.zeros(3, 3), method="x", success=False, message="too few matches")
+    assert not failed and failed.message == "too few matches"
+
+
+def test_exception(small_template):
+    obs = sft.Observation.load(sft.example_path("towel"))
+    with pytest.raises(ValueError, match="unknown method 'nope'; available: .*template"):
+        sft.fit(obs, small_template, method="nope")
+    with pytest.raises(TypeError, match="observation must be an sft.Observation"):
+        sft.fit("obs", small_template)
+    with pytest.raises(ValueError, match="already registered"):
+        sft.register_method("template")(lambda obs, template: None)
+
+
+def test_bad_method_output(small_template):
+    @sft.register_method("_test_broken")
+    def broken(obs, template):
+        return FitResult(vertices=torch.zeros(2, 3), method="_test_broken")
+
+    obs = sft.Observation.load(sft.example_path("towel"))
+    with pytest.raises(RuntimeError, match=r"returned vertices of shape \(2, 3\), expected \(35, 3\)"):
+        sft.fit(obs, small_template, method="_test_broken")
