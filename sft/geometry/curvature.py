@@ -98,8 +98,20 @@ def rq_curvature(verts: torch.Tensor, faces: torch.Tensor, *, include_center: bo
 
     Examples
     --------
-    >>> rq_min, rq_max = rq_curvature(verts, faces)
-    >>> loss = ((rq_min - rq_min_gt) ** 2 + (rq_max - rq_max_gt) ** 2).mean()  # report eq. 5
+    >>> verts = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]]])
+    >>> faces = torch.tensor([[0, 1, 2], [2, 1, 3]])
+    >>> rq_curvature(verts, faces).rq_max  # flat
+    tensor([[0., 0., 0., 0.]])
+    >>> bent = verts.clone()
+    >>> bent[0, 3, 2] = 0.5
+    >>> rq_min, rq_max = rq_curvature(bent, faces)
+    >>> bool((rq_max > 0).all())
+    True
+
+    The report's curvature loss (eq. 5) against ground-truth vertices ``gt``:
+
+    >>> gt_min, gt_max = rq_curvature(verts, faces)
+    >>> loss = ((rq_min - gt_min) ** 2 + (rq_max - gt_max) ** 2).mean()
     """
     verts = check_points(verts, "verts")
     b, v, _ = verts.shape

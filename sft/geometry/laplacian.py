@@ -217,8 +217,8 @@ def laplacian_smoothing(
 
     with :math:`L = I - D^{-1}W` (``normalize=True`` in the module's conventions) and :math:`V'` the
     vertices that have neighbours. Normalising by the weight sums keeps both methods in units of
-    length and on the same scale (PyTorch3D's ``mesh_laplacian_smoothing`` 'uniform'/'cot' use the
-    same normalisation). For the report's eq. 10, see :func:`neighbor_distance`.
+    length and on the same scale (PyTorch3D's ``mesh_laplacian_smoothing`` 'uniform'/'cot' normalise
+    the same way, and take the cot weights without gradient, i.e. ``detach_weights=True``). For the report's eq. 10, see :func:`neighbor_distance`.
 
     Parameters
     ----------

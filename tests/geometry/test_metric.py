@@ -23,7 +23,8 @@ class TestMetricTensor:
     def test_smoke(self):
         verts = torch.tensor([[[0.0, 0, 0], [2, 0, 0], [0, 3, 0]]])
         uvs = torch.tensor([[0.0, 0], [1, 0], [0, 1]])
-        torch.testing.assert_close(metric_tensor(verts, torch.tensor([[0, 1, 2]]), uvs), torch.tensor([[[[4.0, 0], [0, 9]]]]))
+        out = metric_tensor(verts, torch.tensor([[0, 1, 2]]), uvs)
+        torch.testing.assert_close(out, torch.tensor([[[[4.0, 0], [0, 9]]]]))
 
     def test_against_reference(self, noisy_grid):
         verts, faces, uvs = noisy_grid
