@@ -289,10 +289,21 @@ class Camera:
         except ValueError as exc:
             raise InputError(f"{source}: {exc}") from None
 
-    def save(self, path: str | os.PathLike, *, index: int = 0, extra: dict | None = None) -> Path:
-        """Write camera ``index`` as our JSON (plus ``extra`` fields such as ``depth_scale``), atomically."""
-        data = self.to_dict(index)
-        data.update(extra or {})
+    def save(self, path: str | os.PathLike, *, index: int = 0, extra: dict | None = None, format: str = "sft") -> Path:
+        """Write camera ``index`` as JSON, atomically.
+
+        Args:
+            format: {'sft', 'open3d'}. ``'sft'`` is our format (plus ``extra`` fields such as
+                ``depth_scale``); ``'open3d'`` is ``PinholeCameraIntrinsic`` JSON (intrinsics only).
+        """
+        if format == "sft":
+            data = self.to_dict(index)
+            data.update(extra or {})
+        elif format == "open3d":
+            k = self.intrinsics[index].double()
+            data = {"width": self.width, "height": self.height, "intrinsic_matrix": k.T.reshape(-1).tolist()}
+        else:
+            raise ValueError(f"format must be 'sft' or 'open3d', got {format!r}")
         return atomic_write_text(path, json.dumps(data, indent=2) + "\n")
 
     @classmethod

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from sft.errors import InputError
-from sft.estimate import FitResult, fit
+from sft.estimate import fit
 from sft.io import atomic_write_json
 from sft.observation import Observation
 from sft.template import Template

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from sft.errors import InputError
-from sft.texture import TEXTURE_KINDS, make_texture
+from sft.texture import make_texture
 
 __all__ = ["Template"]
 

@@ -98,6 +98,16 @@ class TestJSON:
         assert cam.intrinsics[0].tolist() == [[600.0, 0.0, 319.5], [0.0, 610.0, 239.0], [0.0, 0.0, 1.0]]
         assert torch.equal(cam.world_to_camera[0], torch.eye(4))
 
+    def test_open3d_write(self, tmp_path, oblique_camera):
+        from sft._open3d import o3d
+
+        oblique_camera.save(tmp_path / "o3d.json", format="open3d")
+        intr = o3d.io.read_pinhole_camera_intrinsic(str(tmp_path / "o3d.json"))
+        assert (intr.width, intr.height) == (80, 60)
+        assert np.allclose(intr.intrinsic_matrix, oblique_camera.intrinsics[0].numpy())
+        with pytest.raises(ValueError, match="format must be"):
+            oblique_camera.save(tmp_path / "x.json", format="colmap")
+
     def test_exception(self, tmp_path):
         with pytest.raises(InputError, match="no such camera file"):
             sft.Camera.load(tmp_path / "none.json")

@@ -87,6 +87,19 @@ def test_bad_camera_message(tmp_path, mesh_and_camera):
     assert res.exit_code == 2 and "camera.json: missing camera field(s) ['cy']" in res.output
 
 
+def test_bad_depth_png(tmp_path):
+    import shutil
+
+    import cv2
+    import numpy as np
+
+    obs = shutil.copytree(sft.example_path("towel"), tmp_path / "obs")
+    cv2.imwrite(str(obs / "depth.png"), np.zeros((128, 128), np.uint8))
+    res = CliRunner().invoke(cli, ["fit", str(obs), "--out", str(tmp_path / "fit")])
+    assert res.exit_code == 2 and "depth.png: expected a 16-bit image" in res.output
+    assert not (tmp_path / "fit").exists()  # nothing written on failure
+
+
 def test_debug_raises(tmp_path):
     res = CliRunner().invoke(cli, ["--debug", "fit", str(tmp_path / "nope")])
     assert res.exit_code != 0 and isinstance(res.exception, sft.InputError)
