@@ -7,7 +7,10 @@ import sys
 import click
 
 import sft
+from sft_cli.bench import bench_command
+from sft_cli.export_sample import export_sample_command
 from sft_cli.fit import fit_command
+from sft_cli.generate import generate_command
 from sft_cli.render import render_command
 
 __all__ = ["cli"]
@@ -44,7 +47,10 @@ def cli(ctx: click.Context, debug: bool) -> None:
     ctx.obj["debug"] = debug
 
 
+cli.add_command(bench_command)
+cli.add_command(export_sample_command)
 cli.add_command(fit_command)
+cli.add_command(generate_command)
 cli.add_command(render_command)
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,0 +1,50 @@
+"""`sft bench`: compare methods on the same held-out samples."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+__all__ = ["bench_command"]
+
+
+@click.command("bench")
+@click.option("--data", "data_root", default=None, type=click.Path(path_type=Path),
+              help="Dataset root holding split folders (with --protocol: where its data is kept, made if missing).")
+@click.option("--split", default="test", show_default=True, help="Split folder under --data.")
+@click.option("--protocol", default=None, help="Named setting: paper | folds | plain (makes its data if missing).")
+@click.option("--methods", default="template,rigid-icp", show_default=True, help="Comma-separated method names.")
+@click.option("--limit", default=None, type=int, help="Only the first N samples.")
+@click.option("--workers", default=1, show_default=True, type=int, help="Processes.")
+@click.option("--no-hausdorff", is_flag=True, help="Skip the (slowest) Hausdorff metric.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Results folder (resumes when re-run).")
+def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdorff, out) -> None:
+    """Run METHODS on the same samples and write samples.jsonl, results.json/.csv, report.md and figures.
+
+    \b
+    Examples:
+      sft bench --protocol paper --methods template,rigid-icp --limit 100 --out bench-paper
+      sft bench --data data --split test --methods template --out bench-mine
+    """
+    from sft.eval.bench import run_bench
+    from sft.eval.protocols import get_protocol, protocol_data
+
+    if protocol is None and data_root is None:
+        raise click.UsageError("give --data DIR or --protocol NAME")
+    proto = None
+    if protocol is not None:
+        proto = get_protocol(protocol)
+        limit = proto.count if limit is None else limit
+        folder = protocol_data(proto, data_root, limit=limit, workers=None)
+    else:
+        folder = data_root / split
+    names = [m.strip() for m in methods.split(",") if m.strip()]
+    summary = run_bench(folder, methods=names, out=out, limit=limit, workers=workers,
+                        protocol=None if proto is None else proto.to_dict(), hausdorff=not no_hausdorff)
+    for name in names:
+        s = summary["methods"][name]
+        err = s["metrics"].get("mean_vertex_error")
+        text = f"{err['mean']:.4f} +- {err['std']:.4f}" if err else "n/a"
+        click.echo(f"{name:12s} mean vertex error {text}  ({s['succeeded']}/{s['samples']} ok, {s['seconds_per_sample']:.3f} s/sample)")
+    click.echo(f"wrote {out / 'report.md'}")

@@ -1,0 +1,166 @@
+"""Reading a generated split: memory-mapped arrays, a torch ``Dataset``, and single-sample export."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sft.camera import Camera
+from sft.errors import InputError
+from sft.observation import Observation
+from sft.template import Template
+
+__all__ = ["SplitData", "load_split", "ClothDataset", "export_sample"]
+
+
+@dataclass(frozen=True)
+class SplitData:
+    """A split as read-only memory maps (shards stitched in index order).
+
+    Attributes:
+        folder: the split folder.
+        meta: its ``meta.json`` (of the first shard when sharded, with ``shards`` listing them all).
+        arrays: ``{field: [memmap per part]}``; use :meth:`field` or :meth:`__getitem__`.
+        template: the template stored beside the data.
+    """
+
+    folder: Path
+    meta: dict
+    parts: tuple[dict[str, np.ndarray], ...]
+    template: Template
+
+    def __len__(self) -> int:
+        return sum(len(p["done"]) for p in self.parts)
+
+    def _locate(self, index: int) -> tuple[dict[str, np.ndarray], int]:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"sample {index} out of range for a split of {len(self)}")
+        index %= len(self)
+        for part in self.parts:
+            if index < len(part["done"]):
+                return part, index
+            index -= len(part["done"])
+        raise IndexError(index)  # unreachable
+
+    def field(self, name: str) -> np.ndarray:
+        """One field over the whole split (concatenated; a copy when sharded)."""
+        if name not in self.parts[0]:
+            raise KeyError(f"no field {name!r}; fields: {sorted(self.parts[0])}")
+        return self.parts[0][name] if len(self.parts) == 1 else np.concatenate([p[name] for p in self.parts])
+
+    def __getitem__(self, index: int) -> dict[str, np.ndarray]:
+        part, local = self._locate(index)
+        return {name: arr[local] for name, arr in part.items()}
+
+    def camera(self, index: int) -> Camera:
+        s = self[index]
+        h, w = self.meta["image_size"]
+        return Camera(torch.from_numpy(np.array(s["intrinsics"])), torch.from_numpy(np.array(s["world_to_camera"])), width=w, height=h)
+
+    def observation(self, index: int) -> Observation:
+        """Sample ``index`` as an :class:`~sft.Observation` (channels first, float)."""
+        s = self[index]
+        rgb = torch.from_numpy(np.array(s["rgb"])).permute(2, 0, 1).float() / 255.0
+        depth = torch.from_numpy(np.array(s["depth"]).astype(np.float32) / float(self.meta["depth_scale"]))[None]
+        normals = _decode_normals(np.array(s["normals"]))
+        mask = torch.from_numpy(np.array(s["mask"]))[None]
+        return Observation(rgb=rgb, depth=depth, normals=normals, mask=mask, camera=self.camera(index),
+                           depth_scale=float(self.meta["depth_scale"]))
+
+    def verts(self, index: int) -> torch.Tensor:
+        """(V, 3) ground-truth vertices of sample ``index``."""
+        return torch.from_numpy(np.array(self[index]["verts"]))
+
+
+def _decode_normals(n8: np.ndarray) -> torch.Tensor:
+    n = torch.from_numpy(n8.astype(np.float32) / 127.0)
+    norm = n.norm(dim=-1, keepdim=True)
+    return torch.where(norm > 0.5, n / norm.clamp(min=1e-6), torch.zeros_like(n)).permute(2, 0, 1).contiguous()
+
+
+def _open_part(folder: Path) -> tuple[dict, dict[str, np.ndarray]]:
+    meta = json.loads((folder / "meta.json").read_text())
+    arrays = {p.stem: np.load(p, mmap_mode="r") for p in sorted(folder.glob("*.npy"))}
+    return meta, arrays
+
+
+def load_split(folder: str | os.PathLike, *, allow_incomplete: bool = False) -> SplitData:
+    """Open a split folder written by ``sft generate`` (``DIR/<split>``), sharded or not.
+
+    Raises:
+        InputError: not a split folder, shards missing, or samples not yet made (unless
+            ``allow_incomplete``, in which case unfinished samples read as zeros; check ``done``).
+    """
+    folder = Path(folder)
+    if (folder / "meta.json").is_file():
+        metas_parts = [_open_part(folder)]
+    else:
+        shards = sorted(folder.glob("shard-*-of-*"), key=lambda p: int(p.name.split("-")[1]))
+        if not folder.is_dir() or not shards:
+            raise InputError(f"{folder}: not a dataset split (no meta.json and no shard-K-of-N folders)")
+        metas_parts = [_open_part(s) for s in shards]
+        total = {m["shard"]["of"] for m, _ in metas_parts}
+        if len(total) != 1 or len(metas_parts) != next(iter(total)):
+            found = [m["shard"]["index"] for m, _ in metas_parts]
+            raise InputError(f"{folder}: expected {sorted(total)} shards, found shards {found}")
+    meta = dict(metas_parts[0][0])
+    if len(metas_parts) > 1:
+        meta["shards"] = [m["shard"] for m, _ in metas_parts]
+    parts = tuple(a for _, a in metas_parts)
+    missing = sum(int((p["done"] == 0).sum()) for p in parts)
+    if missing and not allow_incomplete:
+        raise InputError(f"{folder}: {missing} samples are not made yet; run the same `sft generate` command to finish")
+    template_dir = folder if (folder / "template.obj").is_file() else Path(sorted(folder.glob("shard-*"))[0])
+    template = Template.load(template_dir / "template.obj")
+    return SplitData(folder=folder, meta=meta, parts=parts, template=template)
+
+
+class ClothDataset(torch.utils.data.Dataset):
+    """Training pairs from a split: images as float tensors, channels first, and the true vertices.
+
+    Each item: ``rgb`` (3, H, W) in [0, 1], ``depth`` (1, H, W), ``normals`` (3, H, W), ``mask``
+    (1, H, W) bool, ``verts`` (V, 3), ``intrinsics`` (3, 3), ``world_to_camera`` (4, 4), ``index``.
+    Arrays stay memory-mapped, so workers of a ``DataLoader`` share the page cache.
+    """
+
+    def __init__(self, folder: str | os.PathLike | SplitData):
+        self.split = folder if isinstance(folder, SplitData) else load_split(folder)
+        self.depth_scale = float(self.split.meta["depth_scale"])
+
+    def __len__(self) -> int:
+        return len(self.split)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        s = self.split[index]
+        return {
+            "rgb": torch.from_numpy(np.array(s["rgb"])).permute(2, 0, 1).float() / 255.0,
+            "depth": torch.from_numpy(np.array(s["depth"]).astype(np.float32) / self.depth_scale)[None],
+            "normals": _decode_normals(np.array(s["normals"])),
+            "mask": torch.from_numpy(np.array(s["mask"]))[None],
+            "verts": torch.from_numpy(np.array(s["verts"])),
+            "intrinsics": torch.from_numpy(np.array(s["intrinsics"])),
+            "world_to_camera": torch.from_numpy(np.array(s["world_to_camera"])),
+            "index": torch.tensor(index),
+        }
+
+
+def export_sample(folder: str | os.PathLike, index: int, out: str | os.PathLike, *, overwrite: bool = False) -> Path:
+    """Write sample ``index`` of a split as an observation folder plus ``gt_mesh.obj``."""
+    from sft.render.observe import OBSERVATION_FILES
+
+    out = Path(out)
+    if not overwrite and any((out / name).exists() for name in OBSERVATION_FILES + ("gt_mesh.obj",)):
+        raise InputError(f"{out}: already holds an observation; pass --overwrite to replace it")
+    split = load_split(folder, allow_incomplete=True)
+    if not -len(split) <= index < len(split):
+        raise InputError(f"{folder}: sample {index} out of range (the split has {len(split)})")
+    if not split[index]["done"]:
+        raise InputError(f"{folder}: sample {index} is not made yet")
+    split.observation(index).save(out)
+    split.template.save(out / "gt_mesh.obj", verts=split.verts(index))
+    return out

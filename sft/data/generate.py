@@ -1,0 +1,297 @@
+"""Dataset generation: simulate, frame, render and store samples (what `sft generate` does).
+
+Sample ``i`` of split ``s`` with seed ``S`` draws everything from
+``SeedSequence(S, spawn_key=(split_id(s), i))``: one child stream for the simulator, one for the
+camera. It therefore does not depend on the worker count, the order samples finish in, the shard it
+falls in or on which other samples were made, so the same seed gives the same bytes, and the
+``test`` split for a seed is a fixed benchmark set.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import platform
+import shutil
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from sft.data.quality import sample_quality, summarize_quality
+from sft.data.scenes import CameraSampling, sample_camera
+from sft.data.storage import SplitStore, field_spec
+from sft.errors import InputError
+from sft.template import Template
+from sft.texture import TEXTURE_KINDS
+
+__all__ = ["SPLITS", "generate_split", "split_folder", "parse_shard", "make_sample", "quality_report"]
+
+SPLITS = {"train": 0, "val": 1, "test": 2}
+FORMAT_VERSION = 1
+# Keys of meta.json that describe how the data was made: a re-run must match them to resume.
+_SETTING_KEYS = (
+    "format_version", "split", "count", "preset", "texture", "seed", "image_size", "template",
+    "sim_settings", "camera_sampling", "depth_scale", "shard",
+)
+
+
+def parse_shard(text: str | None) -> tuple[int, int] | None:
+    """``'K/N'`` -> (K, N) with 0 <= K < N."""
+    if text is None:
+        return None
+    try:
+        k, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise ValueError(f"shard must look like K/N (e.g. 0/4), got {text!r}") from None
+    if n < 1 or not 0 <= k < n:
+        raise ValueError(f"shard K/N needs 0 <= K < N, got {text!r}")
+    return k, n
+
+
+def split_folder(out: str | os.PathLike, split: str, shard: tuple[int, int] | None = None) -> Path:
+    folder = Path(out) / split
+    return folder if shard is None else folder / f"shard-{shard[0]}-of-{shard[1]}"
+
+
+def _shard_range(count: int, shard: tuple[int, int] | None) -> tuple[int, int]:
+    if shard is None:
+        return 0, count
+    k, n = shard
+    return k * count // n, (k + 1) * count // n
+
+
+# ------------------------------------------------------------------------- one sample
+class _SampleMaker:
+    """Everything a worker needs to make samples; builds its simulator scene once."""
+
+    def __init__(self, template: Template, *, preset: str, seed: int, split: str, image_size: tuple[int, int],
+                 sim_settings, camera_sampling: CameraSampling, depth_scale: float):
+        from sft.sim import ClothScene
+
+        self.template = template
+        self.preset = preset
+        self.seed = seed
+        self.split_id = SPLITS[split]
+        self.height, self.width = image_size
+        self.camera_sampling = camera_sampling
+        self.depth_scale = depth_scale
+        self.scene = ClothScene(template, sim_settings)
+        self.texture = template.texture_tensor()
+
+    def __call__(self, index: int) -> tuple[int, dict[str, np.ndarray]]:
+        import torch
+
+        from sft.render.raycast import raycast
+        from sft.sim import simulate_sample
+
+        start = time.perf_counter()
+        sim_seq, cam_seq = np.random.SeedSequence(self.seed, spawn_key=(self.split_id, index)).spawn(2)
+        result = simulate_sample(self.template, np.random.default_rng(sim_seq), preset=self.preset, scene=self.scene)
+        camera = sample_camera(
+            np.random.default_rng(cam_seq), result.verts, shorter_side=self.template.shorter_side,
+            width=self.width, height=self.height, sampling=self.camera_sampling,
+        )
+        images = raycast(torch.from_numpy(result.verts), self.template.faces, camera, uvs=self.template.uvs, texture=self.texture)
+        depth = images.depth[0, 0].double().numpy() * self.depth_scale
+        if depth.max() > np.iinfo(np.uint16).max:
+            raise RuntimeError(f"sample {index}: depth overflows 16 bits at depth_scale {self.depth_scale}")
+        sample = {
+            "rgb": (images.rgb[0].permute(1, 2, 0).clamp(0, 1).numpy() * 255.0).round().astype(np.uint8),
+            "depth": np.round(depth).astype(np.uint16),
+            "normals": np.round(images.normals[0].permute(1, 2, 0).numpy() * 127.0).astype(np.int8),
+            "mask": images.mask[0, 0].numpy(),
+            "verts": result.verts.astype(np.float32),
+            "intrinsics": camera.intrinsics[0].numpy().astype(np.float32),
+            "world_to_camera": camera.world_to_camera[0].numpy().astype(np.float32),
+            "steps": np.int32(result.steps),
+            "settled": np.bool_(result.settled),
+        }
+        sample["seconds"] = np.float32(time.perf_counter() - start)
+        return index, sample
+
+
+_WORKER: _SampleMaker | None = None
+
+
+def _init_worker(kwargs: dict) -> None:
+    global _WORKER
+    import torch
+
+    torch.set_num_threads(1)
+    _WORKER = _SampleMaker(**kwargs)
+
+
+def _work(index: int):
+    return _WORKER(index)
+
+
+def make_sample(index: int, **kwargs) -> dict[str, np.ndarray]:
+    """Make sample ``index`` in this process (same arguments as :func:`generate_split`'s settings)."""
+    return _SampleMaker(**kwargs)(index)[1]
+
+
+# ------------------------------------------------------------------------- a split
+def _versions() -> dict[str, str]:
+    import mujoco
+
+    from sft.fitting import library_versions
+
+    return {**library_versions(), "mujoco": mujoco.__version__, "platform": platform.platform()}
+
+
+def generate_split(
+    out: str | os.PathLike,
+    *,
+    split: str = "train",
+    count: int,
+    preset: str = "paper",
+    texture: str = "textured",
+    seed: int = 0,
+    workers: int | None = None,
+    shard: tuple[int, int] | None = None,
+    image_size: tuple[int, int] = (128, 128),
+    template: Template | None = None,
+    sim_settings=None,
+    camera_sampling: CameraSampling | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+    limit: int | None = None,
+) -> dict:
+    """Make (or resume) one split of a dataset under ``out/<split>``; returns its ``meta.json``.
+
+    Args:
+        out: dataset root; the split goes to ``out/<split>`` (``out/<split>/shard-K-of-N`` with a shard).
+        split: {'train', 'val', 'test'}.
+        count: samples in the whole split (a shard makes its contiguous part of them).
+        preset: simulator preset, a key of ``sft.sim.PRESETS`` ({'paper', 'folds'}).
+        texture: {'textured', 'plain'}: the cloth's texture in every sample.
+        seed: the dataset seed.
+        workers: processes (default: all cores); 1 runs in this process.
+        shard: (K, N) to make only the K-th of N parts.
+        image_size: (height, width).
+        template: a grid template (default: the 4 x 6 cloth); its texture is replaced per ``texture``.
+        sim_settings: ``sft.sim.SimSettings`` (default: the tuned defaults).
+        camera_sampling: :class:`~sft.data.scenes.CameraSampling`.
+        overwrite: replace a dataset made with other settings instead of refusing.
+        progress: show a progress bar.
+        limit: make only the samples with index < ``limit`` for now (the split keeps its ``count``;
+            a later run without ``limit`` makes the rest). Benchmarks on the first N samples use it.
+    """
+    from sft.sim import PRESETS, SimSettings
+
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {list(PRESETS)}, got {preset!r}")
+    if texture not in TEXTURE_KINDS:
+        raise ValueError(f"texture must be one of {list(TEXTURE_KINDS)}, got {texture!r}")
+    if int(count) != count or count <= 0:
+        raise ValueError(f"count must be a positive integer, got {count}")
+    if workers is not None and workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    height, width = (int(x) for x in image_size)
+    if height < 8 or width < 8:
+        raise ValueError(f"image size must be at least 8 x 8, got {height} x {width}")
+    base = Template.grid() if template is None else template
+    if base.grid_shape is None:
+        raise ValueError(f"template {base.name!r} is not a regular grid; the cloth simulator needs one")
+    template = base.with_texture(texture)
+    sim_settings = SimSettings() if sim_settings is None else sim_settings
+    camera_sampling = CameraSampling() if camera_sampling is None else camera_sampling
+    # 1/4000 of the shorter side per count: 0.001 units for the 4-unit cloth, 65 units of range.
+    depth_scale = 4000.0 / template.shorter_side
+
+    folder = split_folder(out, split, shard)
+    start, stop = _shard_range(int(count), shard)
+    ny, nx = template.grid_shape
+    settings = {
+        "format_version": FORMAT_VERSION, "split": split, "count": int(count), "preset": preset, "texture": texture,
+        "seed": int(seed), "image_size": [height, width],
+        "template": {"name": template.name, "grid_shape": [ny, nx], "size": list(template.size), "num_verts": template.num_verts},
+        "sim_settings": asdict(sim_settings), "camera_sampling": camera_sampling.to_dict(), "depth_scale": depth_scale,
+        "shard": None if shard is None else {"index": shard[0], "of": shard[1], "start": start, "stop": stop},
+    }
+    settings = json.loads(json.dumps(settings))  # as meta.json will hold it (tuples become lists)
+    spec = field_spec(height, width, template.num_verts)
+    store = _open_or_create(folder, settings, spec, start, stop, template, overwrite)
+
+    todo = [i for i in store.missing() if limit is None or i < limit]
+    maker_kwargs = dict(template=template, preset=preset, seed=int(seed), split=split, image_size=(height, width),
+                        sim_settings=sim_settings, camera_sampling=camera_sampling, depth_scale=depth_scale)
+    workers = min(workers or os.cpu_count() or 1, max(1, len(todo)))
+    _run(store, todo, maker_kwargs, workers, progress, f"{split} {folder.name if shard else ''}".strip())
+    meta = {**store.read_meta(), "complete": not store.missing(), "quality": quality_report(store, template, sim_settings)}
+    store.write_meta(meta)
+    return meta
+
+
+def _open_or_create(folder: Path, settings: dict, spec: dict, start: int, stop: int, template: Template, overwrite: bool) -> SplitStore:
+    meta_path = folder / "meta.json"
+    if meta_path.is_file():
+        old = json.loads(meta_path.read_text())
+        diff = [k for k in _SETTING_KEYS if old.get(k) != settings.get(k)]
+        if not diff:
+            return SplitStore.open(folder, spec=spec, count=stop - start, start=start)
+        if not overwrite:
+            details = "; ".join(_describe_change(k, old.get(k), settings.get(k)) for k in diff[:3])
+            raise InputError(f"{folder}: holds a dataset made with other settings ({details}); pass --overwrite to replace it")
+        for name in list(spec) + ["meta.json"]:
+            (folder / (name if name.endswith(".json") else f"{name}.npy")).unlink(missing_ok=True)
+    elif folder.exists() and any(folder.iterdir()) and not overwrite:
+        raise InputError(f"{folder}: exists and is not an sft dataset split; pass --overwrite or choose another --out")
+    elif folder.exists() and overwrite:
+        shutil.rmtree(folder)
+    meta = {**settings, "versions": _versions(), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "complete": False}
+    store = SplitStore.create(folder, count=stop - start, start=start, spec=spec, meta=meta)
+    template.save(folder / "template.obj")
+    return store
+
+
+def _describe_change(key: str, old, new) -> str:
+    if isinstance(old, dict) and isinstance(new, dict):
+        changed = [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+        return "; ".join(f"{key}.{k}: {old.get(k)!r} there, {new.get(k)!r} now" for k in changed[:3])
+    return f"{key}: {old!r} there, {new!r} now"
+
+
+def _run(store: SplitStore, todo: list[int], maker_kwargs: dict, workers: int, progress: bool, label: str) -> None:
+    from tqdm import tqdm
+
+    bar = tqdm(total=store.count, initial=store.count - len(todo), unit="sample", desc=label, disable=not progress, smoothing=0.1)
+    try:
+        if workers == 1:
+            maker = _SampleMaker(**maker_kwargs)
+            for index in todo:
+                store.write(*maker(index))
+                bar.update()
+        else:
+            # spawn, not fork: forking a process that already runs OpenMP/torch threads can deadlock.
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, initializer=_init_worker, initargs=(maker_kwargs,)) as pool:
+                for index, sample in pool.imap_unordered(_work, todo, chunksize=1):
+                    store.write(index, sample)
+                    bar.update()
+    except KeyboardInterrupt:
+        done = store.count - len(store.missing())
+        bar.close()
+        raise KeyboardInterrupt(f"interrupted with {done}/{store.count} samples on disk; run the same command again to resume") from None
+    bar.close()
+
+
+def quality_report(store: SplitStore, template: Template, sim_settings) -> dict:
+    """Quality statistics over every finished sample of ``store`` (see :mod:`sft.data.quality`)."""
+    done = np.flatnonzero(store.arrays["done"] == 1)
+    from sft.sim import REFERENCE_SIDE
+
+    # The simulator works at the reference size and scales the result: so does its radius.
+    radius = float(sim_settings.radius) * template.shorter_side / REFERENCE_SIDE
+    fold_height = 3.0 * radius  # above a double layer lying flat
+    records = [sample_quality(store.arrays["verts"][i], template, fold_height=fold_height) for i in done]
+    report = summarize_quality(records, radius=radius, seconds=np.asarray(store.arrays["seconds"][done]))
+    report["radius"] = radius
+    report["fold_height"] = fold_height
+    report["fraction_settled"] = float(np.asarray(store.arrays["settled"][done]).mean()) if len(done) else 0.0
+    return report

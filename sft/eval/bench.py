@@ -1,0 +1,316 @@
+"""`sft bench`: every method on the same samples, per-sample records, summary, report and figures.
+
+Outputs in ``out``:
+
+- ``samples.jsonl``: one JSON line per (method, sample) with every metric, or the error message if
+  the method raised or failed. A stopped run resumes: pairs already recorded are skipped. A line
+  cut short by a crash is ignored on reading (and redone).
+- ``estimates/<method>/<index>.npy``: the estimated vertices (for figures and later analysis).
+- ``results.json``: per method and metric the mean, std, median and 90th percentile over the
+  successful samples, failures, wall time per sample, plus library versions, git revision, threads.
+- ``results.csv`` and ``report.md`` (the table and the four figures).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+import subprocess
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sft.io import atomic_save_npy, atomic_write_json, atomic_write_text
+
+__all__ = ["run_bench", "summarize", "read_records"]
+
+# Metrics shown in the table, in order (all are in `samples.jsonl`).
+TABLE_METRICS = (
+    "mean_vertex_error", "mean_vertex_error_fraction", "visible_vertex_error", "occluded_vertex_error",
+    "max_vertex_error", "chamfer", "hausdorff", "normal_angle_deg", "edge_stretch_mean", "depth_mae",
+    "mask_iou", "rgb_ssim",
+)
+
+
+def _git_revision() -> str | None:
+    try:
+        root = Path(__file__).resolve().parents[2]
+        out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        return (out.stdout.strip() + ("+dirty" if dirty else "")) or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _clean(value):
+    """JSON has no NaN: write null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    return value
+
+
+def read_records(path: Path) -> list[dict]:
+    """Records of ``samples.jsonl``; a torn last line (crash mid-write) is skipped."""
+    records = []
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return records
+
+
+def _drop_torn_line(path: Path) -> None:
+    """Cut a last line that a crash left without its newline, so appends start on a fresh line."""
+    if not path.is_file():
+        return
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        keep = data.rfind(b"\n") + 1
+        with open(path, "r+b") as fh:
+            fh.truncate(keep)
+
+
+def _append_record(path: Path, record: dict) -> None:
+    line = json.dumps(_clean(record)) + "\n"
+    with open(path, "a", encoding="utf-8") as fh:
+        fh.write(line)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+# ------------------------------------------------------------------------- one (method, sample)
+class _Evaluator:
+    def __init__(self, data: str, options: dict[str, dict], hausdorff: bool):
+        from sft.data import load_split
+
+        self.split = load_split(data, allow_incomplete=True)
+        self.options = options
+        self.hausdorff = hausdorff
+        self._cache: tuple[int, object] | None = None
+
+    def _sample(self, index: int):
+        if self._cache is None or self._cache[0] != index:
+            from sft.render.raycast import raycast
+
+            obs = self.split.observation(index)
+            truth = self.split.verts(index)
+            face_ids = raycast(truth, self.split.template.faces, obs.camera).face_ids
+            self._cache = (index, (obs, truth, face_ids))
+        return self._cache[1]
+
+    def __call__(self, job: tuple[str, int]) -> tuple[dict, np.ndarray | None]:
+        import sft
+        from sft.eval.metrics import evaluate
+
+        method, index = job
+        obs, truth, face_ids = self._sample(index)
+        record = {"method": method, "index": index}
+        start = time.perf_counter()
+        try:
+            result = sft.fit(obs, self.split.template, method=method, **self.options.get(method, {}))
+        except Exception as exc:  # a method that raises on one sample must not stop the benchmark
+            record.update(success=False, error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc(limit=3))
+            record["seconds"] = time.perf_counter() - start
+            return record, None
+        record["seconds"] = time.perf_counter() - start
+        record.update(success=bool(result.success), message=result.message)
+        if not result.success:
+            record["error"] = result.message
+            return record, None
+        verts = result.vertices.detach().cpu().float()
+        if not torch.isfinite(verts).all():
+            record.update(success=False, error="the estimate holds NaN or inf")
+            return record, None
+        record.update(evaluate(verts, truth, self.split.template, obs=obs, face_ids=face_ids, hausdorff=self.hausdorff))
+        return record, verts.numpy()
+
+
+_EVALUATOR: _Evaluator | None = None
+
+
+def _init(data: str, options: dict, hausdorff: bool) -> None:
+    global _EVALUATOR
+    torch.set_num_threads(1)
+    _EVALUATOR = _Evaluator(data, options, hausdorff)
+
+
+def _job(job):
+    return _EVALUATOR(job)
+
+
+# ------------------------------------------------------------------------- the run
+def run_bench(
+    data: str | os.PathLike,
+    *,
+    methods: list[str],
+    out: str | os.PathLike,
+    limit: int | None = None,
+    workers: int = 1,
+    options: dict[str, dict] | None = None,
+    protocol: dict | None = None,
+    hausdorff: bool = True,
+    figure_samples: int = 3,
+    progress: bool = True,
+) -> dict:
+    """Run ``methods`` on the first ``limit`` samples of the split ``data``; returns the summary.
+
+    Args:
+        data: a split folder made by ``sft generate`` (``DIR/test``).
+        methods: registry names.
+        out: output folder (resumed when it holds earlier records of the same data).
+        limit: number of samples (from index 0); all when None.
+        workers: processes; 1 runs here.
+        options: ``{method: {option: value}}`` passed to each method.
+        protocol: the protocol's settings, recorded in the summary.
+        hausdorff: compute the Hausdorff distance (pymeshlab; the slowest metric).
+        figure_samples: samples shown in the render grid.
+    """
+    from tqdm import tqdm
+
+    import sft
+    from sft.data import load_split
+
+    available = sft.available_methods()
+    unknown = [m for m in methods if m not in available]
+    if unknown or not methods:
+        raise ValueError(f"unknown method(s) {unknown}; available: {', '.join(available)}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    split = load_split(data, allow_incomplete=True)
+    count = len(split) if limit is None else min(int(limit), len(split))
+    if count <= 0:
+        raise ValueError(f"limit must be positive, got {limit}")
+    missing = int((np.asarray(split.field("done"))[:count] == 0).sum())
+    if missing:
+        from sft.errors import InputError
+
+        raise InputError(f"{data}: {missing} of the first {count} samples are not made yet; finish `sft generate` first")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    jsonl = out / "samples.jsonl"
+    run_info = {"data": str(Path(data).resolve()), "data_meta": {k: split.meta.get(k) for k in ("split", "count", "preset", "texture", "seed")}}
+    info_path = out / "run.json"
+    if info_path.is_file() and json.loads(info_path.read_text())["data_meta"] != run_info["data_meta"]:
+        from sft.errors import InputError
+
+        raise InputError(f"{out}: holds results of another dataset; choose another --out")
+    atomic_write_json(info_path, run_info)
+
+    _drop_torn_line(jsonl)
+    done = {(r["method"], r["index"]) for r in read_records(jsonl)}
+    jobs = [(m, i) for i in range(count) for m in methods if (m, i) not in done]
+    bar = tqdm(total=count * len(methods), initial=count * len(methods) - len(jobs), unit="fit", disable=not progress)
+    start = time.perf_counter()
+
+    def store(record, verts):
+        _append_record(jsonl, record)
+        if verts is not None:
+            atomic_save_npy(out / "estimates" / record["method"] / f"{record['index']:05d}.npy", verts)
+        bar.update()
+
+    opts = options or {}
+    if workers == 1 or len(jobs) <= 1:
+        evaluator = _Evaluator(str(data), opts, hausdorff)
+        for job in jobs:
+            store(*evaluator(job))
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers, initializer=_init, initargs=(str(data), opts, hausdorff)) as pool:
+            for record, verts in pool.imap(_job, jobs, chunksize=1):
+                store(record, verts)
+    bar.close()
+
+    records = [r for r in read_records(jsonl) if r["index"] < count and r["method"] in methods]
+    summary = summarize(records, methods)
+    summary.update(
+        data=run_info["data"], data_meta=run_info["data_meta"], protocol=protocol, samples=count,
+        wall_seconds_this_run=time.perf_counter() - start, workers=workers,
+        threads={"torch": torch.get_num_threads(), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")},
+        git_revision=_git_revision(),
+    )
+    from sft.fitting import library_versions
+
+    summary["versions"] = library_versions()
+    atomic_write_json(out / "results.json", _clean(summary))
+    _write_csv(out / "results.csv", summary, methods)
+    from sft.eval.figures import write_figures
+
+    figures = write_figures(out, split, records, methods, samples=list(range(min(figure_samples, count))))
+    _write_report(out / "report.md", summary, methods, figures)
+    return summary
+
+
+def summarize(records: list[dict], methods: list[str]) -> dict:
+    """Statistics per method and metric over successful records."""
+    per_method = {}
+    for method in methods:
+        rows = [r for r in records if r["method"] == method]
+        ok = [r for r in rows if r.get("success")]
+        stats = {}
+        for metric in TABLE_METRICS + ("occluded_fraction",):
+            values = np.array([r[metric] for r in ok if r.get(metric) is not None], dtype=np.float64)
+            if values.size:
+                stats[metric] = {"mean": float(values.mean()), "std": float(values.std()), "median": float(np.median(values)),
+                                 "p90": float(np.percentile(values, 90)), "n": int(values.size)}
+        seconds = np.array([r["seconds"] for r in rows], dtype=np.float64)
+        failures = [{"index": r["index"], "error": r.get("error")} for r in rows if not r.get("success")]
+        per_method[method] = {
+            "samples": len(rows), "succeeded": len(ok), "failed": len(failures), "failures": failures[:50],
+            "seconds_per_sample": float(seconds.mean()) if seconds.size else None, "metrics": stats,
+        }
+    return {"methods": per_method}
+
+
+def _fmt(stat: dict | None, key: str = "mean") -> str:
+    if not stat:
+        return "-"
+    return f"{stat[key]:.4f}"
+
+
+def _write_csv(path: Path, summary: dict, methods: list[str]) -> None:
+    header = ["method", "samples", "failed", "seconds_per_sample"] + [f"{m}_{s}" for m in TABLE_METRICS for s in ("mean", "std")]
+    lines = [",".join(header)]
+    for method in methods:
+        s = summary["methods"][method]
+        row = [method, str(s["samples"]), str(s["failed"]), f"{s['seconds_per_sample']:.4f}" if s["seconds_per_sample"] is not None else ""]
+        for m in TABLE_METRICS:
+            stat = s["metrics"].get(m)
+            row += [f"{stat['mean']:.6g}", f"{stat['std']:.6g}"] if stat else ["", ""]
+        lines.append(",".join(row))
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def _write_report(path: Path, summary: dict, methods: list[str], figures: dict[str, str]) -> None:
+    cols = ("mean_vertex_error", "mean_vertex_error_fraction", "visible_vertex_error", "occluded_vertex_error",
+            "chamfer", "hausdorff", "normal_angle_deg", "mask_iou", "rgb_ssim")
+    meta = summary["data_meta"]
+    lines = [
+        "# Benchmark report", "",
+        f"Data: `{summary['data']}` ({meta.get('split')}, preset {meta.get('preset')}, texture {meta.get('texture')}, "
+        f"seed {meta.get('seed')}); {summary['samples']} samples; git {summary.get('git_revision') or 'unknown'}; "
+        f"threads {summary['threads']}.", "",
+        "Mean over samples (std in brackets); errors in template units; `fraction` is of the template's shorter side.", "",
+        "| method | " + " | ".join(cols) + " | s/sample | failed |",
+        "|---" * (len(cols) + 3) + "|",
+    ]
+    for method in methods:
+        s = summary["methods"][method]
+        cells = [f"{_fmt(s['metrics'].get(c))} ({_fmt(s['metrics'].get(c), 'std')})" for c in cols]
+        sec = f"{s['seconds_per_sample']:.3f}" if s["seconds_per_sample"] is not None else "-"
+        lines.append(f"| {method} | " + " | ".join(cells) + f" | {sec} | {s['failed']} |")
+    lines.append("")
+    for title, name in figures.items():
+        lines += [f"## {title}", "", f"![{title}]({name})", ""]
+    atomic_write_text(path, "\n".join(lines))

@@ -1,0 +1,169 @@
+"""Per-sample accuracy of an estimate against the true cloth.
+
+Geometric errors are in template units; :func:`evaluate` also reports the vertex errors as a
+fraction of the template's shorter side (the report's 0.58 and 0.13 are on a 4-unit-wide cloth).
+
+Visibility: a vertex is *visible* when one of its faces shows in the exact render of the true mesh
+(its face-id image); the others are *occluded* (under a fold, or on the far side of a curl).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from sft.geometry import chamfer_distance, edge_lengths, face_areas, face_normals
+from sft.observation import Observation
+from sft.template import Template
+
+__all__ = [
+    "vertex_errors", "visible_vertices", "sample_surface", "surface_chamfer", "hausdorff_distance",
+    "normal_angle_error", "edge_stretch", "image_agreement", "evaluate",
+]
+
+
+def vertex_errors(estimate: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """Euclidean distance per vertex: (V,) for (V, 3) inputs (or (B, V) for (B, V, 3))."""
+    if estimate.shape != truth.shape or estimate.shape[-1] != 3:
+        raise ValueError(f"estimate and truth must share a shape (..., V, 3), got {tuple(estimate.shape)} and {tuple(truth.shape)}")
+    return (estimate - truth).norm(dim=-1)
+
+
+def visible_vertices(face_ids: torch.Tensor, faces: torch.Tensor, num_verts: int) -> torch.Tensor:
+    """(V,) bool: vertices of the faces that appear in ``face_ids`` (any shape, -1 = background)."""
+    shown = torch.unique(face_ids[face_ids >= 0])
+    visible = torch.zeros(num_verts, dtype=torch.bool)
+    if shown.numel():
+        visible[faces[shown.cpu()].reshape(-1)] = True
+    return visible
+
+
+def sample_surface(verts: torch.Tensor, faces: torch.Tensor, count: int, *, seed: int = 0) -> torch.Tensor:
+    """``count`` points (count, 3) uniformly on the surface (area-weighted faces, uniform barycentrics).
+
+    The faces and barycentrics are drawn from ``seed`` and the *rest* areas are not used, so two
+    meshes of one topology sampled with one seed get corresponding points only if their areas match;
+    Chamfer needs no correspondence, so that is fine.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    areas = face_areas(verts[None].double(), faces)[0]
+    if float(areas.sum()) <= 0:
+        return verts[faces[:, 0]][:1].expand(count, 3).clone()
+    face = torch.multinomial(areas / areas.sum(), count, replacement=True, generator=gen)
+    r1, r2 = torch.rand(count, generator=gen, dtype=torch.float64), torch.rand(count, generator=gen, dtype=torch.float64)
+    s = r1.sqrt()  # uniform on the triangle
+    w = torch.stack([1 - s, s * (1 - r2), s * r2], dim=-1)
+    tri = verts.double()[faces[face]]  # (count, 3, 3)
+    return (w[..., None] * tri).sum(1).to(verts.dtype)
+
+
+def surface_chamfer(estimate: torch.Tensor, truth: torch.Tensor, faces: torch.Tensor, *, points: int = 5000) -> float:
+    """Symmetric Chamfer distance between the two surfaces: mean of the two mean nearest distances
+    (not squared, so it is in template units) over ``points`` samples on each."""
+    a = sample_surface(estimate, faces, points, seed=1)[None]
+    b = sample_surface(truth, faces, points, seed=2)[None]
+    res = chamfer_distance(a.double(), b.double(), squared=False)
+    return float(0.5 * (res.x_to_y + res.y_to_x))
+
+
+def hausdorff_distance(estimate: torch.Tensor, truth: torch.Tensor, faces: torch.Tensor) -> float:
+    """Symmetric Hausdorff distance between the surfaces, by pymeshlab (vertices and faces sampled)."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    f = faces.numpy().astype(np.int32)
+    ms.add_mesh(pymeshlab.Mesh(estimate.detach().double().numpy(), f), "estimate")
+    ms.add_mesh(pymeshlab.Mesh(truth.detach().double().numpy(), f), "truth")
+    worst = 0.0
+    for sampled, target in ((0, 1), (1, 0)):
+        out = ms.get_hausdorff_distance(sampledmesh=sampled, targetmesh=target, samplevert=True, sampleface=True,
+                                        samplenum=max(1000, 4 * len(f)))
+        worst = max(worst, float(out["max"]))
+    return worst
+
+
+def normal_angle_error(estimate: torch.Tensor, truth: torch.Tensor, faces: torch.Tensor) -> float:
+    """Mean angle (degrees) between corresponding face normals (orientation-aware: a flipped layer counts)."""
+    ne = face_normals(estimate[None].double(), faces)[0]
+    nt = face_normals(truth[None].double(), faces)[0]
+    cos = (ne * nt).sum(-1).clamp(-1.0, 1.0)
+    return float(torch.rad2deg(torch.acos(cos)).mean())
+
+
+def edge_stretch(verts: torch.Tensor, template: Template) -> tuple[float, float]:
+    """(mean |L / L0 - 1|, max |L / L0 - 1|) of the edges against the template's rest lengths."""
+    ratio = edge_lengths(verts[None].double(), template.edges)[0] / template.rest_edge_lengths.double() - 1.0
+    return float(ratio.abs().mean()), float(ratio.abs().max())
+
+
+def image_agreement(estimate: torch.Tensor, template: Template, obs: Observation) -> dict[str, float]:
+    """Render the estimate exactly with the observation's camera and compare images.
+
+    Returns ``depth_mae`` (mean |depth difference| over pixels where both have depth, inside the
+    observed mask), ``mask_iou`` and ``rgb_ssim`` (scikit-image SSIM over the image).
+    """
+    from skimage.metrics import structural_similarity
+
+    from sft.render.raycast import render_template
+
+    r = render_template(template, obs.camera, estimate.detach().float().cpu())
+    obs_mask = obs.mask[0].cpu()
+    est_mask = r.mask[0, 0]
+    both = obs_mask & est_mask & (obs.depth[0].cpu() > 0)
+    depth_mae = float((r.depth[0, 0] - obs.depth[0].cpu()).abs()[both].mean()) if both.any() else math.nan
+    union = (obs_mask | est_mask).sum()
+    iou = float((obs_mask & est_mask).sum() / union) if union else math.nan
+    ssim = structural_similarity(
+        obs.rgb.cpu().permute(1, 2, 0).double().numpy(), r.rgb[0].permute(1, 2, 0).double().numpy(),
+        channel_axis=2, data_range=1.0,
+    )
+    return {"depth_mae": depth_mae, "mask_iou": iou, "rgb_ssim": float(ssim)}
+
+
+def evaluate(
+    estimate: torch.Tensor,
+    truth: torch.Tensor,
+    template: Template,
+    *,
+    obs: Observation | None = None,
+    face_ids: torch.Tensor | None = None,
+    hausdorff: bool = True,
+) -> dict[str, float]:
+    """Every metric of one sample.
+
+    Args:
+        estimate, truth: (V, 3) vertices.
+        template: the topology and rest lengths.
+        obs: the observation; adds the image-space metrics.
+        face_ids: face-id image of the *true* mesh's exact render (for visibility); computed from
+            ``obs.camera`` when omitted and ``obs`` is given.
+        hausdorff: compute the (slower) Hausdorff distance.
+    """
+    if estimate.shape != template.verts.shape:
+        raise ValueError(f"estimate must have shape {tuple(template.verts.shape)}, got {tuple(estimate.shape)}")
+    estimate = estimate.detach().cpu().double()
+    truth = truth.detach().cpu().double()
+    err = vertex_errors(estimate, truth)
+    side = template.shorter_side
+    out = {"mean_vertex_error": float(err.mean()), "max_vertex_error": float(err.max())}
+    if face_ids is None and obs is not None:
+        from sft.render.raycast import raycast
+
+        face_ids = raycast(truth.float(), template.faces, obs.camera).face_ids
+    if face_ids is not None:
+        vis = visible_vertices(face_ids, template.faces, template.num_verts)
+        out["visible_vertex_error"] = float(err[vis].mean()) if vis.any() else math.nan
+        out["occluded_vertex_error"] = float(err[~vis].mean()) if (~vis).any() else math.nan
+        out["occluded_fraction"] = float((~vis).double().mean())
+    for key in [k for k in out if k.endswith("vertex_error")]:
+        out[key.replace("vertex_error", "vertex_error_fraction")] = out[key] / side
+    out["chamfer"] = surface_chamfer(estimate, truth, template.faces)
+    if hausdorff:
+        out["hausdorff"] = hausdorff_distance(estimate, truth, template.faces)
+    out["normal_angle_deg"] = normal_angle_error(estimate, truth, template.faces)
+    out["edge_stretch_mean"], out["edge_stretch_max"] = edge_stretch(estimate, template)
+    if obs is not None:
+        out.update(image_agreement(estimate, template, obs))
+    return out

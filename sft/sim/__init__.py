@@ -1,0 +1,28 @@
+"""Cloth simulation (MuJoCo): a grid template as a flex on a table, grasped, moved, released, settled.
+
+    >>> import numpy as np, sft
+    >>> from sft.sim import simulate_sample
+    >>> result = simulate_sample(sft.Template.grid(), np.random.default_rng(0), preset="paper")  # doctest: +SKIP
+    >>> result.verts.shape, result.settled  # doctest: +SKIP
+    ((651, 3), True)
+"""
+
+from sft.sim.presets import PRESETS, Preset, get_preset
+from sft.sim.sample import SimResult, simulate_sample
+from sft.sim.scene import REFERENCE_SIDE, ClothScene, SimSettings
+from sft.sim.trajectories import Trajectory, bezier, minimum_jerk, random_steps
+
+__all__ = [
+    "REFERENCE_SIDE",
+    "ClothScene",
+    "SimSettings",
+    "Trajectory",
+    "bezier",
+    "random_steps",
+    "minimum_jerk",
+    "Preset",
+    "PRESETS",
+    "get_preset",
+    "SimResult",
+    "simulate_sample",
+]

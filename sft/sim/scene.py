@@ -1,0 +1,504 @@
+"""A MuJoCo cloth scene: the template's grid as a flex on a table, and a gripper that pinches it.
+
+Geometry. The cloth is a 2D ``flexcomp`` grid with one flex vertex per template vertex, so the
+simulated vertices map one-to-one onto the template's. The table is the plane z = 0 (with
+friction); the cloth's vertices are spheres of radius ``r`` (the flex radius), so a cloth at rest
+has its mid-surface at z = r. Positions are reported as simulated (mid-surface), table at z = 0.
+
+Units. Every length in :class:`SimSettings` is for the report's cloth, whose shorter side is 4
+(one unit is treated like one metre: gravity 9.81, times in seconds). A template of another size is
+simulated in that reference frame, its coordinates divided by ``s = template.shorter_side / 4``, and
+the results are multiplied back by ``s``; so a 0.4 x 0.6 template folds exactly like the 4 x 6 one,
+scaled, and one set of tuned settings serves every size. :meth:`ClothScene.vertices`,
+:meth:`ClothScene.move_grasp` and the trajectories are in template units.
+
+Vertex order. MuJoCo's grid puts flex vertex ``k = i * ny + j`` at column ``i``, row ``j`` (y
+fastest); the template's vertex is ``t = j * nx + i``. ``ClothScene.perm[t]`` is the flex index of
+template vertex ``t``.
+
+Grasping. A mocap body (the gripper) is tied to the vertex bodies of a small patch around the
+grasped vertex (those within ``grasp_radius`` at rest) by ``connect`` equalities, switched on and off
+at run time. :meth:`ClothScene.grasp` points each equality at one patch vertex, sets its anchor to
+that vertex's offset from the gripper and zeroes the offset in the vertex's frame (the compile-time
+offset would pull the vertex towards a stale point), and :meth:`ClothScene.move_grasp` moves the
+mocap body, which carries the patch along. Pinching a patch rather than a single vertex keeps the
+cloth from folding to a point at the gripper, where the triangles around a lone pulled vertex were
+seen to cross.
+
+What was measured to choose the defaults (21 x 31 grid, one thread) is in the docstring of
+:class:`SimSettings`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+__all__ = ["REFERENCE_SIDE", "SimSettings", "ClothScene"]
+
+#: The shorter side of the cloth the settings are tuned for (the report's 4 x 6 cloth).
+REFERENCE_SIDE = 4.0
+
+_SOLVERS = {"CG", "Newton"}
+_CONES = {"pyramidal", "elliptic"}
+_SELFCOLLIDE = {"none", "narrow", "bvh", "sap", "auto"}
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """Every knob of the cloth simulation, for a cloth whose shorter side is 4 (see the module notes).
+
+    The integrator is always MuJoCo's ``discrete`` one: ``implicit`` and ``implicitfast`` fail with
+    flex elasticity, and explicit Euler would need steps ~20x shorter for this membrane stiffness.
+
+    Attributes
+    ----------
+    timestep : float
+        Simulation step in seconds while the gripper moves (and the shortest settling step).
+    radius : float
+        Flex radius: the collision half-thickness of the cloth.
+    young, poisson, thickness : float
+        Saint Venant-Kirchhoff shell: Young's modulus, Poisson's ratio and shell thickness. Bending
+        stiffness grows with ``thickness**3``; a thick cloth slides as a plate and does not fold.
+    mass : float
+        Total cloth mass, shared equally by the vertices. Only ``young / mass`` matters for shapes.
+    elastic_damping : float
+        Rayleigh damping of the elasticity (seconds): damps deformation, not rigid motion.
+    drag : float
+        Velocity damping rate in 1/s while grasping, ``v *= exp(-drag * dt)`` each step (still air).
+    settle_drag : float
+        The same once the gripper has opened: shortens the settling without changing where the
+        cloth comes to rest much.
+    friction : float
+        Sliding friction of the cloth on the table and on itself.
+    cone : {'elliptic', 'pyramidal'}
+        Friction cone.
+    impratio : float
+        Ratio of frictional to normal constraint impedance (elliptic cones only).
+    gravity : float
+        Magnitude of gravity, pointing down -z.
+    solver : {'CG', 'Newton'}
+        Constraint solver (PGS is not supported with flexes under the discrete integrator).
+    iterations, ls_iterations : int
+        Solver and line-search iteration caps.
+    tolerance, ls_tolerance : float
+        Solver and line-search early-termination tolerances.
+    selfcollide : {'auto', 'sap', 'bvh', 'narrow', 'none'}
+        Midphase of the cloth's self-collision; 'none' lets the cloth pass through itself.
+    contact_solref : (float, float)
+        Contact ``(timeconst, dampratio)``.
+    contact_solimp : (float, float, float, float, float)
+        Contact impedance ``(dmin, dmax, width, midpoint, power)``.
+    grasp_solref : (float, float)
+        ``(timeconst, dampratio)`` of the gripper's connect constraints: a compliant pinch.
+    grasp_radius : float
+        The gripper holds every vertex within this rest distance of the grasped one.
+    height_noise : float
+        Flat starts get uniform [0, height_noise] seeded height noise so they can buckle.
+    settle_speed : float
+        Settled when the ``settle_quantile`` of the vertex speeds is below this (length per second)
+        for ``settle_window`` consecutive steps.
+    settle_quantile : float
+        1 uses the fastest vertex; 0.99 ignores the 1% fastest (a few vertices at a crease can
+        jitter at a few tenths of a unit per second long after the rest has stopped).
+    settle_window : int
+        See ``settle_speed``.
+    max_settle_steps : int
+        Cap on the settling steps after the last release.
+    settle_timestep : float
+        Longest step while settling. Settling steps adapt, ``dt = courant * radius / max speed``
+        clipped to ``[timestep, settle_timestep]``: no vertex moves more than ``courant`` radii a
+        step, so a falling layer does not tunnel through another, while a cloth that has nearly come
+        to rest takes long steps.
+    courant : float
+        See ``settle_timestep``.
+
+    Notes
+    -----
+    Measured on the 21 x 31 cloth, one thread (CPU time per step, contact-rich states):
+
+    - Per step about 5 ms is fixed (stretch and bending elasticity about 3.4 ms, collisions
+      0.4-0.8 ms), plus about 0.065 ms per CG iteration. CG takes its full 100 iterations in most
+      contact-rich steps whatever the stiffness, mass, cone, solimp or tolerance; Newton converges
+      in 3-6 iterations but costs 21-31 ms a step.
+    - With fewer CG iterations (20-60) friction is under-resolved: cloths kept sliding for units
+      after release (20 iterations) or every wrinkle relaxed flat (50-60). With friction 0.5 even
+      fully converged, wrinkles and low folds relaxed flat within 0.4 s of release (MuJoCo's soft
+      friction creeps); friction 1.0 with elliptic cones keeps them, friction 1.5-2 with pyramidal
+      cones also does but pushed vertices through the table.
+    - ``timestep`` 0.032 throughout softened contacts (MuJoCo keeps contact time constants above two
+      steps) and lost folds; adaptive settling steps up to 0.032 cut settling by a third at 0.016
+      while moving; up to 0.064 let wrinkled piles sink 4 cm into the table.
+    - A stiff single-vertex grasp (timeconst 0.02) let the triangles around the pulled vertex cross
+      in about a third of the moves; 0.1 lost the grip under friction 1.0.
+    """
+
+    timestep: float = 0.016
+    radius: float = 0.02
+    young: float = 1e7
+    poisson: float = 0.2
+    thickness: float = 1e-3
+    mass: float = 1.0
+    elastic_damping: float = 0.0
+    drag: float = 0.0
+    settle_drag: float = 2.0
+    friction: float = 1.0
+    cone: str = "elliptic"
+    impratio: float = 1.0
+    gravity: float = 9.81
+    solver: str = "CG"
+    iterations: int = 100
+    ls_iterations: int = 50
+    tolerance: float = 1e-8
+    ls_tolerance: float = 0.01
+    selfcollide: str = "auto"
+    contact_solref: tuple[float, float] = (0.02, 1.0)
+    contact_solimp: tuple[float, float, float, float, float] = (0.9, 0.95, 0.001, 0.5, 2.0)
+    grasp_solref: tuple[float, float] = (0.05, 1.0)
+    grasp_radius: float = 0.21
+    height_noise: float = 0.002
+    settle_speed: float = 0.05
+    settle_quantile: float = 0.99
+    settle_window: int = 5
+    max_settle_steps: int = 400
+    settle_timestep: float = 0.032
+    courant: float = 1.0
+
+    def __post_init__(self) -> None:
+        positive = (
+            "timestep", "radius", "young", "thickness", "mass", "impratio", "gravity", "tolerance",
+            "ls_tolerance", "settle_speed", "settle_timestep", "courant",
+        )  # fmt: skip
+        for name in positive:
+            _check_number(self, name, lambda v: v > 0, "a positive number")
+        for name in ("elastic_damping", "drag", "settle_drag", "friction", "height_noise", "grasp_radius"):
+            _check_number(self, name, lambda v: v >= 0, "a non-negative number")
+        _check_number(self, "poisson", lambda v: 0 <= v < 0.5, "a number in [0, 0.5)")
+        _check_number(self, "settle_quantile", lambda v: 0 < v <= 1, "a number in (0, 1]")
+        for name in ("iterations", "ls_iterations", "settle_window", "max_settle_steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"SimSettings.{name} must be an integer >= 1, got {value!r}")
+        if self.settle_timestep < self.timestep:
+            raise ValueError(f"SimSettings.settle_timestep ({self.settle_timestep}) must be >= timestep ({self.timestep})")
+        for name, choices in (("solver", _SOLVERS), ("cone", _CONES), ("selfcollide", _SELFCOLLIDE)):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"SimSettings.{name} must be one of {sorted(choices)}, got {getattr(self, name)!r}")
+        for name, size in (("contact_solref", 2), ("grasp_solref", 2), ("contact_solimp", 5)):
+            value = getattr(self, name)
+            try:
+                ok = len(value) == size and all(np.isfinite(float(v)) and float(v) > 0 for v in value)
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise ValueError(f"SimSettings.{name} must be {size} positive numbers, got {value!r}")
+
+    def replace(self, **changes) -> SimSettings:
+        """A copy with some fields changed (``dataclasses.replace``)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """The settings as a JSON-serialisable dict."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+
+def _check_number(settings: SimSettings, name: str, ok, what: str) -> None:
+    value = getattr(settings, name)
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"SimSettings.{name} must be {what}, got {type(value).__name__}")
+    if not (np.isfinite(value) and ok(value)):
+        raise ValueError(f"SimSettings.{name} must be {what}, got {value!r}")
+
+
+def _grid_layout(template) -> tuple[int, int, float, float, float, float]:
+    """``(nx, ny, dx, dy, cx, cy)`` of a template whose rest shape is a flat, axis-aligned grid on z = 0."""
+    grid_shape = getattr(template, "grid_shape", None)
+    if grid_shape is None:
+        raise ValueError(
+            "the template is not a vertex grid (template.grid_shape is None); the cloth simulator needs a grid "
+            "template such as sft.Template.grid(...) so that flex vertices map one-to-one onto template vertices"
+        )
+    ny, nx = grid_shape
+    verts = template.verts.detach().cpu().double().numpy()
+    if verts.shape != (nx * ny, 3):
+        raise ValueError(f"template.grid_shape {grid_shape} does not match its {verts.shape[0]} vertices")
+    grid = verts.reshape(ny, nx, 3)
+    dx = (grid[0, -1, 0] - grid[0, 0, 0]) / (nx - 1)
+    dy = (grid[-1, 0, 1] - grid[0, 0, 1]) / (ny - 1)
+    if not (dx > 0 and dy > 0):
+        raise ValueError("the template grid must have x growing with the column and y with the row (like Template.grid)")
+    cx = 0.5 * (grid[0, 0, 0] + grid[0, -1, 0])
+    cy = 0.5 * (grid[0, 0, 1] + grid[-1, 0, 1])
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny))
+    expected = np.stack([cx + (i - 0.5 * (nx - 1)) * dx, cy + (j - 0.5 * (ny - 1)) * dy, np.zeros(i.shape)], -1)
+    if np.abs(grid - expected).max() > 1e-4 * min(dx, dy):
+        raise ValueError(
+            "the template's rest shape is not a flat, regular, axis-aligned grid on z = 0; the cloth simulator "
+            "starts from such a grid (as sft.Template.grid makes)"
+        )
+    return nx, ny, float(dx), float(dy), float(cx), float(cy)
+
+
+def _fmt(*values: float) -> str:
+    return " ".join(repr(float(v)) for v in values)
+
+
+class ClothScene:
+    """The cloth of a grid template on a table, with one gripper.
+
+    Parameters
+    ----------
+    template : sft.Template
+        A grid template (``grid_shape`` set) whose rest shape is flat on z = 0, as
+        ``sft.Template.grid`` makes. Spacing may differ in x and y.
+    settings : SimSettings, optional
+        Simulation settings for the reference cloth (shorter side 4); default ``SimSettings()``.
+
+    Attributes
+    ----------
+    model, data : mujoco.MjModel, mujoco.MjData
+    xml : str
+        The MJCF the model was compiled from (reference units).
+    settings : SimSettings
+    scale : float
+        ``template.shorter_side / 4``: template units per reference unit.
+    grid_shape : (int, int)
+        ``(ny, nx)``.
+    perm : np.ndarray
+        (V,) int64, the flex vertex index of each template vertex.
+    rest : np.ndarray
+        (V, 3) float64 template rest positions (template units, z = 0).
+    grasped : int or None
+        The grasped template vertex, if the gripper is closed.
+
+    Raises
+    ------
+    ValueError
+        The template is not a grid, or not a flat axis-aligned one.
+
+    Examples
+    --------
+    >>> scene = ClothScene(sft.Template.grid(1.0, 1.4, 6, 8))  # doctest: +SKIP
+    >>> scene.reset(np.random.default_rng(0)); scene.grasp(0)  # doctest: +SKIP
+    >>> scene.move_grasp(scene.vertices()[0] + [0.0, 0.0, 0.2]); scene.step(20)  # doctest: +SKIP
+    >>> scene.release(); steps, settled = scene.settle()  # doctest: +SKIP
+    """
+
+    def __init__(self, template, settings: SimSettings | None = None) -> None:
+        if settings is None:
+            settings = SimSettings()
+        if not isinstance(settings, SimSettings):
+            raise TypeError(f"settings must be a SimSettings, got {type(settings).__name__}")
+        nx, ny, dx, dy, cx, cy = _grid_layout(template)
+        self.settings = settings
+        self.grid_shape = (ny, nx)
+        self.num_verts = nx * ny
+        self.scale = float(template.shorter_side) / REFERENCE_SIDE
+        self.rest = template.verts.detach().cpu().double().numpy().copy()
+        rest_ref = self.rest / self.scale
+        # The patch held by the gripper: offsets (in grid steps) within grasp_radius of a vertex.
+        di, dj = np.meshgrid(np.arange(-nx + 1, nx), np.arange(-ny + 1, ny))
+        inside = np.hypot(di * dx / self.scale, dj * dy / self.scale) <= settings.grasp_radius + 1e-9
+        self._patch_offsets = np.stack([dj[inside], di[inside]], axis=1)  # (P, 2) row, column offsets
+        self.xml = self._mjcf(nx, ny, dx / self.scale, dy / self.scale, cx / self.scale, cy / self.scale)
+        self.model = mujoco.MjModel.from_xml_string(self.xml)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        # Template t = j*nx + i is flex vertex i*ny + j (MuJoCo's grid runs y fastest).
+        self.perm = np.arange(nx * ny).reshape(nx, ny).T.ravel().astype(np.int64)
+        flex_bodies = m.flex_vertbodyid[m.flex_vertadr[0] : m.flex_vertadr[0] + m.flex_vertnum[0]]
+        self._bodies = np.asarray(flex_bodies, dtype=np.int64)[self.perm]  # template order
+        if np.any(m.body_jntnum[self._bodies] != 3):
+            raise RuntimeError("every flex vertex body was expected to have three slide joints")
+        jnt = m.body_jntadr[self._bodies]
+        # Each vertex body has slide joints x, y, z: its qpos is the offset from the body's rest position.
+        self._qadr = m.jnt_qposadr[jnt][:, None] + np.arange(3)
+        self._vadr = m.jnt_dofadr[jnt][:, None] + np.arange(3)
+        self._body_pos = m.body_pos[self._bodies].copy()
+        if np.abs(self._body_pos[:, :2] - rest_ref[:, :2]).max() > 1e-6 * REFERENCE_SIDE:
+            raise RuntimeError("MuJoCo's grid vertex order differs from the expected one (y fastest)")
+        self._mocap = int(m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "gripper")])
+        self._eqs = np.array(
+            [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, f"grasp{k}") for k in range(len(self._patch_offsets))]
+        )
+        self._eq_obj2id0 = m.eq_obj2id[self._eqs].copy()
+        self._eq_data0 = m.eq_data[self._eqs].copy()
+        self._drag = settings.drag
+        self.grasped: int | None = None
+        self._patch: np.ndarray = np.zeros(0, dtype=np.int64)
+
+    # ----------------------------------------------------------------- model
+    def _mjcf(self, nx: int, ny: int, dx: float, dy: float, cx: float, cy: float) -> str:
+        s = self.settings
+        connects = "\n".join(
+            f'    <connect name="grasp{k}" body1="gripper" body2="cloth_0" anchor="0 0 0" active="false" '
+            f'solref="{_fmt(*s.grasp_solref)}"/>'
+            for k in range(len(self._patch_offsets))
+        )
+        return f"""<mujoco model="sft_cloth">
+  <option timestep="{s.timestep!r}" integrator="discrete" solver="{s.solver}" cone="{s.cone}"
+          iterations="{s.iterations}" ls_iterations="{s.ls_iterations}" tolerance="{s.tolerance!r}"
+          ls_tolerance="{s.ls_tolerance!r}" impratio="{s.impratio!r}" gravity="0 0 {-s.gravity!r}"/>
+  <worldbody>
+    <geom name="table" type="plane" size="0 0 1" friction="{s.friction!r}" condim="3"
+          solref="{_fmt(*s.contact_solref)}" solimp="{_fmt(*s.contact_solimp)}"/>
+    <body name="gripper" mocap="true" pos="0 0 -1"/>
+    <flexcomp name="cloth" type="grid" dim="2" count="{nx} {ny} 1" spacing="{_fmt(dx, dy, min(dx, dy))}"
+              pos="{_fmt(cx, cy, s.radius)}" radius="{s.radius!r}" mass="{s.mass!r}">
+      <elasticity young="{s.young!r}" poisson="{s.poisson!r}" thickness="{s.thickness!r}"
+                  damping="{s.elastic_damping!r}" elastic2d="both"/>
+      <contact selfcollide="{s.selfcollide}" friction="{s.friction!r}" condim="3"
+               solref="{_fmt(*s.contact_solref)}" solimp="{_fmt(*s.contact_solimp)}"/>
+    </flexcomp>
+  </worldbody>
+  <equality>
+{connects}
+  </equality>
+</mujoco>
+"""
+
+    # ----------------------------------------------------------------- state
+    def reset(self, rng: np.random.Generator) -> None:
+        """Flat cloth at rest with seeded height noise; gripper open; time and warm start cleared.
+
+        Everything a previous sample touched is restored (also the equality targets and the
+        timestep in the model), so a reused scene gives the same result as a fresh one.
+
+        Parameters
+        ----------
+        rng : np.random.Generator
+            Draws the (V,) height noise in [0, height_noise] (reference units).
+        """
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        m, d = self.model, self.data
+        m.eq_obj2id[self._eqs] = self._eq_obj2id0
+        m.eq_data[self._eqs] = self._eq_data0
+        m.opt.timestep = self.settings.timestep
+        mujoco.mj_resetData(m, d)  # qpos0, zero qvel, mocap at rest, eq_active0 (off), time 0, no warm start
+        d.qpos[self._qadr[:, 2]] = rng.uniform(0.0, self.settings.height_noise, size=self.num_verts)
+        self.grasped = None
+        self._patch = np.zeros(0, dtype=np.int64)
+        self._drag = self.settings.drag
+        mujoco.mj_forward(m, d)
+
+    def vertices(self) -> np.ndarray:
+        """(V, 3) float64 vertex positions, template order and template units."""
+        return (self._body_pos + self.data.qpos[self._qadr]) * self.scale
+
+    def speeds(self) -> np.ndarray:
+        """(V,) float64 vertex speeds, template units per second."""
+        return np.linalg.norm(self.data.qvel[self._vadr], axis=1) * self.scale
+
+    # ----------------------------------------------------------------- gripper
+    def patch(self, index: int) -> np.ndarray:
+        """(P,) int64 template vertices the gripper holds when it grasps vertex ``index``."""
+        index = self._check_index(index)
+        ny, nx = self.grid_shape
+        j, i = divmod(index, nx)
+        jj, ii = j + self._patch_offsets[:, 0], i + self._patch_offsets[:, 1]
+        ok = (jj >= 0) & (jj < ny) & (ii >= 0) & (ii < nx)
+        return (jj[ok] * nx + ii[ok]).astype(np.int64)
+
+    def _check_index(self, index) -> int:
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
+            raise TypeError(f"vertex index must be an integer, got {type(index).__name__}")
+        if not 0 <= index < self.num_verts:
+            raise ValueError(f"vertex index must lie in [0, {self.num_verts}), got {index}")
+        return int(index)
+
+    def grasp(self, index: int) -> None:
+        """Close the gripper on template vertex ``index`` (and its patch) where they are now."""
+        patch = self.patch(index)
+        m, d = self.model, self.data
+        if self.grasped is not None:
+            self.release()
+        pos = self._body_pos + d.qpos[self._qadr]  # reference units
+        centre = pos[int(index)]
+        d.mocap_pos[self._mocap] = centre
+        d.mocap_quat[self._mocap] = (1.0, 0.0, 0.0, 0.0)
+        eqs = self._eqs[: len(patch)]
+        m.eq_obj2id[eqs] = self._bodies[patch]
+        m.eq_data[eqs, :6] = 0.0
+        # Anchor = the vertex's offset from the gripper (gripper frame); the vertex end at its body origin.
+        m.eq_data[eqs, 0:3] = pos[patch] - centre
+        d.eq_active[eqs] = 1
+        self.grasped = int(index)
+        self._patch = patch
+        self._drag = self.settings.drag
+
+    def move_grasp(self, pos) -> None:
+        """Move the gripper (the grasped vertex's target) to ``pos`` (3,), template units."""
+        if self.grasped is None:
+            raise RuntimeError("move_grasp needs a closed gripper; call grasp(index) first")
+        pos = np.asarray(pos, dtype=np.float64)
+        if pos.shape != (3,) or not np.all(np.isfinite(pos)):
+            raise ValueError(f"pos must be a finite (3,) position, got shape {pos.shape}")
+        self.data.mocap_pos[self._mocap] = pos / self.scale
+
+    def release(self) -> None:
+        """Open the gripper; from now on the drag is ``settle_drag``."""
+        self.data.eq_active[self._eqs] = 0
+        self.grasped = None
+        self._patch = np.zeros(0, dtype=np.int64)
+        self._drag = self.settings.settle_drag
+
+    # ----------------------------------------------------------------- time
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` steps of ``settings.timestep``."""
+        self.model.opt.timestep = self.settings.timestep
+        for _ in range(int(n)):
+            self._step()
+
+    def _step(self) -> None:
+        m, d = self.model, self.data
+        mujoco.mj_step(m, d)
+        if self._drag > 0.0:
+            d.qvel *= np.exp(-self._drag * m.opt.timestep)
+
+    def _speed_sq(self) -> np.ndarray:
+        v = self.data.qvel[self._vadr]
+        return np.einsum("ij,ij->i", v, v)
+
+    def settle(self, max_steps: int | None = None, *, speed: float | None = None) -> tuple[int, bool]:
+        """Step until the cloth comes to rest (see ``SimSettings.settle_speed``), or a cap.
+
+        Steps adapt to the fastest vertex (see ``SimSettings.settle_timestep``).
+
+        Parameters
+        ----------
+        max_steps : int, optional
+            Cap on the steps (default ``settings.max_settle_steps``).
+        speed : float, optional
+            The speed threshold, template units per second (default ``settings.settle_speed``,
+            scaled to the template).
+
+        Returns
+        -------
+        steps : int
+            Steps taken.
+        settled : bool
+            False when the cap ran out first.
+        """
+        s = self.settings
+        cap = s.max_settle_steps if max_steps is None else int(max_steps)
+        limit_sq = (s.settle_speed if speed is None else float(speed) / self.scale) ** 2
+        k = min(self.num_verts - 1, max(0, int(np.ceil(s.settle_quantile * self.num_verts)) - 1))
+        m = self.model
+        calm = 0
+        fastest = float(np.sqrt(self._speed_sq().max()))
+        try:
+            for n in range(1, cap + 1):
+                m.opt.timestep = min(s.settle_timestep, max(s.timestep, s.courant * s.radius / max(fastest, 1e-12)))
+                self._step()
+                sq = self._speed_sq()
+                fastest = float(np.sqrt(sq.max()))
+                calm = calm + 1 if np.partition(sq, k)[k] < limit_sq else 0
+                if calm >= s.settle_window:
+                    return n, True
+            return cap, False
+        finally:
+            m.opt.timestep = s.timestep

@@ -1,0 +1,87 @@
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+import sft
+from sft.data import generate_split
+from sft.errors import InputError
+from sft.estimate import FitResult
+from sft.eval.bench import read_records, run_bench
+from sft_cli.main import cli
+
+
+@sft.register_method("_test_flaky")
+def _flaky(obs, template):
+    if float(obs.depth.max()) > 0 and int(obs.mask.sum()) % 2 == 0:
+        raise RuntimeError("boom on even masks")
+    return FitResult(vertices=template.verts.clone(), method="_test_flaky")
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench-data")
+    template = sft.Template.grid(1.0, 1.4, 6, 8, texture_px_per_unit=32)
+    generate_split(out, split="test", template=template, count=4, image_size=(48, 48), workers=1, seed=1, progress=False)
+    return out / "test"
+
+
+def test_end_to_end_and_resume(tiny_data, tmp_path, monkeypatch):
+    out = tmp_path / "bench"
+    methods = ["template", "rigid-icp", "_test_flaky"]
+    summary = run_bench(tiny_data, methods=methods, out=out, limit=3, progress=False)
+    for name in ("samples.jsonl", "results.json", "results.csv", "report.md", "fig_mean_error.png", "fig_error_cdf.png",
+                 "fig_error_vs_occlusion.png", "fig_renders.png"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    records = read_records(out / "samples.jsonl")
+    assert len(records) == 9
+    s = summary["methods"]
+    assert s["template"]["succeeded"] == 3 and s["rigid-icp"]["succeeded"] == 3
+    assert s["_test_flaky"]["failed"] + s["_test_flaky"]["succeeded"] == 3
+    for r in records:
+        if r["method"] == "_test_flaky" and not r["success"]:
+            assert "boom on even masks" in r["error"]
+    stat = s["template"]["metrics"]["mean_vertex_error"]
+    assert stat["n"] == 3 and stat["mean"] > 0 and stat["p90"] >= stat["median"]
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["samples"] == 3 and saved["git_revision"] is None or isinstance(saved["git_revision"], str)
+    assert "| template |" in (out / "report.md").read_text()
+    assert (out / "results.csv").read_text().splitlines()[0].startswith("method,samples,failed")
+
+    # resume: a torn last line is dropped and its pair redone; finished pairs are not run again
+    lines = (out / "samples.jsonl").read_text().splitlines()
+    (out / "samples.jsonl").write_text("\n".join(lines[:-1]) + "\n" + lines[-1][: len(lines[-1]) // 2])
+    calls = []
+    real_fit = sft.fit
+    monkeypatch.setattr(sft, "fit", lambda *a, **k: (calls.append(k["method"]), real_fit(*a, **k))[1])
+    run_bench(tiny_data, methods=methods, out=out, limit=3, progress=False)
+    assert len(calls) == 1
+    assert len([r for r in read_records(out / "samples.jsonl")]) == 9
+
+
+def test_estimates_are_saved(tiny_data, tmp_path):
+    out = tmp_path / "b"
+    run_bench(tiny_data, methods=["template"], out=out, limit=2, progress=False, hausdorff=False)
+    v = torch.from_numpy(__import__("numpy").load(out / "estimates" / "template" / "00001.npy"))
+    assert v.shape == (48, 3)
+
+
+def test_exception(tiny_data, tmp_path):
+    with pytest.raises(ValueError, match=r"unknown method\(s\) \['magic'\]; available: .*rigid-icp"):
+        run_bench(tiny_data, methods=["magic"], out=tmp_path / "x", progress=False)
+    with pytest.raises(InputError, match="not a dataset split"):
+        run_bench(tmp_path, methods=["template"], out=tmp_path / "y", progress=False)
+
+
+def test_cli(tiny_data, tmp_path):
+    res = CliRunner().invoke(cli, ["bench", "--data", str(tiny_data.parent), "--methods", "template", "--limit", "2",
+                                   "--no-hausdorff", "--out", str(tmp_path / "c")])
+    assert res.exit_code == 0, res.output
+    assert "template" in res.output and "mean vertex error" in res.output
+    res = CliRunner().invoke(cli, ["bench", "--data", str(tiny_data.parent), "--methods", "nope", "--out", str(tmp_path / "d")])
+    assert res.exit_code == 2 and "available:" in res.output
+    res = CliRunner().invoke(cli, ["bench", "--protocol", "nope", "--out", str(tmp_path / "e")])
+    assert res.exit_code == 2 and "unknown protocol 'nope'; available: paper, folds, plain" in res.output
