@@ -41,8 +41,8 @@ def test_render_then_fit(tmp_path, mesh_and_camera):
     assert res.exit_code == 0, res.output
     record = json.loads((tmp_path / "fit" / "result.json").read_text())
     assert record["method"] == "template" and record["success"] is True
-    # the template loaded from `mesh` is the truth itself, so the rest-template baseline is exact
-    assert record["mean_vertex_error"] == pytest.approx(0.0, abs=1e-6)
+    # gt_mesh.obj in the folder makes fit report the error (the flat placement misses the bend)
+    assert 0.0 < record["mean_vertex_error"] < 1.0
     back = sft.Template.load(tmp_path / "fit" / "mesh.obj")
     assert back.verts.shape == (35, 3)
     assert (tmp_path / "fit" / "comparison.png").stat().st_size > 1000
@@ -61,7 +61,7 @@ def test_fit_example(tmp_path):
 
 def test_list_methods():
     res = CliRunner().invoke(cli, ["fit", "--list-methods"])
-    assert res.exit_code == 0 and res.output.startswith("template")
+    assert res.exit_code == 0 and {line.split()[0] for line in res.output.splitlines()} >= {"template", "rigid-icp"}
 
 
 @pytest.mark.parametrize("args, message", [

@@ -11,7 +11,12 @@ def test_registry_and_fit(small_template):
     assert "template" in sft.available_methods()
     obs = sft.Observation.load(sft.example_path("towel"))
     result = sft.fit(obs, small_template, method="template")
-    assert result and torch.equal(result.vertices, small_template.verts)
+    # a rigid placement on the table: rest edge lengths kept, every vertex at z = 0
+    from sft.geometry import edge_lengths
+
+    lengths = edge_lengths(result.vertices[None], small_template.edges)[0]
+    assert result and torch.allclose(lengths, small_template.rest_edge_lengths, atol=1e-5)
+    assert torch.allclose(result.vertices[:, 2], torch.zeros(small_template.num_verts), atol=1e-6)
     assert result.info["seconds"] >= 0
 
 

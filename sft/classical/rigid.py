@@ -25,24 +25,33 @@ __all__ = ["footprint", "flat_placements", "estimate_template", "estimate_rigid_
 
 
 def footprint(obs: Observation) -> np.ndarray:
-    """(P, 2) table-plane points under the observed cloth (world x, y)."""
+    """(P, 2) table-plane points (world x, y) covering the observed cloth uniformly in area.
+
+    The observed points (or, without depth, the mask pixels' rays cut with the table plane z = 0)
+    are dropped onto the table. Pixels are dense near the camera and sparse far from it, so their
+    raw centroid is pulled towards the camera; the points are therefore binned on a grid a little
+    coarser than the farthest pixel's footprint and the occupied cells returned instead.
+    """
     from sft.classical.pointcloud import observed_points
 
-    pts = observed_points(obs, normals=False).points
-    if len(pts) >= 3:
-        return pts[:, :2].double().numpy()
-    # No depth: cut the mask pixels' rays with the table plane z = 0.
     cam = obs.camera.to(dtype=torch.float64)
-    ys, xs = torch.nonzero(obs.mask[0].cpu(), as_tuple=True)
-    if len(xs) < 3:
-        raise ValueError("the observation's mask is empty: nothing to place the template on")
-    pix = torch.stack([xs, ys], -1).double()[None]
-    near = cam.unproject(pix, torch.ones(1, len(xs), dtype=torch.float64))[0]
-    centre = cam.center[0]
-    ray = near - centre
-    with np.errstate(divide="ignore"):
+    pts = observed_points(obs, normals=False).points.double()
+    if len(pts) < 3:
+        ys, xs = torch.nonzero(obs.mask[0].cpu(), as_tuple=True)
+        if len(xs) < 3:
+            raise ValueError("the observation's mask is empty: nothing to place the template on")
+        pix = torch.stack([xs, ys], -1).double()[None]
+        near = cam.unproject(pix, torch.ones(1, len(xs), dtype=torch.float64))[0]
+        centre = cam.center[0]
+        ray = near - centre
         t = (-centre[2] / ray[:, 2]).clamp(min=0)
-    return (centre + t[:, None] * ray)[:, :2].numpy()
+        pts = centre + t[:, None] * ray
+    xy = pts[:, :2].numpy()
+    distance = float((pts - cam.center[0]).norm(dim=-1).max())
+    focal = float(cam.intrinsics[0, 0, 0].clamp(max=cam.intrinsics[0, 1, 1]))
+    cell = 2.0 * distance / focal  # two pixel footprints at the farthest point
+    cells = np.unique(np.floor(xy / cell).astype(np.int64), axis=0)
+    return (cells + 0.5) * cell
 
 
 def _principal_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

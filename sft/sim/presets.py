@@ -61,7 +61,7 @@ class Preset:
     n_steps: tuple[int, int] = (2, 5)
     step: tuple[float, float] = (0.3, 1.0)
     step_lift: tuple[float, float] = (0.1, 0.3)
-    speed: float = 3.0
+    speed: float = 2.0
     hold: float = 0.15
     between_speed: float = 0.2
     between_steps: int = 60
@@ -92,7 +92,12 @@ PRESETS: dict[str, Preset] = {
         kinds={"bezier": 0.8, "random": 0.2},
         boundary=0.8,
         lift=(0.6, 1.5),
+        n_steps=(2, 3),
         step_lift=(0.5, 1.5),
+        speed=3.0,
+        hold=0.1,
+        between_speed=0.5,
+        between_steps=40,
     ),
 }
 

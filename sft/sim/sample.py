@@ -31,7 +31,7 @@ class SimResult:
     settled : bool
         True when the final settling met the speed criterion before its step cap.
     steps : int
-        Simulation steps taken in all (moves, holds and settling).
+        MuJoCo steps taken in all (moves and holds, with their substeps, and settling).
     grasps : list of dict
         One JSON-serialisable dict per grasp: ``vertex`` (template index), ``kind``, ``distance``,
         ``lift`` (template units), ``move_steps`` (moving and holding), ``settle_steps`` (after the
@@ -148,30 +148,29 @@ def simulate_sample(
 
     scene.reset(rng)
     n_grasps = int(rng.integers(recipe.grasps[0], recipe.grasps[1] + 1))
-    steps, grasps, settled = 0, [], False
+    grasps, settled = [], False
     for g in range(n_grasps):
         pool = boundary if rng.random() < recipe.boundary else None
         vertex = int(pool[rng.integers(pool.size)] if pool is not None else rng.integers(scene.num_verts))
         verts = scene.vertices()
         traj = _trajectory(rng, recipe, scene, verts[vertex], verts, _floor(scene, verts, vertex))
+        first = scene.mj_steps
         scene.grasp(vertex)
         for p in traj.waypoints[1:]:
             scene.move_grasp(p)
             scene.step()
-        hold = int(round(recipe.hold / dt))
-        scene.step(hold)
+        scene.step(int(round(recipe.hold / dt)))
         scene.release()
-        n_move = len(traj) - 1 + hold
+        n_move = scene.mj_steps - first
         if g + 1 < n_grasps:
             n_settle, _ = scene.settle(recipe.between_steps, speed=recipe.between_speed)
         else:
             n_settle, settled = scene.settle()
-        steps += n_move + n_settle
         grasps.append({"vertex": vertex, **traj.info(), "move_steps": n_move, "settle_steps": n_settle})
     return SimResult(
         verts=scene.vertices().astype(np.float32),
         settled=bool(settled),
-        steps=int(steps),
+        steps=int(scene.mj_steps),
         grasps=grasps,
         seconds=time.process_time() - t0,
         preset=recipe.name,

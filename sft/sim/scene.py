@@ -110,11 +110,14 @@ class SimSettings:
         Cap on the settling steps after the last release.
     settle_timestep : float
         Longest step while settling. Settling steps adapt, ``dt = courant * radius / max speed``
-        clipped to ``[timestep, settle_timestep]``: no vertex moves more than ``courant`` radii a
-        step, so a falling layer does not tunnel through another, while a cloth that has nearly come
-        to rest takes long steps.
+        clipped to ``[timestep / max_substeps, settle_timestep]``: no vertex moves more than
+        ``courant`` radii a step, so a falling layer does not tunnel through another, while a cloth
+        that has nearly come to rest takes long steps.
     courant : float
-        See ``settle_timestep``.
+        See ``settle_timestep``; while the gripper moves, a step of ``timestep`` is split into up
+        to ``max_substeps`` substeps by the same rule.
+    max_substeps : int
+        See ``courant``.
 
     Notes
     -----
@@ -137,7 +140,7 @@ class SimSettings:
     """
 
     timestep: float = 0.016
-    radius: float = 0.02
+    radius: float = 0.03
     young: float = 1e7
     poisson: float = 0.2
     thickness: float = 1e-3
@@ -147,7 +150,7 @@ class SimSettings:
     settle_drag: float = 2.0
     friction: float = 1.0
     cone: str = "elliptic"
-    impratio: float = 1.0
+    impratio: float = 100.0
     gravity: float = 9.81
     solver: str = "CG"
     iterations: int = 100
@@ -160,12 +163,13 @@ class SimSettings:
     grasp_solref: tuple[float, float] = (0.05, 1.0)
     grasp_radius: float = 0.21
     height_noise: float = 0.002
-    settle_speed: float = 0.05
-    settle_quantile: float = 0.99
+    settle_speed: float = 0.1
+    settle_quantile: float = 0.98
     settle_window: int = 5
     max_settle_steps: int = 400
     settle_timestep: float = 0.032
     courant: float = 1.0
+    max_substeps: int = 4
 
     def __post_init__(self) -> None:
         positive = (
@@ -178,7 +182,7 @@ class SimSettings:
             _check_number(self, name, lambda v: v >= 0, "a non-negative number")
         _check_number(self, "poisson", lambda v: 0 <= v < 0.5, "a number in [0, 0.5)")
         _check_number(self, "settle_quantile", lambda v: 0 < v <= 1, "a number in (0, 1]")
-        for name in ("iterations", "ls_iterations", "settle_window", "max_settle_steps"):
+        for name in ("iterations", "ls_iterations", "settle_window", "max_settle_steps", "max_substeps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"SimSettings.{name} must be an integer >= 1, got {value!r}")
@@ -273,6 +277,8 @@ class ClothScene:
         (V, 3) float64 template rest positions (template units, z = 0).
     grasped : int or None
         The grasped template vertex, if the gripper is closed.
+    mj_steps : int
+        MuJoCo steps taken since the last reset (substeps included).
 
     Raises
     ------
@@ -329,6 +335,9 @@ class ClothScene:
         self._drag = settings.drag
         self.grasped: int | None = None
         self._patch: np.ndarray = np.zeros(0, dtype=np.int64)
+        self._mocap_from = self.data.mocap_pos[self._mocap].copy()
+        self._mocap_to = self._mocap_from.copy()
+        self.mj_steps = 0
 
     # ----------------------------------------------------------------- model
     def _mjcf(self, nx: int, ny: int, dx: float, dy: float, cx: float, cy: float) -> str:
@@ -382,7 +391,10 @@ class ClothScene:
         d.qpos[self._qadr[:, 2]] = rng.uniform(0.0, self.settings.height_noise, size=self.num_verts)
         self.grasped = None
         self._patch = np.zeros(0, dtype=np.int64)
+        self._mocap_from = d.mocap_pos[self._mocap].copy()
+        self._mocap_to = self._mocap_from.copy()
         self._drag = self.settings.drag
+        self.mj_steps = 0
         mujoco.mj_forward(m, d)
 
     def vertices(self) -> np.ndarray:
@@ -420,6 +432,8 @@ class ClothScene:
         centre = pos[int(index)]
         d.mocap_pos[self._mocap] = centre
         d.mocap_quat[self._mocap] = (1.0, 0.0, 0.0, 0.0)
+        self._mocap_from = centre.copy()
+        self._mocap_to = centre.copy()
         eqs = self._eqs[: len(patch)]
         m.eq_obj2id[eqs] = self._bodies[patch]
         m.eq_data[eqs, :6] = 0.0
@@ -437,7 +451,8 @@ class ClothScene:
         pos = np.asarray(pos, dtype=np.float64)
         if pos.shape != (3,) or not np.all(np.isfinite(pos)):
             raise ValueError(f"pos must be a finite (3,) position, got shape {pos.shape}")
-        self.data.mocap_pos[self._mocap] = pos / self.scale
+        self._mocap_from = self.data.mocap_pos[self._mocap].copy()
+        self._mocap_to = pos / self.scale
 
     def release(self) -> None:
         """Open the gripper; from now on the drag is ``settle_drag``."""
@@ -448,14 +463,30 @@ class ClothScene:
 
     # ----------------------------------------------------------------- time
     def step(self, n: int = 1) -> None:
-        """Advance ``n`` steps of ``settings.timestep``."""
-        self.model.opt.timestep = self.settings.timestep
-        for _ in range(int(n)):
-            self._step()
+        """Advance ``n`` steps of ``settings.timestep``; the gripper reaches its target in the first.
+
+        A step is split into up to ``max_substeps`` equal substeps when the fastest vertex would
+        otherwise move more than ``courant`` radii (the gripper's target is interpolated across
+        them), so that fast flaps do not pass through each other.
+        """
+        s, m, d = self.settings, self.model, self.data
+        try:
+            for _ in range(int(n)):
+                fastest = float(np.sqrt(self._speed_sq().max()))
+                k = int(min(s.max_substeps, max(1, np.ceil(fastest * s.timestep / (s.courant * s.radius)))))
+                m.opt.timestep = s.timestep / k
+                start, goal = self._mocap_from, self._mocap_to
+                for sub in range(1, k + 1):
+                    d.mocap_pos[self._mocap] = start + (goal - start) * (sub / k)
+                    self._step()
+                self._mocap_from = goal
+        finally:
+            m.opt.timestep = s.timestep
 
     def _step(self) -> None:
         m, d = self.model, self.data
         mujoco.mj_step(m, d)
+        self.mj_steps += 1
         if self._drag > 0.0:
             d.qvel *= np.exp(-self._drag * m.opt.timestep)
 
@@ -492,7 +523,8 @@ class ClothScene:
         fastest = float(np.sqrt(self._speed_sq().max()))
         try:
             for n in range(1, cap + 1):
-                m.opt.timestep = min(s.settle_timestep, max(s.timestep, s.courant * s.radius / max(fastest, 1e-12)))
+                dt = s.courant * s.radius / max(fastest, 1e-12)
+                m.opt.timestep = min(s.settle_timestep, max(s.timestep / s.max_substeps, dt))
                 self._step()
                 sq = self._speed_sq()
                 fastest = float(np.sqrt(sq.max()))
