@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shlex
+import sys
 from pathlib import Path
 
 import click
@@ -19,7 +21,8 @@ __all__ = ["bench_command"]
 @click.option("--workers", default=1, show_default=True, type=int, help="Processes.")
 @click.option("--no-hausdorff", is_flag=True, help="Skip the (slowest) Hausdorff metric.")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Results folder (resumes when re-run).")
-def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdorff, out) -> None:
+@click.option("--report", default=None, type=click.Path(path_type=Path), help="Markdown report path (default OUT/report.md).")
+def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdorff, out, report) -> None:
     """Run METHODS on the same samples and write samples.jsonl, results.json/.csv, report.md and figures.
 
     \b
@@ -41,7 +44,8 @@ def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdo
         folder = data_root / split
     names = [m.strip() for m in methods.split(",") if m.strip()]
     summary = run_bench(folder, methods=names, out=out, limit=limit, workers=workers,
-                        protocol=None if proto is None else proto.to_dict(), hausdorff=not no_hausdorff)
+                        protocol=None if proto is None else proto.to_dict(), hausdorff=not no_hausdorff,
+                        report=report, command="sft " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
     for name in names:
         s = summary["methods"][name]
         err = s["metrics"].get("mean_vertex_error")

@@ -163,6 +163,8 @@ def run_bench(
     hausdorff: bool = True,
     figure_samples: int = 3,
     progress: bool = True,
+    report: str | os.PathLike | None = None,
+    command: str | None = None,
 ) -> dict:
     """Run ``methods`` on the first ``limit`` samples of the split ``data``; returns the summary.
 
@@ -176,6 +178,9 @@ def run_bench(
         protocol: the protocol's settings, recorded in the summary.
         hausdorff: compute the Hausdorff distance (pymeshlab; the slowest metric).
         figure_samples: samples shown in the render grid.
+        report: where to write the markdown report (default ``out/report.md``); figure links are
+            relative to it, so a report in ``docs/`` shows figures kept under ``docs/results/``.
+        command: the command line that made the results, written at the top of the report.
     """
     from tqdm import tqdm
 
@@ -248,7 +253,9 @@ def run_bench(
     from sft.eval.figures import write_figures
 
     figures = write_figures(out, split, records, methods, samples=list(range(min(figure_samples, count))))
-    _write_report(out / "report.md", summary, methods, figures)
+    report_path = Path(report) if report is not None else out / "report.md"
+    rel = os.path.relpath(out.resolve(), report_path.parent.resolve())
+    _write_report(report_path, summary, methods, {t: f"{rel}/{name}" if rel != "." else name for t, name in figures.items()}, command)
     return summary
 
 
@@ -292,12 +299,14 @@ def _write_csv(path: Path, summary: dict, methods: list[str]) -> None:
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
-def _write_report(path: Path, summary: dict, methods: list[str], figures: dict[str, str]) -> None:
+def _write_report(path: Path, summary: dict, methods: list[str], figures: dict[str, str], command: str | None = None) -> None:
     cols = ("mean_vertex_error", "mean_vertex_error_fraction", "visible_vertex_error", "occluded_vertex_error",
             "chamfer", "hausdorff", "normal_angle_deg", "mask_iou", "rgb_ssim")
     meta = summary["data_meta"]
-    lines = [
-        "# Benchmark report", "",
+    lines = ["# Benchmark report", ""]
+    if command:
+        lines += ["Produced by:", "", "```bash", command, "```", ""]
+    lines += [
         f"Data: `{summary['data']}` ({meta.get('split')}, preset {meta.get('preset')}, texture {meta.get('texture')}, "
         f"seed {meta.get('seed')}); {summary['samples']} samples; git {summary.get('git_revision') or 'unknown'}; "
         f"threads {summary['threads']}.", "",
