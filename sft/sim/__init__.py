@@ -7,6 +7,7 @@
     ((651, 3), True)
 """
 
+from sft.sim.checks import edge_stretch, flipped_fraction, self_intersections
 from sft.sim.presets import PRESETS, Preset, get_preset
 from sft.sim.sample import SimResult, simulate_sample
 from sft.sim.scene import REFERENCE_SIDE, ClothScene, SimSettings
@@ -25,4 +26,7 @@ __all__ = [
     "get_preset",
     "SimResult",
     "simulate_sample",
+    "edge_stretch",
+    "self_intersections",
+    "flipped_fraction",
 ]

@@ -52,7 +52,8 @@ class SimSettings:
     """Every knob of the cloth simulation, for a cloth whose shorter side is 4 (see the module notes).
 
     The integrator is always MuJoCo's ``discrete`` one: ``implicit`` and ``implicitfast`` fail with
-    flex elasticity, and explicit Euler would need steps ~20x shorter for this membrane stiffness.
+    flex elasticity, and explicit Euler would need steps about 20x shorter for this membrane
+    stiffness (an estimate from its highest frequency, not a measurement).
 
     Attributes
     ----------
@@ -64,14 +65,15 @@ class SimSettings:
         Saint Venant-Kirchhoff shell: Young's modulus, Poisson's ratio and shell thickness. Bending
         stiffness grows with ``thickness**3``; a thick cloth slides as a plate and does not fold.
     mass : float
-        Total cloth mass, shared equally by the vertices. Only ``young / mass`` matters for shapes.
+        Total cloth mass, shared equally by the vertices. Scaling ``mass`` and ``young`` together
+        changes nothing (contacts and gravity act on accelerations).
     elastic_damping : float
         Rayleigh damping of the elasticity (seconds): damps deformation, not rigid motion.
     drag : float
         Velocity damping rate in 1/s while grasping, ``v *= exp(-drag * dt)`` each step (still air).
     settle_drag : float
-        The same once the gripper has opened: shortens the settling without changing where the
-        cloth comes to rest much.
+        The same once the gripper has opened: damps what is left of the motion, so the cloth comes
+        to rest sooner.
     friction : float
         Sliding friction of the cloth on the table and on itself.
     cone : {'elliptic', 'pyramidal'}
@@ -96,6 +98,9 @@ class SimSettings:
         ``(timeconst, dampratio)`` of the gripper's connect constraints: a compliant pinch.
     grasp_radius : float
         The gripper holds every vertex within this rest distance of the grasped one.
+    grasp_press : float
+        The gripper's target never goes more than this below the grasped vertex (a compliant
+        gripper that stops when the cloth below resists).
     height_noise : float
         Flat starts get uniform [0, height_noise] seeded height noise so they can buckle.
     settle_speed : float
@@ -110,33 +115,43 @@ class SimSettings:
         Cap on the settling steps after the last release.
     settle_timestep : float
         Longest step while settling. Settling steps adapt, ``dt = courant * radius / max speed``
-        clipped to ``[timestep / max_substeps, settle_timestep]``: no vertex moves more than
-        ``courant`` radii a step, so a falling layer does not tunnel through another, while a cloth
-        that has nearly come to rest takes long steps.
+        clipped to ``[timestep, settle_timestep]``: no vertex moves more than ``courant`` radii a
+        step, so a falling layer does not tunnel through another, while a cloth that has nearly come
+        to rest takes long steps.
     courant : float
-        See ``settle_timestep``; while the gripper moves, a step of ``timestep`` is split into up
-        to ``max_substeps`` substeps by the same rule.
-    max_substeps : int
-        See ``courant``.
+        See ``settle_timestep``.
 
     Notes
     -----
-    Measured on the 21 x 31 cloth, one thread (CPU time per step, contact-rich states):
+    Why these values (measured while tuning, on the 21 x 31 cloth, one thread, CPU time):
 
-    - Per step about 5 ms is fixed (stretch and bending elasticity about 3.4 ms, collisions
-      0.4-0.8 ms), plus about 0.065 ms per CG iteration. CG takes its full 100 iterations in most
-      contact-rich steps whatever the stiffness, mass, cone, solimp or tolerance; Newton converges
-      in 3-6 iterations but costs 21-31 ms a step.
-    - With fewer CG iterations (20-60) friction is under-resolved: cloths kept sliding for units
-      after release (20 iterations) or every wrinkle relaxed flat (50-60). With friction 0.5 even
-      fully converged, wrinkles and low folds relaxed flat within 0.4 s of release (MuJoCo's soft
-      friction creeps); friction 1.0 with elliptic cones keeps them, friction 1.5-2 with pyramidal
-      cones also does but pushed vertices through the table.
-    - ``timestep`` 0.032 throughout softened contacts (MuJoCo keeps contact time constants above two
-      steps) and lost folds; adaptive settling steps up to 0.032 cut settling by a third at 0.016
-      while moving; up to 0.064 let wrinkled piles sink 4 cm into the table.
-    - A stiff single-vertex grasp (timeconst 0.02) let the triangles around the pulled vertex cross
-      in about a third of the moves; 0.1 lost the grip under friction 1.0.
+    - Cost. A step costs about 5 ms (stretch and bending elasticity 3.4 ms, collisions 0.4-0.8
+      ms) plus 0.065 ms per CG iteration. In contact-rich steps CG runs to its cap whatever the
+      stiffness, mass, cone, solimp or tolerances; Newton converges in 3-6 iterations but costs
+      21-31 ms a step; PGS is refused with flexes. So the budget goes to few steps, not to cheap ones.
+    - CG iterations. With 20 the cloth kept sliding for units after release, with 50-60 every
+      wrinkle relaxed flat: friction needs the converged solve (``iterations`` 100).
+    - Friction. MuJoCo's soft friction creeps: with friction 0.5 (pyramidal) wrinkles and low folds
+      relaxed flat within 0.4 s of release, whatever the solver (Newton creeps alike). Elliptic
+      cones with ``impratio`` 10 or 100 cut the creep 8x or 20x at no cost; with friction 1.0 the
+      report's lifts then fold about a third of the cloths, as expected. Friction 1.5-2 with
+      pyramidal cones also held wrinkles but pushed vertices through the table.
+    - Time step. The discrete integrator is stable even at 0.064 s, but contacts soften with the
+      step (their time constant is kept above two steps): 0.032 s throughout lost folds, adaptive
+      settling steps up to 0.032 s cut settling by a third, up to 0.064 s let piles sink 4 cm into
+      the table. Splitting fast moving steps into substeps doubled the cost without fewer
+      self-intersections.
+    - Grasp. A stiff (0.02 s) single-vertex grasp let the triangles around the pulled vertex cross
+      in about a third of the moves; 0.1 s lost the grip under friction 1.0. A 0.05 s grasp of a
+      five-vertex patch does neither. A gripper pressing a carried pile down squeezed vertices 0.12
+      through the table; ``grasp_press`` stops it.
+    - Radius. With 0.02, sharp creases crossed in 2 of 32 ``paper`` samples; 0.03 gave none in 24.
+    - Settling. Criteria stricter than 0.1 units/s on the 98% quantile cost 40% more steps and
+      bought little: a few vertices at a crease jitter long after the rest has stopped, and a
+      'settled' cloth still creeps slowly (much less with ``impratio``).
+    - Tried and dropped: velocity or position "stiction" of slow table vertices (did not keep
+      wrinkles), passive flex contacts (13 ms a step), Euler with edge constraints (9-12 ms a step,
+      2.5% stretch), ``selfcollide`` 'bvh' (no faster than 'sap', which 'auto' picks in 2D).
     """
 
     timestep: float = 0.016
@@ -162,6 +177,7 @@ class SimSettings:
     contact_solimp: tuple[float, float, float, float, float] = (0.9, 0.95, 0.001, 0.5, 2.0)
     grasp_solref: tuple[float, float] = (0.05, 1.0)
     grasp_radius: float = 0.21
+    grasp_press: float = 0.1
     height_noise: float = 0.002
     settle_speed: float = 0.1
     settle_quantile: float = 0.98
@@ -169,7 +185,6 @@ class SimSettings:
     max_settle_steps: int = 400
     settle_timestep: float = 0.032
     courant: float = 1.0
-    max_substeps: int = 4
 
     def __post_init__(self) -> None:
         positive = (
@@ -178,11 +193,11 @@ class SimSettings:
         )  # fmt: skip
         for name in positive:
             _check_number(self, name, lambda v: v > 0, "a positive number")
-        for name in ("elastic_damping", "drag", "settle_drag", "friction", "height_noise", "grasp_radius"):
+        for name in ("elastic_damping", "drag", "settle_drag", "friction", "height_noise", "grasp_radius", "grasp_press"):
             _check_number(self, name, lambda v: v >= 0, "a non-negative number")
         _check_number(self, "poisson", lambda v: 0 <= v < 0.5, "a number in [0, 0.5)")
         _check_number(self, "settle_quantile", lambda v: 0 < v <= 1, "a number in (0, 1]")
-        for name in ("iterations", "ls_iterations", "settle_window", "max_settle_steps", "max_substeps"):
+        for name in ("iterations", "ls_iterations", "settle_window", "max_settle_steps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"SimSettings.{name} must be an integer >= 1, got {value!r}")
@@ -275,10 +290,12 @@ class ClothScene:
         (V,) int64, the flex vertex index of each template vertex.
     rest : np.ndarray
         (V, 3) float64 template rest positions (template units, z = 0).
+    faces : np.ndarray
+        (F, 3) int64 template triangles.
     grasped : int or None
         The grasped template vertex, if the gripper is closed.
     mj_steps : int
-        MuJoCo steps taken since the last reset (substeps included).
+        MuJoCo steps taken since the last reset.
 
     Raises
     ------
@@ -304,6 +321,7 @@ class ClothScene:
         self.num_verts = nx * ny
         self.scale = float(template.shorter_side) / REFERENCE_SIDE
         self.rest = template.verts.detach().cpu().double().numpy().copy()
+        self.faces = template.faces.detach().cpu().numpy().astype(np.int64)
         rest_ref = self.rest / self.scale
         # The patch held by the gripper: offsets (in grid steps) within grasp_radius of a vertex.
         di, dj = np.meshgrid(np.arange(-nx + 1, nx), np.arange(-ny + 1, ny))
@@ -335,8 +353,6 @@ class ClothScene:
         self._drag = settings.drag
         self.grasped: int | None = None
         self._patch: np.ndarray = np.zeros(0, dtype=np.int64)
-        self._mocap_from = self.data.mocap_pos[self._mocap].copy()
-        self._mocap_to = self._mocap_from.copy()
         self.mj_steps = 0
 
     # ----------------------------------------------------------------- model
@@ -391,8 +407,6 @@ class ClothScene:
         d.qpos[self._qadr[:, 2]] = rng.uniform(0.0, self.settings.height_noise, size=self.num_verts)
         self.grasped = None
         self._patch = np.zeros(0, dtype=np.int64)
-        self._mocap_from = d.mocap_pos[self._mocap].copy()
-        self._mocap_to = self._mocap_from.copy()
         self._drag = self.settings.drag
         self.mj_steps = 0
         mujoco.mj_forward(m, d)
@@ -432,8 +446,6 @@ class ClothScene:
         centre = pos[int(index)]
         d.mocap_pos[self._mocap] = centre
         d.mocap_quat[self._mocap] = (1.0, 0.0, 0.0, 0.0)
-        self._mocap_from = centre.copy()
-        self._mocap_to = centre.copy()
         eqs = self._eqs[: len(patch)]
         m.eq_obj2id[eqs] = self._bodies[patch]
         m.eq_data[eqs, :6] = 0.0
@@ -445,14 +457,21 @@ class ClothScene:
         self._drag = self.settings.drag
 
     def move_grasp(self, pos) -> None:
-        """Move the gripper (the grasped vertex's target) to ``pos`` (3,), template units."""
+        """Move the gripper (the grasped vertex's target) to ``pos`` (3,), template units.
+
+        The gripper presses down at most ``grasp_press`` below the grasped vertex: when the cloth
+        under it resists (a pile carried along, the table), it stops going down rather than
+        squeezing the layers through each other or through the table.
+        """
         if self.grasped is None:
             raise RuntimeError("move_grasp needs a closed gripper; call grasp(index) first")
         pos = np.asarray(pos, dtype=np.float64)
         if pos.shape != (3,) or not np.all(np.isfinite(pos)):
             raise ValueError(f"pos must be a finite (3,) position, got shape {pos.shape}")
-        self._mocap_from = self.data.mocap_pos[self._mocap].copy()
-        self._mocap_to = pos / self.scale
+        target = pos / self.scale
+        z = self._body_pos[self.grasped, 2] + self.data.qpos[self._qadr[self.grasped, 2]]
+        target[2] = max(target[2], z - self.settings.grasp_press)
+        self.data.mocap_pos[self._mocap] = target
 
     def release(self) -> None:
         """Open the gripper; from now on the drag is ``settle_drag``."""
@@ -463,25 +482,10 @@ class ClothScene:
 
     # ----------------------------------------------------------------- time
     def step(self, n: int = 1) -> None:
-        """Advance ``n`` steps of ``settings.timestep``; the gripper reaches its target in the first.
-
-        A step is split into up to ``max_substeps`` equal substeps when the fastest vertex would
-        otherwise move more than ``courant`` radii (the gripper's target is interpolated across
-        them), so that fast flaps do not pass through each other.
-        """
-        s, m, d = self.settings, self.model, self.data
-        try:
-            for _ in range(int(n)):
-                fastest = float(np.sqrt(self._speed_sq().max()))
-                k = int(min(s.max_substeps, max(1, np.ceil(fastest * s.timestep / (s.courant * s.radius)))))
-                m.opt.timestep = s.timestep / k
-                start, goal = self._mocap_from, self._mocap_to
-                for sub in range(1, k + 1):
-                    d.mocap_pos[self._mocap] = start + (goal - start) * (sub / k)
-                    self._step()
-                self._mocap_from = goal
-        finally:
-            m.opt.timestep = s.timestep
+        """Advance ``n`` steps of ``settings.timestep``."""
+        self.model.opt.timestep = self.settings.timestep
+        for _ in range(int(n)):
+            self._step()
 
     def _step(self) -> None:
         m, d = self.model, self.data
@@ -524,7 +528,7 @@ class ClothScene:
         try:
             for n in range(1, cap + 1):
                 dt = s.courant * s.radius / max(fastest, 1e-12)
-                m.opt.timestep = min(s.settle_timestep, max(s.timestep / s.max_substeps, dt))
+                m.opt.timestep = min(s.settle_timestep, max(s.timestep, dt))
                 self._step()
                 sq = self._speed_sq()
                 fastest = float(np.sqrt(sq.max()))

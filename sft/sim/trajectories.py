@@ -19,6 +19,7 @@ takes ``max(min_duration, L / speed)`` seconds.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -96,7 +97,7 @@ def _check_positive(value, name: str) -> float:
 
 def _num_samples(length: float, *, speed: float, timestep: float, min_duration: float) -> int:
     duration = max(min_duration, length / speed)
-    return max(2, int(math.ceil(duration / timestep)) + 1)
+    return max(2, math.ceil(duration / timestep) + 1)
 
 
 def _floor_at(floor, xy: np.ndarray) -> float:
@@ -300,7 +301,7 @@ def random_steps(
     knots = np.stack(knots)
 
     pieces = [knots[:1]]
-    for a, b in zip(knots[:-1], knots[1:]):
+    for a, b in itertools.pairwise(knots):
         n = _num_samples(float(np.linalg.norm(b - a)), speed=speed, timestep=timestep, min_duration=min_duration)
         s = minimum_jerk(np.linspace(0.0, 1.0, n))[1:, None]
         pieces.append(a + s * (b - a))
