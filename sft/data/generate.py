@@ -222,7 +222,8 @@ def generate_split(
     maker_kwargs = dict(template=template, preset=preset, seed=int(seed), split=split, image_size=(height, width),
                         sim_settings=sim_settings, camera_sampling=camera_sampling, depth_scale=depth_scale)
     workers = min(workers or os.cpu_count() or 1, max(1, len(todo)))
-    _run(store, todo, maker_kwargs, workers, progress, f"{split} {folder.name if shard else ''}".strip())
+    wanted = store.count if limit is None else max(0, min(stop, limit) - start)
+    _run(store, todo, maker_kwargs, workers, progress, f"{split} {folder.name if shard else ''}".strip(), wanted)
     meta = {**store.read_meta(), "complete": not store.missing(), "quality": quality_report(store, template, sim_settings)}
     store.write_meta(meta)
     return meta
@@ -257,10 +258,10 @@ def _describe_change(key: str, old, new) -> str:
     return f"{key}: {old!r} there, {new!r} now"
 
 
-def _run(store: SplitStore, todo: list[int], maker_kwargs: dict, workers: int, progress: bool, label: str) -> None:
+def _run(store: SplitStore, todo: list[int], maker_kwargs: dict, workers: int, progress: bool, label: str, wanted: int) -> None:
     from tqdm import tqdm
 
-    bar = tqdm(total=store.count, initial=store.count - len(todo), unit="sample", desc=label, disable=not progress, smoothing=0.1)
+    bar = tqdm(total=wanted, initial=wanted - len(todo), unit="sample", desc=label, disable=not progress, smoothing=0.1)
     try:
         if workers == 1:
             maker = _SampleMaker(**maker_kwargs)

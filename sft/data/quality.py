@@ -11,32 +11,25 @@ import numpy as np
 
 from sft.template import Template
 
-__all__ = ["sample_quality", "summarize_quality", "self_intersecting_pairs"]
-
-
-def self_intersecting_pairs(verts: np.ndarray, faces: np.ndarray) -> int:
-    """Number of intersecting triangle pairs (sharing no vertex) of one mesh, by Open3D."""
-    from sft._open3d import o3d
-
-    mesh = o3d.geometry.TriangleMesh(
-        o3d.utility.Vector3dVector(np.asarray(verts, np.float64)), o3d.utility.Vector3iVector(np.asarray(faces, np.int32))
-    )
-    return int(np.asarray(mesh.get_self_intersecting_triangles()).shape[0])
+__all__ = ["sample_quality", "summarize_quality"]
 
 
 def sample_quality(verts: np.ndarray, template: Template, *, fold_height: float) -> dict[str, float]:
-    """Quality figures of one state ``verts`` (V, 3) of ``template``."""
+    """Quality figures of one state ``verts`` (V, 3) of ``template`` (checks from :mod:`sft.sim.checks`)."""
+    from sft.sim.checks import edge_stretch, flipped_fraction, self_intersections
+
     edges = template.edges.numpy()
     rest = template.rest_edge_lengths.double().numpy()
     v = np.asarray(verts, np.float64)
     length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
-    stretch = length / rest - 1.0
+    faces = template.faces.numpy()
     return {
-        "max_stretch": float(stretch.max()),
-        "mean_abs_stretch": float(np.abs(stretch).mean()),
+        "max_stretch": edge_stretch(v, template),
+        "mean_abs_stretch": float(np.abs(length / rest - 1.0).mean()),
         "min_z": float(v[:, 2].min()),
-        "self_intersections": self_intersecting_pairs(v, template.faces.numpy()),
+        "self_intersections": int(len(self_intersections(v, faces))),
         "folds": bool(v[:, 2].max() > fold_height),
+        "flipped_fraction": flipped_fraction(v, faces),
         "mean_displacement": float(np.linalg.norm(v - template.verts.double().numpy(), axis=1).mean()),
     }
 
@@ -54,6 +47,7 @@ def summarize_quality(per_sample: list[dict], *, radius: float, seconds: np.ndar
         "samples_below_table": int((col["min_z"] < -radius).sum()),
         "fraction_self_intersecting": float((col["self_intersections"] > 0).mean()),
         "fraction_folded": float(col["folds"].mean()),
+        "fraction_flipped": float((col["flipped_fraction"] > 0.01).mean()),
         "mean_displacement": float(col["mean_displacement"].mean()),
     }
     if seconds is not None and len(seconds):
