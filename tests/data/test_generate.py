@@ -172,6 +172,19 @@ class TestBadInput:
             with pytest.raises(ValueError, match="shard"):
                 parse_shard(bad)
 
+    def test_cli_happy_path(self, tmp_path, tiny_template):
+        tiny_template.save(tmp_path / "tiny.obj")
+        args = ["generate", "--out", str(tmp_path / "d"), "--split", "val", "--count", "2", "--image-size", "32",
+                "--workers", "1", "--template", str(tmp_path / "tiny.obj")]
+        res = CliRunner().invoke(cli, args)
+        assert res.exit_code == 0, res.output
+        assert json.loads(res.output[res.output.index("{"):])["quality"]["samples"] == 2
+        res = CliRunner().invoke(cli, ["export-sample", str(tmp_path / "d" / "val"), "1", str(tmp_path / "s")])
+        assert res.exit_code == 0 and (tmp_path / "s" / "gt_mesh.obj").is_file()
+        res = CliRunner().invoke(cli, ["fit", str(tmp_path / "s"), "--template", str(tmp_path / "tiny.obj"),
+                                       "--method", "rigid-icp", "--out", str(tmp_path / "f")])
+        assert res.exit_code == 0 and "mean vertex error" in res.output
+
     def test_cli(self, tmp_path):
         res = CliRunner().invoke(cli, ["generate", "--out", str(tmp_path), "--count", "0"])
         assert res.exit_code == 2 and "count must be a positive integer" in res.output
