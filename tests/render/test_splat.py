@@ -1,0 +1,107 @@
+from __future__ import annotations
+
+import pytest
+import torch
+
+import sft
+from sft.examples._make import rolled_towel
+from sft.render import render_template
+from sft.render.splat import SplatSettings, face_samples, splat
+
+
+def _compare(template, verts, camera):
+    exact = render_template(template, camera, verts)
+    soft = splat(verts[None], template.faces, camera, uvs=template.uvs, texture=template.texture_tensor())
+    m = exact.mask[0, 0]
+    sil = soft.silhouette[0, 0] > 0.5
+    iou = float((m & sil).sum() / (m | sil).sum())
+    both = m & sil
+    depth = (soft.depth[0, 0] - exact.depth[0, 0]).abs()[both]
+    cos = (soft.normals[0] * exact.normals[0]).sum(0)[both].clamp(-1, 1)
+    return iou, depth, torch.rad2deg(torch.acos(cos)), exact, soft
+
+
+def test_face_samples():
+    for n in (1, 2, 3, 4):
+        b = face_samples(n, dtype=torch.float64)
+        assert b.shape == (n * n, 3)
+        assert torch.allclose(b.sum(-1), torch.ones(n * n, dtype=torch.float64))
+        assert (b > 0).all()
+        assert torch.allclose(b.mean(0), torch.full((3,), 1 / 3, dtype=torch.float64))  # uniform: centroid
+    with pytest.raises(ValueError, match="subdivision must be >= 1"):
+        face_samples(0)
+
+
+def test_matches_exact_renderer_on_a_plane(top_camera):
+    t = sft.Template.grid(2.0, 3.0, 9, 13, texture_px_per_unit=32)
+    verts = t.verts + torch.tensor([0.1, -0.2, 0.3])
+    iou, depth, angle, exact, soft = _compare(t, verts, top_camera)
+    assert iou > 0.97
+    assert float(depth.max()) < 1e-4  # a plane: every splat lies on it
+    assert float(angle.max()) < 1e-3
+    from kornia.morphology import erosion
+
+    inner = erosion(exact.mask.double(), torch.ones(3, 3, dtype=torch.float64))[0, 0] > 0.5
+    weight = soft.weight[0, 0][inner]
+    assert float(weight.mean()) == pytest.approx(1.0, abs=0.03)  # each splat hands out its pixel area
+    assert float(weight.min()) > 0.7
+
+
+def test_matches_exact_renderer_on_a_bent_sheet():
+    t = sft.Template.grid(4.0, 6.0, 21, 31, texture_px_per_unit=32)
+    verts = rolled_towel(t)
+    camera = sft.Camera.look_at(eye=(0.8, -6.5, 8.0), target=(0.0, 0.3, 0.5), width=96, height=96, fov_deg=48.0)
+    iou, depth, angle, exact, soft = _compare(t, verts, camera)
+    span = float(exact.depth[exact.mask].max() - exact.depth[exact.mask].min())
+    assert iou > 0.97
+    assert float(depth.mean()) < 0.005 * span
+    assert float(angle.median()) < 2.0
+    rgb = (soft.rgb[0] - exact.rgb[0]).abs().mean(0)[exact.mask[0, 0] & (soft.silhouette[0, 0] > 0.5)]
+    assert float(rgb.mean()) < 0.12  # blurred by the splats, but the same texture and shading
+
+
+def test_gradients_reach_the_vertices(top_camera):
+    t = sft.Template.grid(2.0, 3.0, 5, 7, texture_px_per_unit=16)
+    v = (t.verts + torch.tensor([0.0, 0.0, 0.2]))[None].requires_grad_()
+    out = splat(v, t.faces, top_camera, uvs=t.uvs, texture=t.texture_tensor())
+    (out.depth.sum() + out.silhouette.sum() + out.rgb.sum()).backward()
+    assert torch.isfinite(v.grad).all() and v.grad.abs().sum() > 0
+    assert v.grad[0, :, 2].abs().sum() > 0  # depth pulls on z
+
+
+def test_gradcheck():
+    # Soft z's nearest depth is detached by design, so finite differences (which move it) disagree
+    # with the analytic gradient there; a huge tau makes that term vanish and checks the rest.
+    camera = sft.Camera.look_at(eye=(0.1, -0.2, 3.0), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), width=10, height=10, fov_deg=40.0)
+    camera = camera.to(dtype=torch.float64)
+    t = sft.Template.grid(1.0, 1.0, 2, 2, texture_px_per_unit=8)
+    verts = (t.verts.double() + 0.013)[None].requires_grad_()
+    settings = SplatSettings(subdivision=2, tau=1e6)
+    tex = t.texture_tensor(dtype=torch.float64)
+
+    def fn(v):
+        out = splat(v, t.faces, camera, uvs=t.uvs.double(), texture=tex, settings=settings)
+        return out.depth, out.silhouette, out.rgb, out.normals
+
+    assert torch.autograd.gradcheck(fn, (verts,), eps=1e-6, atol=1e-5)
+
+
+def test_cardinality_and_dtype(top_camera):
+    t = sft.Template.grid(2.0, 3.0, 5, 7, texture_px_per_unit=16)
+    v = torch.stack([t.verts, t.verts + torch.tensor([0.0, 0.0, 0.5])]).double()
+    out = splat(v, t.faces, top_camera)
+    assert out.rgb.shape == (2, 3, 64, 64) and out.depth.dtype == torch.float64
+    single = splat(v[1:], t.faces, top_camera)
+    assert torch.allclose(out.depth[1:], single.depth)
+
+
+def test_exception(top_camera):
+    t = sft.Template.grid(2.0, 3.0, 5, 7, texture_px_per_unit=16)
+    with pytest.raises(ValueError, match=r"verts must have shape \(B, V, 3\)"):
+        splat(t.verts, t.faces, top_camera)
+    with pytest.raises(ValueError, match="uvs and texture must be given together"):
+        splat(t.verts[None], t.faces, top_camera, uvs=t.uvs)
+    with pytest.raises(ValueError, match=r"radius must be <= 1.5"):
+        splat(t.verts[None], t.faces, top_camera, settings=SplatSettings(radius=2.0))
+    with pytest.raises(ValueError, match="need 1 or 1 cameras, got 2"):
+        splat(t.verts[None], t.faces, sft.Camera.stack([top_camera, top_camera]))
