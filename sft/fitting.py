@@ -20,7 +20,7 @@ from sft.io import atomic_write_json
 from sft.observation import Observation
 from sft.template import Template
 
-__all__ = ["fit_folder", "library_versions", "comparison_figure"]
+__all__ = ["fit_folder", "library_versions", "comparison_figure", "loss_curve"]
 
 RESULT_FILES = ("mesh.obj", "result.json", "comparison.png")
 
@@ -83,6 +83,8 @@ def fit_folder(
 
     rendered = render_template(tmpl, obs.camera, result.vertices.detach().cpu())
     comparison_figure(obs, rendered, out / "comparison.png", title=f"{method}: {result.message}")
+    if result.info.get("history"):
+        loss_curve(result.info["history"], out / "loss_curve.png", title=method)
     atomic_write_json(out / "result.json", record)
     summary = f"{method}: {'ok' if result.success else 'FAILED'} ({result.message})"
     if "mean_vertex_error" in record:
@@ -123,6 +125,33 @@ def comparison_figure(obs: Observation, rendered, path: str | os.PathLike, *, ti
         ax.set_yticks([])
     if title:
         fig.suptitle(title)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=80)
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def loss_curve(history: list[dict], path: str | os.PathLike, *, title: str = "") -> Path:
+    """Total and per-term loss against iteration (log scale), as a PNG written atomically."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sft.io import atomic_write_bytes
+
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for key in history[0]:
+        values = np.array([h[key] for h in history], dtype=float)
+        if np.all(values > 0):
+            ax.semilogy(values, label=key, linewidth=2.0 if key == "total" else 1.0)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss (unweighted terms, weighted total)")
+    ax.set_title(title)
+    ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=80)

@@ -1,0 +1,89 @@
+r"""Refinement losses (report section 3.2) and two additions, all scale-aware (template units).
+
+With the estimate rendered by :func:`sft.render.splat.splat` and ``s`` the template's shorter side:
+
+- pixel terms (eq. 8), mean squared difference over the pixels where the observation has valid
+  depth inside its mask: RGB, depth / s, normals;
+- silhouette: mean squared difference of the rendered silhouette and the observed mask;
+- Chamfer (eq. 9): between the observed points (back-projected depth) and points on the estimate's
+  surface (the splat samples), squared distances / s^2, both directions;
+- smoothing (eq. 10): the uniform Laplacian's mean norm / s (``sft.geometry.laplacian_smoothing``);
+- edge (beyond the report): mean (L / L0 - 1)^2 over the edges, the metric-preservation term that
+  a prototype found to matter most, with RGB;
+- table (beyond the report): mean of relu(-z / s)^2, the cloth stays above the table z = 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+
+from sft.geometry import chamfer_distance, edge_lengths, laplacian_smoothing
+
+__all__ = ["LossWeights", "PAPER_WEIGHTS", "DEFAULT_WEIGHTS", "refinement_losses"]
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    rgb: float = 0.2
+    depth: float = 1.0
+    normals: float = 0.1
+    silhouette: float = 0.0
+    chamfer: float = 1.0
+    smooth: float = 0.01
+    edge: float = 0.0
+    table: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PAPER_WEIGHTS = LossWeights()  # the report's (rgb 0.2, depth 1, normals 0.1, chamfer 1, smooth 0.01)
+DEFAULT_WEIGHTS = LossWeights(rgb=0.2, depth=1.0, normals=0.1, silhouette=1.0, chamfer=1.0, smooth=0.01, edge=10.0, table=10.0)
+
+
+def refinement_losses(
+    verts: torch.Tensor,
+    rendered,
+    obs_images: dict[str, torch.Tensor],
+    observed_points: torch.Tensor | None,
+    surface_points: torch.Tensor | None,
+    *,
+    faces: torch.Tensor,
+    edges: torch.Tensor,
+    rest_lengths: torch.Tensor,
+    scale: float,
+) -> dict[str, torch.Tensor]:
+    """Every term, unweighted, each a scalar.
+
+    Args:
+        verts: (1, V, 3) the estimate.
+        rendered: its :class:`~sft.render.splat.SplatOutput`.
+        obs_images: ``rgb`` (1, 3, H, W), ``depth`` (1, 1, H, W), ``normals`` (1, 3, H, W),
+            ``mask`` (1, 1, H, W) bool.
+        observed_points: (1, P, 3) back-projected observed depth, or None (no depth).
+        surface_points: (1, Q, 3) points on the estimate's surface.
+        faces, edges, rest_lengths: the template's topology and rest edge lengths.
+        scale: the template's shorter side.
+    """
+    mask = obs_images["mask"]
+    valid = (mask & (obs_images["depth"] > 0)).to(verts.dtype)
+    seen = rendered.silhouette.detach() > 0.5  # compare only where the estimate is drawn
+    both = valid * seen.to(verts.dtype)
+    n_both = both.sum().clamp(min=1.0)
+    out = {
+        "rgb": (((rendered.rgb - obs_images["rgb"]) ** 2).sum(1, keepdim=True) * both).sum() / n_both,
+        "depth": ((((rendered.depth - obs_images["depth"]) / scale) ** 2) * both).sum() / n_both,
+        "normals": (((rendered.normals - obs_images["normals"]) ** 2).sum(1, keepdim=True) * both).sum() / n_both,
+        "silhouette": ((rendered.silhouette - mask.to(verts.dtype)) ** 2).mean(),
+        "smooth": laplacian_smoothing(verts, faces, method="uniform").mean() / scale,
+        "edge": ((edge_lengths(verts, edges) / rest_lengths - 1.0) ** 2).mean(),
+        "table": (torch.relu(-verts[..., 2] / scale) ** 2).mean(),
+    }
+    if observed_points is not None and surface_points is not None and observed_points.shape[1] > 0:
+        res = chamfer_distance(observed_points / scale, surface_points / scale)
+        out["chamfer"] = res.distance.mean()
+    else:
+        out["chamfer"] = verts.new_zeros(())
+    return out

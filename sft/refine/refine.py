@@ -1,0 +1,132 @@
+"""Shape refinement by differentiable rendering: Adam over the vertices (report section 3.2).
+
+``refine(obs, template, init_vertices)`` starts from any initial shape (the template placed by
+rigid ICP for the ``optimize`` method, DeformNet's prediction for ``hybrid``), renders it with the
+splat renderer and minimises the weighted losses of :mod:`sft.refine.losses`, with early stopping
+on a loss plateau and an iteration cap.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from sft.estimate import FitResult, register_method
+from sft.observation import Observation
+from sft.refine.losses import DEFAULT_WEIGHTS, PAPER_WEIGHTS, LossWeights, refinement_losses
+from sft.render.splat import SplatSettings, face_samples, splat
+from sft.template import Template
+
+__all__ = ["RefineResult", "refine", "estimate_optimize"]
+
+_PRESETS = {"default": DEFAULT_WEIGHTS, "paper": PAPER_WEIGHTS}
+
+
+@dataclass
+class RefineResult:
+    """Attributes: ``vertices`` (V, 3), ``history`` (per iteration, total and each term),
+    ``iterations`` run and whether it ``converged`` (plateau) before the cap."""
+
+    vertices: torch.Tensor
+    history: list[dict] = field(default_factory=list)
+    iterations: int = 0
+    converged: bool = False
+
+
+def refine(
+    obs: Observation,
+    template: Template,
+    init_vertices: torch.Tensor,
+    *,
+    weights: LossWeights | str = "default",
+    iterations: int = 300,
+    lr: float | None = None,
+    patience: int = 30,
+    min_improvement: float = 1e-4,
+    settings: SplatSettings = SplatSettings(),
+    max_points: int = 1500,
+    progress: bool = False,
+) -> RefineResult:
+    """Refine ``init_vertices`` (V, 3) to explain ``obs``.
+
+    Args:
+        weights: a :class:`LossWeights` or a preset name {'default', 'paper'}.
+        iterations: cap on Adam steps.
+        lr: Adam step (default 0.005 of the template's shorter side).
+        patience, min_improvement: stop when the best loss has not improved by ``min_improvement``
+            (relative) for ``patience`` iterations.
+        max_points: observed points kept for the Chamfer term (a fixed, seeded subset): the
+            nearest-neighbour search dominates an iteration's cost otherwise.
+    """
+    from tqdm import tqdm
+
+    from sft.classical.pointcloud import observed_points
+
+    if isinstance(weights, str):
+        if weights not in _PRESETS:
+            raise ValueError(f"weights must be a LossWeights or one of {sorted(_PRESETS)}, got {weights!r}")
+        weights = _PRESETS[weights]
+    init = torch.as_tensor(init_vertices, dtype=torch.float32)
+    if init.shape != template.verts.shape:
+        raise ValueError(f"init_vertices must have shape {tuple(template.verts.shape)}, got {tuple(init.shape)}")
+    if not obs.mask.any():
+        raise ValueError("the observation's mask is empty: there is nothing to refine against")
+    scale = template.shorter_side
+    lr = 0.005 * scale if lr is None else lr
+    images = {"rgb": obs.rgb[None], "depth": obs.depth[None], "normals": obs.normals[None], "mask": obs.mask[None]}
+    pts = observed_points(obs, normals=False).points
+    has_depth = len(pts) > 0
+    w = weights.to_dict()
+    if not has_depth:  # no depth: RGB and silhouette terms only, and say so in the history
+        w.update(depth=0.0, chamfer=0.0, normals=0.0, silhouette=max(w["silhouette"], 1.0))
+    if len(pts) > max_points:
+        keep = torch.randperm(len(pts), generator=torch.Generator().manual_seed(0))[:max_points]
+        pts = pts[keep]
+    observed = pts[None] if has_depth else None
+    bary = face_samples(1)  # one surface point per face (its centroid) for the Chamfer term
+    texture = template.texture_tensor()
+    edges, rest = template.edges, template.rest_edge_lengths
+    verts = init.clone()[None].requires_grad_()
+    opt = torch.optim.Adam([verts], lr=lr)
+    best, best_verts, since = float("inf"), init.clone(), 0
+    history = []
+    bar = tqdm(range(iterations), disable=not progress, unit="it")
+    it = 0
+    for it in bar:
+        opt.zero_grad()
+        rendered = splat(verts, template.faces, obs.camera, uvs=template.uvs, texture=texture, settings=settings)
+        surface = torch.einsum("sk,bfkc->bfsc", bary, verts[:, template.faces]).reshape(1, -1, 3)
+        terms = refinement_losses(verts, rendered, images, observed, surface, faces=template.faces, edges=edges,
+                                  rest_lengths=rest, scale=scale)
+        total = sum(w[k] * v for k, v in terms.items())
+        total.backward()
+        opt.step()
+        value = float(total.detach())
+        history.append({"total": value, **{k: float(v.detach()) for k, v in terms.items()}})
+        if value < best * (1.0 - min_improvement):
+            best, best_verts, since = value, verts.detach()[0].clone(), 0
+        else:
+            since += 1
+            if since >= patience:
+                break
+        bar.set_postfix(loss=f"{value:.4g}")
+    return RefineResult(vertices=best_verts, history=history, iterations=it + 1, converged=since >= patience)
+
+
+@register_method("optimize", description="refinement by differentiable rendering from the rigid-ICP placed template (pure optimization)")
+def estimate_optimize(obs: Observation, template: Template, *, iterations: int = 300, weights: str = "default", **options) -> FitResult:
+    """The report's pure optimization, started from the template rigidly aligned by ``rigid-icp``."""
+    from sft.classical.rigid import estimate_rigid_icp, estimate_template
+
+    start = estimate_rigid_icp(obs, template)
+    if not start:
+        start = estimate_template(obs, template)
+    result = refine(obs, template, start.vertices, iterations=iterations, weights=weights, **options)
+    last = result.history[-1] if result.history else {}
+    return FitResult(
+        vertices=result.vertices, method="optimize",
+        message=f"{result.iterations} iterations from {start.method}, final loss {last.get('total', float('nan')):.4g}",
+        info={"iterations": result.iterations, "converged": result.converged, "start": start.method,
+              "history": result.history},
+    )

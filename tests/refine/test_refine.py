@@ -1,0 +1,108 @@
+from __future__ import annotations
+
+import pytest
+import torch
+
+import sft
+from sft.refine import LossWeights, refine, refinement_losses
+from sft.render import render_template
+from sft.render.splat import SplatSettings, splat
+
+
+@pytest.fixture
+def setup():
+    t = sft.Template.grid(2.0, 3.0, 9, 13, texture_px_per_unit=48)
+    truth = t.verts.clone()
+    truth[:, 2] = 0.25 * torch.cos(1.2 * truth[:, 1]) + 0.25  # a smooth bend, above the table
+    camera = sft.Camera.look_at(eye=(0.3, -3.5, 5.0), target=(0.0, 0.0, 0.2), width=64, height=64, fov_deg=45.0)
+    r = render_template(t, camera, truth)
+    obs = sft.Observation(rgb=r.rgb[0], depth=r.depth[0], normals=r.normals[0], mask=r.mask[0], camera=camera)
+    return t, truth, obs
+
+
+def _terms(t, obs, verts):
+    from sft.classical.pointcloud import observed_points
+
+    rendered = splat(verts[None], t.faces, obs.camera, uvs=t.uvs, texture=t.texture_tensor())
+    images = {"rgb": obs.rgb[None], "depth": obs.depth[None], "normals": obs.normals[None], "mask": obs.mask[None]}
+    surface = verts[t.faces].mean(1)[None]
+    return refinement_losses(verts[None], rendered, images, observed_points(obs).points[None], surface, faces=t.faces,
+                             edges=t.edges, rest_lengths=t.rest_edge_lengths, scale=t.shorter_side)
+
+
+def test_losses_smallest_at_the_truth(setup):
+    t, truth, obs = setup
+    at_truth = _terms(t, obs, truth)
+    moved = _terms(t, obs, truth + torch.tensor([0.05, 0.0, 0.08]))
+    for name in ("depth", "silhouette", "chamfer", "rgb"):
+        assert float(at_truth[name]) < float(moved[name]), name
+    assert float(at_truth["table"]) == 0.0 and float(at_truth["depth"]) < 1e-4
+    assert float(_terms(t, obs, t.verts)["edge"]) == pytest.approx(0.0, abs=1e-10)
+
+
+def test_gradcheck_losses():
+    camera = sft.Camera.look_at(eye=(0.1, -0.2, 3.0), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), width=10, height=10, fov_deg=40.0).to(dtype=torch.float64)
+    t = sft.Template.grid(1.0, 1.0, 3, 3, texture_px_per_unit=8)
+    images = {"rgb": torch.rand(1, 3, 10, 10, dtype=torch.float64), "depth": torch.full((1, 1, 10, 10), 3.0, dtype=torch.float64),
+              "normals": torch.nn.functional.normalize(torch.rand(1, 3, 10, 10, dtype=torch.float64), dim=1),
+              "mask": torch.ones(1, 1, 10, 10, dtype=torch.bool)}
+    observed = torch.rand(1, 7, 3, dtype=torch.float64)
+    settings = SplatSettings(subdivision=2, tau=1e6)  # see test_splat.test_gradcheck
+    tex = t.texture_tensor(dtype=torch.float64)
+
+    def fn(v):
+        rendered = splat(v, t.faces, camera, uvs=t.uvs.double(), texture=tex, settings=settings)
+        terms = refinement_losses(v, rendered, images, observed, v[:, t.faces].mean(2), faces=t.faces, edges=t.edges,
+                                  rest_lengths=t.rest_edge_lengths.double(), scale=1.0)
+        return torch.stack(list(terms.values()))
+
+    # off the flat grid (a flat grid's Laplacian is 0, where its norm has a kink), partly below the table
+    bumps = 0.05 * torch.randn(t.num_verts, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    v = (t.verts.double() * 1.1 + bumps + torch.tensor([0.01, -0.02, -0.02], dtype=torch.float64))[None].requires_grad_()
+    assert torch.autograd.gradcheck(fn, (v,), eps=1e-6, atol=1e-5)
+
+
+def test_recovers_a_small_bend(setup):
+    t, truth, obs = setup
+    start = t.verts + torch.tensor([0.0, 0.0, 0.25])  # flat, at the right height
+    before = float((start - truth).norm(dim=-1).mean())
+    result = refine(obs, t, start, iterations=150)
+    after = float((result.vertices - truth).norm(dim=-1).mean())
+    assert after < 0.4 * before
+    assert len(result.history) == result.iterations and result.history[-1]["total"] < result.history[0]["total"]
+
+
+def test_without_depth_uses_rgb_and_silhouette(setup):
+    t, truth, obs = setup
+    no_depth = sft.Observation(rgb=obs.rgb, depth=torch.zeros_like(obs.depth), normals=obs.normals, mask=obs.mask, camera=obs.camera)
+    result = refine(no_depth, t, t.verts + torch.tensor([0.0, 0.0, 0.25]), iterations=20)
+    assert result.history[-1]["chamfer"] == 0.0 and torch.isfinite(result.vertices).all()
+
+
+def test_exception(setup):
+    t, truth, obs = setup
+    with pytest.raises(ValueError, match=r"init_vertices must have shape \(117, 3\)"):
+        refine(obs, t, truth[:5])
+    empty = sft.Observation(rgb=obs.rgb, depth=obs.depth, normals=obs.normals, mask=torch.zeros_like(obs.mask), camera=obs.camera)
+    with pytest.raises(ValueError, match="mask is empty"):
+        refine(empty, t, truth)
+    with pytest.raises(ValueError, match="weights must be a LossWeights or one of"):
+        refine(obs, t, truth, weights="fancy")
+    assert isinstance(LossWeights().to_dict(), dict)
+
+
+@pytest.mark.slow
+def test_fit_optimize_on_the_example(tmp_path):
+    from click.testing import CliRunner
+
+    from sft_cli.main import cli
+
+    res = CliRunner().invoke(cli, ["fit", "--example", "towel", "--method", "optimize", "--out", str(tmp_path / "f")])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "f" / "loss_curve.png").stat().st_size > 1000
+    import json
+
+    record = json.loads((tmp_path / "f" / "result.json").read_text())
+    icp = sft.fit(sft.Observation.load(sft.example_path("towel")), method="rigid-icp")
+    truth = sft.Template.load(sft.example_path("towel") / "gt_mesh.obj").verts
+    assert record["mean_vertex_error"] < float((icp.vertices - truth).norm(dim=-1).mean())
