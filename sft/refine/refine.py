@@ -26,12 +26,14 @@ _PRESETS = {"default": DEFAULT_WEIGHTS, "paper": PAPER_WEIGHTS}
 @dataclass
 class RefineResult:
     """Attributes: ``vertices`` (V, 3), ``history`` (per iteration, total and each term),
-    ``iterations`` run and whether it ``converged`` (plateau) before the cap."""
+    ``iterations`` run, whether it ``converged`` (plateau) before the cap, and ``used_depth``
+    (False when the observation had no valid depth: RGB and silhouette terms only)."""
 
     vertices: torch.Tensor
     history: list[dict] = field(default_factory=list)
     iterations: int = 0
     converged: bool = False
+    used_depth: bool = True
 
 
 def refine(
@@ -89,6 +91,8 @@ def refine(
     edges, rest = template.edges, template.rest_edge_lengths
     verts = init.clone()[None].requires_grad_()
     opt = torch.optim.Adam([verts], lr=lr)
+    # Cosine decay to a tenth of the step: large moves first, then settle into the details.
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, iterations), eta_min=0.1 * lr)
     best, best_verts, since = float("inf"), init.clone(), 0
     history = []
     bar = tqdm(range(iterations), disable=not progress, unit="it")
@@ -102,6 +106,7 @@ def refine(
         total = sum(w[k] * v for k, v in terms.items())
         total.backward()
         opt.step()
+        sched.step()
         value = float(total.detach())
         history.append({"total": value, **{k: float(v.detach()) for k, v in terms.items()}})
         if value < best * (1.0 - min_improvement):
@@ -111,7 +116,8 @@ def refine(
             if since >= patience:
                 break
         bar.set_postfix(loss=f"{value:.4g}")
-    return RefineResult(vertices=best_verts, history=history, iterations=it + 1, converged=since >= patience)
+    return RefineResult(vertices=best_verts, history=history, iterations=it + 1, converged=since >= patience,
+                        used_depth=has_depth)
 
 
 @register_method("optimize", description="refinement by differentiable rendering from the rigid-ICP placed template (pure optimization)")
@@ -126,7 +132,8 @@ def estimate_optimize(obs: Observation, template: Template, *, iterations: int =
     last = result.history[-1] if result.history else {}
     return FitResult(
         vertices=result.vertices, method="optimize",
-        message=f"{result.iterations} iterations from {start.method}, final loss {last.get('total', float('nan')):.4g}",
+        message=f"{result.iterations} iterations from {start.method}, final loss {last.get('total', float('nan')):.4g}"
+        + ("" if result.used_depth else "; no valid depth: RGB and silhouette terms only"),
         info={"iterations": result.iterations, "converged": result.converged, "start": start.method,
               "history": result.history},
     )

@@ -76,7 +76,7 @@ def test_without_depth_uses_rgb_and_silhouette(setup):
     t, truth, obs = setup
     no_depth = sft.Observation(rgb=obs.rgb, depth=torch.zeros_like(obs.depth), normals=obs.normals, mask=obs.mask, camera=obs.camera)
     result = refine(no_depth, t, t.verts + torch.tensor([0.0, 0.0, 0.25]), iterations=20)
-    assert result.history[-1]["chamfer"] == 0.0 and torch.isfinite(result.vertices).all()
+    assert not result.used_depth and result.history[-1]["chamfer"] == 0.0 and torch.isfinite(result.vertices).all()
 
 
 def test_exception(setup):
