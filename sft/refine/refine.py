@@ -48,6 +48,7 @@ def refine(
     min_improvement: float = 1e-4,
     settings: SplatSettings = SplatSettings(),
     max_points: int = 1500,
+    coarse_fraction: float = 0.0,
     progress: bool = False,
 ) -> RefineResult:
     """Refine ``init_vertices`` (V, 3) to explain ``obs``.
@@ -58,6 +59,9 @@ def refine(
         lr: Adam step (default 0.005 of the template's shorter side).
         patience, min_improvement: stop when the best loss has not improved by ``min_improvement``
             (relative) for ``patience`` iterations.
+        coarse_fraction: share of the iterations run at half the image resolution first (0: none).
+            Off by default: on the first 4 ``paper`` test samples, 0.3 raised the error from
+            0.013-0.19 to 0.047-0.27 (fewer fine steps, and the coarse images blur the texture).
         max_points: observed points kept for the Chamfer term (a fixed, seeded subset): the
             nearest-neighbour search dominates an iteration's cost otherwise.
     """
@@ -76,7 +80,9 @@ def refine(
         raise ValueError("the observation's mask is empty: there is nothing to refine against")
     scale = template.shorter_side
     lr = 0.005 * scale if lr is None else lr
-    images = {"rgb": obs.rgb[None], "depth": obs.depth[None], "normals": obs.normals[None], "mask": obs.mask[None]}
+    levels = {1: (obs.camera, _images(obs, 1))}
+    if coarse_fraction > 0 and min(obs.height, obs.width) >= 32:
+        levels[2] = (_scaled_camera(obs.camera, 2), _images(obs, 2))
     pts = observed_points(obs, normals=False).points
     has_depth = len(pts) > 0
     w = weights.to_dict()
@@ -95,11 +101,17 @@ def refine(
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, iterations), eta_min=0.1 * lr)
     best, best_verts, since = float("inf"), init.clone(), 0
     history = []
+    switch = int(coarse_fraction * iterations)
     bar = tqdm(range(iterations), disable=not progress, unit="it")
     it = 0
     for it in bar:
         opt.zero_grad()
-        rendered = splat(verts, template.faces, obs.camera, uvs=template.uvs, texture=texture, settings=settings)
+        # Coarse to fine: the first iterations at half resolution (wider basins, cheaper steps).
+        coarse = 2 in levels and it < switch
+        camera, images = levels[2] if coarse else levels[1]
+        if 2 in levels and it == switch:
+            best, since = float("inf"), 0  # the fine level's loss is on another scale: start afresh
+        rendered = splat(verts, template.faces, camera, uvs=template.uvs, texture=texture, settings=settings)
         surface = torch.einsum("sk,bfkc->bfsc", bary, verts[:, template.faces]).reshape(1, -1, 3)
         terms = refinement_losses(verts, rendered, images, observed, surface, faces=template.faces, edges=edges,
                                   rest_lengths=rest, scale=scale)
@@ -111,6 +123,8 @@ def refine(
         history.append({"total": value, **{k: float(v.detach()) for k, v in terms.items()}})
         if value < best * (1.0 - min_improvement):
             best, best_verts, since = value, verts.detach()[0].clone(), 0
+        elif coarse:
+            best_verts = verts.detach()[0].clone()  # no plateau stop before the fine level
         else:
             since += 1
             if since >= patience:
@@ -118,6 +132,38 @@ def refine(
         bar.set_postfix(loss=f"{value:.4g}")
     return RefineResult(vertices=best_verts, history=history, iterations=it + 1, converged=since >= patience,
                         used_depth=has_depth)
+
+
+def _scaled_camera(camera, factor: int):
+    """The camera of images downsampled by ``factor`` (pixel centres stay at integers)."""
+    from sft.camera import Camera
+
+    k = camera.intrinsics.clone()
+    k[:, :2, :2] /= factor
+    k[:, :2, 2] = (k[:, :2, 2] + 0.5) / factor - 0.5
+    return Camera(k, camera.world_to_camera, width=camera.width // factor, height=camera.height // factor)
+
+
+def _images(obs: Observation, factor: int) -> dict[str, torch.Tensor]:
+    """Observation images (1, C, H/f, W/f): masked means of the valid pixels in each f x f block."""
+    import torch.nn.functional as F
+
+    rgb, depth, normals, mask = obs.rgb[None], obs.depth[None], obs.normals[None], obs.mask[None]
+    if factor == 1:
+        return {"rgb": rgb, "depth": depth, "normals": normals, "mask": mask}
+    h, w = (obs.height // factor) * factor, (obs.width // factor) * factor
+    crop = lambda x: x[..., :h, :w].to(torch.float32)  # noqa: E731
+    m = crop(mask)
+    valid = crop((depth > 0) & mask)
+    pool = lambda x: F.avg_pool2d(x, factor)  # noqa: E731
+    count = pool(valid).clamp(min=1e-6)
+    normals_c = pool(crop(normals) * valid)
+    return {
+        "rgb": pool(crop(rgb)),
+        "depth": pool(crop(depth) * valid) / count * (pool(valid) > 0.5),
+        "normals": normals_c / normals_c.norm(dim=1, keepdim=True).clamp(min=1e-6),
+        "mask": pool(m) > 0.5,
+    }
 
 
 @register_method("optimize", description="refinement by differentiable rendering from the rigid-ICP placed template (pure optimization)")

@@ -72,6 +72,14 @@ def test_recovers_a_small_bend(setup):
     assert len(result.history) == result.iterations and result.history[-1]["total"] < result.history[0]["total"]
 
 
+def test_coarse_to_fine(setup):
+    t, truth, obs = setup
+    start = t.verts + torch.tensor([0.0, 0.0, 0.25])
+    result = refine(obs, t, start, iterations=60, coarse_fraction=0.5)
+    assert result.iterations == 60 or result.converged
+    assert float((result.vertices - truth).norm(dim=-1).mean()) < float((start - truth).norm(dim=-1).mean())
+
+
 def test_without_depth_uses_rgb_and_silhouette(setup):
     t, truth, obs = setup
     no_depth = sft.Observation(rgb=obs.rgb, depth=torch.zeros_like(obs.depth), normals=obs.normals, mask=obs.mask, camera=obs.camera)
