@@ -27,7 +27,7 @@ from sft.errors import InputError
 from sft.template import Template
 from sft.texture import TEXTURE_KINDS
 
-__all__ = ["SPLITS", "generate_split", "split_folder", "parse_shard", "make_sample", "quality_report"]
+__all__ = ["SPLITS", "generate_split", "split_folder", "parse_shard", "quality_report"]
 
 SPLITS = {"train": 0, "val": 1, "test": 2}
 FORMAT_VERSION = 1
@@ -126,11 +126,6 @@ def _init_worker(kwargs: dict) -> None:
 
 def _work(index: int):
     return _WORKER(index)
-
-
-def make_sample(index: int, **kwargs) -> dict[str, np.ndarray]:
-    """Make sample ``index`` in this process (same arguments as :func:`generate_split`'s settings)."""
-    return _SampleMaker(**kwargs)(index)[1]
 
 
 # ------------------------------------------------------------------------- a split
