@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import click
@@ -36,4 +37,8 @@ def fit_command(obs_dir, example, template_path, method, out, overwrite, list_me
         raise click.UsageError("give either OBS_DIR or --example NAME")
     folder = sft.example_path(example) if example else obs_dir
     summary = fit_folder(folder, out, template=template_path, method=method, overwrite=overwrite)
+    # The results are written either way (the comparison shows what went wrong); a method that
+    # could not produce an estimate must still fail the command, so scripts notice.
+    if json.loads((Path(out) / "result.json").read_text()).get("success") is False:
+        raise click.ClickException(summary)
     click.echo(summary)

@@ -21,7 +21,7 @@ from sft.estimate import FitResult, register_method
 from sft.observation import Observation
 from sft.template import Template
 
-__all__ = ["footprint", "flat_placements", "estimate_template", "estimate_rigid_icp"]
+__all__ = ["footprint", "flat_placements", "rigid_icp_candidates", "estimate_template", "estimate_rigid_icp"]
 
 
 def footprint(obs: Observation) -> np.ndarray:
@@ -141,17 +141,36 @@ def estimate_rigid_icp(
         iterations: ICP iterations per candidate.
         surface_points: points sampled on the template's surface as the ICP source.
     """
-    from sft._open3d import o3d
     from sft.classical.pointcloud import observed_points
-    from sft.eval.metrics import sample_surface
 
     observed = observed_points(obs, normals=False)
     if len(observed) < 10:
         return FitResult(vertices=template.verts.clone(), method="rigid-icp", success=False,
                          message=f"too few observed points with valid depth ({len(observed)}); rigid ICP needs depth")
+    results = rigid_icp_candidates(obs, template, observed.points, max_distance=max_distance, iterations=iterations,
+                                   surface_points=surface_points)
+    scores = [_render_score(v, template, obs) for v, _, _ in results]
+    best = int(np.argmin(scores))
+    v, fitness, rmse = results[best]
+    return FitResult(vertices=v, method="rigid-icp", message=f"ICP fitness {fitness:.3f}, inlier rmse {rmse:.4f}",
+                     info={"candidate": best, "fitness": fitness, "inlier_rmse": rmse, "scores": scores,
+                           "observed_points": len(observed)})
+
+
+def rigid_icp_candidates(
+    obs: Observation, template: Template, points: torch.Tensor, *, max_distance: float | None = None,
+    iterations: int = 50, surface_points: int = 4000,
+) -> list[tuple[torch.Tensor, float, float]]:
+    """Rigid ICP from each of :func:`flat_placements`: a list of ((V, 3) vertices, fitness, inlier rmse).
+
+    ``points`` (P, 3) are the observed world points (at least a few).
+    """
+    from sft._open3d import o3d
+    from sft.eval.metrics import sample_surface
+
     max_distance = 0.25 * template.shorter_side if max_distance is None else float(max_distance)
     # Open3D's legacy ICP: about 50x faster here than the tensor-API version for these sizes.
-    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(observed.points.double().numpy()))
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.double().numpy()))
     results = []
     for k, start in enumerate(flat_placements(obs, template)):
         source_pts = sample_surface(start, template.faces, surface_points, seed=k)
@@ -166,9 +185,4 @@ def estimate_rigid_icp(
         inv = np.linalg.inv(np.asarray(reg.transformation))  # maps the template onto the observation
         v = start.double() @ torch.from_numpy(inv[:3, :3].T) + torch.from_numpy(inv[:3, 3])
         results.append((v.float(), float(reg.fitness), float(reg.inlier_rmse)))
-    scores = [_render_score(v, template, obs) for v, _, _ in results]
-    best = int(np.argmin(scores))
-    v, fitness, rmse = results[best]
-    return FitResult(vertices=v, method="rigid-icp", message=f"ICP fitness {fitness:.3f}, inlier rmse {rmse:.4f}",
-                     info={"candidate": best, "fitness": fitness, "inlier_rmse": rmse, "scores": scores,
-                           "observed_points": len(observed)})
+    return results

@@ -1,0 +1,248 @@
+"""As-rigid-as-possible regularised non-rigid ICP (``arap-icp``).
+
+Alternates closest-point correspondences with an ARAP solve (Sorkine and Alexa's local/global
+scheme): per-vertex rotations ``R_i`` fitted by SVD, then one sparse linear least-squares solve for
+all vertices, minimising (each term a mean over its pairs, lengths divided by the shorter side ``s``)
+
+    w_data  mean_{i visible} (n_i . (X_i - c_i))^2    nearest observed point c_i (normal n_i) of each visible vertex
+  + w_cover mean_{p observed} ||S_p(X) - p||^2        each observed point to its closest surface point
+  + w_arap  mean_{(i,j) edges} ||(X_i - X_j) - R_i (Xr_i - Xr_j)||^2
+  + w_land  mean_{m gated} ||sum_k b_mk X_{f_m k} - Q_m||^2   texture matches (landmarks)
+  + w_prior mean_{i hidden} ||X_i - X0_i||^2         hidden vertices stay near the start
+
+``Xr`` the template's rest shape, ``X0`` the start. Data terms use only what the camera can see
+(visibility from the exact render of the current estimate), so the hidden side is held by ARAP and
+the weak prior rather than dragged onto the visible surface. The visible vertices are point-to-plane
+(point-to-point would pin a sheet that must slide to its place) while the observed points pull
+point-to-point on their nearest vertices, which, with the landmarks, stops the sliding (point-to-plane
+alone lets a flat cloth slide freely). Landmarks whose residual exceeds a gate are dropped for
+that iteration (one wrong texture match must not tear the surface). The table is a half-space:
+vertices are projected onto z >= 0 after each solve.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+from scipy.sparse.linalg import spsolve
+from scipy.spatial import cKDTree
+
+from sft.classical.matching import Matches
+from sft.estimate import FitResult, register_method
+from sft.observation import Observation
+from sft.template import Template
+
+__all__ = ["arap_icp", "estimate_arap_icp"]
+
+
+def _rotations(rest: np.ndarray, cur: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """(V, 3, 3) rotations best mapping each vertex's rest edges onto its current ones (Kabsch)."""
+    v = len(rest)
+    both = np.concatenate([edges, edges[:, ::-1]])
+    er = rest[both[:, 0]] - rest[both[:, 1]]
+    ec = cur[both[:, 0]] - cur[both[:, 1]]
+    cov = np.zeros((v, 3, 3))
+    np.add.at(cov, both[:, 0], er[:, :, None] * ec[:, None, :])
+    u, _, vt = np.linalg.svd(cov)
+    det = np.sign(np.linalg.det(np.einsum("vij,vjk->vik", vt.transpose(0, 2, 1), u.transpose(0, 2, 1))))
+    fix = np.ones((v, 3))
+    fix[:, 2] = det
+    return np.einsum("vji,vj,vkj->vik", vt, fix, u)  # R = V diag(1, 1, det) U^T
+
+
+def _pair_rows(b: sp.csr_matrix, targets: np.ndarray, normals: np.ndarray | None, x: np.ndarray, slide: float,
+               weight: float) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Least-squares rows (over the 3V flattened unknowns) pulling the points ``b @ X`` to ``targets``.
+
+    A pair whose residual is (nearly) along the target's normal pulls point-to-plane: the surface
+    may slide along itself there. A pair whose residual has a tangential part above ``slide`` (the
+    target lies beyond the surface's edge, or the surface beyond the observed cloth's) pulls
+    point-to-point: that is what moves a sheet to its place. Point-to-point everywhere would pin
+    a sliding sheet (its interior pairs resist every tangential step; ICP then crawls), and
+    point-to-plane everywhere would let it slide freely.
+    """
+    n_pairs, v = b.shape
+    scale = np.sqrt(weight / max(n_pairs, 1))
+    i3 = sp.identity(3, format="csr")
+    if normals is None:
+        return scale * sp.kron(b, i3), scale * targets.reshape(-1)
+    resid = b @ x - targets
+    tangential = resid - (resid * normals).sum(1, keepdims=True) * normals
+    p2p = np.linalg.norm(tangential, axis=1) > slide
+    rows, rhs = [], []
+    if p2p.any():
+        rows.append(sp.kron(b[p2p], i3))
+        rhs.append(targets[p2p].reshape(-1))
+    if (~p2p).any():
+        bp, n = b[~p2p].tocoo(), normals[~p2p]
+        # row k: sum_j b_kj n_k . X_j
+        data = (bp.data[:, None] * n[bp.row]).reshape(-1)
+        cols = (3 * bp.col[:, None] + np.arange(3)).reshape(-1)
+        rows.append(sp.csr_matrix((data, (np.repeat(bp.row, 3), cols)), shape=(int((~p2p).sum()), 3 * v)))
+        rhs.append((n * targets[~p2p]).sum(1))
+    return scale * sp.vstack(rows).tocsr(), scale * np.concatenate(rhs)
+
+
+def _closest_surface_points(verts: np.ndarray, faces: np.ndarray, points: np.ndarray) -> sp.csr_matrix:
+    """(P, V) barycentric rows: the closest point of the mesh to each query point (Open3D).
+
+    Exact closest points, not the nearest vertex or sample: with a quantised target a shifted sheet
+    stalls in a false minimum.
+    """
+    from sft._open3d import o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+    ans = scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
+    fid = ans["primitive_ids"].numpy().astype(np.int64)
+    uv = ans["primitive_uvs"].numpy().astype(np.float64)
+    bary = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], 1)
+    n = len(points)
+    return sp.csr_matrix((bary.reshape(-1), (np.repeat(np.arange(n), 3), faces[fid].reshape(-1))), shape=(n, len(verts)))
+
+
+def arap_icp(
+    obs: Observation,
+    template: Template,
+    init: torch.Tensor,
+    points: np.ndarray,
+    *,
+    normals: np.ndarray | None = None,
+    matches: Matches | None = None,
+    iterations: int = 15,
+    w_data: float = 1.0,
+    w_cover: float = 1.0,
+    w_arap: float = 1.0,
+    w_land: float = 1.0,
+    w_prior: float = 0.01,
+    gate: float = 0.25,
+    landmark_gate: float = 0.1,
+    max_cover_points: int = 1500,
+    w_step: float = 0.1,
+    tol: float = 1e-4,
+) -> tuple[np.ndarray, list[dict]]:
+    """Refine ``init`` (V, 3) towards the observed ``points`` (P, 3, world).
+
+    With the points' ``normals`` (P, 3) the visible-vertex term is point-to-plane, else point-to-point.
+
+    ``gate`` and ``landmark_gate`` are fractions of the shorter side. Returns the (V, 3) float64
+    vertices and a per-iteration history (mean residuals, correspondence and landmark counts).
+    """
+    from sft.eval.metrics import visible_vertices
+    from sft.render.raycast import render_template
+
+    s = template.shorter_side
+    rest = template.verts.double().numpy()
+    x0 = init.double().cpu().numpy()
+    x = x0.copy()
+    faces = template.faces.numpy()
+    edges = template.edges.numpy()
+    v = len(rest)
+    tree = cKDTree(points)
+    step_pts = max(1, len(points) // max_cover_points)
+    cover = points[::step_pts]
+    cover_normals = None if normals is None else normals[::step_pts]
+    # Residuals with a tangential part beyond this (1.5 point spacings) pull point-to-point.
+    slide = 1.5 * float(np.median(tree.query(points[: 2000], k=2)[0][:, 1]))
+    # ARAP: one row per directed edge, X_i - X_j.
+    both = np.concatenate([edges, edges[:, ::-1]])
+    ne = len(both)
+    d = sp.csr_matrix((np.r_[np.ones(ne), -np.ones(ne)], (np.r_[np.arange(ne), np.arange(ne)], np.r_[both[:, 0], both[:, 1]])), shape=(ne, v))
+    rest_e = rest[both[:, 0]] - rest[both[:, 1]]
+    if matches is not None and len(matches) and matches.has_depth.any():
+        land = matches.subset(matches.has_depth)
+        b_land = sp.csr_matrix((land.bary.reshape(-1), (np.repeat(np.arange(len(land)), 3), faces[land.faces].reshape(-1))),
+                               shape=(len(land), v))
+    else:
+        land, b_land = None, None
+    i3 = sp.identity(3, format="csr")
+    history = []
+    for _ in range(iterations):
+        render = render_template(template, obs.camera, torch.from_numpy(x).float())
+        visible = visible_vertices(render.face_ids[0], template.faces, v).numpy()
+        vis = np.nonzero(visible)[0]
+        dist, nn = tree.query(x[vis])
+        keep = dist < gate * s
+        data_idx, data_tgt = vis[keep], points[nn[keep]]
+        b_cover = _closest_surface_points(x, faces, cover)
+        rot = _rotations(rest, x, edges)
+        arap_tgt = np.einsum("eij,ej->ei", rot[both[:, 0]], rest_e)
+
+        # Unknowns flattened as 3 * vertex + axis.
+        rows = [np.sqrt(w_arap / ne) * sp.kron(d, i3)]
+        rhs = [np.sqrt(w_arap / ne) * arap_tgt.reshape(-1)]
+        if len(data_idx):
+            sel = sp.csr_matrix((np.ones(len(data_idx)), (np.arange(len(data_idx)), data_idx)), shape=(len(data_idx), v))
+            r, q = _pair_rows(sel, data_tgt, None if normals is None else normals[nn[keep]], x, slide, w_data)
+            rows.append(r)
+            rhs.append(q)
+        r, q = _pair_rows(b_cover, cover, cover_normals, x, slide, w_cover)
+        rows.append(r)
+        rhs.append(q)
+        n_land = 0
+        if land is not None:
+            resid = np.linalg.norm(b_land @ x - land.points, axis=1)
+            ok = resid < landmark_gate * s
+            n_land = int(ok.sum())
+            if n_land:
+                rows.append(np.sqrt(w_land / n_land) * sp.kron(b_land[ok], i3))
+                rhs.append(np.sqrt(w_land / n_land) * land.points[ok].reshape(-1))
+        hidden = np.nonzero(~visible)[0]
+        if len(hidden):
+            sel = sp.csr_matrix((np.ones(len(hidden)), (np.arange(len(hidden)), hidden)), shape=(len(hidden), v))
+            rows.append(np.sqrt(w_prior / len(hidden)) * sp.kron(sel, i3))
+            rhs.append(np.sqrt(w_prior / len(hidden)) * x0[hidden].reshape(-1))
+        # Damping towards the current estimate (Levenberg-Marquardt style): the switch between
+        # point-to-plane and point-to-point pairs otherwise makes the edges oscillate.
+        rows.append(np.sqrt(w_step / v) * sp.identity(3 * v, format="csr"))
+        rhs.append(np.sqrt(w_step / v) * x.reshape(-1))
+        a = sp.vstack(rows).tocsr()
+        b = np.concatenate(rhs)
+        # A tiny Tikhonov term keeps the system definite when the data leave a direction free.
+        lhs = (a.T @ a + 1e-9 * sp.identity(3 * v)).tocsc()
+        x_new = np.asarray(spsolve(lhs, a.T @ b + 1e-9 * x.reshape(-1))).reshape(v, 3)
+        x_new[:, 2] = np.maximum(x_new[:, 2], 0.0)
+        step = float(np.linalg.norm(x_new - x, axis=1).max()) / s
+        x = x_new
+        history.append({"data_pairs": int(len(data_idx)), "data_rms": float(np.sqrt((dist[keep] ** 2).mean())) if keep.any() else None,
+                        "landmarks": n_land, "visible": int(len(vis)), "max_step": step})
+        if step < tol:
+            break
+    return x, history
+
+
+@register_method("arap-icp", description="ARAP-regularised non-rigid ICP to the observed depth, from convex-sft (or rigid-icp)")
+def estimate_arap_icp(obs: Observation, template: Template, *, iterations: int = 15, start: str = "convex-sft", **options) -> FitResult:
+    """Non-rigid ICP with an ARAP regulariser and gated texture landmarks.
+
+    Args:
+        iterations: local/global iterations (stops earlier when the largest step falls below ``tol``).
+        start: ``'convex-sft'`` (falling back to ``'rigid-icp'`` when it fails, e.g. too few matches)
+            or ``'rigid-icp'``.
+        **options: weights and gates of :func:`arap_icp`.
+    """
+    from sft.classical.convex import estimate_convex_sft
+    from sft.classical.matching import texture_matches
+    from sft.classical.pointcloud import observed_points
+    from sft.classical.rigid import estimate_rigid_icp
+
+    if start not in ("convex-sft", "rigid-icp"):
+        raise ValueError(f"start must be 'convex-sft' or 'rigid-icp', got {start!r}")
+    observed = observed_points(obs)
+    points, normals = observed.points.double().numpy(), observed.normals.double().numpy()
+    if len(points) < 10:
+        return FitResult(vertices=template.verts.clone(), method="arap-icp", success=False,
+                         message=f"too few observed points with valid depth ({len(points)}); ARAP-ICP needs depth")
+    matches = texture_matches(obs, template)
+    init = estimate_convex_sft(obs, template, matches=matches) if start == "convex-sft" else None
+    note = ""
+    if init is None or not init:
+        note = f" (convex-sft failed: {init.message})" if init is not None else ""
+        init = estimate_rigid_icp(obs, template)
+        if not init:
+            return FitResult(vertices=template.verts.clone(), method="arap-icp", success=False, message=init.message)
+    x, history = arap_icp(obs, template, init.vertices, points, normals=normals, matches=matches, iterations=iterations, **options)
+    return FitResult(vertices=torch.from_numpy(x).float(), method="arap-icp",
+                     message=f"{len(history)} ARAP-ICP iterations from {init.method}{note}",
+                     info={"start": init.method, "start_info": init.info, "icp_history": history, "matches": len(matches)})

@@ -1,0 +1,312 @@
+"""Texture correspondences: OpenCV SIFT between the template's texture and the observed RGB.
+
+Each match ties an observed pixel to a point on the template surface (a face and barycentric
+coordinates, found through the UV map) and, where the depth is valid, to a 3D world point.
+
+Choices measured on the `paper` test images (128 x 128, the cloth covering a few thousand pixels):
+- the observed image is upscaled 3x before detection (3x more raw matches than at its own size);
+- the texture is detected at a few scales around the cloth's apparent size (the mask area against
+  the texture area), since its fine grain is invisible in the observation;
+- the ratio test compares the best match against the best one that lies elsewhere on the cloth
+  (more than ``distinct_uv`` away in UV), because one texture feature found at two scales would
+  otherwise veto itself;
+- the back of a fold shows the texture mirrored, and SIFT is not mirror-invariant: the mirrored
+  texture is matched too;
+- a geometric check drops matches that break inextensibility (two surface points can be no further
+  apart in space than along the cloth) and, without depth, those that disagree with the local affine
+  map fitted to their neighbours.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from sft.observation import Observation
+from sft.template import Template
+
+__all__ = ["Matches", "texture_matches", "uv_to_surface"]
+
+
+@dataclass(frozen=True)
+class Matches:
+    """M correspondences between the observation and the template surface.
+
+    Attributes:
+        pixels: (M, 2) observed pixel positions (x, y), float64.
+        faces: (M,) template face index of each match.
+        bary: (M, 3) barycentric coordinates in that face.
+        points: (M, 3) world points from the observed depth; NaN where the depth is invalid.
+        mirrored: (M,) True where the match came from the mirrored texture (the cloth's back).
+        counts: how many survived each stage (keypoints, ratio test, on the surface, geometric check).
+    """
+
+    pixels: np.ndarray
+    faces: np.ndarray
+    bary: np.ndarray
+    points: np.ndarray
+    mirrored: np.ndarray
+    counts: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.pixels.shape[0])
+
+    @property
+    def has_depth(self) -> np.ndarray:
+        """(M,) bool, True where ``points`` is valid."""
+        return np.isfinite(self.points).all(axis=1)
+
+    def surface_points(self, verts: torch.Tensor | np.ndarray, faces: torch.Tensor | np.ndarray) -> np.ndarray:
+        """(M, 3) positions of the matched surface points on a mesh with these vertices."""
+        v, f = np.asarray(verts, dtype=np.float64), np.asarray(faces)
+        return np.einsum("mk,mkd->md", self.bary, v[f[self.faces]])
+
+    def subset(self, keep: np.ndarray) -> Matches:
+        return Matches(self.pixels[keep], self.faces[keep], self.bary[keep], self.points[keep], self.mirrored[keep], dict(self.counts))
+
+
+def _empty(counts: dict) -> Matches:
+    return Matches(np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, bool), counts)
+
+
+def uv_to_surface(template: Template, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Locate UV points on the template: (N,) face index (-1 outside every face) and (N, 3) barycentrics.
+
+    Works for any triangle mesh with UVs: the UV triangles are rasterised into a face-id map at the
+    texture's resolution, the barycentrics computed exactly in UV space, and the few points whose
+    texel was cut by an edge (a negative barycentric) are looked up in every face.
+    """
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    faces = template.faces.numpy()
+    tri_uv = template.uvs.double().numpy()[faces]  # (F, 3, 2)
+    h, w = (int(x) for x in template.texture.shape[:2])
+    to_px = lambda q: np.stack([q[..., 0] * w, (1.0 - q[..., 1]) * h], -1)  # noqa: E731
+    face_map = np.full((h, w), -1, np.int32)
+    for f, corners in enumerate(to_px(tri_uv)):
+        cv2.fillConvexPoly(face_map, np.round(corners * 16).astype(np.int32), int(f), lineType=cv2.LINE_8, shift=4)
+    px = np.clip(np.floor(to_px(uv)).astype(np.int64), 0, [w - 1, h - 1])
+    face = face_map[px[:, 1], px[:, 0]].astype(np.int64)
+    bary = np.zeros((len(uv), 3))
+    ok = face >= 0
+    bary[ok] = _barycentric(uv[ok], tri_uv[face[ok]])
+    # The map is exact but for texels cut by an edge; search every face for those points.
+    unsure = np.nonzero(~ok | (bary < -1e-9).any(1))[0]
+    if len(unsure):
+        bc = _barycentric(np.repeat(uv[unsure], len(faces), axis=0), np.tile(tri_uv, (len(unsure), 1, 1)))
+        bc = bc.reshape(len(unsure), len(faces), 3)
+        worst = bc.min(-1)
+        best = worst.argmax(1)
+        inside = worst[np.arange(len(unsure)), best] >= -1e-9
+        face[unsure] = np.where(inside, best, -1)
+        bary[unsure] = np.where(inside[:, None], bc[np.arange(len(unsure)), best], 0.0)
+    bary = np.clip(bary, 0.0, None)
+    bary /= bary.sum(1, keepdims=True).clip(min=1e-12)
+    return face, bary
+
+
+def _barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(N, 3) barycentrics of 2D points p (N, 2) in triangles tri (N, 3, 2); NaN-free (degenerate -> -1)."""
+    m = np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]], -1)  # (N, 2, 2)
+    det = m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
+    d = p - tri[:, 0]
+    safe = np.where(np.abs(det) > 1e-14, det, 1.0)
+    l1 = (d[:, 0] * m[:, 1, 1] - d[:, 1] * m[:, 0, 1]) / safe
+    l2 = (m[:, 0, 0] * d[:, 1] - m[:, 1, 0] * d[:, 0]) / safe
+    out = np.stack([1.0 - l1 - l2, l1, l2], 1)
+    out[np.abs(det) <= 1e-14] = -1.0
+    return out
+
+
+def _gray(rgb: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+
+
+def _detect_texture(gray: np.ndarray, scales: list[float], sift) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints of the texture at several scales, in full-resolution texture pixels."""
+    pts, desc = [], []
+    for s in scales:
+        small = cv2.resize(gray, None, fx=s, fy=s, interpolation=cv2.INTER_AREA) if s < 1 else gray
+        s_eff = small.shape[1] / gray.shape[1]
+        kps, d = sift.detectAndCompute(small, None)
+        if d is None:
+            continue
+        xy = np.array([k.pt for k in kps], dtype=np.float64)
+        pts.append((xy + 0.5) / s_eff - 0.5)
+        desc.append(d)
+    if not pts:
+        return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
+    return np.concatenate(pts), np.concatenate(desc)
+
+
+def _ratio_matches(d_img, d_tex, uv_tex, ratio: float, distinct_uv: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Best texture match per image descriptor passing the ratio test against a distinct second best."""
+    if len(d_img) == 0 or len(d_tex) < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    k = min(8, len(d_tex))
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d_img, d_tex, k=k)
+    # Mutual check: the texture feature's own best match in the image must be the same descriptor.
+    back = {m[0].queryIdx: m[0].trainIdx for m in cv2.BFMatcher(cv2.NORM_L2).knnMatch(d_tex, d_img, k=1) if m}
+    qi, ti, dist = [], [], []
+    for row in knn:
+        if not row:
+            continue
+        best = row[0]
+        second = next((m for m in row[1:] if np.linalg.norm(uv_tex[m.trainIdx] - uv_tex[best.trainIdx]) > distinct_uv), None)
+        mutual = back.get(best.trainIdx) == best.queryIdx
+        if mutual and (second is None or best.distance < ratio * second.distance):
+            qi.append(best.queryIdx)
+            ti.append(best.trainIdx)
+            dist.append(best.distance)
+    return np.array(qi, np.int64), np.array(ti, np.int64), np.array(dist)
+
+
+def texture_matches(
+    obs: Observation,
+    template: Template,
+    *,
+    ratio: float = 0.8,
+    upscale: int = 3,
+    texture_scales: tuple[float, ...] = (0.7, 1.0, 1.5),
+    mirrored: bool = True,
+    distinct_uv: float = 0.03,
+    stretch_tolerance: float = 0.05,
+    affine_tolerance_px: float = 2.0,
+) -> Matches:
+    """SIFT matches between the template texture (and its mirror image) and the observed RGB.
+
+    Args:
+        ratio: Lowe's ratio test threshold.
+        upscale: the observed image is enlarged this many times before detection.
+        texture_scales: texture detection scales, relative to the cloth's apparent size.
+        mirrored: also match the mirrored texture (the back of the cloth).
+        distinct_uv: two texture features closer than this in UV count as one for the ratio test.
+        stretch_tolerance: the inextensibility check allows this relative stretch plus two pixels' footprint.
+        affine_tolerance_px: without depth, the residual allowed against the neighbours' affine map.
+
+    Returns:
+        :class:`Matches`; empty (with ``counts`` saying where they were lost) on a plain texture.
+    """
+    if not isinstance(obs, Observation):
+        raise TypeError(f"obs must be an sft.Observation, got {type(obs).__name__}")
+    if upscale < 1:
+        raise ValueError(f"upscale must be >= 1, got {upscale}")
+    sift = cv2.SIFT_create()
+    rgb = (obs.rgb.detach().cpu().permute(1, 2, 0).numpy() * 255.0).clip(0, 255).astype(np.uint8)
+    mask = obs.mask[0].cpu().numpy().astype(np.uint8) * 255
+    counts = {"image_keypoints": 0, "texture_keypoints": 0, "ratio_test": 0, "on_surface": 0, "geometric": 0}
+    if not mask.any():
+        return _empty(counts)
+    big = cv2.resize(_gray(rgb), None, fx=upscale, fy=upscale, interpolation=cv2.INTER_CUBIC)
+    big_mask = cv2.resize(mask, None, fx=upscale, fy=upscale, interpolation=cv2.INTER_NEAREST)
+    kps, d_img = sift.detectAndCompute(big, big_mask)
+    counts["image_keypoints"] = len(kps)
+    if d_img is None or len(kps) == 0:
+        return _empty(counts)
+    img_xy = (np.array([k.pt for k in kps], dtype=np.float64) + 0.5) / upscale - 0.5
+
+    tex = template.texture.numpy()
+    th, tw = tex.shape[:2]
+    # The texture at the cloth's apparent size: mask area (upscaled) against the texture's area.
+    base = min(1.0, float(np.sqrt(mask.astype(bool).sum() * upscale**2 / (th * tw))))
+    scales = sorted({min(1.0, base * s) for s in texture_scales})
+    candidates = []  # (image index, texture uv, mirrored, descriptor distance)
+    for flip in ((False, True) if mirrored else (False,)):
+        gray = _gray(tex[:, ::-1].copy() if flip else tex)
+        tex_xy, d_tex = _detect_texture(gray, scales, sift)
+        counts["texture_keypoints"] += len(tex_xy)
+        if len(tex_xy) == 0:
+            continue
+        if flip:
+            tex_xy[:, 0] = tw - 1 - tex_xy[:, 0]
+        uv = np.stack([(tex_xy[:, 0] + 0.5) / tw, 1.0 - (tex_xy[:, 1] + 0.5) / th], 1)
+        qi, ti, dist = _ratio_matches(d_img, d_tex, uv, ratio, distinct_uv)
+        candidates += [(q, uv[t], flip, d) for q, t, d in zip(qi, ti, dist)]
+    # One match per image keypoint and per pixel: the closest descriptor wins.
+    best: dict[tuple[int, int], tuple] = {}
+    for cand in sorted(candidates, key=lambda c: c[3]):
+        key = tuple(np.round(img_xy[cand[0]] * 2).astype(int))
+        best.setdefault(key, cand)
+    counts["ratio_test"] = len(best)
+    if not best:
+        return _empty(counts)
+    chosen = list(best.values())
+    pixels = img_xy[[c[0] for c in chosen]]
+    uv = np.array([c[1] for c in chosen])
+    flips = np.array([c[2] for c in chosen], bool)
+    face, bary = uv_to_surface(template, uv)
+    on = face >= 0
+    counts["on_surface"] = int(on.sum())
+    matches = Matches(pixels[on], face[on], bary[on], _depth_points(obs, pixels[on]), flips[on], counts)
+    keep = _geometric_check(matches, template, obs, stretch_tolerance, affine_tolerance_px)
+    matches = matches.subset(keep)
+    counts["geometric"] = len(matches)
+    return Matches(matches.pixels, matches.faces, matches.bary, matches.points, matches.mirrored, counts)
+
+
+def _depth_points(obs: Observation, pixels: np.ndarray) -> np.ndarray:
+    """(M, 3) world points at the pixels (nearest pixel's depth); NaN where the depth is invalid."""
+    depth = obs.depth[0].cpu().double()
+    h, w = depth.shape
+    ij = np.clip(np.round(pixels).astype(np.int64), 0, [w - 1, h - 1])
+    z = depth[ij[:, 1], ij[:, 0]]
+    z = torch.where(z > 0, z, torch.full_like(z, float("nan")))
+    cam = obs.camera.to(dtype=torch.float64)
+    pts = cam.unproject(torch.from_numpy(pixels)[None], z[None])[0]
+    return pts.numpy()
+
+
+def _geometric_check(matches: Matches, template: Template, obs: Observation, stretch_tol: float, affine_tol: float) -> np.ndarray:
+    """Boolean keep-mask over the matches."""
+    n = len(matches)
+    keep = np.ones(n, bool)
+    if n < 2:
+        return keep
+    rest = matches.surface_points(template.verts, template.faces)
+    has = matches.has_depth
+    if has.sum() >= 2:
+        # Inextensibility: |P_i - P_j| <= (1 + tol) |rest_i - rest_j| + slack. Drop the worst offender
+        # until no pair violates it.
+        idx = np.nonzero(has)[0]
+        p = matches.points[idx]
+        cam = obs.camera.to(dtype=torch.float64)
+        dist_cam = np.linalg.norm(p - cam.center[0].numpy(), axis=1)
+        px_size = dist_cam / float(cam.intrinsics[0, 0, 0])
+        slack = 2.0 * (px_size[:, None] + px_size[None, :])
+        d_obs = np.linalg.norm(p[:, None] - p[None], axis=-1)
+        d_rest = np.linalg.norm(rest[idx][:, None] - rest[idx][None], axis=-1)
+        bad = d_obs > (1.0 + stretch_tol) * d_rest + slack
+        alive = np.ones(len(idx), bool)
+        while True:
+            counts = (bad & alive[None] & alive[:, None]).sum(1)
+            worst = int(np.argmax(counts))
+            if counts[worst] == 0:
+                break
+            alive[worst] = False
+        keep[idx[~alive]] = False
+    # Without depth: a match must agree with the affine map (template -> image) of its neighbours.
+    idx = np.nonzero(keep & ~has)[0]
+    if len(idx) >= 8:
+        keep[idx[~_affine_consistent(rest[idx], matches.pixels[idx], affine_tol)]] = False
+    return keep
+
+
+def _affine_consistent(rest: np.ndarray, pixels: np.ndarray, tol_px: float, k: int = 6) -> np.ndarray:
+    """Leave-one-out: residual of each match against the affine fit to its k nearest (in the template)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(rest)
+    _, nn = tree.query(rest, k=k + 1)
+    ok = np.ones(len(rest), bool)
+    for i, row in enumerate(nn):
+        nb = row[1:]
+        a = np.concatenate([rest[nb], np.ones((len(nb), 1))], 1)
+        sol, *_ = np.linalg.lstsq(a, pixels[nb], rcond=None)
+        pred = np.append(rest[i], 1.0) @ sol
+        resid = np.linalg.norm(pred - pixels[i])
+        # Scale the tolerance with the neighbourhood's spread: far neighbours predict loosely.
+        spread = np.linalg.norm(pixels[nb] - pixels[nb].mean(0), axis=1).mean()
+        ok[i] = resid < tol_px + 0.25 * spread
+    return ok
