@@ -116,3 +116,15 @@ def test_subprocess(tmp_path, mesh_and_camera):
     assert (tmp_path / "fit" / "mesh.obj").is_file()
     bad = subprocess.run(sft_exe + ["fit", str(tmp_path / "missing")], capture_output=True, text=True, env=env)
     assert bad.returncode == 2 and "no such observation folder" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_fit_fails_with_a_message_when_the_method_fails(tmp_path, oblique_camera):
+    plain = sft.Template.grid(2.0, 3.0, 5, 7, texture="plain", texture_px_per_unit=16)
+    mesh = plain.save(tmp_path / "plain.obj")
+    camera = oblique_camera.save(tmp_path / "camera.json")
+    runner = CliRunner()
+    assert runner.invoke(cli, ["render", str(mesh), "--camera", str(camera), "--out", str(tmp_path / "obs")]).exit_code == 0
+    res = runner.invoke(cli, ["fit", str(tmp_path / "obs"), "--template", str(mesh), "--method", "convex-sft",
+                              "--out", str(tmp_path / "fit")])
+    assert res.exit_code != 0 and "too few texture matches" in res.output
+    assert json.loads((tmp_path / "fit" / "result.json").read_text())["success"] is False
