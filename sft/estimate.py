@@ -20,7 +20,7 @@ __all__ = ["FitResult", "register_method", "get_method", "available_methods", "f
 
 # Modules whose import registers the built-in methods; imported on first use of the registry so
 # that `import sft` stays light.
-_BUILTIN_MODULES = ("sft.classical.rigid", "sft.classical.convex", "sft.classical.arap", "sft.refine.refine")
+_BUILTIN_MODULES = ("sft.classical.rigid", "sft.classical.convex", "sft.classical.arap", "sft.refine.refine", "sft.learned.methods")
 
 
 @dataclass

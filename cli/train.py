@@ -1,0 +1,54 @@
+"""`sft train`: train DeformNet on a split made by `sft generate`."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import click
+
+__all__ = ["train_command"]
+
+
+@click.command("train")
+@click.option("--data", required=True, type=click.Path(path_type=Path), help="Training split folder (e.g. data/train).")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Output folder: last.pt, best.pt, history.json, loss_curve.png.")
+@click.option("--epochs", default=10, show_default=True)
+@click.option("--encoder", default="small", show_default=True, help="small | resnet18 | resnet18-half.")
+@click.option("--modalities", default="rgb,depth,normals", show_default=True, help="Comma-separated subset of rgb,depth,normals.")
+@click.option("--batch-size", default=32, show_default=True)
+@click.option("--lr", default=1e-3, show_default=True)
+@click.option("--loss", "loss_preset", default="paper", show_default=True, help="paper (1, 0.3, 1000, 100) | displacement.")
+@click.option("--no-fourier", is_flag=True, help="Drop the UV Fourier features (ablation).")
+@click.option("--val", "val_data", default=None, type=click.Path(path_type=Path), help="Validation split (default: hold out 5% of --data).")
+@click.option("--max-samples", default=None, type=int, help="Use only the first N training pairs.")
+@click.option("--device", default="cpu", show_default=True)
+@click.option("--bf16", is_flag=True, help="bfloat16 autocast (faster on CPUs with AMX and on GPUs).")
+@click.option("--channels-last", is_flag=True)
+@click.option("--threads", default=None, type=int, help="torch threads (default: leave torch's choice).")
+@click.option("--seed", default=0, show_default=True)
+def train_command(data, out, epochs, encoder, modalities, batch_size, lr, loss_preset, no_fourier, val_data, max_samples,
+                  device, bf16, channels_last, threads, seed) -> None:
+    """Train DeformNet; re-running the same command resumes from OUT/last.pt.
+
+    \b
+    Examples:
+      sft train --data data/train --out runs/small --epochs 10
+      torchrun --nproc_per_node 2 -m sft_cli.main train --data data/train --out runs/ddp
+    """
+    import torch
+
+    from sft.learned.losses import DISPLACEMENT_ONLY, PAPER_DEFORM_WEIGHTS
+    from sft.learned.train import train_deformnet
+
+    presets = {"paper": PAPER_DEFORM_WEIGHTS, "displacement": DISPLACEMENT_ONLY}
+    if loss_preset not in presets:
+        raise click.BadParameter(f"must be one of {sorted(presets)}", param_hint="--loss")
+    if threads:
+        torch.set_num_threads(threads)
+    result = train_deformnet(data, out, epochs=epochs, encoder=encoder, modalities=tuple(m.strip() for m in modalities.split(",")),
+                             batch_size=batch_size, lr=lr, weights=presets[loss_preset], use_fourier=not no_fourier,
+                             val_data=val_data, max_samples=max_samples, device=device, bf16=bf16, channels_last=channels_last,
+                             seed=seed)
+    if int(os.environ.get("RANK", "0")) == 0:  # one line per run, not per process
+        click.echo(f"best validation mean vertex error {result['best_val_vertex_error']:.4f}; checkpoints in {out}")

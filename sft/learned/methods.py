@@ -1,0 +1,77 @@
+"""The learned methods: ``deformnet`` (the network alone) and ``hybrid`` (its prediction refined by
+differentiable rendering, report section 3)."""
+
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+from pathlib import Path
+
+import torch
+
+from sft.errors import InputError
+from sft.estimate import FitResult, register_method
+from sft.observation import Observation
+from sft.template import Template
+
+__all__ = ["DEFAULT_CHECKPOINT", "predict", "estimate_deformnet", "estimate_hybrid"]
+
+DEFAULT_CHECKPOINT = Path(__file__).parent / "weights" / "deformnet.pt"
+
+
+@lru_cache(maxsize=4)
+def _cached_model(path: str, mtime: float, signature: tuple):
+    from sft.learned.checkpoint import load_model
+
+    template = _TEMPLATES[signature]
+    return load_model(path, template)
+
+
+_TEMPLATES: dict[tuple, Template] = {}
+
+
+def _model_for(template: Template, checkpoint: str | os.PathLike | None):
+    from sft.learned.checkpoint import template_signature
+
+    path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
+    if not path.is_file():
+        raise InputError(f"no DeformNet weights at {path}; train some with `sft train` and pass checkpoint=PATH")
+    sig = tuple(sorted((k, str(v)) for k, v in template_signature(template).items()))
+    _TEMPLATES[sig] = template
+    return _cached_model(str(path), path.stat().st_mtime, sig)
+
+
+def predict(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None) -> torch.Tensor:
+    """(V, 3) vertices predicted by DeformNet from one observation."""
+    model = _model_for(template, checkpoint)
+    with torch.no_grad():
+        disp = model(obs.rgb[None].float(), obs.depth[None].float(), obs.normals[None].float())
+    return template.verts + disp[0].float()
+
+
+@register_method("deformnet", description="DeformNet alone: image encoders + UV Fourier features -> per-vertex displacements")
+def estimate_deformnet(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None) -> FitResult:
+    """DeformNet's prediction (the shipped weights unless ``checkpoint`` names others)."""
+    try:
+        verts = predict(obs, template, checkpoint=checkpoint)
+    except ValueError as exc:  # no weights, another template, another image size
+        return FitResult(vertices=template.verts.clone(), method="deformnet", success=False, message=str(exc))
+    return FitResult(vertices=verts, method="deformnet", message="DeformNet prediction")
+
+
+@register_method("hybrid", description="DeformNet prediction refined by differentiable rendering (the report's hybrid)")
+def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None,
+                    iterations: int = 300, weights: str = "default", **options) -> FitResult:
+    """DeformNet initialisation, then :func:`sft.refine.refine` (no rigid pre-alignment: the
+    network already places the cloth)."""
+    from sft.refine import refine
+
+    start = estimate_deformnet(obs, template, checkpoint=checkpoint)
+    if not start:
+        return FitResult(vertices=start.vertices, method="hybrid", success=False, message=start.message)
+    result = refine(obs, template, start.vertices, iterations=iterations, weights=weights, **options)
+    last = result.history[-1] if result.history else {}
+    return FitResult(vertices=result.vertices, method="hybrid",
+                     message=f"{result.iterations} refinement iterations from DeformNet, final loss {last.get('total', float('nan')):.4g}",
+                     info={"history": result.history, "iterations": result.iterations, "converged": result.converged,
+                           "used_depth": result.used_depth})

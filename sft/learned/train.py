@@ -1,0 +1,220 @@
+"""Training DeformNet on a generated split: validation each epoch, best checkpoint kept, resume
+after a crash, optional bf16 autocast and channels_last, and multi-process data parallelism
+(PyTorch DDP; launched by ``torchrun``, gloo on CPU, nccl on GPUs).
+
+``out/`` receives ``last.pt`` (weights, optimizer, epoch, history: what a resume needs, written
+atomically every epoch), ``best.pt`` (lowest validation vertex error), ``history.json`` and
+``loss_curve.png``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sft.errors import InputError
+from sft.io import atomic_write_json
+from sft.learned.checkpoint import load_checkpoint, save_checkpoint, template_signature
+from sft.learned.losses import PAPER_DEFORM_WEIGHTS, DeformLossWeights, deformnet_losses
+from sft.learned.model import DeformNet, DeformNetConfig
+
+__all__ = ["train_deformnet", "depth_stats"]
+
+
+def depth_stats(split, indices) -> tuple[float, float]:
+    """Mean and standard deviation of the valid depth over the samples ``indices`` of a split."""
+    scale = float(split.meta["depth_scale"])
+    values = []
+    for i in indices:
+        d = np.asarray(split[i]["depth"]).astype(np.float32) / scale
+        values.append(d[d > 0])
+    v = np.concatenate(values) if values else np.ones(1)
+    return float(v.mean()), float(max(v.std(), 1e-3))
+
+
+def _dist():
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not torch.distributed.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        torch.distributed.init_process_group(backend)
+    rank = torch.distributed.get_rank() if world > 1 else 0
+    return world, rank
+
+
+def train_deformnet(
+    data: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    epochs: int = 10,
+    encoder: str = "small",
+    modalities: tuple[str, ...] = ("rgb", "depth", "normals"),
+    batch_size: int = 32,
+    lr: float = 1e-3,
+    weights: DeformLossWeights = PAPER_DEFORM_WEIGHTS,
+    use_fourier: bool = True,
+    val_fraction: float = 0.05,
+    val_data: str | os.PathLike | None = None,
+    max_samples: int | None = None,
+    device: str = "cpu",
+    bf16: bool = False,
+    channels_last: bool = False,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict:
+    """Train (or resume training of) DeformNet; returns the history and the best validation error.
+
+    Args:
+        data: a split folder made by ``sft generate`` (training pairs).
+        out: output folder (checkpoints, history, loss curve).
+        val_data: a separate validation split; else the last ``val_fraction`` of ``data`` is held out.
+        max_samples: use only the first N training pairs.
+        bf16: bfloat16 autocast for the forward pass (2-2.5x faster on CPUs with AMX).
+    """
+    from tqdm import tqdm
+
+    from sft.data import load_split
+    from sft.data.dataset import ClothDataset
+
+    world, rank = _dist()
+    torch.manual_seed(seed)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    # A split still being generated can be trained on: only its finished samples are used.
+    split = load_split(data, allow_incomplete=True)
+    template = split.template
+    done = np.nonzero(np.concatenate([np.asarray(p["done"]).reshape(-1) for p in split.parts]) != 0)[0].tolist()
+    if max_samples is not None:
+        done = done[: int(max_samples)]
+    n = len(done)
+    if n < 2:
+        raise InputError(f"{data}: only {n} finished samples; at least 2 are needed to train and validate")
+    if val_data is None:
+        n_val = max(1, int(round(val_fraction * n)))
+        train_idx, val_idx = done[: n - n_val], done[n - n_val:]
+        val_split = split
+    else:
+        val_split = load_split(val_data)
+        if template_signature(val_split.template) != template_signature(template):
+            raise InputError(f"{val_data}: validation split uses another template than {data}")
+        train_idx, val_idx = done, list(range(len(val_split)))
+    if len(train_idx) < 1:
+        raise InputError(f"{data}: not enough samples to train ({n})")
+    height, width = split.meta["image_size"]
+    offset, scale = depth_stats(split, train_idx[:200])
+    config = DeformNetConfig(num_verts=template.num_verts, image_size=(height, width), encoder=encoder,
+                             modalities=tuple(modalities), use_fourier=use_fourier, depth_offset=offset, depth_scale=scale,
+                             extra={"loss_weights": asdict(weights), "data": str(data), "train_samples": len(train_idx)})
+    dev = torch.device(device)
+    model = DeformNet(config, template.uvs).to(dev)
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda e: 0.5 * (1 + math.cos(math.pi * min(e, epochs) / max(epochs, 1))))
+    history: list[dict] = []
+    start_epoch, best = 0, math.inf
+    last = out / "last.pt"
+    if last.exists():
+        state = load_checkpoint(last)
+        if state["config"]["num_verts"] != config.num_verts or state["config"]["encoder"] != encoder:
+            raise InputError(f"{last}: a run with other settings is in {out}; use another --out")
+        config = DeformNetConfig(**state["config"])
+        model = DeformNet(config, template.uvs).to(dev)
+        model.load_state_dict(state["state_dict"])
+        opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+        opt.load_state_dict(state["optimizer"])
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda e: 0.5 * (1 + math.cos(math.pi * min(e, epochs) / max(epochs, 1))))
+        sched.load_state_dict(state["scheduler"])
+        start_epoch, history = int(state["epoch"]), list(state["history"])
+        best = min((h["val_vertex_error"] for h in history), default=math.inf)
+    net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+
+    train_set = torch.utils.data.Subset(ClothDataset(split), train_idx)
+    val_set = torch.utils.data.Subset(ClothDataset(val_split), val_idx)
+    sampler = torch.utils.data.distributed.DistributedSampler(train_set, seed=seed) if world > 1 else None
+    gen = torch.Generator().manual_seed(seed)
+    faces, uvs, rest = template.faces.to(dev), template.uvs.to(dev), template.verts.to(dev)
+
+    def batches(dataset, shuffle, epoch):
+        if sampler is not None:
+            sampler.set_epoch(epoch)
+        # Training drops a last partial batch (batch norm cannot train on one sample) unless it is the only one.
+        drop = shuffle and len(dataset) > batch_size * world
+        return torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=shuffle and sampler is None,
+                                           sampler=sampler if shuffle else None, generator=gen, drop_last=drop)
+
+    def forward(b):
+        rgb, depth, normals = (b[k].to(dev) for k in ("rgb", "depth", "normals"))
+        if channels_last:
+            rgb, depth, normals = (x.contiguous(memory_format=torch.channels_last) for x in (rgb, depth, normals))
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
+            disp = net(rgb, depth, normals)
+        return rest + disp.float()
+
+    for epoch in range(start_epoch, epochs):
+        t0 = time.perf_counter()
+        net.train()
+        sums: dict[str, float] = {}
+        count = 0
+        loader = batches(train_set, True, epoch)
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{epochs}", disable=not progress or rank != 0, unit="batch")
+        for b in bar:
+            pred = forward(b)
+            losses = deformnet_losses(pred, b["verts"].to(dev), faces, uvs, rest, weights)
+            opt.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            opt.step()
+            k = len(b["verts"])
+            count += k
+            for name, v in losses.items():
+                sums[name] = sums.get(name, 0.0) + float(v.detach()) * k
+            bar.set_postfix(loss=f"{sums['total'] / count:.4g}")
+        sched.step()
+        net.eval()
+        errs = []
+        with torch.no_grad():
+            for b in batches(val_set, False, epoch):
+                errs.append((forward(b) - b["verts"].to(dev)).norm(dim=-1).mean(-1).cpu())
+        val_err = float(torch.cat(errs).mean())
+        record = {"epoch": epoch + 1, **{f"train_{k}": v / max(count, 1) for k, v in sums.items()},
+                  "val_vertex_error": val_err, "seconds": time.perf_counter() - t0, "lr": opt.param_groups[0]["lr"]}
+        history.append(record)
+        if rank == 0:
+            if val_err < best:
+                best = val_err
+                save_checkpoint(out / "best.pt", model, template, epoch=epoch + 1, history=history)
+            save_checkpoint(last, model, template, epoch=epoch + 1, history=history, optimizer=opt.state_dict(),
+                            scheduler=sched.state_dict())
+            atomic_write_json(out / "history.json", history)
+            _loss_curve(history, out / "loss_curve.png")
+            if progress:
+                print(f"epoch {epoch + 1}: train loss {record['train_total']:.4g}, val vertex error {val_err:.4f} ({record['seconds']:.0f} s)")
+    return {"history": history, "best_val_vertex_error": best, "out": str(out)}
+
+
+def _loss_curve(history: list[dict], path: Path) -> None:
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sft.io import atomic_write_bytes
+
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
+    e = [h["epoch"] for h in history]
+    ax[0].semilogy(e, [h["train_total"] for h in history], "o-")
+    ax[0].set(xlabel="epoch", ylabel="train loss", title="training loss")
+    ax[1].plot(e, [h["val_vertex_error"] for h in history], "o-", color="C1")
+    ax[1].set(xlabel="epoch", ylabel="mean vertex error", title="validation")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())

@@ -1,0 +1,109 @@
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+import sft
+from sft.data import load_split
+from sft.errors import InputError
+from sft.learned.checkpoint import load_checkpoint, load_model, save_checkpoint
+from sft.learned.losses import DISPLACEMENT_ONLY
+from sft.learned.model import DeformNet, DeformNetConfig
+from sft.learned.train import train_deformnet
+
+
+def _rest_error(split):
+    return float(torch.stack([(split.verts(i) - split.template.verts).norm(dim=-1).mean() for i in range(len(split))]).mean())
+
+
+def test_learns_a_handful_of_samples(tiny_split, tmp_path):
+    result = train_deformnet(tiny_split, tmp_path, epochs=40, batch_size=6, lr=3e-3, weights=DISPLACEMENT_ONLY,
+                             val_fraction=0.0, val_data=tiny_split, progress=False)
+    final = result["history"][-1]["val_vertex_error"]
+    assert final < 0.6 * _rest_error(load_split(tiny_split))
+    assert (tmp_path / "best.pt").is_file() and (tmp_path / "loss_curve.png").is_file()
+    assert len(json.loads((tmp_path / "history.json").read_text())) == 40
+
+
+@pytest.mark.slow
+def test_overfits_a_handful_of_samples(tiny_split, tmp_path):
+    # 300 steps on the same 6 pairs (about 0.06 after 150, 0.064 after 300 here: 17% of the rest error)
+    result = train_deformnet(tiny_split, tmp_path, epochs=300, batch_size=6, lr=1e-3, weights=DISPLACEMENT_ONLY,
+                             val_fraction=0.0, val_data=tiny_split, progress=False)
+    assert result["best_val_vertex_error"] < 0.2 * _rest_error(load_split(tiny_split))
+
+
+def test_resume_continues_where_it_stopped(tiny_split, tmp_path):
+    train_deformnet(tiny_split, tmp_path, epochs=2, batch_size=4, progress=False)
+    state = load_checkpoint(tmp_path / "last.pt")
+    assert state["epoch"] == 2
+    result = train_deformnet(tiny_split, tmp_path, epochs=3, batch_size=4, progress=False)
+    assert [h["epoch"] for h in result["history"]] == [1, 2, 3]
+
+
+def test_checkpoint_round_trip_and_template_check(tiny_split, tmp_path):
+    template = load_split(tiny_split).template
+    net = DeformNet(DeformNetConfig(num_verts=template.num_verts, image_size=(32, 32)), template.uvs)
+    torch.nn.init.normal_(net.head.weight)
+    path = save_checkpoint(tmp_path / "m.pt", net, template)
+    loaded = load_model(path, template)
+    x = (torch.rand(1, 3, 32, 32), torch.rand(1, 1, 32, 32), torch.rand(1, 3, 32, 32))
+    net.eval()
+    torch.testing.assert_close(loaded(*x), net(*x), rtol=0, atol=0)
+    with pytest.raises(InputError, match="another template.*num_verts"):
+        load_model(path, sft.Template.grid(1.0, 1.4, 7, 8))
+    with pytest.raises(InputError, match="another template.*size"):
+        load_model(path, sft.Template.grid(2.0, 2.8, 6, 8))
+
+
+def test_bad_checkpoint_files(tmp_path):
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="not a readable checkpoint"):
+        load_checkpoint(tmp_path / "junk.pt")
+    torch.save({"format": "something-else"}, tmp_path / "other.pt")
+    with pytest.raises(InputError, match="not an sft DeformNet checkpoint"):
+        load_checkpoint(tmp_path / "other.pt")
+    torch.save({"format": "sft-deformnet", "version": 0}, tmp_path / "old.pt")
+    with pytest.raises(InputError, match="version 0"):
+        load_checkpoint(tmp_path / "old.pt")
+    with pytest.raises(InputError, match="no such checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_image_size_mismatch(tiny_split, tmp_path):
+    template = load_split(tiny_split).template
+    net = DeformNet(DeformNetConfig(num_verts=template.num_verts, image_size=(64, 64)), template.uvs)
+    path = save_checkpoint(tmp_path / "m.pt", net, template)
+    obs = load_split(tiny_split).observation(0)
+    result = sft.fit(obs, template, method="deformnet", checkpoint=path)
+    assert not result and "(32, 32)" in result.message and "(64, 64)" in result.message
+
+
+def test_methods_with_a_trained_checkpoint(tiny_split, tmp_path):
+    train_deformnet(tiny_split, tmp_path, epochs=2, batch_size=6, progress=False)
+    split = load_split(tiny_split)
+    obs = split.observation(0)
+    net = sft.fit(obs, split.template, method="deformnet", checkpoint=tmp_path / "best.pt")
+    assert net and net.vertices.shape == split.template.verts.shape
+    hybrid = sft.fit(obs, split.template, method="hybrid", checkpoint=tmp_path / "best.pt", iterations=20)
+    assert hybrid and hybrid.info["iterations"] <= 20
+    missing = sft.fit(obs, split.template, method="deformnet", checkpoint=tmp_path / "nothing.pt")
+    assert not missing and "no DeformNet weights" in missing.message
+
+
+@pytest.mark.slow
+def test_ddp_two_processes_on_cpu(tiny_split, tmp_path):
+    """Two gloo processes through torchrun: one training step each epoch, a checkpoint from rank 0."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--standalone",
+           "-m", "sft_cli.main", "train", "--data", str(tiny_split), "--out", str(tmp_path / "ddp"), "--epochs", "1",
+           "--batch-size", "2"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    state = load_checkpoint(tmp_path / "ddp" / "last.pt")
+    assert state["epoch"] == 1 and not any(k.startswith("module.") for k in state["state_dict"])
