@@ -94,3 +94,11 @@ def test_fails_on_a_plain_texture(camera):
 def test_bad_mode(template, camera):
     with pytest.raises(ValueError, match="mode must be one of"):
         sft.fit(_observe(template, template.verts, camera), template, method="convex-sft", mode="stereo")
+
+
+def test_solver_failure_is_reported(template, camera, monkeypatch):
+    import sft.classical.convex as convex
+
+    monkeypatch.setattr(convex, "solve_convex_sft", lambda *a, **k: (None, {"status": "infeasible"}))
+    result = sft.fit(_observe(template, template.verts, camera), template, method="convex-sft")
+    assert not result and "infeasible" in result.message
