@@ -18,7 +18,7 @@ from sft.io import atomic_write_bytes
 from sft.learned.model import DeformNet, DeformNetConfig
 from sft.template import Template
 
-__all__ = ["FORMAT", "VERSION", "template_signature", "save_checkpoint", "load_checkpoint", "load_model"]
+__all__ = ["FORMAT", "VERSION", "template_signature", "save_checkpoint", "load_checkpoint", "load_model", "export_weights"]
 
 FORMAT = "sft-deformnet"
 VERSION = 1
@@ -71,5 +71,20 @@ def load_model(path: str | os.PathLike, template: Template, *, device: torch.dev
         raise InputError(f"{path}: made for another template ({'; '.join(diff)})")
     config = DeformNetConfig(**state["config"])
     model = DeformNet(config, template.uvs)
-    model.load_state_dict(state["state_dict"])
+    # Shipped weights are stored in float16 (half the size); the model runs in float32.
+    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["state_dict"].items()})
     return model.to(device).eval()
+
+
+def export_weights(src: str | os.PathLike, dst: str | os.PathLike, **extra) -> Path:
+    """Write ``src``'s weights, config and template signature (no optimizer state) in float16 to ``dst``."""
+    import io
+
+    state = load_checkpoint(src)
+    out = {k: state[k] for k in ("format", "version", "config", "template")}
+    out["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in state["state_dict"].items()}
+    out["history"] = state.get("history", [])
+    out.update(extra)
+    buf = io.BytesIO()
+    torch.save(out, buf)
+    return atomic_write_bytes(Path(dst), buf.getvalue())

@@ -4,8 +4,8 @@
 - face normals (eq. 2): ``mean_f (1 - n_f . n'_f)^2``;
 - curvature (eq. 5): ``mean_i (RQmin'_i - RQmin_i)^2 + (RQmax'_i - RQmax_i)^2`` with the Rayleigh
   quotients of :func:`sft.geometry.rq_curvature`;
-- isometry (eq. 6): ``mean_f ||G'_f - G^template_f||_F``, the per-face metric tensor of the UV -> 3D
-  map against the template's.
+- isometry (eq. 6): ``mean_f ||G'_f - G^template_f||_F / ||G^template_f||_F``, the per-face metric
+  tensor of the UV -> 3D map against the template's, relative (unit-free).
 
 The report's weights (1, 0.3, 1000, 100) are the ``paper`` preset.
 """
@@ -18,7 +18,7 @@ import torch
 
 from sft.geometry import face_normals, metric_tensor, rq_curvature
 
-__all__ = ["DeformLossWeights", "PAPER_DEFORM_WEIGHTS", "DISPLACEMENT_ONLY", "deformnet_losses"]
+__all__ = ["DeformLossWeights", "PAPER_DEFORM_WEIGHTS", "DEFAULT_DEFORM_WEIGHTS", "DISPLACEMENT_ONLY", "deformnet_losses"]
 
 
 @dataclass(frozen=True)
@@ -30,6 +30,9 @@ class DeformLossWeights:
 
 
 PAPER_DEFORM_WEIGHTS = DeformLossWeights()
+# The isometry weight lowered to 1: at 100 (the report's, for its own metric normalisation) the term
+# held the prediction at the rest shape in the first epochs here (validation error did not move).
+DEFAULT_DEFORM_WEIGHTS = DeformLossWeights(1.0, 0.3, 1000.0, 1.0)
 DISPLACEMENT_ONLY = DeformLossWeights(1.0, 0.0, 0.0, 0.0)
 
 
@@ -64,7 +67,9 @@ def deformnet_losses(
     if weights.isometry:
         g = metric_tensor(pred, faces, uvs)
         g0 = metric_tensor(rest[None].to(pred), faces, uvs)
-        out["isometry"] = (g - g0).flatten(-2).norm(dim=-1).mean()
+        # Relative to the template's metric, so the term does not depend on the UV or length units
+        # (an absolute ||G' - G|| with this template's G ~ diag(16, 36) made 100 x it swamp the rest).
+        out["isometry"] = ((g - g0).flatten(-2).norm(dim=-1) / g0.flatten(-2).norm(dim=-1)).mean()
     else:
         out["isometry"] = zero
     out["total"] = (weights.displacement * out["displacement"] + weights.normal * out["normal"]

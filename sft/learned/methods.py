@@ -45,8 +45,13 @@ def predict(obs: Observation, template: Template, *, checkpoint: str | os.PathLi
     """(V, 3) vertices predicted by DeformNet from one observation."""
     model = _model_for(template, checkpoint)
     with torch.no_grad():
-        disp = model(obs.rgb[None].float(), obs.depth[None].float(), obs.normals[None].float())
-    return template.verts + disp[0].float()
+        disp = model(obs.rgb[None].float(), obs.depth[None].float(), obs.normals[None].float())[0].float()
+    if model.config.relative_to == "placement":
+        from sft.learned.placement import placement
+
+        placed, rot = placement(obs, template)
+        return placed + disp @ rot.T
+    return template.verts + disp
 
 
 @register_method("deformnet", description="DeformNet alone: image encoders + UV Fourier features -> per-vertex displacements")

@@ -24,6 +24,7 @@ __all__ = ["DeformNetConfig", "DeformNet", "fourier_features", "MODALITIES", "EN
 MODALITIES = ("rgb", "depth", "normals")
 ENCODERS = ("small", "resnet18", "resnet18-half")
 _CHANNELS = {"rgb": 3, "depth": 2, "normals": 3}  # depth carries its validity mask as a second channel
+_COORDS = 2  # pixel coordinates appended to every encoder's input (CoordConv)
 
 
 @dataclass
@@ -31,7 +32,11 @@ class DeformNetConfig:
     """Everything needed to rebuild the model; stored in checkpoints (plain types only).
 
     ``depth_offset`` and ``depth_scale`` normalise the depth channel: ``(d - offset) / scale`` where
-    valid, 0 elsewhere. ``image_size`` is (H, W); ``num_verts`` the template's vertex count.
+    valid, 0 elsewhere. ``output_scale`` (the template's shorter side) multiplies the decoder's output,
+    so that the network works in units of the cloth's size (Adam's steps are then the right size).
+    ``relative_to``: ``'placement'`` (displacements in the frame of the flat template placed at the
+    observed footprint, :mod:`sft.learned.placement`) or ``'rest'`` (the report's: from the rest
+    template in world coordinates). ``image_size`` is (H, W); ``num_verts`` the template's vertex count.
     """
 
     num_verts: int
@@ -45,6 +50,8 @@ class DeformNetConfig:
     use_fourier: bool = True
     depth_offset: float = 0.0
     depth_scale: float = 1.0
+    output_scale: float = 1.0
+    relative_to: str = "placement"
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -55,6 +62,8 @@ class DeformNetConfig:
         bad = [m for m in self.modalities if m not in MODALITIES]
         if bad or not self.modalities:
             raise ValueError(f"modalities must be a non-empty subset of {MODALITIES}, got {self.modalities}")
+        if self.relative_to not in ("rest", "placement"):
+            raise ValueError(f"relative_to must be 'rest' or 'placement', got {self.relative_to!r}")
         if self.decoder_layers < 2:
             raise ValueError(f"decoder_layers must be >= 2, got {self.decoder_layers}")
 
@@ -124,11 +133,11 @@ class DeformNet(nn.Module):
         self.config = config
         c = config
         if c.encoder == "resnet18-half":
-            in_ch = sum(_CHANNELS[m] for m in c.modalities)
+            in_ch = sum(_CHANNELS[m] for m in c.modalities) + _COORDS
             self.encoders = nn.ModuleDict({"stacked": _resnet18(in_ch, c.feature_dim, width=32)})
         else:
             make = _small_cnn if c.encoder == "small" else _resnet18
-            self.encoders = nn.ModuleDict({m: make(_CHANNELS[m], c.feature_dim) for m in c.modalities})
+            self.encoders = nn.ModuleDict({m: make(_CHANNELS[m] + _COORDS, c.feature_dim) for m in c.modalities})
         global_dim = c.feature_dim * len(self.encoders)
         self.register_buffer("uv_features", fourier_features(uvs.float(), c.fourier_frequencies) if c.use_fourier else uvs.float())
         local_dim = self.uv_features.shape[1]
@@ -158,11 +167,17 @@ class DeformNet(nn.Module):
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
         """Returns (B, V, 3) displacements."""
         x = self.inputs(rgb, depth, normals)
+        # Global pooling forgets where things are; the cloth's position in the image is what places
+        # it in the world, so every encoder also sees the pixel coordinates (CoordConv).
+        b, _, h, w = rgb.shape
+        ys = torch.linspace(-1.0, 1.0, h, dtype=rgb.dtype, device=rgb.device)
+        xs = torch.linspace(-1.0, 1.0, w, dtype=rgb.dtype, device=rgb.device)
+        coords = torch.stack(torch.meshgrid(ys, xs, indexing="ij"))[None].expand(b, -1, -1, -1)
         if "stacked" in self.encoders:
-            feats = [self.encoders["stacked"](torch.cat([x[m] for m in self.config.modalities], 1))]
+            feats = [self.encoders["stacked"](torch.cat([x[m] for m in self.config.modalities] + [coords], 1))]
         else:
-            feats = [self.encoders[m](x[m]) for m in self.config.modalities]
+            feats = [self.encoders[m](torch.cat([x[m], coords], 1)) for m in self.config.modalities]
         g = torch.cat(feats, dim=1)  # (B, G)
         h = self.first_global(g)[:, None, :] + self.first_local(self.uv_features.to(g.dtype))[None]  # (B, V, H)
         h = self.body(torch.relu(h))
-        return self.head(h)
+        return self.head(h) * self.config.output_scale

@@ -38,6 +38,51 @@ def depth_stats(split, indices) -> tuple[float, float]:
     return float(v.mean()), float(max(v.std(), 1e-3))
 
 
+class _PlacedDataset(torch.utils.data.Dataset):
+    """Items of a ClothDataset plus the rigid placement each prediction starts from."""
+
+    def __init__(self, base, indices, placed: dict):
+        self.base, self.indices, self.placed = base, list(indices), placed
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, k: int) -> dict:
+        i = self.indices[k]
+        item = self.base[i]
+        item["placed"], item["rot"] = self.placed[i]
+        return item
+
+
+def _placements(split, indices, template, relative_to: str, cache: Path, progress: bool) -> dict:
+    """``{index: (placed (V, 3), rot (3, 3))}``, cached in ``cache`` (atomic) so a resume skips it."""
+    from tqdm import tqdm
+
+    from sft.learned.placement import placement
+
+    if relative_to == "rest":
+        eye = torch.eye(3)
+        return {i: (template.verts, eye) for i in indices}
+    done: dict = {}
+    if cache.exists():
+        state = torch.load(cache, map_location="cpu", weights_only=True)
+        done = {int(i): (p, r) for i, p, r in zip(state["index"].tolist(), state["placed"], state["rot"])}
+    todo = [i for i in indices if i not in done]
+    for i in tqdm(todo, desc="placements", disable=not progress or not todo):
+        done[i] = placement(split.observation(i), template)
+    if todo:
+        import io
+
+        from sft.io import atomic_write_bytes
+
+        keys = sorted(done)
+        buf = io.BytesIO()
+        torch.save({"index": torch.tensor(keys), "placed": torch.stack([done[k][0] for k in keys]),
+                    "rot": torch.stack([done[k][1] for k in keys])}, buf)
+        atomic_write_bytes(cache, buf.getvalue())
+    return done
+
+
 def _dist():
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1 and not torch.distributed.is_initialized():
@@ -65,6 +110,7 @@ def train_deformnet(
     bf16: bool = False,
     channels_last: bool = False,
     seed: int = 0,
+    relative_to: str = "placement",
     progress: bool = True,
 ) -> dict:
     """Train (or resume training of) DeformNet; returns the history and the best validation error.
@@ -109,6 +155,7 @@ def train_deformnet(
     offset, scale = depth_stats(split, train_idx[:200])
     config = DeformNetConfig(num_verts=template.num_verts, image_size=(height, width), encoder=encoder,
                              modalities=tuple(modalities), use_fourier=use_fourier, depth_offset=offset, depth_scale=scale,
+                             output_scale=float(template.shorter_side), relative_to=relative_to,
                              extra={"loss_weights": asdict(weights), "data": str(data), "train_samples": len(train_idx)})
     dev = torch.device(device)
     model = DeformNet(config, template.uvs).to(dev)
@@ -134,8 +181,12 @@ def train_deformnet(
         best = min((h["val_vertex_error"] for h in history), default=math.inf)
     net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
-    train_set = torch.utils.data.Subset(ClothDataset(split), train_idx)
-    val_set = torch.utils.data.Subset(ClothDataset(val_split), val_idx)
+    placed = _placements(split, train_idx + (val_idx if val_split is split else []), template, config.relative_to,
+                         out / "placements.pt", progress and rank == 0)
+    val_placed = placed if val_split is split else _placements(val_split, val_idx, template, config.relative_to,
+                                                               out / "placements-val.pt", progress and rank == 0)
+    train_set = _PlacedDataset(ClothDataset(split), train_idx, placed)
+    val_set = _PlacedDataset(ClothDataset(val_split), val_idx, val_placed)
     sampler = torch.utils.data.distributed.DistributedSampler(train_set, seed=seed) if world > 1 else None
     gen = torch.Generator().manual_seed(seed)
     faces, uvs, rest = template.faces.to(dev), template.uvs.to(dev), template.verts.to(dev)
@@ -154,7 +205,7 @@ def train_deformnet(
             rgb, depth, normals = (x.contiguous(memory_format=torch.channels_last) for x in (rgb, depth, normals))
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
             disp = net(rgb, depth, normals)
-        return rest + disp.float()
+        return b["placed"].to(dev) + torch.einsum("bij,bvj->bvi", b["rot"].to(dev), disp.float())
 
     for epoch in range(start_epoch, epochs):
         t0 = time.perf_counter()

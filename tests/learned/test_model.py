@@ -86,7 +86,8 @@ def _loop_losses(pred, truth, faces, uvs, rest):
     curv = sum(float((c1.rq_min[i, j] - c2.rq_min[i, j]) ** 2 + (c1.rq_max[i, j] - c2.rq_max[i, j]) ** 2)
                for i in range(b) for j in range(v)) / (b * v)
     g1, g0 = metric_tensor(pred, faces, uvs), metric_tensor(rest[None], faces, uvs)
-    iso = sum(float(torch.sqrt(((g1[i, f] - g0[0, f]) ** 2).sum())) for i in range(b) for f in range(len(faces))) / (b * len(faces))
+    iso = sum(float(torch.sqrt(((g1[i, f] - g0[0, f]) ** 2).sum() / (g0[0, f] ** 2).sum()))
+              for i in range(b) for f in range(len(faces))) / (b * len(faces))
     return disp, normal, curv, iso
 
 

@@ -107,3 +107,16 @@ def test_ddp_two_processes_on_cpu(tiny_split, tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     state = load_checkpoint(tmp_path / "ddp" / "last.pt")
     assert state["epoch"] == 1 and not any(k.startswith("module.") for k in state["state_dict"])
+
+
+def test_exported_half_precision_weights(tiny_split, tmp_path):
+    from sft.learned.checkpoint import export_weights
+
+    template = load_split(tiny_split).template
+    net = DeformNet(DeformNetConfig(num_verts=template.num_verts, image_size=(32, 32)), template.uvs)
+    torch.nn.init.normal_(net.head.weight, std=0.01)
+    full = save_checkpoint(tmp_path / "full.pt", net, template)
+    half = export_weights(full, tmp_path / "half.pt")
+    assert half.stat().st_size < 0.6 * full.stat().st_size
+    x = (torch.rand(1, 3, 32, 32), torch.rand(1, 1, 32, 32), torch.rand(1, 3, 32, 32))
+    torch.testing.assert_close(load_model(half, template)(*x), net.eval()(*x), rtol=1e-2, atol=1e-3)

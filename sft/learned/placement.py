@@ -1,0 +1,36 @@
+"""The rigid placement DeformNet predicts its deformation from.
+
+Global average pooling makes an image encoder blind to where the cloth is, and the grasps move the
+cloth by about a third of its size: learning the placement from pooled features failed here (the
+validation error stayed at the rest template's, about 1.4, over several epochs). So the network
+predicts the deformation relative to the flat template placed at the observed footprint (the
+``template`` baseline: mask centroid and principal axes, about 30 ms), in that placement's frame:
+``verts = placed + R_placed @ displacement``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from sft.observation import Observation
+from sft.template import Template
+
+__all__ = ["placement"]
+
+
+def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rotation R minimising ||R (a - mean a) - (b - mean b)||."""
+    h = (a - a.mean(0)).T @ (b - b.mean(0))
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    return vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+
+
+def placement(obs: Observation, template: Template) -> tuple[torch.Tensor, torch.Tensor]:
+    """(V, 3) placed flat template and its (3, 3) rotation from the rest pose."""
+    from sft.classical.rigid import estimate_template
+
+    placed = estimate_template(obs, template).vertices.double().numpy()
+    rot = _kabsch(template.verts.double().numpy(), placed)
+    return torch.from_numpy(placed).float(), torch.from_numpy(rot).float()
