@@ -14,7 +14,7 @@ __all__ = ["fit_command"]
 @click.argument("obs_dir", required=False, type=click.Path(path_type=Path))
 @click.option("--example", default=None, help="Fit a bundled example observation instead of OBS_DIR (e.g. 'towel').")
 @click.option("--template", "template_path", default=None, type=click.Path(path_type=Path), help="Template mesh (OBJ/PLY with UVs); default: the 4 x 6 grid.")
-@click.option("--method", default="template", show_default=True, help="Method name (see `sft fit --list-methods`).")
+@click.option("--method", default="hybrid", show_default=True, help="Method name (see `sft fit --list-methods`).")
 @click.option("--out", default=Path("sft-fit"), show_default=True, type=click.Path(path_type=Path), help="Output folder.")
 @click.option("--overwrite", is_flag=True, help="Replace results already in OUT.")
 @click.option("--list-methods", is_flag=True, help="List the available methods and exit.")

@@ -80,7 +80,7 @@ def get_method(name: str) -> Callable[..., FitResult]:
     return _REGISTRY[name][0]
 
 
-def fit(observation: Observation, template: Template | None = None, *, method: str = "template", **options) -> FitResult:
+def fit(observation: Observation, template: Template | None = None, *, method: str = "hybrid", **options) -> FitResult:
     """Estimate the cloth's vertices from one observation.
 
     Args:

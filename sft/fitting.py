@@ -42,7 +42,7 @@ def fit_folder(
     out: str | os.PathLike,
     *,
     template: str | os.PathLike | Template | None = None,
-    method: str = "template",
+    method: str = "hybrid",
     overwrite: bool = False,
     **options,
 ) -> str:

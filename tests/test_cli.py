@@ -40,8 +40,8 @@ def test_render_then_fit(tmp_path, mesh_and_camera):
     res = runner.invoke(cli, ["fit", str(tmp_path / "obs"), "--template", str(mesh), "--out", str(tmp_path / "fit")])
     assert res.exit_code == 0, res.output
     record = json.loads((tmp_path / "fit" / "result.json").read_text())
-    assert record["method"] == "template" and record["success"] is True
-    # gt_mesh.obj in the folder makes fit report the error (the flat placement misses the bend)
+    assert record["method"] == "hybrid" and record["success"] is True  # the default method
+    # gt_mesh.obj in the folder makes fit report the error
     assert 0.0 < record["mean_vertex_error"] < 1.0
     back = sft.Template.load(tmp_path / "fit" / "mesh.obj")
     assert back.verts.shape == (35, 3)

@@ -67,16 +67,25 @@ def estimate_deformnet(obs: Observation, template: Template, *, checkpoint: str 
 @register_method("hybrid", description="DeformNet prediction refined by differentiable rendering (the report's hybrid)")
 def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None,
                     iterations: int = 300, weights: str = "default", **options) -> FitResult:
-    """DeformNet initialisation, then :func:`sft.refine.refine` (no rigid pre-alignment: the
-    network already places the cloth)."""
+    """DeformNet initialisation, then :func:`sft.refine.refine`. Without a network for this template
+    (the shipped one is for the default 4 x 6 grid at 128 x 128) it starts from the rigid placement,
+    as ``optimize`` does, and says so in its message."""
     from sft.refine import refine
 
     start = estimate_deformnet(obs, template, checkpoint=checkpoint)
+    note = "DeformNet"
     if not start:
-        return FitResult(vertices=start.vertices, method="hybrid", success=False, message=start.message)
+        # No network for this template (or image size): refine from the rigid placement instead,
+        # the `optimize` method's start, and say so.
+        from sft.classical.rigid import estimate_rigid_icp, estimate_template
+
+        fallback = estimate_rigid_icp(obs, template)
+        fallback = fallback if fallback else estimate_template(obs, template)
+        note = f"{fallback.method} (DeformNet unavailable: {start.message})"
+        start = fallback
     result = refine(obs, template, start.vertices, iterations=iterations, weights=weights, **options)
     last = result.history[-1] if result.history else {}
     return FitResult(vertices=result.vertices, method="hybrid",
-                     message=f"{result.iterations} refinement iterations from DeformNet, final loss {last.get('total', float('nan')):.4g}",
+                     message=f"{result.iterations} refinement iterations from {note}, final loss {last.get('total', float('nan')):.4g}",
                      info={"history": result.history, "iterations": result.iterations, "converged": result.converged,
                            "used_depth": result.used_depth})

@@ -120,3 +120,16 @@ def test_exported_half_precision_weights(tiny_split, tmp_path):
     assert half.stat().st_size < 0.6 * full.stat().st_size
     x = (torch.rand(1, 3, 32, 32), torch.rand(1, 1, 32, 32), torch.rand(1, 3, 32, 32))
     torch.testing.assert_close(load_model(half, template)(*x), net.eval()(*x), rtol=1e-2, atol=1e-3)
+
+
+def test_hybrid_falls_back_without_a_network_for_the_template(tiny_split):
+    split = load_split(tiny_split)
+    result = sft.fit(split.observation(0), split.template, method="hybrid", iterations=10)  # shipped weights: 4 x 6 only
+    assert result and "DeformNet unavailable" in result.message and "another template" in result.message
+
+
+def test_shipped_weights_load_for_the_default_template():
+    from sft.learned.methods import DEFAULT_CHECKPOINT
+
+    model = load_model(DEFAULT_CHECKPOINT, sft.Template.grid())
+    assert model.config.image_size == (128, 128) and DEFAULT_CHECKPOINT.stat().st_size < 10e6
