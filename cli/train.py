@@ -28,8 +28,9 @@ __all__ = ["train_command"]
 @click.option("--channels-last", is_flag=True)
 @click.option("--threads", default=None, type=int, help="torch threads (default: leave torch's choice).")
 @click.option("--seed", default=0, show_default=True)
+@click.option("--init", "init", default=None, type=click.Path(path_type=Path), help="Start from this checkpoint's weights (fine-tune).")
 def train_command(data, out, epochs, encoder, modalities, batch_size, lr, loss_preset, no_fourier, val_data, max_samples,
-                  device, bf16, channels_last, threads, seed) -> None:
+                  device, bf16, channels_last, threads, seed, init) -> None:
     """Train DeformNet; re-running the same command resumes from OUT/last.pt.
 
     \b
@@ -50,6 +51,6 @@ def train_command(data, out, epochs, encoder, modalities, batch_size, lr, loss_p
     result = train_deformnet(data, out, epochs=epochs, encoder=encoder, modalities=tuple(m.strip() for m in modalities.split(",")),
                              batch_size=batch_size, lr=lr, weights=presets[loss_preset], use_fourier=not no_fourier,
                              val_data=val_data, max_samples=max_samples, device=device, bf16=bf16, channels_last=channels_last,
-                             seed=seed)
+                             seed=seed, init=init)
     if int(os.environ.get("RANK", "0")) == 0:  # one line per run, not per process
         click.echo(f"best validation mean vertex error {result['best_val_vertex_error']:.4f}; checkpoints in {out}")

@@ -111,6 +111,7 @@ def train_deformnet(
     channels_last: bool = False,
     seed: int = 0,
     relative_to: str = "placement",
+    init: str | os.PathLike | None = None,
     progress: bool = True,
 ) -> dict:
     """Train (or resume training of) DeformNet; returns the history and the best validation error.
@@ -121,6 +122,8 @@ def train_deformnet(
         val_data: a separate validation split; else the last ``val_fraction`` of ``data`` is held out.
         max_samples: use only the first N training pairs.
         bf16: bfloat16 autocast for the forward pass (2-2.5x faster on CPUs with AMX).
+        init: start from this checkpoint's weights and config (fine-tuning; a fresh optimizer and
+            schedule). Ignored when ``out`` already holds a run to resume.
     """
     from tqdm import tqdm
 
@@ -158,7 +161,15 @@ def train_deformnet(
                              output_scale=float(template.shorter_side), relative_to=relative_to,
                              extra={"loss_weights": asdict(weights), "data": str(data), "train_samples": len(train_idx)})
     dev = torch.device(device)
-    model = DeformNet(config, template.uvs).to(dev)
+    if init is not None and not (out / "last.pt").exists():
+        from sft.learned.checkpoint import load_model
+
+        model = load_model(init, template)  # refuses another template
+        config = model.config
+        config.extra = {**config.extra, "init": str(init), "data": str(data), "train_samples": len(train_idx)}
+        model = model.to(dev).train()
+    else:
+        model = DeformNet(config, template.uvs).to(dev)
     if channels_last:
         model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)

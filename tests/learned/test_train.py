@@ -133,3 +133,13 @@ def test_shipped_weights_load_for_the_default_template():
 
     model = load_model(DEFAULT_CHECKPOINT, sft.Template.grid())
     assert model.config.image_size == (128, 128) and DEFAULT_CHECKPOINT.stat().st_size < 10e6
+
+
+def test_fine_tune_from_a_checkpoint(tiny_split, tmp_path):
+    train_deformnet(tiny_split, tmp_path / "a", epochs=3, batch_size=6, progress=False)
+    state = load_checkpoint(tmp_path / "a" / "best.pt")
+    result = train_deformnet(tiny_split, tmp_path / "b", epochs=1, batch_size=6, lr=1e-9, init=tmp_path / "a" / "best.pt",
+                             progress=False)
+    # with a vanishing step the fine-tuned model starts (and stays) where the first run ended
+    assert abs(result["history"][0]["val_vertex_error"] - state["history"][-1]["val_vertex_error"]) < 0.05
+    assert load_checkpoint(tmp_path / "b" / "last.pt")["config"]["extra"]["init"].endswith("best.pt")
