@@ -28,7 +28,7 @@ import torch
 from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
-from sft.classical.matching import Matches
+from sft.classical.matching import Matches, barycentric_matrix
 from sft.estimate import FitResult, register_method
 from sft.observation import Observation
 from sft.template import Template
@@ -49,6 +49,11 @@ def _rotations(rest: np.ndarray, cur: np.ndarray, edges: np.ndarray) -> np.ndarr
     fix = np.ones((v, 3))
     fix[:, 2] = det
     return np.einsum("vji,vj,vkj->vik", vt, fix, u)  # R = V diag(1, 1, det) U^T
+
+
+def _selection(idx: np.ndarray, num_verts: int) -> sp.csr_matrix:
+    """(len(idx), V) rows picking the vertices ``idx``."""
+    return sp.csr_matrix((np.ones(len(idx)), (np.arange(len(idx)), idx)), shape=(len(idx), num_verts))
 
 
 def _pair_rows(b: sp.csr_matrix, targets: np.ndarray, normals: np.ndarray | None, x: np.ndarray, slide: float,
@@ -98,8 +103,7 @@ def _closest_surface_points(verts: np.ndarray, faces: np.ndarray, points: np.nda
     fid = ans["primitive_ids"].numpy().astype(np.int64)
     uv = ans["primitive_uvs"].numpy().astype(np.float64)
     bary = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], 1)
-    n = len(points)
-    return sp.csr_matrix((bary.reshape(-1), (np.repeat(np.arange(n), 3), faces[fid].reshape(-1))), shape=(n, len(verts)))
+    return barycentric_matrix(faces[fid], bary, len(verts))
 
 
 def arap_icp(
@@ -152,8 +156,7 @@ def arap_icp(
     rest_e = rest[both[:, 0]] - rest[both[:, 1]]
     if matches is not None and len(matches) and matches.has_depth.any():
         land = matches.subset(matches.has_depth)
-        b_land = sp.csr_matrix((land.bary.reshape(-1), (np.repeat(np.arange(len(land)), 3), faces[land.faces].reshape(-1))),
-                               shape=(len(land), v))
+        b_land = land.barycentric_matrix(faces, v)
     else:
         land, b_land = None, None
     i3 = sp.identity(3, format="csr")
@@ -173,8 +176,7 @@ def arap_icp(
         rows = [np.sqrt(w_arap / ne) * sp.kron(d, i3)]
         rhs = [np.sqrt(w_arap / ne) * arap_tgt.reshape(-1)]
         if len(data_idx):
-            sel = sp.csr_matrix((np.ones(len(data_idx)), (np.arange(len(data_idx)), data_idx)), shape=(len(data_idx), v))
-            r, q = _pair_rows(sel, data_tgt, None if normals is None else normals[nn[keep]], x, slide, w_data)
+            r, q = _pair_rows(_selection(data_idx, v), data_tgt, None if normals is None else normals[nn[keep]], x, slide, w_data)
             rows.append(r)
             rhs.append(q)
         r, q = _pair_rows(b_cover, cover, cover_normals, x, slide, w_cover)
@@ -190,8 +192,7 @@ def arap_icp(
                 rhs.append(np.sqrt(w_land / n_land) * land.points[ok].reshape(-1))
         hidden = np.nonzero(~visible)[0]
         if len(hidden):
-            sel = sp.csr_matrix((np.ones(len(hidden)), (np.arange(len(hidden)), hidden)), shape=(len(hidden), v))
-            rows.append(np.sqrt(w_prior / len(hidden)) * sp.kron(sel, i3))
+            rows.append(np.sqrt(w_prior / len(hidden)) * sp.kron(_selection(hidden, v), i3))
             rhs.append(np.sqrt(w_prior / len(hidden)) * x0[hidden].reshape(-1))
         # Damping towards the current estimate (Levenberg-Marquardt style): the switch between
         # point-to-plane and point-to-point pairs otherwise makes the edges oscillate.

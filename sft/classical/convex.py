@@ -35,14 +35,6 @@ __all__ = ["solve_convex_sft", "estimate_convex_sft"]
 MODES = ("auto", "rgbd", "monocular")
 
 
-def _barycentric_matrix(matches: Matches, faces: np.ndarray, num_verts: int):
-    import scipy.sparse as sp
-
-    rows = np.repeat(np.arange(len(matches)), 3)
-    cols = faces[matches.faces].reshape(-1)
-    return sp.csr_matrix((matches.bary.reshape(-1), (rows, cols)), shape=(len(matches), num_verts))
-
-
 def solve_convex_sft(
     obs: Observation,
     template: Template,
@@ -83,7 +75,7 @@ def solve_convex_sft(
     fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
 
     x = cp.Variable((num_verts, 3))
-    b = _barycentric_matrix(matches, faces, num_verts)
+    b = matches.barycentric_matrix(faces, num_verts)
     p = b @ x @ rot.T + np.broadcast_to(trans, (len(matches), 3))  # matched points, camera frame
     u, v = matches.pixels[:, 0], matches.pixels[:, 1]
     r = cp.hstack([

@@ -28,7 +28,17 @@ import torch
 from sft.observation import Observation
 from sft.template import Template
 
-__all__ = ["Matches", "texture_matches", "uv_to_surface"]
+__all__ = ["Matches", "texture_matches", "uv_to_surface", "barycentric_matrix"]
+
+
+def barycentric_matrix(corners: np.ndarray, bary: np.ndarray, num_verts: int):
+    """(N, V) sparse rows mapping vertex positions to N surface points: row n holds ``bary[n]`` at
+    the columns ``corners[n]`` (the (N, 3) vertex ids of each point's face)."""
+    import scipy.sparse as sp
+
+    n = len(bary)
+    return sp.csr_matrix((np.asarray(bary, np.float64).reshape(-1), (np.repeat(np.arange(n), 3), np.asarray(corners).reshape(-1))),
+                         shape=(n, num_verts))
 
 
 @dataclass(frozen=True)
@@ -63,6 +73,10 @@ class Matches:
         """(M, 3) positions of the matched surface points on a mesh with these vertices."""
         v, f = np.asarray(verts, dtype=np.float64), np.asarray(faces)
         return np.einsum("mk,mkd->md", self.bary, v[f[self.faces]])
+
+    def barycentric_matrix(self, faces: torch.Tensor | np.ndarray, num_verts: int):
+        """(M, V) sparse matrix taking vertex positions to the matched surface points."""
+        return barycentric_matrix(np.asarray(faces)[self.faces], self.bary, num_verts)
 
     def subset(self, keep: np.ndarray) -> Matches:
         return Matches(self.pixels[keep], self.faces[keep], self.bary[keep], self.points[keep], self.mirrored[keep], dict(self.counts))
