@@ -3,21 +3,25 @@
 The unknowns are the world positions ``X`` (V, 3). With ``s`` the template's shorter side (every term
 is divided by it, so the weights do not depend on units), the program is
 
-    minimise    w_reproj sum_m ||r_m(X)|| + w_depth sum_m ||P_m(X) - Q_m||   - w_far mean_i z_i(X)
+    minimise    w_reproj sum_m ||r_m(X)|| + w_depth sum_m ||P_m(X) - Q_m|| + w_anchor sum_a ||X_a - q_a||
+                - w_taut mean_e d_e . (X_i - X_j) / l_e  - w_far mean_i z_i(X)
     subject to  ||X_i - X_j|| <= l_ij  for every template edge (inextensibility),
                 X_i,z >= 0                                    (the table half-space),
 
 where ``P_m = sum_k b_mk X_{f_m k}`` is the m-th matched surface point, ``Q_m`` its back-projected
-observed point (RGB-D mode only), ``z_i`` a vertex's depth along the optical axis and ``r_m`` the
-reprojection residual written linearly in camera coordinates ``p = R P_m + t``:
+observed point (RGB-D mode only), ``(X_a, q_a)`` dense closest-point pairs with the observed points,
+``d_e`` an edge's direction in a rigid placement, ``z_i`` a vertex's depth along the optical axis and
+``r_m`` the reprojection residual written linearly in camera coordinates ``p = R P_m + t``:
 
     r_m = ((fx p_x + (cx - u_m) p_z) / fx, (fy p_y + (cy - v_m) p_z) / fy),
 
 the image error of the match scaled by its depth (a length). The residual norms are slacks, not
-hard bounds: a hard reprojection bound lets the depth maximisation push points off along their
-rays, and an L1 sum shrugs off the matches that slipped through the geometric check. Maximising
-depth under the edge constraints is what makes the surface taut where no match holds it (Salzmann
-and Fua's key observation); on a table it lays the unseen cloth flat.
+hard bounds: a hard reprojection bound lets a depth maximisation push points off along their rays,
+and an L1 sum shrugs off the matches that slipped through the geometric check. Something must make
+the surface taut where no match holds it. Salzmann and Fua maximise depth (``w_far``); under an
+oblique camera with the table in the way that slides the cloth's near edge towards the far one
+(0.49 mean error on 8 `paper` samples), so by default the tautness term does it instead (0.10),
+pulling every edge to full length along its direction in the rigid placement, and ``w_far`` is 0.
 """
 
 from __future__ import annotations
