@@ -4,7 +4,6 @@ differentiable rendering, report section 3)."""
 from __future__ import annotations
 
 import os
-from functools import lru_cache
 from pathlib import Path
 
 import torch
@@ -19,26 +18,23 @@ __all__ = ["DEFAULT_CHECKPOINT", "predict", "estimate_deformnet", "estimate_hybr
 DEFAULT_CHECKPOINT = Path(__file__).parent / "weights" / "deformnet.pt"
 
 
-@lru_cache(maxsize=4)
-def _cached_model(path: str, mtime: float, signature: tuple):
-    from sft.learned.checkpoint import load_model
-
-    template = _TEMPLATES[signature]
-    return load_model(path, template)
-
-
-_TEMPLATES: dict[tuple, Template] = {}
+# Loaded models, newest last, keyed by checkpoint file (path and mtime) and template signature.
+_MODELS: dict[tuple, torch.nn.Module] = {}
+_MAX_MODELS = 4
 
 
 def _model_for(template: Template, checkpoint: str | os.PathLike | None):
-    from sft.learned.checkpoint import template_signature
+    from sft.learned.checkpoint import load_model, template_signature
 
     path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
     if not path.is_file():
         raise InputError(f"no DeformNet weights at {path}; train some with `sft train` and pass checkpoint=PATH")
-    sig = tuple(sorted((k, str(v)) for k, v in template_signature(template).items()))
-    _TEMPLATES[sig] = template
-    return _cached_model(str(path), path.stat().st_mtime, sig)
+    key = (str(path), path.stat().st_mtime, tuple(sorted((k, str(v)) for k, v in template_signature(template).items())))
+    if key not in _MODELS:
+        if len(_MODELS) >= _MAX_MODELS:
+            _MODELS.pop(next(iter(_MODELS)))
+        _MODELS[key] = load_model(path, template)
+    return _MODELS[key]
 
 
 def predict(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None) -> torch.Tensor:

@@ -172,8 +172,13 @@ def train_deformnet(
         model = DeformNet(config, template.uvs).to(dev)
     if channels_last:
         model = model.to(memory_format=torch.channels_last)
-    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda e: 0.5 * (1 + math.cos(math.pi * min(e, epochs) / max(epochs, 1))))
+
+    def optimizer(m):
+        """AdamW with a cosine decay over the epochs."""
+        o = torch.optim.AdamW(m.parameters(), lr=lr, weight_decay=1e-4)
+        return o, torch.optim.lr_scheduler.LambdaLR(o, lambda e: 0.5 * (1 + math.cos(math.pi * min(e, epochs) / max(epochs, 1))))
+
+    opt, sched = optimizer(model)
     history: list[dict] = []
     start_epoch, best = 0, math.inf
     last = out / "last.pt"
@@ -184,9 +189,8 @@ def train_deformnet(
         config = DeformNetConfig(**state["config"])
         model = DeformNet(config, template.uvs).to(dev)
         model.load_state_dict(state["state_dict"])
-        opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+        opt, sched = optimizer(model)
         opt.load_state_dict(state["optimizer"])
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda e: 0.5 * (1 + math.cos(math.pi * min(e, epochs) / max(epochs, 1))))
         sched.load_state_dict(state["scheduler"])
         start_epoch, history = int(state["epoch"]), list(state["history"])
         best = min((h["val_vertex_error"] for h in history), default=math.inf)
