@@ -31,3 +31,18 @@ def top_camera() -> sft.Camera:
 @pytest.fixture
 def oblique_camera() -> sft.Camera:
     return sft.Camera.look_at(eye=(0.5, -5.0, 6.0), target=(0.0, 0.0, 0.0), width=80, height=60, fov_deg=50.0)
+
+
+def render_observation(template: sft.Template, verts: torch.Tensor, camera: sft.Camera, *, depth: bool = True) -> sft.Observation:
+    """The exact render of ``verts`` as an observation; ``depth=False`` blanks the depth (RGB only)."""
+    from sft.render import render_template
+
+    r = render_template(template, camera, verts)
+    d = r.depth[0] if depth else torch.zeros_like(r.depth[0])
+    return sft.Observation(rgb=r.rgb[0], depth=d, normals=r.normals[0], mask=r.mask[0], camera=camera)
+
+
+@pytest.fixture
+def observe():
+    """:func:`render_observation`, for tests that render their own scenes."""
+    return render_observation

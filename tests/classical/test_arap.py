@@ -8,13 +8,6 @@ import torch
 import sft
 from sft.classical.arap import _rotations, arap_icp
 from sft.classical.pointcloud import observed_points
-from sft.render import render_template
-
-
-def _observe(template, verts, camera, *, depth=True):
-    r = render_template(template, camera, verts)
-    d = r.depth[0] if depth else torch.zeros_like(r.depth[0])
-    return sft.Observation(rgb=r.rgb[0], depth=d, normals=r.normals[0], mask=r.mask[0], camera=camera)
 
 
 def _rigid(verts, angle_deg, shift):
@@ -33,11 +26,11 @@ def test_rotations_recover_a_known_rotation():
     np.testing.assert_allclose(r, np.broadcast_to(rot, r.shape), atol=1e-9)
 
 
-def test_recovers_a_rigid_motion():
+def test_recovers_a_rigid_motion(observe):
     template = sft.Template.grid(2.0, 3.0, 11, 16, texture_px_per_unit=32)
     camera = sft.Camera.look_at(eye=(0.3, -3.0, 5.0), target=(0.0, 0.0, 0.0), width=128, height=128, fov_deg=45.0)
     truth = _rigid(template.verts, 20.0, [0.2, -0.1, 0.0])
-    obs = _observe(template, truth, camera)
+    obs = observe(template, truth, camera)
     start = _rigid(template.verts, 14.0, [0.05, 0.05, 0.0])
     observed = observed_points(obs)
     x, history = arap_icp(obs, template, start, observed.points.double().numpy(),
@@ -52,17 +45,17 @@ def test_recovers_a_rigid_motion():
     assert abs(ratio - 1).mean() < 0.03
 
 
-def test_arap_icp_method_falls_back_without_matches():
+def test_arap_icp_method_falls_back_without_matches(observe):
     plain = sft.Template.grid(2.0, 3.0, 9, 13, texture="plain", texture_px_per_unit=32)
     camera = sft.Camera.look_at(eye=(0.3, -3.0, 5.0), target=(0.0, 0.0, 0.0), width=96, height=96, fov_deg=45.0)
     truth = _rigid(plain.verts, 30.0, [0.1, 0.0, 0.0])
-    result = sft.fit(_observe(plain, truth, camera), plain, method="arap-icp")
+    result = sft.fit(observe(plain, truth, camera), plain, method="arap-icp")
     assert result and result.info["start"] == "rigid-icp" and "convex-sft failed" in result.message
     assert float((result.vertices - truth).norm(dim=-1).mean()) < 0.08
 
 
-def test_arap_icp_needs_depth():
+def test_arap_icp_needs_depth(observe):
     t = sft.Template.grid(2.0, 3.0, 5, 7, texture_px_per_unit=16)
     camera = sft.Camera.look_at(eye=(0.0, -3.0, 5.0), target=(0.0, 0.0, 0.0), width=64, height=64)
-    result = sft.fit(_observe(t, t.verts, camera, depth=False), t, method="arap-icp")
+    result = sft.fit(observe(t, t.verts, camera, depth=False), t, method="arap-icp")
     assert not result and "needs depth" in result.message

@@ -7,13 +7,6 @@ import torch
 import sft
 from sft.classical.convex import solve_convex_sft
 from sft.classical.matching import Matches
-from sft.render import render_template
-
-
-def _observe(template, verts, camera, *, depth=True):
-    r = render_template(template, camera, verts)
-    d = r.depth[0] if depth else torch.zeros_like(r.depth[0])
-    return sft.Observation(rgb=r.rgb[0], depth=d, normals=r.normals[0], mask=r.mask[0], camera=camera)
 
 
 @pytest.fixture(scope="module")
@@ -40,9 +33,9 @@ def _edge_ratio(template, x):
     return np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1) / template.rest_edge_lengths.double().numpy()
 
 
-def test_socp_recovers_a_flat_sheet_seen_straight_on(template, camera):
+def test_socp_recovers_a_flat_sheet_seen_straight_on(template, camera, observe):
     truth = template.verts.clone()
-    obs = _observe(template, truth, camera)
+    obs = observe(template, truth, camera)
     matches = _exact_matches(template, truth, camera)
     for use_depth in (True, False):
         x, info = solve_convex_sft(obs, template, matches, use_depth=use_depth, reference=truth.double().numpy())
@@ -51,20 +44,20 @@ def test_socp_recovers_a_flat_sheet_seen_straight_on(template, camera):
         assert _edge_ratio(template, x).max() <= 1 + 1e-6  # inextensible
 
 
-def test_monocular_scale_comes_from_inextensibility(template, camera):
+def test_monocular_scale_comes_from_inextensibility(template, camera, observe):
     # Lifted off the table: reprojection alone cannot tell its depth; the edge lengths can.
     truth = template.verts + torch.tensor([0.1, -0.2, 0.6])
-    obs = _observe(template, truth, camera, depth=False)
+    obs = observe(template, truth, camera, depth=False)
     matches = _exact_matches(template, truth, camera)
     matches = Matches(matches.pixels, matches.faces, matches.bary, np.full_like(matches.points, np.nan), matches.mirrored)
     x, info = solve_convex_sft(obs, template, matches, use_depth=False, reference=template.verts.double().numpy(), table=False)
     assert np.linalg.norm(x - truth.double().numpy(), axis=1).mean() < 0.02
 
 
-def test_convex_sft_on_a_bent_sheet(template, camera):
+def test_convex_sft_on_a_bent_sheet(template, camera, observe):
     truth = template.verts.clone()
     truth[:, 2] = 0.2 * torch.sin(1.5 * truth[:, 0]) + 0.2
-    obs = _observe(template, truth, camera)
+    obs = observe(template, truth, camera)
     result = sft.fit(obs, template, method="convex-sft")
     assert result, result.message
     err = float((result.vertices - truth).norm(dim=-1).mean())
@@ -74,8 +67,8 @@ def test_convex_sft_on_a_bent_sheet(template, camera):
     assert result.info["mode"] == "rgbd" and result.info["matches"] >= 15
 
 
-def test_monocular_mode_without_depth(template, camera):
-    obs = _observe(template, template.verts, camera, depth=False)
+def test_monocular_mode_without_depth(template, camera, observe):
+    obs = observe(template, template.verts, camera, depth=False)
     result = sft.fit(obs, template, method="convex-sft")
     assert result and result.info["mode"] == "monocular" and "monocular" in result.message
     # monocular depth is only held by inextensibility and tautness: looser than with depth
@@ -84,21 +77,21 @@ def test_monocular_mode_without_depth(template, camera):
     assert not refused and "depth" in refused.message
 
 
-def test_fails_on_a_plain_texture(camera):
+def test_fails_on_a_plain_texture(camera, observe):
     plain = sft.Template.grid(2.0, 3.0, 9, 13, texture="plain", texture_px_per_unit=64)
-    result = sft.fit(_observe(plain, plain.verts, camera), plain, method="convex-sft")
+    result = sft.fit(observe(plain, plain.verts, camera), plain, method="convex-sft")
     assert not result and "too few texture matches" in result.message
     assert torch.equal(result.vertices, plain.verts)
 
 
-def test_bad_mode(template, camera):
+def test_bad_mode(template, camera, observe):
     with pytest.raises(ValueError, match="mode must be one of"):
-        sft.fit(_observe(template, template.verts, camera), template, method="convex-sft", mode="stereo")
+        sft.fit(observe(template, template.verts, camera), template, method="convex-sft", mode="stereo")
 
 
-def test_solver_failure_is_reported(template, camera, monkeypatch):
+def test_solver_failure_is_reported(template, camera, monkeypatch, observe):
     import sft.classical.convex as convex
 
     monkeypatch.setattr(convex, "solve_convex_sft", lambda *a, **k: (None, {"status": "infeasible"}))
-    result = sft.fit(_observe(template, template.verts, camera), template, method="convex-sft")
+    result = sft.fit(observe(template, template.verts, camera), template, method="convex-sft")
     assert not result and "infeasible" in result.message

@@ -8,12 +8,6 @@ import torch
 
 import sft
 from sft.classical.matching import texture_matches, uv_to_surface
-from sft.render import render_template
-
-
-def _observe(template, verts, camera):
-    r = render_template(template, camera, verts)
-    return sft.Observation(rgb=r.rgb[0], depth=r.depth[0], normals=r.normals[0], mask=r.mask[0], camera=camera)
 
 
 @pytest.fixture(scope="module")
@@ -59,10 +53,10 @@ def _reprojection(matches, template, verts, camera):
     return np.linalg.norm(px - matches.pixels, axis=1)
 
 
-def test_matches_on_a_textured_render(textured, camera):
+def test_matches_on_a_textured_render(textured, camera, observe):
     truth = textured.verts.clone()
     truth[:, 2] = 0.2 * torch.sin(1.5 * truth[:, 0]) + 0.2
-    obs = _observe(textured, truth, camera)
+    obs = observe(textured, truth, camera)
     m = texture_matches(obs, textured)
     assert len(m) >= 15, m.counts
     err = _reprojection(m, textured, truth, camera)
@@ -71,20 +65,20 @@ def test_matches_on_a_textured_render(textured, camera):
     assert m.mirrored[err < 1.5].mean() < 0.1  # the front shows the texture as it is
 
 
-def test_matches_on_the_mirrored_back(textured, camera):
+def test_matches_on_the_mirrored_back(textured, camera, observe):
     a = math.pi  # turned face down about the y axis: the camera sees the back, mirrored
     rot = torch.tensor([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0], [-math.sin(a), 0.0, math.cos(a)]])
     truth = textured.verts @ rot.T + torch.tensor([0.0, 0.0, 0.1])
-    obs = _observe(textured, truth, camera)
+    obs = observe(textured, truth, camera)
     m = texture_matches(obs, textured)
     good = _reprojection(m, textured, truth, camera) < 1.5
     assert good.sum() >= 15 and m.mirrored[good].mean() > 0.9, m.counts
     assert good.sum() > len(texture_matches(obs, textured, mirrored=False))
 
 
-def test_plain_texture_has_no_matches(camera):
+def test_plain_texture_has_no_matches(camera, observe):
     plain = sft.Template.grid(2.0, 3.0, 9, 13, texture="plain", texture_px_per_unit=64)
-    m = texture_matches(_observe(plain, plain.verts, camera), plain)
+    m = texture_matches(observe(plain, plain.verts, camera), plain)
     assert len(m) == 0 and m.counts["texture_keypoints"] == 0
 
 

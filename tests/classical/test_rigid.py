@@ -7,12 +7,6 @@ import torch
 
 import sft
 from sft.classical.pointcloud import observed_points
-from sft.render import render_template
-
-
-def _observe(template, verts, camera):
-    r = render_template(template, camera, verts)
-    return sft.Observation(rgb=r.rgb[0], depth=r.depth[0], normals=r.normals[0], mask=r.mask[0], camera=camera)
 
 
 def _moved(template, angle_deg, shift):
@@ -27,20 +21,20 @@ def camera():
 
 
 @pytest.mark.parametrize("angle", [25.0, 160.0, -70.0])
-def test_template_placement_recovers_a_rigid_pose(camera, angle):
+def test_template_placement_recovers_a_rigid_pose(camera, angle, observe):
     template = sft.Template.grid(2.0, 3.0, 9, 13, texture_px_per_unit=64)
     truth = _moved(template, angle, (0.3, -0.2))
-    result = sft.fit(_observe(template, truth, camera), template, method="template")
+    result = sft.fit(observe(template, truth, camera), template, method="template")
     err = (result.vertices - truth).norm(dim=-1).mean()
     assert float(err) < 0.08  # a pixel covers about 0.065 units at this distance
 
 
-def test_rigid_icp_recovers_a_lifted_tilted_sheet(camera):
+def test_rigid_icp_recovers_a_lifted_tilted_sheet(camera, observe):
     template = sft.Template.grid(2.0, 3.0, 9, 13, texture_px_per_unit=64)
     a = math.radians(12.0)  # tilted about x and lifted: the flat placement alone cannot match it
     tilt = torch.tensor([[1.0, 0.0, 0.0], [0.0, math.cos(a), -math.sin(a)], [0.0, math.sin(a), math.cos(a)]])
     truth = _moved(template, 40.0, (0.1, 0.2)) @ tilt.T + torch.tensor([0.0, 0.0, 0.4])
-    obs = _observe(template, truth, camera)
+    obs = observe(template, truth, camera)
     flat = sft.fit(obs, template, method="template")
     icp = sft.fit(obs, template, method="rigid-icp")
     err_flat = float((flat.vertices - truth).norm(dim=-1).mean())
@@ -48,9 +42,9 @@ def test_rigid_icp_recovers_a_lifted_tilted_sheet(camera):
     assert icp.success and err_icp < 0.1 and err_icp < 0.5 * err_flat
 
 
-def test_rigid_icp_needs_depth(camera):
+def test_rigid_icp_needs_depth(camera, observe):
     template = sft.Template.grid(2.0, 3.0, 5, 7, texture_px_per_unit=16)
-    obs = _observe(template, template.verts, camera)
+    obs = observe(template, template.verts, camera)
     no_depth = sft.Observation(rgb=obs.rgb, depth=torch.zeros_like(obs.depth), normals=obs.normals, mask=obs.mask, camera=camera)
     result = sft.fit(no_depth, template, method="rigid-icp")
     assert not result and "too few observed points" in result.message
@@ -59,19 +53,19 @@ def test_rigid_icp_needs_depth(camera):
     assert float((placed.vertices - template.verts).norm(dim=-1).mean()) < 0.1
 
 
-def test_empty_mask(camera):
+def test_empty_mask(camera, observe):
     template = sft.Template.grid(2.0, 3.0, 5, 7, texture_px_per_unit=16)
-    obs = _observe(template, template.verts, camera)
+    obs = observe(template, template.verts, camera)
     empty = sft.Observation(rgb=obs.rgb, depth=torch.zeros_like(obs.depth), normals=obs.normals,
                             mask=torch.zeros_like(obs.mask), camera=camera)
     with pytest.raises(ValueError, match="mask is empty"):
         sft.fit(empty, template, method="template")
 
 
-def test_observed_points(camera):
+def test_observed_points(camera, observe):
     template = sft.Template.grid(2.0, 3.0, 5, 7, texture_px_per_unit=16)
     truth = template.verts + torch.tensor([0.0, 0.0, 0.25])
-    pts = observed_points(_observe(template, truth, camera))
+    pts = observed_points(observe(template, truth, camera))
     assert len(pts) > 500
     assert torch.allclose(pts.points[:, 2], torch.tensor(0.25), atol=1e-4)  # on the lifted plane
     assert (pts.normals[:, 2].abs() > 0.999).all()
