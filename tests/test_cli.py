@@ -66,7 +66,7 @@ def test_list_methods():
 
 @pytest.mark.parametrize("args, message", [
     (["fit", "NOPE"], "NOPE: no such observation folder"),
-    (["fit"], "give either OBS_DIR or --example"),
+    (["fit"], "give OBS_DIR, --example NAME, or --rgb/--depth/--intrinsics"),
     (["fit", "--example", "towel", "--method", "magic"], "unknown method 'magic'"),
     (["render", "missing.obj", "--camera", "c.json", "--out", "o"], "missing.obj: no such mesh file"),
 ])

@@ -6,11 +6,12 @@ from pathlib import Path
 
 __all__ = ["EXAMPLES", "example_path"]
 
-EXAMPLES = ("towel",)
+EXAMPLES = ("towel", "towel-sensor")
 
 
 def example_path(name: str = "towel") -> Path:
-    """Folder of a bundled observation (with ``gt_mesh.obj``, the true shape)."""
+    """Folder of a bundled example: ``towel`` is an observation folder (with ``gt_mesh.obj``, the
+    true shape); ``towel-sensor`` a camera's raw files (``truth.json`` holds the truth)."""
     if name not in EXAMPLES:
         raise ValueError(f"unknown example {name!r}; available: {', '.join(EXAMPLES)}")
     return Path(__file__).resolve().parent / name

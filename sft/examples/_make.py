@@ -3,6 +3,13 @@
 ``towel``: the default 4 x 6 textured template, its far end rolled isometrically over a cylinder
 (so part of the cloth hides under the curl), turned and shifted on the table, seen obliquely by a
 128 x 128 camera. The true mesh is saved as ``gt_mesh.obj`` beside the observation.
+
+``towel-sensor``: the same towel as a 0.4 x 0.6 m cloth (0.1 m per template unit) through the
+simulated depth sensor (:mod:`sft.rgbd.sensor`: depth noise growing with distance, millimetre
+quantization, holes at grazing angles, flying pixels at edges, a wooden table and a red box in
+view) at 320 x 240: ``rgb.png``, a 16-bit ``depth.png`` in millimetres and Open3D's
+``intrinsics.json``, no pose, no mask; ``truth.json`` holds the true camera pose and vertices
+(metres) for tests.
 """
 
 from __future__ import annotations
@@ -16,7 +23,7 @@ from sft.camera import Camera
 from sft.render.observe import render_observation
 from sft.template import Template
 
-__all__ = ["make_towel", "rolled_towel"]
+__all__ = ["make_towel", "make_towel_sensor", "rolled_towel"]
 
 
 def rolled_towel(template: Template, *, start: float = 0.5, radius: float = 1.0, angle_deg: float = 20.0,
@@ -42,5 +49,17 @@ def make_towel(out: Path) -> None:
     template.save(out / "gt_mesh.obj", verts=verts)
 
 
+def make_towel_sensor(out: Path) -> None:
+    from sft.rgbd.sensor import render_sensor_view, save_sensor_view
+
+    template = Template.grid()
+    verts = rolled_towel(template)
+    camera = Camera.look_at(eye=(0.8, -6.5, 8.0), target=(0.0, 0.3, 0.5), width=320, height=240, fov_deg=60.0)
+    view = render_sensor_view(template, verts, camera, metres_per_unit=0.1, seed=0)
+    save_sensor_view(view, out, overwrite=True)
+
+
 if __name__ == "__main__":
-    make_towel(Path(__file__).resolve().parent / "towel")
+    here = Path(__file__).resolve().parent
+    make_towel(here / "towel")
+    make_towel_sensor(here / "towel-sensor")

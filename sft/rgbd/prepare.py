@@ -1,0 +1,127 @@
+"""From a camera's RGB-D frame to an :class:`~sft.Observation` the methods can fit.
+
+Cleaning (:mod:`sft.rgbd.clean`), scene analysis (:mod:`sft.rgbd.scene`), the unit change from metres
+to template units (the given or estimated scale), and a square crop around the cloth resized to the
+working size (128 x 128 by default: what the shipped DeformNet was trained at, and what keeps the
+differentiable refinement fast). The depth and colour outside the cloth are cleared, as in the
+synthetic training data; normals come from the depth with kornia inside an eroded mask.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from sft.camera import Camera
+from sft.errors import InputError
+from sft.observation import Observation, normals_from_depth
+from sft.rgbd.clean import clean_depth
+from sft.rgbd.io import RGBD
+from sft.rgbd.scene import Scene, _template_area, analyse_scene
+from sft.template import Template
+
+__all__ = ["Prepared", "prepare_rgbd", "crop_square"]
+
+
+@dataclass
+class Prepared:
+    """An observation ready to fit, and how it was made.
+
+    Attributes:
+        observation: in template units, world frame = the table frame found.
+        metres_per_unit: multiply template-unit lengths by this to get metres.
+        scene: the scene analysis (metres, the full image).
+        info: what each step did, for result.json.
+    """
+
+    observation: Observation
+    metres_per_unit: float
+    scene: Scene
+    info: dict = field(default_factory=dict)
+
+
+def crop_square(mask: np.ndarray, margin: float = 0.15) -> tuple[int, int, int]:
+    """(x0, y0, side) of a square around ``mask``'s bounding box, ``margin`` of its side added on
+    each side. It may extend past the image (padded when cropping)."""
+    ys, xs = np.nonzero(mask)
+    x_lo, x_hi, y_lo, y_hi = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+    side = int(math.ceil(max(x_hi - x_lo, y_hi - y_lo) * (1 + 2 * margin)))
+    cx, cy = (x_lo + x_hi) / 2.0, (y_lo + y_hi) / 2.0
+    return int(round(cx - side / 2.0)), int(round(cy - side / 2.0)), max(side, 2)
+
+
+def _crop(image: np.ndarray, x0: int, y0: int, side: int, size: int, interpolation: int) -> np.ndarray:
+    h, w = image.shape[:2]
+    pad = max(0, -x0, -y0, x0 + side - w, y0 + side - h)
+    if pad:
+        image = cv2.copyMakeBorder(image, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)
+    patch = image[y0 + pad:y0 + pad + side, x0 + pad:x0 + pad + side]
+    return cv2.resize(patch, (size, size), interpolation=interpolation)
+
+
+def prepare_rgbd(
+    frame: RGBD,
+    template: Template,
+    *,
+    metres_per_unit: float | None = 1.0,
+    fit_scale: bool = False,
+    clean: bool = True,
+    working_size: int | None = 128,
+    seed: int = 0,
+) -> Prepared:
+    """Clean, segment, rescale and crop one frame.
+
+    Args:
+        metres_per_unit: the template's scale (1 for a metric template); ignored with ``fit_scale``.
+        fit_scale: estimate the scale from the cloth's visible area (a lower bound when it folds
+            over itself: hidden layers are not seen).
+        working_size: side of the square crop around the cloth; ``None`` keeps the full image.
+
+    Raises:
+        InputError: see :func:`sft.rgbd.scene.analyse_scene`.
+    """
+    if not fit_scale and not (metres_per_unit and metres_per_unit > 0):
+        raise ValueError(f"metres_per_unit must be positive (or fit_scale=True), got {metres_per_unit}")
+    if working_size is not None and int(working_size) < 16:
+        raise ValueError(f"working_size must be at least 16 pixels, got {working_size}")
+    depth = clean_depth(frame.depth) if clean else frame.depth
+    scene = analyse_scene(frame.rgb, depth, frame.camera, template, metres_per_unit=None if fit_scale else metres_per_unit, seed=seed)
+    if fit_scale:
+        metres_per_unit = math.sqrt(scene.visible_area / _template_area(template))
+    mpu = float(metres_per_unit)
+    mask = scene.mask
+    rgb = np.where(mask[..., None], frame.rgb, 0).astype(np.uint8)
+    d = np.where(mask, depth, 0.0).astype(np.float32) / mpu
+    k = frame.camera.intrinsics[0].double().clone()
+    info = {"metres_per_unit": mpu, "scale_fitted": bool(fit_scale), "cleaned": bool(clean), "scene": scene.info}
+    if working_size is not None:
+        size = int(working_size)
+        x0, y0, side = crop_square(mask)
+        f = size / side
+        rgb = _crop(rgb, x0, y0, side, size, cv2.INTER_AREA)
+        # Depth and mask by nearest neighbour: averaging across the cloth's edge would invent depths.
+        d = _crop(d, x0, y0, side, size, cv2.INTER_NEAREST)
+        mask = _crop(mask.astype(np.uint8), x0, y0, side, size, cv2.INTER_NEAREST).astype(bool)
+        rgb = np.where(mask[..., None], rgb, 0).astype(np.uint8)  # area averaging bled colour over the edge
+        # cv2.resize maps pixel centres: x' = (x - x0 + 0.5) f - 0.5.
+        k[0, 0], k[1, 1] = k[0, 0] * f, k[1, 1] * f
+        k[0, 2], k[1, 2] = (k[0, 2] - x0 + 0.5) * f - 0.5, (k[1, 2] - y0 + 0.5) * f - 0.5
+        width = height = size
+        info["crop"] = {"x0": x0, "y0": y0, "side": side, "size": size}
+    else:
+        height, width = d.shape
+    w2c = torch.from_numpy(scene.world_to_camera.copy())
+    w2c[:3, 3] /= mpu
+    camera = Camera(k.float(), w2c.float(), width=width, height=height)
+    depth_t = torch.from_numpy(np.ascontiguousarray(d))[None]
+    rgb_t = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / 255.0
+    mask_t = torch.from_numpy(mask)[None]
+    if not mask_t.any():
+        raise InputError("the cloth mask is empty after cropping")
+    normals = normals_from_depth(depth_t[None], camera)[0]
+    obs = Observation(rgb=rgb_t, depth=depth_t, normals=normals, mask=mask_t, camera=camera)
+    return Prepared(observation=obs, metres_per_unit=mpu, scene=scene, info=info)

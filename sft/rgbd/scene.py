@@ -1,0 +1,278 @@
+"""Scene understanding for a cloth on a table, seen by a camera whose pose is unknown.
+
+1. The table: the dominant plane of the depth's point cloud (Open3D ``segment_plane``, RANSAC).
+2. Cloth seeds: the points above the plane, clustered (Open3D ``cluster_dbscan``); a cluster whose
+   colours match the template's texture (hue-saturation histograms, OpenCV) seeds the cloth; others
+   (a cup, a box, a hand) are kept out.
+3. The mask: OpenCV GrabCut grows the seeds over the parts of the cloth that lie flat on the table,
+   where depth alone cannot tell cloth from table, and cuts the rest. Connected pieces of a size
+   comparable to the largest are separate cloths: more than one is refused.
+4. The world frame: z along the table normal (towards the camera), the origin under the cloth's
+   centroid, y along the cloth footprint's longer axis (the template's longer side is y): the
+   in-plane pose the methods start from.
+5. The scale: the visible surface area of the cloth (the depth triangulated inside the mask) against
+   the template's area. It is a lower bound when the cloth folds over itself.
+
+All lengths are metres (the depth's unit); thresholds are relative to the median depth so that they
+hold from 0.3 m to a few metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from sft._open3d import o3d
+from sft.camera import Camera
+from sft.errors import InputError
+from sft.template import Template
+
+__all__ = ["Scene", "analyse_scene", "fit_table_plane", "visible_area", "texture_similarity"]
+
+
+@dataclass
+class Scene:
+    """What :func:`analyse_scene` found.
+
+    Attributes:
+        plane: (4,) ``n . p + d = 0`` in the camera frame, unit ``n`` towards the camera.
+        world_to_camera: (4, 4) table frame (z = 0 the table, z up) -> camera frame, metres.
+        mask: (H, W) bool, the cloth.
+        heights: (H, W) height above the table (0 where depth is invalid).
+        visible_area: the cloth's visible surface area, square metres.
+        info: counts and thresholds, for result.json.
+    """
+
+    plane: np.ndarray
+    world_to_camera: np.ndarray
+    mask: np.ndarray
+    heights: np.ndarray
+    visible_area: float
+    info: dict = field(default_factory=dict)
+
+
+def _camera_points(depth: np.ndarray, camera: Camera) -> np.ndarray:
+    k = camera.intrinsics[0].double().numpy()
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w]
+    z = depth.astype(np.float64)
+    return np.stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z], -1)
+
+
+def fit_table_plane(points: np.ndarray, *, distance: float, iterations: int = 1000, seed: int = 0,
+                    min_fraction: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
+    """RANSAC plane of (N, 3) points (Open3D); returns the plane (4,) oriented towards the origin
+    (the camera) and the inlier mask (N,).
+
+    Raises:
+        InputError: fewer than ``min_fraction`` of the points lie on the best plane.
+    """
+    if len(points) < 3:
+        raise InputError("no table plane found: fewer than 3 valid depth points")
+    o3d.utility.random.seed(seed)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    plane, inliers = pcd.segment_plane(distance_threshold=float(distance), ransac_n=3, num_iterations=iterations)
+    plane = np.asarray(plane, dtype=np.float64)
+    plane /= np.linalg.norm(plane[:3])
+    if plane[3] < 0:  # the camera (origin) must be on the positive side
+        plane = -plane
+    mask = np.zeros(len(points), bool)
+    mask[np.asarray(inliers, dtype=np.int64)] = True
+    if mask.mean() < min_fraction:
+        raise InputError(f"no table plane found: the best plane holds {100 * mask.mean():.1f}% of the valid depth "
+                         f"(at least {100 * min_fraction:.0f}% expected); is the table in view?")
+    return plane, mask
+
+
+def _hs_histogram(rgb: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    m = None if mask is None else mask.astype(np.uint8)
+    hist = cv2.calcHist([hsv], [0, 1], m, [30, 32], [0, 180, 0, 256])
+    return cv2.normalize(hist, hist, 1.0, 0.0, cv2.NORM_L1)
+
+
+def texture_similarity(rgb: np.ndarray, mask: np.ndarray, template: Template) -> float:
+    """Bhattacharyya distance (0 = same, 1 = disjoint) between the hue-saturation histograms of the
+    masked pixels and of the template's texture."""
+    tex = np.ascontiguousarray(template.texture.numpy())
+    return float(cv2.compareHist(_hs_histogram(rgb, mask), _hs_histogram(tex), cv2.HISTCMP_BHATTACHARYYA))
+
+
+def visible_area(points: np.ndarray, mask: np.ndarray, *, stride: int = 1, max_edge: float = 0.05) -> float:
+    """Surface area of the depth triangulated on a ``stride``-pixel grid inside ``mask`` (two
+    triangles per grid cell whose four corners are in the mask), skipping cells that straddle a
+    depth edge (an edge longer than ``max_edge`` per pixel of stride), scaled up by the mask pixels the cells leave out
+    (the border strip and the cells skipped)."""
+    p = points[::stride, ::stride]
+    m = mask[::stride, ::stride] & (p[..., 2] > 0)
+    a, b, c, d = p[:-1, :-1], p[:-1, 1:], p[1:, :-1], p[1:, 1:]
+    ok = m[:-1, :-1] & m[:-1, 1:] & m[1:, :-1] & m[1:, 1:]
+    edges = np.stack([np.linalg.norm(x - y, axis=-1) for x, y in ((a, b), (a, c), (b, d), (c, d), (b, c))])
+    ok &= edges.max(0) < max_edge * stride
+    area = 0.5 * (np.linalg.norm(np.cross(b - a, c - a), axis=-1) + np.linalg.norm(np.cross(d - b, c - b), axis=-1))
+    if not ok.any():
+        return 0.0
+    # The cells miss a strip along the mask's border: scale by the pixels the cells stand for.
+    covered = ok.sum() * stride * stride
+    pixels = (mask & (points[..., 2] > 0)).sum()
+    return float(area[ok].sum() * max(1.0, pixels / covered))
+
+
+def analyse_scene(
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    camera: Camera,
+    template: Template,
+    *,
+    metres_per_unit: float | None = None,
+    plane_distance: float = 0.01,
+    cluster_eps: float = 0.02,
+    texture_threshold: float = 0.6,
+    seed: int = 0,
+) -> Scene:
+    """Table plane, cloth mask and world frame of one registered RGB-D frame.
+
+    Args:
+        rgb: (H, W, 3) uint8. depth: (H, W) metres, 0 = invalid. camera: the colour camera.
+        template: the cloth (its texture identifies the cloth among the objects on the table; its
+            area, with ``metres_per_unit``, bounds the cloth's size).
+        metres_per_unit: the template's scale when known; clusters far too small or too large for
+            it are not the cloth. ``None``: the size is not used (``--fit-scale``).
+        plane_distance, cluster_eps: RANSAC inlier distance and DBSCAN radius, as fractions of the
+            median depth.
+        texture_threshold: a cluster whose histogram distance to the texture is above this is not
+            cloth (used only when several clusters compete).
+
+    Raises:
+        InputError: no valid depth, no table plane, no cloth found, several cloths in view.
+    """
+    h, w = depth.shape
+    valid = depth > 0
+    if valid.sum() < 100:
+        raise InputError(f"depth has only {int(valid.sum())} valid pixels; nothing to analyse")
+    z_med = float(np.median(depth[valid]))
+    pts = _camera_points(depth, camera)
+    # RANSAC and DBSCAN on at most ~40k points: subsample the pixel grid.
+    stride = max(1, int(np.ceil(np.sqrt(valid.sum() / 40000.0))))
+    sub = np.zeros_like(valid)
+    sub[::stride, ::stride] = True
+    plane, _ = fit_table_plane(pts[valid & sub], distance=plane_distance * z_med, seed=seed)
+    heights = np.where(valid, pts @ plane[:3] + plane[3], 0.0)
+    above = valid & (heights > plane_distance * z_med)
+    info: dict = {"median_depth_m": z_med, "plane": plane.tolist(), "table_fraction": float((valid & (np.abs(heights) <= plane_distance * z_med)).sum() / valid.sum())}
+
+    # --- clusters above the table
+    seeds = np.zeros((h, w), bool)
+    avoid = np.zeros((h, w), bool)
+    clusters = []
+    cand = above & sub
+    if cand.sum() >= 10:
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[cand]))
+        labels = np.asarray(pcd.cluster_dbscan(eps=cluster_eps * z_med, min_points=8))
+        if labels.max() >= 0:
+            from scipy.spatial import cKDTree
+
+            keep = labels >= 0
+            tree = cKDTree(pts[cand][keep])
+            dist, idx = tree.query(pts[above], distance_upper_bound=cluster_eps * z_med)
+            full = np.full(int(above.sum()), -1)
+            hit = np.isfinite(dist)
+            full[hit] = labels[keep][idx[hit]]
+            label_image = np.full((h, w), -1)
+            label_image[above] = full
+            min_pixels = max(30, int(0.001 * h * w))
+            for lab in range(labels.max() + 1):
+                m = label_image == lab
+                if m.sum() < min_pixels:
+                    continue
+                clusters.append({"mask": m, "pixels": int(m.sum()), "texture_distance": texture_similarity(rgb, m, template),
+                                 "max_height": float(heights[m].max())})
+    if clusters:
+        best = min(c["texture_distance"] for c in clusters)
+        for c in clusters:
+            # Small pieces of cloth have noisy histograms: accept those close to the best match too,
+            # but never one whose colours share almost nothing with the texture.
+            c["cloth"] = c["texture_distance"] <= min(0.9, max(texture_threshold, best + 0.15))
+            (seeds if c["cloth"] else avoid)[c["mask"]] = True
+    info["clusters"] = [{k: v for k, v in c.items() if k != "mask"} for c in clusters]
+
+    # --- grow the seeds with GrabCut (colour models of cloth and table), near the table only
+    gc = np.full((h, w), cv2.GC_PR_BGD, np.uint8)
+    near_table = valid & (np.abs(heights) <= plane_distance * z_med)
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    bins = (hsv[..., 0].astype(np.int64) * 30 // 180, hsv[..., 1].astype(np.int64) * 32 // 256)
+    likeness = _hs_histogram(np.ascontiguousarray(template.texture.numpy()))[bins]
+    base = _hs_histogram(rgb, valid)[bins]
+    ratio = likeness / np.maximum(base, 1e-9)  # p(colour | cloth) / p(colour | image)
+    gc[near_table & (ratio > 2.0)] = cv2.GC_PR_FGD
+    gc[seeds] = cv2.GC_FGD
+    gc[avoid] = cv2.GC_BGD
+    gc[valid & (heights < -3 * plane_distance * z_med)] = cv2.GC_BGD  # below the table: not on it
+    if not (gc == cv2.GC_FGD).any() and not (gc == cv2.GC_PR_FGD).any():
+        raise InputError("no cloth found: nothing stands above the table plane and no pixel has the template's colours")
+    if (gc == cv2.GC_FGD).sum() + (gc == cv2.GC_PR_FGD).sum() > 0.9 * h * w:
+        raise InputError("the cloth would cover the whole image: no table or background to tell it from")
+    if not ((gc == cv2.GC_BGD) | (gc == cv2.GC_PR_BGD)).any():
+        raise InputError("no background pixels: the mask would cover the whole image")
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    cv2.setRNGSeed(seed)
+    cv2.grabCut(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), gc, None, bgd, fgd, 4, cv2.GC_INIT_WITH_MASK)
+    mask = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, kernel).astype(bool)
+
+    # --- one cloth: the largest piece, unless another of comparable size competes
+    count, labels_cc, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if count <= 1:
+        raise InputError("no cloth found: the segmentation came out empty")
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    order = np.argsort(-areas)
+    big = [int(i) + 1 for i in order if areas[i] >= 0.3 * areas[order[0]]]
+    info["pieces"] = [int(a) for a in areas[order[:5]]]
+    if len(big) > 1:
+        raise InputError(f"several cloths in view: {len(big)} separate pieces of {', '.join(str(int(areas[i - 1])) for i in big)} "
+                         "pixels; crop the images to one cloth")
+    mask = labels_cc == big[0]
+    if mask.all():
+        raise InputError("the cloth mask covers the whole image")
+    if (mask & valid).sum() < 50:
+        raise InputError("no cloth found: the cloth mask holds fewer than 50 pixels with depth")
+
+    # --- the world frame: z up from the table, y along the footprint's longer axis
+    cloth_pts = pts[mask & valid]
+    n = plane[:3]
+    centroid = cloth_pts.mean(0)
+    origin = centroid - (centroid @ n + plane[3]) * n
+    flat = cloth_pts - np.outer(cloth_pts @ n + plane[3], n) - origin
+    ex = np.array([1.0, 0.0, 0.0]) - n[0] * n
+    ex /= np.linalg.norm(ex)
+    ey = np.cross(n, ex)
+    uv = np.stack([flat @ ex, flat @ ey], 1)
+    evals, evecs = np.linalg.eigh(np.cov(uv.T))
+    major = evecs[:, 1]  # longer axis -> world y
+    y_axis = major[0] * ex + major[1] * ey
+    x_axis = np.cross(y_axis, n)
+    if x_axis @ np.array([1.0, 0.0, 0.0]) < 0:  # deterministic sign: world x roughly along image x
+        x_axis, y_axis = -x_axis, -y_axis
+    table_to_camera = np.eye(4)
+    table_to_camera[:3, 0], table_to_camera[:3, 1], table_to_camera[:3, 2], table_to_camera[:3, 3] = x_axis, y_axis, n, origin
+    fx = float(camera.intrinsics[0, 0, 0])
+    cell = max(1, int(round(0.01 * fx)))  # grid cells of about 1% of the depth: above the noise
+    area = visible_area(pts, mask & valid, stride=cell, max_edge=0.05 * z_med / cell)
+    info.update({"mask_pixels": int(mask.sum()), "footprint_extent_m": (2 * np.sqrt(np.maximum(evals, 0)) * np.sqrt(3)).tolist(),
+                 "visible_area_m2": area})
+    if metres_per_unit is not None:
+        t_area = _template_area(template) * metres_per_unit**2
+        info["template_area_m2"] = t_area
+        if not 0.05 * t_area <= area <= 2.0 * t_area:
+            raise InputError(f"the cloth in view has {area:.4g} m^2 of visible surface but the template covers {t_area:.4g} m^2 "
+                             f"at {metres_per_unit:g} m per unit: give a template of the cloth's size (`sft template grid`), "
+                             "its scale (--scale), or --fit-scale")
+    return Scene(plane=plane, world_to_camera=table_to_camera, mask=mask, heights=heights, visible_area=area, info=info)
+
+
+def _template_area(template: Template) -> float:
+    v, f = template.verts.double(), template.faces
+    return float(0.5 * np.linalg.norm(np.cross((v[f[:, 1]] - v[f[:, 0]]).numpy(), (v[f[:, 2]] - v[f[:, 0]]).numpy()), axis=-1).sum())

@@ -1,0 +1,158 @@
+"""Scene analysis and preparation of raw RGB-D frames (sft.rgbd.scene, sft.rgbd.prepare), on frames
+from the simulated sensor, whose truth (labels, pose, scale) is known."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import sft
+from sft.camera import Camera
+from sft.errors import InputError
+from sft.examples._make import rolled_towel
+from sft.rgbd.io import RGBD
+from sft.rgbd.prepare import crop_square, prepare_rgbd
+from sft.rgbd.scene import analyse_scene, fit_table_plane, visible_area
+from sft.rgbd.sensor import render_sensor_view
+
+MPU = 0.1
+
+
+@pytest.fixture(scope="module")
+def template() -> sft.Template:
+    return sft.Template.grid(4.0, 6.0, 11, 16)
+
+
+def _camera(width=200, height=150, eye=(0.8, -6.5, 8.0), fov=60.0):
+    return Camera.look_at(eye=eye, target=(0.0, 0.3, 0.3), width=width, height=height, fov_deg=fov)
+
+
+def _frame(view) -> RGBD:
+    h, w = view.depth.shape
+    cam = Camera(torch.from_numpy(view.intrinsics).float(), None, width=w, height=h)
+    return RGBD(rgb=view.rgb, depth=view.depth.astype(np.float32) / view.depth_scale, camera=cam)
+
+
+def _iou(a, b) -> float:
+    return float((a & b).sum() / (a | b).sum())
+
+
+@pytest.fixture(scope="module")
+def rolled(template):
+    verts = rolled_towel(template)
+    return verts, render_sensor_view(template, verts, _camera(), metres_per_unit=MPU, seed=1)
+
+
+def test_scene_of_a_rolled_towel_beside_a_box(template, rolled):
+    verts, view = rolled
+    scene = analyse_scene(view.rgb, _frame(view).depth, _frame(view).camera, template, metres_per_unit=MPU)
+    assert _iou(scene.mask, view.cloth_mask) > 0.95
+    assert not (scene.mask & (view.labels == 3)).any()  # the box is not cloth
+    # The table plane: its normal is the true world z axis seen from the camera, up to a degree.
+    true_up = view.world_to_camera[:3, 2]
+    assert math.degrees(math.acos(min(1.0, float(scene.plane[:3] @ true_up)))) < 1.0
+    # Cloth points are on or above the table in the frame found.
+    assert np.percentile(scene.heights[scene.mask & (view.depth > 0)], 5) > -0.01
+    # The frame is rigid and its z axis is the plane normal.
+    r = scene.world_to_camera[:3, :3]
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-9)
+    np.testing.assert_allclose(r[:, 2], scene.plane[:3], atol=1e-9)
+
+
+def test_flat_cloth_needs_colour_not_depth(template):
+    """A cloth lying flat is level with the table: only its colours tell it apart (a brown patch of
+    this texture next to the wooden table is where the two are confused)."""
+    view = render_sensor_view(template, template.verts, _camera(), metres_per_unit=MPU, seed=2)
+    frame = _frame(view)
+    scene = analyse_scene(view.rgb, frame.depth, frame.camera, template, metres_per_unit=MPU)
+    assert _iou(scene.mask, view.cloth_mask) > 0.9
+    assert not (scene.mask & ~view.cloth_mask).any()
+    # Flat and fully visible: the visible area is the template's, less what the mask missed.
+    found = scene.mask.sum() / view.cloth_mask.sum()
+    assert scene.visible_area == pytest.approx(24.0 * MPU**2 * found, rel=0.03)
+    # The in-plane pose: world y lies along the cloth's longer side (template y), up to sign.
+    true_y = view.world_to_camera[:3, 1]
+    assert abs(float(scene.world_to_camera[:3, 1] @ true_y)) > math.cos(math.radians(3.0))
+
+
+def test_prepare_fits_scale_and_crops(template):
+    view = render_sensor_view(template, template.verts, _camera(), metres_per_unit=MPU, seed=3)
+    prepared = prepare_rgbd(_frame(view), template, fit_scale=True, working_size=96)
+    assert prepared.metres_per_unit == pytest.approx(MPU, rel=0.03)
+    obs = prepared.observation
+    assert (obs.width, obs.height) == (96, 96) and obs.mask.any()
+    assert (obs.depth[~obs.mask] == 0).all() and (obs.rgb[:, ~obs.mask[0]] == 0).all()
+    # Back-projected cloth pixels lie on the table plane z = 0 of the frame found, in template units.
+    pts = obs.camera.depth_to_points(obs.depth[None])[0][obs.mask[0] & (obs.depth[0] > 0)]
+    assert pts[:, 2].abs().quantile(0.9) < 0.05
+    # And the cloth's extent is the template's (scale fitted): about 4 x 6 units.
+    spread = pts[:, :2] - pts[:, :2].mean(0)
+    evals = torch.linalg.eigvalsh(spread.T @ spread / len(spread))
+    np.testing.assert_allclose(torch.sqrt(12 * evals).numpy(), [4.0, 6.0], rtol=0.06)
+
+
+def test_wrong_scale_is_refused(template):
+    view = render_sensor_view(template, template.verts, _camera(), metres_per_unit=MPU, seed=3)
+    with pytest.raises(InputError, match="--fit-scale"):
+        prepare_rgbd(_frame(view), template, metres_per_unit=1.0)
+
+
+def test_several_cloths_are_refused(template):
+    v = template.verts
+    two = sft.Template(verts=torch.cat([v - torch.tensor([2.6, 0, 0]), v + torch.tensor([2.6, 0, 0])]),
+                       faces=torch.cat([template.faces, template.faces + len(v)]),
+                       uvs=torch.cat([template.uvs, template.uvs]), texture=template.texture)
+    view = render_sensor_view(two, two.verts, _camera(eye=(0.0, -5.0, 10.0)), metres_per_unit=MPU, distractor=False, seed=4)
+    with pytest.raises(InputError, match="several cloths"):
+        analyse_scene(view.rgb, _frame(view).depth, _frame(view).camera, template)
+
+
+def test_no_table_plane():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-1, 1, (2000, 3)) + np.array([0, 0, 3.0])  # a cloud with no plane in it
+    with pytest.raises(InputError, match="no table plane"):
+        fit_table_plane(pts, distance=0.005)
+
+
+def test_cloth_filling_the_image_is_refused(template):
+    # So close that the cloth covers every pixel: nothing to tell it from.
+    view = render_sensor_view(template, template.verts, Camera.look_at(eye=(0, 0, 2.0), target=(0, 0, 0), up=(0, 1, 0),
+                                                                    width=64, height=48, fov_deg=60.0),
+                              metres_per_unit=MPU, distractor=False, seed=5)
+    assert view.cloth_mask.all()
+    with pytest.raises(InputError, match="whole image|no cloth"):
+        analyse_scene(view.rgb, _frame(view).depth, _frame(view).camera, template)
+
+
+def _plane_points(f, z0, slope, h=80, w=80):
+    v, u = np.mgrid[0:h, 0:w]
+    x, y = (u - 39.5) / f, (v - 39.5) / f
+    z = z0 / (1.0 - slope * x)  # the plane Z = z0 + slope * X seen through the pixel rays
+    return np.stack([x * z, y * z, z], -1)
+
+
+def test_visible_area_analytic():
+    mask = np.zeros((80, 80), bool)
+    mask[20:60, 20:60] = True
+    # Fronto-parallel at z = 2, f = 100: each pixel is 0.02 x 0.02, the 40 x 40 patch 0.64.
+    flat = _plane_points(100.0, 2.0, 0.0)
+    assert visible_area(flat, mask) == pytest.approx(0.64, rel=1e-6)
+    assert visible_area(flat, mask, stride=3) == pytest.approx(0.64, rel=1e-6)
+    # Tilted by 60 degrees and seen from far (nearly orthographic): the area doubles.
+    tilted = _plane_points(5000.0, 100.0, math.tan(math.radians(60)))
+    footprint = (40 * 100.0 / 5000.0) ** 2
+    assert visible_area(tilted, mask, max_edge=1.0) == pytest.approx(2 * footprint, rel=0.03)
+    # A depth edge splits the patch: the cells across it are skipped, not counted as a wall.
+    step = flat.copy()
+    step[:, 40:] *= 2.0
+    assert visible_area(step, mask, max_edge=0.1) < 0.64 * 2.6
+
+
+def test_crop_square_contains_the_mask():
+    mask = np.zeros((50, 80), bool)
+    mask[10:20, 30:70] = True
+    x0, y0, side = crop_square(mask, margin=0.1)
+    assert side == 48 and x0 <= 30 and x0 + side >= 70 and y0 <= 10 and y0 + side >= 20
