@@ -12,6 +12,7 @@ from sft_cli.export_sample import export_sample_command
 from sft_cli.fit import fit_command
 from sft_cli.generate import generate_command
 from sft_cli.render import render_command
+from sft_cli.template import template_group
 from sft_cli.train import train_command
 
 __all__ = ["cli"]
@@ -53,6 +54,7 @@ cli.add_command(export_sample_command)
 cli.add_command(fit_command)
 cli.add_command(generate_command)
 cli.add_command(render_command)
+cli.add_command(template_group)
 cli.add_command(train_command)
 
 if __name__ == "__main__":  # pragma: no cover
