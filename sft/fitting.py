@@ -20,7 +20,7 @@ from sft.io import atomic_write_json
 from sft.observation import Observation
 from sft.template import Template
 
-__all__ = ["fit_folder", "library_versions", "comparison_figure", "loss_curve"]
+__all__ = ["fit_folder", "fit_rgbd", "write_results", "library_versions", "comparison_figure", "loss_curve"]
 
 RESULT_FILES = ("mesh.obj", "result.json", "comparison.png")
 
@@ -48,30 +48,11 @@ def fit_folder(
 ) -> str:
     """Load ``folder``, fit it with ``method`` and write the results to ``out``; returns a summary line."""
     out = Path(out)
-    if not overwrite and any((out / name).exists() for name in RESULT_FILES):
-        raise InputError(f"{out}: already holds fit results; pass --overwrite to replace them")
+    _refuse_overwrite(out, overwrite)
     obs = Observation.load(folder)
-    if template is None:
-        tmpl = Template.grid()
-    elif isinstance(template, Template):
-        tmpl = template
-    else:
-        tmpl = Template.load(template)
+    tmpl = _template(template)
     result = fit(obs, tmpl, method=method, **options)
-
-    out.mkdir(parents=True, exist_ok=True)
-    tmpl.save(out / "mesh.obj", verts=result.vertices.detach().cpu())
-    record = {
-        "method": method,
-        "options": {k: repr(v) for k, v in options.items()},
-        "success": result.success,
-        "message": result.message,
-        "info": result.info,
-        "observation": str(Path(folder).resolve()),
-        "template": tmpl.name,
-        "num_verts": tmpl.num_verts,
-        "versions": library_versions(),
-    }
+    record = {"observation": str(Path(folder).resolve())}
     gt_path = Path(folder) / "gt_mesh.obj"
     if gt_path.is_file():
         gt = Template.load(gt_path)
@@ -79,6 +60,111 @@ def fit_folder(
             err = (result.vertices.detach().cpu() - gt.verts).norm(dim=-1)
             record["mean_vertex_error"] = float(err.mean())
             record["mean_vertex_error_fraction"] = float(err.mean()) / tmpl.shorter_side
+    return write_results(out, obs, tmpl, result, method=method, options=options, record=record)
+
+
+def fit_rgbd(
+    rgb: str | os.PathLike,
+    depth: str | os.PathLike,
+    intrinsics: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    template: str | os.PathLike | Template | None = None,
+    method: str = "hybrid",
+    overwrite: bool = False,
+    depth_scale: float = 1000.0,
+    depth_intrinsics: str | os.PathLike | None = None,
+    depth_to_color: str | os.PathLike | None = None,
+    metres_per_unit: float | None = None,
+    fit_scale: bool = False,
+    clean: bool = True,
+    working_size: int | None = 128,
+    **options,
+) -> str:
+    """Fit a camera's colour + depth files (what `sft fit --rgb --depth --intrinsics` does).
+
+    The frame is cleaned and segmented (:func:`sft.rgbd.prepare.prepare_rgbd`); the observation made
+    from it is kept in ``out/observation`` (re-fit it with ``sft fit out/observation``). ``mesh.obj``
+    is in metres, in the table frame found; ``result.json`` holds that frame's ``world_to_camera``
+    (metres) and ``metres_per_unit``.
+
+    Args:
+        metres_per_unit: the template's scale; default 1 (a metric template, e.g. from
+            ``sft template grid``) unless ``fit_scale``.
+    """
+    from sft.rgbd.io import read_rgbd
+    from sft.rgbd.prepare import prepare_rgbd
+
+    out = Path(out)
+    _refuse_overwrite(out, overwrite)
+    tmpl = _template(template)
+    frame = read_rgbd(rgb, depth, intrinsics, depth_scale=depth_scale, depth_intrinsics=depth_intrinsics,
+                      depth_to_color=depth_to_color)
+    prepared = prepare_rgbd(frame, tmpl, metres_per_unit=1.0 if metres_per_unit is None else metres_per_unit,
+                            fit_scale=fit_scale, clean=clean, working_size=working_size)
+    obs = prepared.observation
+    obs.save(out / "observation")
+    result = fit(obs, tmpl, method=method, **options)
+    mpu = prepared.metres_per_unit
+    w2c = obs.camera.world_to_camera[0].double().clone()
+    w2c[:3, 3] *= mpu
+    record = {"inputs": {"rgb": str(Path(rgb).resolve()), "depth": str(Path(depth).resolve()),
+                         "intrinsics": str(Path(intrinsics).resolve()), "depth_scale": depth_scale},
+              "metres_per_unit": mpu, "mesh_units": "metres", "world_to_camera_metres": w2c.tolist(),
+              "preparation": prepared.info}
+    record.update(_sensor_truth_error(Path(rgb).parent / "truth.json", result.vertices.detach().cpu().double() * mpu, w2c, tmpl))
+    return write_results(out, obs, tmpl, result, method=method, options=options, record=record, mesh_scale=mpu)
+
+
+def _sensor_truth_error(path: Path, verts_m: torch.Tensor, world_to_camera_m: torch.Tensor, tmpl: Template) -> dict:
+    """Vertex errors against a simulated sensor's ``truth.json`` (:mod:`sft.rgbd.sensor`), compared
+    in the camera frame (the table frame found need not be the one simulated)."""
+    import json
+
+    if not path.is_file():
+        return {}
+    truth = json.loads(path.read_text())
+    gt = torch.tensor(truth["cloth_verts"], dtype=torch.float64)
+    if gt.shape != verts_m.shape:
+        return {}
+    t_w2c = torch.tensor(truth["world_to_camera"], dtype=torch.float64)
+    gt_cam = gt @ t_w2c[:3, :3].T + t_w2c[:3, 3]
+    est_cam = verts_m @ world_to_camera_m[:3, :3].T + world_to_camera_m[:3, 3]
+    err = float((est_cam - gt_cam).norm(dim=-1).mean())
+    mpu = float(truth["metres_per_unit"])
+    return {"mean_vertex_error_m": err, "mean_vertex_error": err / mpu,
+            "mean_vertex_error_fraction": err / mpu / tmpl.shorter_side, "true_metres_per_unit": mpu}
+
+
+def _template(template: str | os.PathLike | Template | None) -> Template:
+    if template is None:
+        return Template.grid()
+    return template if isinstance(template, Template) else Template.load(template)
+
+
+def _refuse_overwrite(out: Path, overwrite: bool) -> None:
+    if not overwrite and any((out / name).exists() for name in (*RESULT_FILES, "observation")):
+        raise InputError(f"{out}: already holds fit results; pass --overwrite to replace them")
+
+
+def write_results(out: str | os.PathLike, obs: Observation, tmpl: Template, result, *, method: str, options: dict,
+                  record: dict | None = None, mesh_scale: float = 1.0) -> str:
+    """Write ``mesh.obj`` (vertices x ``mesh_scale``), ``result.json``, ``comparison.png`` and the
+    loss curve of one fit; returns the summary line."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    tmpl.save(out / "mesh.obj", verts=result.vertices.detach().cpu() * mesh_scale)
+    record = {
+        "method": method,
+        "options": {k: repr(v) for k, v in options.items()},
+        "success": result.success,
+        "message": result.message,
+        "info": result.info,
+        "template": tmpl.name,
+        "num_verts": tmpl.num_verts,
+        "versions": library_versions(),
+        **(record or {}),
+    }
     from sft.render.raycast import render_template
 
     rendered = render_template(tmpl, obs.camera, result.vertices.detach().cpu())
