@@ -278,8 +278,11 @@ class Camera:
             values = {f: float(data[f]) for f in _REQUIRED_FIELDS}
             w2c = data.get("world_to_camera")
             w2c = None if w2c is None else torch.tensor(w2c, dtype=torch.float64)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:
             raise InputError(f"{source}: camera fields must be numbers ({exc})") from None
+        for f in ("width", "height"):
+            if not (values[f].is_integer() and values[f] >= 1):  # NaN and inf are not integers
+                raise InputError(f"{source}: {f} must be a positive integer, got {data[f]!r}")
         try:
             return cls.from_params(
                 fx=values["fx"], fy=values["fy"], cx=values["cx"], cy=values["cy"],
@@ -313,7 +316,7 @@ class Camera:
             raise InputError(f"{path}: no such camera file")
         try:
             data = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
             raise InputError(f"{path}: not valid JSON ({exc})") from None
         return cls.from_dict(data, source=str(path))
 

@@ -12,7 +12,9 @@ Folder layout (see ``docs/formats.md``)::
 from __future__ import annotations
 
 import json
+import math
 import os
+import tokenize
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -118,9 +120,12 @@ class Observation:
         cam_path = folder / "camera.json"
         camera = Camera.load(cam_path)
         meta = json.loads(cam_path.read_text())
-        depth_scale = float(meta.get("depth_scale", DEFAULT_DEPTH_SCALE))
-        if not depth_scale > 0:
-            raise InputError(f"{cam_path}: depth_scale must be positive, got {depth_scale}")
+        try:
+            depth_scale = float(meta.get("depth_scale", DEFAULT_DEPTH_SCALE))
+        except (TypeError, ValueError, OverflowError):
+            raise InputError(f"{cam_path}: depth_scale must be a number, got {meta.get('depth_scale')!r}") from None
+        if not (depth_scale > 0 and math.isfinite(depth_scale)):
+            raise InputError(f"{cam_path}: depth_scale must be positive and finite, got {depth_scale}")
         size = (camera.height, camera.width)
 
         rgb = _read_image(folder / "rgb.png", channels=3)
@@ -128,22 +133,26 @@ class Observation:
         if (folder / "depth.png").is_file():
             path = folder / "depth.png"
             raw = _read_image(path, channels=1, depth=np.uint16)
-            depth = raw.astype(np.float32) / depth_scale
+            with np.errstate(all="ignore"):  # a tiny depth_scale: inf, or NaN where raw is 0
+                depth = raw.astype(np.float32) / depth_scale
+            if not np.isfinite(depth).all():
+                raise InputError(f"{path}: depth / depth_scale {depth_scale:g} overflows float32; depth_scale is too small")
         elif (folder / "depth.npy").is_file():
             path = folder / "depth.npy"
             try:
                 depth = np.load(path, allow_pickle=False)
-            except (ValueError, OSError) as exc:
+            except (ValueError, OSError, EOFError, OverflowError, MemoryError, tokenize.TokenError) as exc:
                 raise InputError(f"{path}: cannot read ({exc})") from None
             if depth.ndim == 3 and depth.shape[-1] == 1:
                 depth = depth[..., 0]
             if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.floating):
                 raise InputError(f"{path}: expected a 2-D float array, got {depth.dtype} {depth.shape}")
+            with np.errstate(over="ignore"):
+                depth = depth.astype(np.float32)
             if not np.isfinite(depth).all():
-                raise InputError(f"{path}: depth holds NaN or inf; mark invalid pixels with 0")
+                raise InputError(f"{path}: depth holds NaN or inf (or values beyond float32); mark invalid pixels with 0")
             if (depth < 0).any():
                 raise InputError(f"{path}: depth holds negative values; mark invalid pixels with 0")
-            depth = depth.astype(np.float32)
         else:
             raise InputError(f"{folder}: no depth.png or depth.npy")
         _check_size(path, depth, size)

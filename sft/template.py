@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import os
+import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -214,12 +215,11 @@ class Template:
             raise InputError(f"{path}: no such mesh file")
         if path.suffix.lower() not in _MESH_SUFFIXES:
             raise InputError(f"{path}: unsupported mesh format {path.suffix!r}; expected one of {_MESH_SUFFIXES}")
-        if path.suffix.lower() == ".obj":
-            _check_obj_triangles(path)
+        _check_mesh_file(path, triangles=True)
         ms = pymeshlab.MeshSet()
         try:
             ms.load_new_mesh(str(path))
-        except pymeshlab.PyMeshLabException as exc:
+        except (pymeshlab.PyMeshLabException, MemoryError, ValueError) as exc:  # C++ bad_alloc, length_error
             raise InputError(f"{path}: cannot read mesh ({exc})") from None
         mesh = ms.current_mesh()
         verts = mesh.vertex_matrix()
@@ -248,6 +248,8 @@ class Template:
                 image = make_texture("textured")
         verts_t = torch.from_numpy(np.ascontiguousarray(verts)).float()
         uvs_t = torch.from_numpy(np.ascontiguousarray(uvs)).float()
+        if not (torch.isfinite(verts_t).all() and torch.isfinite(uvs_t).all()):
+            raise InputError(f"{path}: vertex or UV coordinates are NaN, inf or beyond float32")
         return cls(
             verts=verts_t,
             faces=torch.from_numpy(np.ascontiguousarray(faces)),
@@ -314,14 +316,80 @@ def _check_texture_array(texture: np.ndarray) -> np.ndarray:
     return image
 
 
-def _check_obj_triangles(path: Path) -> None:
-    """Refuse polygon faces instead of letting the reader triangulate them silently."""
-    with open(path, encoding="utf-8", errors="replace") as fh:
+def _check_mesh_file(path: Path, *, triangles: bool) -> None:
+    """What pymeshlab's readers do not check, for OBJ and PLY (other formats pass unchecked)."""
+    suffix = path.suffix.lower()
+    if suffix == ".obj":
+        _check_obj_faces(path, triangles=triangles)
+    elif suffix == ".ply":
+        _check_ply_counts(path)
+
+
+def _check_obj_faces(path: Path, *, triangles: bool) -> None:
+    """Refuse face indices that do not name a vertex (texture coordinate, normal) defined above.
+
+    pymeshlab's reader lets ``0`` and the index one past the end through, then reads past its arrays
+    and crashes (a segmentation fault). Lines are split as that reader does: at ``\\n``, words at
+    spaces, tabs and ``\\r``. With ``triangles``, polygon faces are refused instead of letting the
+    reader triangulate them silently.
+    """
+    counts = {"v": 0, "vt": 0, "vn": 0}
+    with open(path, encoding="latin-1", newline="\n") as fh:
         for lineno, line in enumerate(fh, 1):
-            if line.startswith("f ") and len(line.split()) != 4:
+            words = [w for w in re.split(r"[ \t\r\n]+", line) if w]
+            if words[:1] in (["v"], ["vt"], ["vn"]):
+                counts[words[0]] += 1
+            if words[:1] != ["f"]:
+                continue
+            if triangles and len(words) != 4:
                 raise InputError(
-                    f"{path}:{lineno}: face with {len(line.split()) - 1} vertices; the template must be a triangle mesh"
+                    f"{path}:{lineno}: face with {len(words) - 1} vertices; the template must be a triangle mesh"
                 )
+            for corner in words[1:]:
+                for index, kind in zip(corner.split("/"), ("v", "vt", "vn")):
+                    n = counts[kind]
+                    if index and not (index.lstrip("-").isdigit() and 1 <= abs(int(index)) <= n):
+                        raise InputError(
+                            f"{path}:{lineno}: face index {index!r} does not name one of the {n} '{kind}' lines "
+                            "above it (OBJ counts from 1, or back from -1)"
+                        )
+
+
+_PLY_TYPE_BYTES = {
+    "char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+    "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8,
+}
+
+
+def _check_ply_counts(path: Path) -> None:
+    """Refuse a header without ``end_header``, or whose element counts are not integers or need more
+    bytes than the file has: the reader allocates for the declared counts first (10^8 vertices:
+    gigabytes and half a minute)."""
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 16)
+    if not head.startswith(b"ply"):
+        return  # not a PLY: the reader says so
+    end = head.find(b"end_header")
+    if end < 0:  # the reader crashes on a header cut short after an `element` line
+        raise InputError(f"{path}: cannot read the mesh (the PLY header has no end_header: truncated?)")
+    lines = head[:end].decode("ascii", errors="replace").splitlines()
+    binary = not any(line.split()[:2] == ["format", "ascii"] for line in lines)
+    needed, count = 0, 0
+    for line in lines:
+        words = line.split()
+        if words[:1] == ["element"] and len(words) == 3:
+            if not words[2].isdigit():
+                raise InputError(f"{path}: cannot read the mesh (PLY element count {words[2]!r} is not a non-negative integer)")
+            count = int(words[2])
+        elif words[:1] == ["property"] and len(words) >= 3:
+            # At least a byte per value in ASCII; in binary a list takes at least its length field.
+            needed += count * (_PLY_TYPE_BYTES.get(words[2] if words[1] == "list" else words[1], 1) if binary else 1)
+    size = path.stat().st_size
+    if needed > size:
+        raise InputError(
+            f"{path}: cannot read the mesh (the PLY header declares elements of at least {needed} bytes but the "
+            f"file has {size}: truncated, or wrong element counts)"
+        )
 
 
 def _split_uv_seams(verts: np.ndarray, faces: np.ndarray, wedge_uv: np.ndarray):

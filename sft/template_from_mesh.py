@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from sft.errors import InputError
-from sft.template import Template
+from sft.template import Template, _check_mesh_file
 from sft.texture import TEXTURE_KINDS, make_texture
 
 __all__ = ["MAX_TEMPLATE_VERTS", "grid_template", "load_texture_image", "template_from_mesh"]
@@ -226,9 +226,12 @@ def _load_clean(path: Path):
 
     if not path.is_file():
         raise InputError(f"{path}: no such mesh file")
+    _check_mesh_file(path, triangles=False)
     ms = pymeshlab.MeshSet()
     try:
         ms.load_new_mesh(str(path))
+    except (MemoryError, ValueError) as exc:  # C++ bad_alloc, length_error
+        raise InputError(f"{path}: cannot read the mesh ({exc})") from None
     except pymeshlab.PyMeshLabException as exc:
         details = [line.strip() for line in str(exc).splitlines() if line.strip()]
         reason = details[-1].removeprefix("Error details:").strip() if details else "unknown error"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import tokenize
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -83,9 +84,33 @@ def _decode_normals(n8: np.ndarray) -> torch.Tensor:
     return torch.where(norm > 0.5, n / norm.clamp(min=1e-6), torch.zeros_like(n)).permute(2, 0, 1).contiguous()
 
 
+# What np.load raises on a corrupt or truncated file (TokenError: a header cut inside a string).
+_NPY_ERRORS = (ValueError, OSError, EOFError, OverflowError, MemoryError, tokenize.TokenError)
+
+
 def _open_part(folder: Path) -> tuple[dict, dict[str, np.ndarray]]:
-    meta = json.loads((folder / "meta.json").read_text())
-    arrays = {p.stem: np.load(p, mmap_mode="r") for p in sorted(folder.glob("*.npy"))}
+    path = folder / "meta.json"
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    try:
+        meta = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise InputError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: expected a JSON object, got {type(meta).__name__}")
+    arrays = {}
+    for p in sorted(folder.glob("*.npy")):
+        try:
+            arrays[p.stem] = np.load(p, mmap_mode="r")
+        except _NPY_ERRORS as exc:
+            raise InputError(f"{p}: cannot read ({exc})") from None
+    done = arrays.get("done")
+    if done is None or done.ndim != 1 or done.dtype.kind not in "biu":
+        found = "no file" if done is None else f"{done.dtype} {done.shape}"
+        raise InputError(f"{folder / 'done.npy'}: expected a 1-D integer array, one flag per sample; got {found}")
+    bad = [f"{name}.npy {a.shape}" for name, a in arrays.items() if a.ndim == 0 or len(a) != len(done)]
+    if bad:
+        raise InputError(f"{folder}: every array must hold the {len(done)} samples of done.npy; got {', '.join(bad)}")
     return meta, arrays
 
 
@@ -104,6 +129,10 @@ def load_split(folder: str | os.PathLike, *, allow_incomplete: bool = False) -> 
         if not folder.is_dir() or not shards:
             raise InputError(f"{folder}: not a dataset split (no meta.json and no shard-K-of-N folders)")
         metas_parts = [_open_part(s) for s in shards]
+        for shard, (m, _) in zip(shards, metas_parts):
+            info = m.get("shard")
+            if not (isinstance(info, dict) and all(type(info.get(k)) is int for k in ("index", "of"))):
+                raise InputError(f"{shard / 'meta.json'}: 'shard' must be {{\"index\": K, \"of\": N, ...}}, got {info!r}")
         total = {m["shard"]["of"] for m, _ in metas_parts}
         if len(total) != 1 or len(metas_parts) != next(iter(total)):
             found = [m["shard"]["index"] for m, _ in metas_parts]

@@ -55,9 +55,10 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # truncated, corrupted or not a torch file
         raise InputError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
+    # `type(...) is` first: comparing a tensor stored there with `!=` gives a tensor, not a bool.
+    if not isinstance(state, dict) or type(state.get("format")) is not str or state["format"] != FORMAT:
         raise InputError(f"{path}: not an sft DeformNet checkpoint (format {state.get('format') if isinstance(state, dict) else type(state).__name__!r})")
-    if state.get("version") != VERSION:
+    if type(state.get("version")) is not int or state["version"] != VERSION:
         raise InputError(f"{path}: checkpoint format version {state.get('version')}, this sft reads version {VERSION}")
     return state
 
@@ -65,15 +66,49 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
 def load_model(path: str | os.PathLike, template: Template, *, device: torch.device | str = "cpu") -> DeformNet:
     """A DeformNet in eval mode from ``path``, refusing one made for another template."""
     state = load_checkpoint(path)
-    expected, found = template_signature(template), state["template"]
+    expected, found = template_signature(template), state.get("template")
+    if not isinstance(found, dict):
+        raise InputError(f"{path}: the checkpoint has no template signature")
     diff = [f"{k}: checkpoint {found.get(k)!r}, template {v!r}" for k, v in expected.items() if found.get(k) != v]
     if diff:
         raise InputError(f"{path}: made for another template ({'; '.join(diff)})")
-    config = DeformNetConfig(**state["config"])
-    model = DeformNet(config, template.uvs)
-    # Shipped weights are stored in float16 (half the size); the model runs in float32.
-    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["state_dict"].items()})
+    config = _config(path, state)
+    try:
+        model = DeformNet(config, template.uvs)
+        # Shipped weights are stored in float16 (half the size); the model runs in float32.
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["state_dict"].items()})
+    except (TypeError, ValueError, RuntimeError) as exc:  # RuntimeError: missing, unexpected or misshapen weights
+        raise InputError(f"{path}: the weights do not fit the model ({type(exc).__name__}: {exc})") from None
     return model.to(device).eval()
+
+
+def _config(path: Path, state: dict) -> DeformNetConfig:
+    """The model config, checked against the shapes of the stored weights before any model is built:
+    a corrupt config could ask for a model of any size (10^11 decoder layers) first."""
+    weights = state.get("state_dict")
+    if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
+        raise InputError(f"{path}: 'state_dict' must map parameter names to tensors")
+    try:
+        config = DeformNetConfig(**state.get("config"))
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise InputError(f"{path}: bad model config ({type(exc).__name__}: {exc})") from None
+    # Sizes of at least 1 (fourier_frequencies: 0): a 0 would let an empty weight hide any other size.
+    sizes = {k: getattr(config, k) for k in ("hidden_dim", "feature_dim", "decoder_layers", "fourier_frequencies")}
+    bad = [f"{k}={v!r}" for k, v in sizes.items() if type(v) is not int or v < (k != "fourier_frequencies")]
+    if bad:
+        raise InputError(f"{path}: bad model config (sizes must be positive integers, got {', '.join(bad)})")
+    shapes = {k: tuple(v.shape) for k, v in weights.items()}
+    encoders = 1 if config.encoder == "resnet18-half" else len(config.modalities)
+    local = 2 + 4 * config.fourier_frequencies if config.use_fourier else 2
+    wanted = {"head.weight": (3, config.hidden_dim), "first_global.weight": (config.hidden_dim, config.feature_dim * encoders),
+              "first_local.weight": (config.hidden_dim, local)}
+    diff = [f"{k}: config says {v}, weights {shapes.get(k)}" for k, v in wanted.items() if shapes.get(k) != v]
+    body = sum(1 for k in shapes if k.startswith("body.") and k.endswith(".weight"))
+    if body != config.decoder_layers - 2:
+        diff.append(f"decoder_layers: config says {config.decoder_layers}, weights have {body + 2}")
+    if diff:
+        raise InputError(f"{path}: the config does not match the stored weights ({'; '.join(diff)})")
+    return config
 
 
 def export_weights(src: str | os.PathLike, dst: str | os.PathLike, **extra) -> Path:

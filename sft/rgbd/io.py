@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import tokenize
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,7 +72,7 @@ def read_extrinsics(path: str | os.PathLike) -> np.ndarray:
         raise InputError(f"{path}: no such extrinsics file")
     try:
         data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
         raise InputError(f"{path}: not valid JSON ({exc})") from None
     try:
         if isinstance(data, dict) and "rotation" in data:
@@ -82,7 +83,7 @@ def read_extrinsics(path: str | os.PathLike) -> np.ndarray:
             if isinstance(data, dict):
                 data = data.get("depth_to_color", data.get("matrix"))
             m = np.asarray(data, dtype=np.float64)
-    except (TypeError, ValueError, KeyError) as exc:
+    except (TypeError, ValueError, KeyError, OverflowError) as exc:
         raise InputError(f"{path}: expected a 4 x 4 matrix or rotation + translation ({exc})") from None
     if m.shape != (4, 4) or not np.isfinite(m).all():
         raise InputError(f"{path}: expected a finite 4 x 4 matrix, got shape {m.shape}")
@@ -178,10 +179,12 @@ def read_rgbd(
             raise InputError(f"{depth_path}: no such file")
         try:
             d = np.load(depth_path, allow_pickle=False)
-        except (ValueError, OSError, EOFError) as exc:
+        except (ValueError, OSError, EOFError, OverflowError, MemoryError, tokenize.TokenError) as exc:
             raise InputError(f"{depth_path}: cannot read ({exc})") from None
         if d.ndim != 2 or not np.issubdtype(d.dtype, np.floating):
             raise InputError(f"{depth_path}: expected a 2-D float array in metres, got {d.dtype} {d.shape}")
+        with np.errstate(over="ignore"):  # values beyond float32 become inf: invalid, as NaN and inf are
+            d = d.astype(np.float32)
         d = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
         scale = 1.0
     else:
