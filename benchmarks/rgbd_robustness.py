@@ -24,7 +24,6 @@ from ``OUT/records.jsonl``.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import math
 import os
@@ -125,7 +124,7 @@ def figure(summary: dict, methods: list[str], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sft.io import atomic_write_bytes
+    from sft.eval.figures import save_figure
 
     fig, ax = plt.subplots(figsize=(8, 3.8))
     width = 0.8 / len(methods)
@@ -137,10 +136,7 @@ def figure(summary: dict, methods: list[str], path: Path) -> None:
     ax.set_ylabel("mean vertex error (template units)")
     ax.set_title("Raw RGB-D pipeline under perturbations (dashed: 1.5 x clean)")
     ax.legend()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    save_figure(fig, path)
 
 
 def main() -> None:

@@ -19,7 +19,7 @@ __all__ = ["train_command"]
 @click.option("--batch-size", default=32, show_default=True)
 @click.option("--lr", default=1e-3, show_default=True)
 @click.option("--loss", "loss_preset", default="default", show_default=True,
-              help="default (1, 0.3, 1000, 1) | paper (1, 0.3, 1000, 100) | displacement.")
+              help="default (1, 0.3, 1000, 0) | paper (1, 0.3, 1000, 100) | isometry1 (1, 0.3, 1000, 1) | displacement.")
 @click.option("--no-fourier", is_flag=True, help="Drop the UV Fourier features (ablation).")
 @click.option("--val", "val_data", default=None, type=click.Path(path_type=Path), help="Validation split (default: hold out 5% of --data).")
 @click.option("--max-samples", default=None, type=int, help="Use only the first N training pairs.")
@@ -40,10 +40,11 @@ def train_command(data, out, epochs, encoder, modalities, batch_size, lr, loss_p
     """
     import torch
 
-    from sft.learned.losses import DEFAULT_DEFORM_WEIGHTS, DISPLACEMENT_ONLY, PAPER_DEFORM_WEIGHTS
+    from sft.learned.losses import DEFAULT_DEFORM_WEIGHTS, DISPLACEMENT_ONLY, ISOMETRY_1, PAPER_DEFORM_WEIGHTS
     from sft.learned.train import train_deformnet
 
-    presets = {"default": DEFAULT_DEFORM_WEIGHTS, "paper": PAPER_DEFORM_WEIGHTS, "displacement": DISPLACEMENT_ONLY}
+    presets = {"default": DEFAULT_DEFORM_WEIGHTS, "paper": PAPER_DEFORM_WEIGHTS, "displacement": DISPLACEMENT_ONLY,
+               "isometry1": ISOMETRY_1}
     if loss_preset not in presets:
         raise click.BadParameter(f"must be one of {sorted(presets)}", param_hint="--loss")
     if threads:

@@ -15,10 +15,11 @@ import torch
 
 from sft.io import atomic_write_bytes
 
-__all__ = ["write_figures"]
+__all__ = ["write_figures", "save_figure"]
 
 
-def _save(fig, path: Path) -> None:
+def save_figure(fig, path: Path) -> None:
+    """Save a matplotlib figure as PNG atomically and close it."""
     import matplotlib.pyplot as plt
 
     buf = io.BytesIO()
@@ -46,7 +47,7 @@ def write_figures(out: Path, split, records: list[dict], methods: list[str], *, 
     ax.set_ylabel("mean vertex error (template units)")
     ax.set_title("Mean vertex error (std bars)")
     ax.tick_params(axis="x", rotation=20)
-    _save(fig, out / "fig_mean_error.png")
+    save_figure(fig, out / "fig_mean_error.png")
     figures["Mean vertex error per method"] = "fig_mean_error.png"
 
     # (c) distribution
@@ -59,7 +60,7 @@ def write_figures(out: Path, split, records: list[dict], methods: list[str], *, 
     ax.set_ylabel("fraction of samples")
     ax.set_title("Error distribution (CDF)")
     ax.legend()
-    _save(fig, out / "fig_error_cdf.png")
+    save_figure(fig, out / "fig_error_cdf.png")
     figures["Error distribution"] = "fig_error_cdf.png"
 
     # (d) error against occlusion
@@ -72,7 +73,7 @@ def write_figures(out: Path, split, records: list[dict], methods: list[str], *, 
     ax.set_ylabel("mean vertex error")
     ax.set_title("Error against occlusion")
     ax.legend()
-    _save(fig, out / "fig_error_vs_occlusion.png")
+    save_figure(fig, out / "fig_error_vs_occlusion.png")
     figures["Error against occlusion"] = "fig_error_vs_occlusion.png"
 
     # (b) renders
@@ -108,6 +109,6 @@ def write_figures(out: Path, split, records: list[dict], methods: list[str], *, 
         for ax in axes.ravel():
             ax.set_xticks([])
             ax.set_yticks([])
-        _save(fig, out / "fig_renders.png")
+        save_figure(fig, out / "fig_renders.png")
         figures["Renders of ground truth and estimates"] = "fig_renders.png"
     return figures

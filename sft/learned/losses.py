@@ -18,7 +18,7 @@ import torch
 
 from sft.geometry import face_normals, metric_tensor, rq_curvature
 
-__all__ = ["DeformLossWeights", "PAPER_DEFORM_WEIGHTS", "DEFAULT_DEFORM_WEIGHTS", "DISPLACEMENT_ONLY", "deformnet_losses"]
+__all__ = ["DeformLossWeights", "PAPER_DEFORM_WEIGHTS", "DEFAULT_DEFORM_WEIGHTS", "DISPLACEMENT_ONLY", "ISOMETRY_1", "deformnet_losses"]
 
 
 @dataclass(frozen=True)
@@ -30,9 +30,11 @@ class DeformLossWeights:
 
 
 PAPER_DEFORM_WEIGHTS = DeformLossWeights()
-# The isometry weight lowered to 1: at 100 (the report's, for its own metric normalisation) the term
-# held the prediction at the rest shape in the first epochs here (validation error did not move).
-DEFAULT_DEFORM_WEIGHTS = DeformLossWeights(1.0, 0.3, 1000.0, 1.0)
+# The report's displacement, normal and curvature weights without the isometry term: in the ablation
+# (benchmarks/deformnet_ablation.py) adding it at weight 1 tripled the validation error after the same
+# 6 epochs, and at 100 (the report's) it held the prediction at the rest shape. Kept as an option.
+DEFAULT_DEFORM_WEIGHTS = DeformLossWeights(1.0, 0.3, 1000.0, 0.0)
+ISOMETRY_1 = DeformLossWeights(1.0, 0.3, 1000.0, 1.0)
 DISPLACEMENT_ONLY = DeformLossWeights(1.0, 0.0, 0.0, 0.0)
 
 
