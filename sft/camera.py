@@ -25,7 +25,7 @@ import torch
 from kornia.geometry.camera import PinholeCamera
 
 from sft.errors import InputError
-from sft.io import atomic_write_text
+from sft.io import atomic_write_text, read_json
 
 __all__ = ["Camera"]
 
@@ -311,14 +311,7 @@ class Camera:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> Camera:
-        path = Path(path)
-        if not path.is_file():
-            raise InputError(f"{path}: no such camera file")
-        try:
-            data = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
-            raise InputError(f"{path}: not valid JSON ({exc})") from None
-        return cls.from_dict(data, source=str(path))
+        return cls.from_dict(read_json(path, "camera file"), source=str(path))
 
     def __repr__(self) -> str:
         return f"Camera(batch={len(self)}, width={self.width}, height={self.height}, dtype={self.dtype})"

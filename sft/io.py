@@ -13,7 +13,21 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_write_image", "atomic_save_npy"]
+__all__ = ["read_json", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_write_image", "atomic_save_npy"]
+
+
+def read_json(path: str | os.PathLike, what: str = "file"):
+    """Parse a user's JSON file; a missing or malformed one raises :class:`~sft.errors.InputError`
+    naming the file (``what`` says what it should have been)."""
+    from sft.errors import InputError
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such {what}")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:  # deep nesting: RecursionError
+        raise InputError(f"{path}: not valid JSON ({exc})") from None
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import tokenize
 from dataclasses import dataclass
@@ -13,6 +12,7 @@ import torch
 
 from sft.camera import Camera
 from sft.errors import InputError
+from sft.io import read_json
 from sft.observation import Observation
 from sft.template import Template
 
@@ -90,12 +90,7 @@ _NPY_ERRORS = (ValueError, OSError, EOFError, OverflowError, MemoryError, tokeni
 
 def _open_part(folder: Path) -> tuple[dict, dict[str, np.ndarray]]:
     path = folder / "meta.json"
-    if not path.is_file():
-        raise InputError(f"{path}: no such file")
-    try:
-        meta = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise InputError(f"{path}: not valid JSON ({exc})") from None
+    meta = read_json(path)
     if not isinstance(meta, dict):
         raise InputError(f"{path}: expected a JSON object, got {type(meta).__name__}")
     arrays = {}

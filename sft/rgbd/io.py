@@ -10,7 +10,6 @@ millimetres, or the reverse).
 
 from __future__ import annotations
 
-import json
 import os
 import tokenize
 from dataclasses import dataclass
@@ -22,6 +21,7 @@ import torch
 
 from sft.camera import Camera
 from sft.errors import InputError
+from sft.io import read_json
 
 __all__ = ["RGBD", "read_rgbd", "read_extrinsics", "register_depth", "check_depth_range", "PLAUSIBLE_DEPTH_M"]
 
@@ -68,12 +68,7 @@ def read_extrinsics(path: str | os.PathLike) -> np.ndarray:
     """A 4 x 4 rigid transform from JSON: ``{"depth_to_color": [[...]]}``, ``{"matrix": ...}`` or the
     bare nested list; ``rotation`` (3 x 3) + ``translation`` (3) as RealSense reports them also work."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such extrinsics file")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
-        raise InputError(f"{path}: not valid JSON ({exc})") from None
+    data = read_json(path, "extrinsics file")
     try:
         if isinstance(data, dict) and "rotation" in data:
             m = np.eye(4)
