@@ -169,6 +169,12 @@ class Observation:
             m8 = _read_image(folder / "mask.png", channels=1)
             _check_size(folder / "mask.png", m8, size)
             mask = torch.from_numpy(m8 > 127)[None]
+            # Neither says where the cloth is: an empty mask has no cloth, a full one no background.
+            if not mask.any():
+                raise InputError(f"{folder / 'mask.png'}: the mask is empty (no pixel above 127 marks the cloth)")
+            if mask.all():
+                raise InputError(f"{folder / 'mask.png'}: the mask covers the whole image; mark only the cloth "
+                                 "(or leave mask.png out to find the cloth from depth)")
 
         rgb_t = torch.from_numpy(rgb).permute(2, 0, 1).float() / 255.0
         depth_t = torch.from_numpy(depth)[None]

@@ -39,6 +39,15 @@ class TestRoundTrip:
         back = sft.Observation.load(tmp_path / "obs")
         assert torch.equal(back.depth, rendered.depth)
 
+    @pytest.mark.parametrize("value, message", [(0, "mask is empty"), (255, "covers the whole image")])
+    def test_useless_mask(self, tmp_path, rendered, value, message):
+        import cv2
+
+        rendered.save(tmp_path / "obs")
+        cv2.imwrite(str(tmp_path / "obs" / "mask.png"), np.full((rendered.height, rendered.width), value, np.uint8))
+        with pytest.raises(sft.InputError, match=message):
+            sft.Observation.load(tmp_path / "obs")
+
     def test_missing_mask_and_normals(self, tmp_path, rendered):
         rendered.save(tmp_path / "obs")
         (tmp_path / "obs" / "mask.png").unlink()
