@@ -63,6 +63,13 @@ def _crop(image: np.ndarray, x0: int, y0: int, side: int, size: int, interpolati
     return cv2.resize(patch, (size, size), interpolation=interpolation)
 
 
+def training_fov_deg() -> float:
+    """Horizontal field of view of the simulated training cameras (:class:`sft.data.scenes.CameraSampling`)."""
+    from sft.data.scenes import CameraSampling
+
+    return CameraSampling().fov_deg
+
+
 def prepare_rgbd(
     frame: RGBD,
     template: Template,
@@ -71,6 +78,7 @@ def prepare_rgbd(
     fit_scale: bool = False,
     clean: bool = True,
     working_size: int | None = 128,
+    match_fov_deg: float | None = None,
     seed: int = 0,
 ) -> Prepared:
     """Clean, segment, rescale and crop one frame.
@@ -80,6 +88,9 @@ def prepare_rgbd(
         fit_scale: estimate the scale from the cloth's visible area (a lower bound when it folds
             over itself: hidden layers are not seen).
         working_size: side of the square crop around the cloth; ``None`` keeps the full image.
+        match_fov_deg: size the crop so that it spans this field of view (the simulated training
+            cameras' by default, :func:`training_fov_deg`), so that the cloth appears at the size and
+            perspective DeformNet was trained on; a cloth that does not fit gets the tight crop.
 
     Raises:
         InputError: see :func:`sft.rgbd.scene.analyse_scene`.
@@ -101,6 +112,16 @@ def prepare_rgbd(
     if working_size is not None:
         size = int(working_size)
         x0, y0, side = crop_square(mask)
+        fov = training_fov_deg() if match_fov_deg is None else float(match_fov_deg)
+        wide = int(round(2.0 * float(k[0, 0]) * math.tan(math.radians(fov) / 2.0)))
+        if wide > side:  # the cloth fits in the training field of view: keep its apparent size
+            # Centred on the principal point, as the training cameras are, when the cloth stays inside.
+            px, py = int(round(float(k[0, 2]) + 0.5 - wide / 2.0)), int(round(float(k[1, 2]) + 0.5 - wide / 2.0))
+            if px <= x0 and py <= y0 and px + wide >= x0 + side and py + wide >= y0 + side:
+                x0, y0 = px, py
+            else:
+                x0, y0 = x0 - (wide - side) // 2, y0 - (wide - side) // 2
+            side = wide
         f = size / side
         rgb = _crop(rgb, x0, y0, side, size, cv2.INTER_AREA)
         # Depth and mask by nearest neighbour: averaging across the cloth's edge would invent depths.

@@ -84,6 +84,10 @@ def test_prepare_fits_scale_and_crops(template):
     assert prepared.metres_per_unit == pytest.approx(MPU, rel=0.03)
     obs = prepared.observation
     assert (obs.width, obs.height) == (96, 96) and obs.mask.any()
+    # The crop spans the training cameras' field of view: the same focal length in pixels as theirs.
+    from sft.rgbd.prepare import training_fov_deg
+
+    assert float(obs.camera.intrinsics[0, 0, 0]) == pytest.approx(48.0 / math.tan(math.radians(training_fov_deg() / 2)), rel=0.01)
     assert (obs.depth[~obs.mask] == 0).all() and (obs.rgb[:, ~obs.mask[0]] == 0).all()
     # Back-projected cloth pixels lie on the table plane z = 0 of the frame found, in template units.
     pts = obs.camera.depth_to_points(obs.depth[None])[0][obs.mask[0] & (obs.depth[0] > 0)]
