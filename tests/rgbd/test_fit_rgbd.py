@@ -97,7 +97,7 @@ def test_bad_raw_inputs(tmp_path, raw):
 @pytest.mark.slow
 def test_towel_sensor_is_recovered(tmp_path):
     """The realistic example: sensor noise, holes, flying pixels, a table and a box, no pose, no
-    mask, the scale unknown. ARAP-ICP measured 0.09 template units here (2.3% of the shorter side)."""
+    mask, the scale unknown. ARAP-ICP measured 0.115 template units here (2.9% of the shorter side)."""
     out = tmp_path / "fit"
     res = CliRunner().invoke(cli, ["fit", "--example", "towel-sensor", "--fit-scale", "--method", "arap-icp", "--out", str(out)])
     assert res.exit_code == 0, res.output
