@@ -21,7 +21,7 @@ from sft.errors import InputError
 from sft.observation import Observation, normals_from_depth
 from sft.rgbd.clean import clean_depth
 from sft.rgbd.io import RGBD
-from sft.rgbd.scene import Scene, _template_area, analyse_scene
+from sft.rgbd.scene import Scene, analyse_scene, template_area
 from sft.template import Template
 
 __all__ = ["Prepared", "prepare_rgbd", "crop_square"]
@@ -102,7 +102,7 @@ def prepare_rgbd(
     depth = clean_depth(frame.depth) if clean else frame.depth
     scene = analyse_scene(frame.rgb, depth, frame.camera, template, metres_per_unit=None if fit_scale else metres_per_unit, seed=seed)
     if fit_scale:
-        metres_per_unit = math.sqrt(scene.visible_area / _template_area(template))
+        metres_per_unit = math.sqrt(scene.visible_area / template_area(template))
     mpu = float(metres_per_unit)
     mask = scene.mask
     rgb = np.where(mask[..., None], frame.rgb, 0).astype(np.uint8)

@@ -23,13 +23,15 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+import torch
 
 from sft._open3d import o3d
 from sft.camera import Camera
 from sft.errors import InputError
+from sft.geometry import face_areas
 from sft.template import Template
 
-__all__ = ["Scene", "analyse_scene", "fit_table_plane", "visible_area", "texture_similarity"]
+__all__ = ["Scene", "analyse_scene", "fit_table_plane", "visible_area", "texture_histogram", "texture_similarity", "template_area"]
 
 
 @dataclass
@@ -51,14 +53,6 @@ class Scene:
     heights: np.ndarray
     visible_area: float
     info: dict = field(default_factory=dict)
-
-
-def _camera_points(depth: np.ndarray, camera: Camera) -> np.ndarray:
-    k = camera.intrinsics[0].double().numpy()
-    h, w = depth.shape
-    v, u = np.mgrid[0:h, 0:w]
-    z = depth.astype(np.float64)
-    return np.stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z], -1)
 
 
 def fit_table_plane(points: np.ndarray, *, distance: float, iterations: int = 1000, seed: int = 0,
@@ -93,11 +87,15 @@ def _hs_histogram(rgb: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray
     return cv2.normalize(hist, hist, 1.0, 0.0, cv2.NORM_L1)
 
 
-def texture_similarity(rgb: np.ndarray, mask: np.ndarray, template: Template) -> float:
+def texture_histogram(template: Template) -> np.ndarray:
+    """(30, 32) hue-saturation histogram of the template's texture, summing to 1."""
+    return _hs_histogram(np.ascontiguousarray(template.texture.numpy()))
+
+
+def texture_similarity(rgb: np.ndarray, mask: np.ndarray, texture_hist: np.ndarray) -> float:
     """Bhattacharyya distance (0 = same, 1 = disjoint) between the hue-saturation histograms of the
-    masked pixels and of the template's texture."""
-    tex = np.ascontiguousarray(template.texture.numpy())
-    return float(cv2.compareHist(_hs_histogram(rgb, mask), _hs_histogram(tex), cv2.HISTCMP_BHATTACHARYYA))
+    masked pixels and of the texture (:func:`texture_histogram`)."""
+    return float(cv2.compareHist(_hs_histogram(rgb, mask), texture_hist, cv2.HISTCMP_BHATTACHARYYA))
 
 
 def visible_area(points: np.ndarray, mask: np.ndarray, *, stride: int = 1, max_edge: float = 0.05) -> float:
@@ -153,7 +151,7 @@ def analyse_scene(
     if valid.sum() < 100:
         raise InputError(f"depth has only {int(valid.sum())} valid pixels; nothing to analyse")
     z_med = float(np.median(depth[valid]))
-    pts = _camera_points(depth, camera)
+    pts = camera.depth_to_points(torch.from_numpy(depth.astype(np.float64))[None, None], frame="camera")[0].numpy()
     # RANSAC and DBSCAN on at most ~40k points: subsample the pixel grid.
     stride = max(1, int(np.ceil(np.sqrt(valid.sum() / 40000.0))))
     sub = np.zeros_like(valid)
@@ -161,7 +159,9 @@ def analyse_scene(
     plane, _ = fit_table_plane(pts[valid & sub], distance=plane_distance * z_med, seed=seed)
     heights = np.where(valid, pts @ plane[:3] + plane[3], 0.0)
     above = valid & (heights > plane_distance * z_med)
-    info: dict = {"median_depth_m": z_med, "plane": plane.tolist(), "table_fraction": float((valid & (np.abs(heights) <= plane_distance * z_med)).sum() / valid.sum())}
+    near_table = valid & (np.abs(heights) <= plane_distance * z_med)
+    tex_hist = texture_histogram(template)
+    info: dict = {"median_depth_m": z_med, "plane": plane.tolist(), "table_fraction": float(near_table.sum() / valid.sum())}
 
     # --- clusters above the table
     seeds = np.zeros((h, w), bool)
@@ -187,7 +187,7 @@ def analyse_scene(
                 m = label_image == lab
                 if m.sum() < min_pixels:
                     continue
-                clusters.append({"mask": m, "pixels": int(m.sum()), "texture_distance": texture_similarity(rgb, m, template),
+                clusters.append({"mask": m, "pixels": int(m.sum()), "texture_distance": texture_similarity(rgb, m, tex_hist),
                                  "max_height": float(heights[m].max())})
     if clusters:
         best = min(c["texture_distance"] for c in clusters)
@@ -200,10 +200,9 @@ def analyse_scene(
 
     # --- grow the seeds with GrabCut (colour models of cloth and table), near the table only
     gc = np.full((h, w), cv2.GC_PR_BGD, np.uint8)
-    near_table = valid & (np.abs(heights) <= plane_distance * z_med)
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
     bins = (hsv[..., 0].astype(np.int64) * 30 // 180, hsv[..., 1].astype(np.int64) * 32 // 256)
-    likeness = _hs_histogram(np.ascontiguousarray(template.texture.numpy()))[bins]
+    likeness = tex_hist[bins]
     base = _hs_histogram(rgb, valid)[bins]
     ratio = likeness / np.maximum(base, 1e-9)  # p(colour | cloth) / p(colour | image)
     gc[near_table & (ratio > 2.0)] = cv2.GC_PR_FGD
@@ -264,7 +263,7 @@ def analyse_scene(
     info.update({"mask_pixels": int(mask.sum()), "footprint_extent_m": (2 * np.sqrt(np.maximum(evals, 0)) * np.sqrt(3)).tolist(),
                  "visible_area_m2": area})
     if metres_per_unit is not None:
-        t_area = _template_area(template) * metres_per_unit**2
+        t_area = template_area(template) * metres_per_unit**2
         info["template_area_m2"] = t_area
         if not 0.05 * t_area <= area <= 2.0 * t_area:
             raise InputError(f"the cloth in view has {area:.4g} m^2 of visible surface but the template covers {t_area:.4g} m^2 "
@@ -273,6 +272,6 @@ def analyse_scene(
     return Scene(plane=plane, world_to_camera=table_to_camera, mask=mask, heights=heights, visible_area=area, info=info)
 
 
-def _template_area(template: Template) -> float:
-    v, f = template.verts.double(), template.faces
-    return float(0.5 * np.linalg.norm(np.cross((v[f[:, 1]] - v[f[:, 0]]).numpy(), (v[f[:, 2]] - v[f[:, 0]]).numpy()), axis=-1).sum())
+def template_area(template: Template) -> float:
+    """Surface area of the template at rest, in square template units."""
+    return float(face_areas(template.verts[None].double(), template.faces).sum())
