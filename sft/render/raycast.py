@@ -22,7 +22,7 @@ from sft.camera import Camera
 from sft.render.shading import DEFAULT_AMBIENT, DEFAULT_LIGHT, lambert
 from sft.texture import sample_texture
 
-__all__ = ["RenderOutput", "raycast", "render_template"]
+__all__ = ["RenderOutput", "raycast", "render_template", "camera_rays", "facing_normals", "hit_uvs"]
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,7 @@ class RenderOutput:
         return RenderOutput(self.rgb[sl], self.depth[sl], self.normals[sl], self.mask[sl], self.face_ids[sl])
 
 
-def _camera_rays(camera: Camera, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def camera_rays(camera: Camera, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rays of camera ``index``: (H*W, 6) world origin+direction, and the camera-frame directions."""
     k = camera.intrinsics[index].double()
     w2c = camera.world_to_camera[index].double()
@@ -62,6 +62,21 @@ def _camera_rays(camera: Camera, index: int) -> tuple[np.ndarray, np.ndarray, np
     d_world = d_cam @ rot  # rows: R^T d
     rays = torch.cat([centre.expand_as(d_world), d_world], dim=-1)
     return rays.float().numpy(), d_cam.numpy(), rot.numpy()
+
+
+def facing_normals(hit: dict, d_cam: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """(N, 3) camera-frame geometric normals of the faces ``hit`` (a ``cast_rays`` answer), turned
+    towards the camera (the cloth is double-sided); 0 where the ray hit nothing."""
+    mask = np.isfinite(hit["t_hit"].numpy())
+    n_cam = hit["primitive_normals"].numpy().astype(np.float64) @ rot.T
+    flip = np.sign(np.einsum("ij,ij->i", n_cam, d_cam))
+    return np.where(mask[:, None], -np.where(flip == 0, 1.0, flip)[:, None] * n_cam, 0.0)
+
+
+def hit_uvs(bary: np.ndarray, tri: np.ndarray, uvs: np.ndarray) -> np.ndarray:
+    """(N, 2) UVs at hits with barycentrics ``bary`` (N, 2) = (a, b) on triangles ``tri`` (N, 3):
+    p = (1 - a - b) p0 + a p1 + b p2, and likewise for UV."""
+    return (1.0 - bary[:, :1] - bary[:, 1:2]) * uvs[tri[:, 0]] + bary[:, :1] * uvs[tri[:, 1]] + bary[:, 1:2] * uvs[tri[:, 2]]
 
 
 def raycast(
@@ -115,28 +130,20 @@ def raycast(
     out = {name: [] for name in ("rgb", "depth", "normals", "mask", "face_ids")}
     for b in range(batch):
         vb = verts[b if len(verts) > 1 else 0].detach().cpu().float().numpy()
-        rays, d_cam, rot = _camera_rays(camera, b if len(camera) > 1 else 0)
+        rays, d_cam, rot = camera_rays(camera, b if len(camera) > 1 else 0)
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vb)), o3d.core.Tensor(faces_np))
         hit = scene.cast_rays(o3d.core.Tensor(rays))
         t = hit["t_hit"].numpy().astype(np.float64)
         mask = np.isfinite(t)
         fid = np.where(mask, hit["primitive_ids"].numpy().astype(np.int64), -1)
-        # Geometric normal of the face hit, in the camera frame, turned towards the camera.
-        n_cam = hit["primitive_normals"].numpy().astype(np.float64) @ rot.T
-        flip = np.sign(np.einsum("ij,ij->i", n_cam, d_cam))
-        n_cam = np.where(mask[:, None], -np.where(flip == 0, 1.0, flip)[:, None] * n_cam, 0.0)
+        n_cam = facing_normals(hit, d_cam, rot)
         depth = np.where(mask, t, 0.0)
 
         normals_t = torch.from_numpy(n_cam).float()
         if texture is not None:
-            # Barycentric (a, b) of the hit: p = (1 - a - b) p0 + a p1 + b p2, and likewise for UV.
-            bary = hit["primitive_uvs"].numpy().astype(np.float64)
             tri = faces_np[np.where(mask, fid, 0)].astype(np.int64)
-            uv_np = uvs.detach().cpu().double().numpy()
-            uv_hit = (
-                (1.0 - bary[:, :1] - bary[:, 1:2]) * uv_np[tri[:, 0]] + bary[:, :1] * uv_np[tri[:, 1]] + bary[:, 1:2] * uv_np[tri[:, 2]]
-            )
+            uv_hit = hit_uvs(hit["primitive_uvs"].numpy().astype(np.float64), tri, uvs.detach().cpu().double().numpy())
             albedo = sample_texture(texture.detach().cpu().float(), torch.from_numpy(uv_hit).float()[None])[0]
         else:
             albedo = torch.full((h * w, 3), 0.8)

@@ -54,6 +54,7 @@ from sft._open3d import o3d
 from sft.camera import Camera
 from sft.errors import InputError
 from sft.io import atomic_write_image, atomic_write_json
+from sft.render.raycast import camera_rays, facing_normals, hit_uvs
 from sft.render.shading import DEFAULT_AMBIENT, DEFAULT_LIGHT, lambert
 from sft.template import Template
 from sft.texture import sample_texture
@@ -251,11 +252,8 @@ def render_sensor_view(
         ids[scene.add_triangles(_o3d(bv, np.float32), _o3d(bf, np.uint32))] = LABELS["distractor"]
 
     # ---------------------------------------------------------------- exact images
-    rot = w2c[:3, :3]
+    rays, d_cam, rot = camera_rays(camera, 0)
     eye = -(rot.T @ w2c[:3, 3])
-    ys, xs = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
-    d_cam = np.stack([(xs.ravel() - k[0, 2]) / k[0, 0], (ys.ravel() - k[1, 2]) / k[1, 1], np.ones(h * w)], axis=-1)
-    rays = np.concatenate([np.broadcast_to(eye, d_cam.shape), d_cam @ rot], axis=-1)
     hit = scene.cast_rays(_o3d(rays, np.float32))
     t = hit["t_hit"].numpy().astype(np.float64)
     hit_any = np.isfinite(t)
@@ -263,9 +261,7 @@ def render_sensor_view(
     labels = np.zeros(h * w, np.uint8)
     for geometry, label in ids.items():
         labels[hit_any & (gid == geometry)] = label
-    n_cam = hit["primitive_normals"].numpy().astype(np.float64) @ rot.T
-    side = np.sign(np.einsum("ij,ij->i", n_cam, d_cam))
-    n_cam = np.where(hit_any[:, None], -np.where(side == 0, 1.0, side)[:, None] * n_cam, 0.0)
+    n_cam = facing_normals(hit, d_cam, rot)
     cos = np.abs(np.einsum("ij,ij->i", n_cam, d_cam)) / np.linalg.norm(d_cam, axis=1)
 
     albedo = np.broadcast_to(np.array(_BACKGROUND_RGB), (h * w, 3)).copy()
@@ -273,8 +269,7 @@ def render_sensor_view(
     if cloth.any():
         bary = hit["primitive_uvs"].numpy().astype(np.float64)[cloth]
         tri = faces[hit["primitive_ids"].numpy()[cloth].astype(np.int64)].astype(np.int64)
-        uv = template.uvs.double().numpy()
-        uv_hit = (1.0 - bary[:, :1] - bary[:, 1:]) * uv[tri[:, 0]] + bary[:, :1] * uv[tri[:, 1]] + bary[:, 1:] * uv[tri[:, 2]]
+        uv_hit = hit_uvs(bary, tri, template.uvs.double().numpy())
         albedo[cloth] = sample_texture(template.texture_tensor(), torch.from_numpy(uv_hit).float()[None])[0].double().numpy()
     points = eye + np.where(hit_any, t, 0.0)[:, None] * (d_cam @ rot)  # world hit points, units
     on_table = labels == LABELS["table"]
