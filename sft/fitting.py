@@ -119,11 +119,11 @@ def fit_rgbd(
 def _sensor_truth_error(path: Path, verts_m: torch.Tensor, world_to_camera_m: torch.Tensor, tmpl: Template) -> dict:
     """Vertex errors against a simulated sensor's ``truth.json`` (:mod:`sft.rgbd.sensor`), compared
     in the camera frame (the table frame found need not be the one simulated)."""
-    import json
+    from sft.io import read_json
 
     if not path.is_file():
         return {}
-    truth = json.loads(path.read_text())
+    truth = read_json(path)
     gt = torch.tensor(truth["cloth_verts"], dtype=torch.float64)
     if gt.shape != verts_m.shape:
         return {}

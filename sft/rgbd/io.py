@@ -116,11 +116,9 @@ def register_depth(depth: np.ndarray, depth_camera: Camera, color_camera: Camera
     projected into the colour image; where several land on one pixel the nearest wins (a z-buffer).
     Colour pixels that no depth pixel reaches stay 0 (holes, filled later by cleaning if small).
     """
-    kd = depth_camera.intrinsics[0].double().numpy()
     kc = color_camera.intrinsics[0].double().numpy()
-    v, u = np.nonzero(depth > 0)
-    z = depth[v, u].astype(np.float64)
-    pts = np.stack([(u - kd[0, 2]) / kd[0, 0] * z, (v - kd[1, 2]) / kd[1, 1] * z, z], 1)
+    d = torch.from_numpy(depth.astype(np.float64))[None, None]
+    pts = depth_camera.depth_to_points(d, frame="camera")[0].numpy()[depth > 0]
     pts = pts @ depth_to_color[:3, :3].T + depth_to_color[:3, 3]
     front = pts[:, 2] > 1e-6
     pts = pts[front]
