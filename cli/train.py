@@ -11,7 +11,8 @@ __all__ = ["train_command"]
 
 
 @click.command("train")
-@click.option("--data", required=True, type=click.Path(path_type=Path), help="Training split folder (e.g. data/train).")
+@click.option("--data", required=True, multiple=True, type=click.Path(path_type=Path),
+              help="Training split folder (e.g. data/train); repeat to mix splits (same template and image size).")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Output folder: last.pt, best.pt, history.json, loss_curve.png.")
 @click.option("--epochs", default=10, show_default=True)
 @click.option("--encoder", default="small", show_default=True, help="small | resnet18 | resnet18-half.")
@@ -21,8 +22,8 @@ __all__ = ["train_command"]
 @click.option("--loss", "loss_preset", default="default", show_default=True,
               help="default (1, 0.3, 1000, 0) | paper (1, 0.3, 1000, 100) | isometry1 (1, 0.3, 1000, 1) | displacement.")
 @click.option("--no-fourier", is_flag=True, help="Drop the UV Fourier features (ablation).")
-@click.option("--val", "val_data", default=None, type=click.Path(path_type=Path), help="Validation split (default: hold out 5% of --data).")
-@click.option("--max-samples", default=None, type=int, help="Use only the first N training pairs.")
+@click.option("--val", "val_data", default=None, type=click.Path(path_type=Path), help="Validation split (default: hold out 5% of each --data).")
+@click.option("--max-samples", default=None, type=int, help="Use only the first N training pairs of each split.")
 @click.option("--device", default="cpu", show_default=True)
 @click.option("--bf16", is_flag=True, help="bfloat16 autocast (faster on CPUs with AMX and on GPUs).")
 @click.option("--channels-last", is_flag=True)
@@ -36,6 +37,7 @@ def train_command(data, out, epochs, encoder, modalities, batch_size, lr, loss_p
     \b
     Examples:
       sft train --data data/train --out runs/small --epochs 10
+      sft train --data paper/train --data folds/train --out runs/mixed --init runs/small/best.pt
       torchrun --nproc_per_node 2 -m sft_cli.main train --data data/train --out runs/ddp
     """
     import torch
@@ -49,7 +51,7 @@ def train_command(data, out, epochs, encoder, modalities, batch_size, lr, loss_p
         raise click.BadParameter(f"must be one of {sorted(presets)}", param_hint="--loss")
     if threads:
         torch.set_num_threads(threads)
-    result = train_deformnet(data, out, epochs=epochs, encoder=encoder, modalities=tuple(m.strip() for m in modalities.split(",")),
+    result = train_deformnet(list(data), out, epochs=epochs, encoder=encoder, modalities=tuple(m.strip() for m in modalities.split(",")),
                              batch_size=batch_size, lr=lr, weights=presets[loss_preset], use_fourier=not no_fourier,
                              val_data=val_data, max_samples=max_samples, device=device, bf16=bf16, channels_last=channels_last,
                              seed=seed, init=init)

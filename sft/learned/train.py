@@ -13,6 +13,7 @@ import math
 import os
 import time
 from dataclasses import asdict
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -93,7 +94,7 @@ def _dist():
 
 
 def train_deformnet(
-    data: str | os.PathLike,
+    data: str | os.PathLike | Sequence[str | os.PathLike],
     out: str | os.PathLike,
     *,
     epochs: int = 10,
@@ -117,10 +118,11 @@ def train_deformnet(
     """Train (or resume training of) DeformNet; returns the history and the best validation error.
 
     Args:
-        data: a split folder made by ``sft generate`` (training pairs).
+        data: a split folder made by ``sft generate`` (training pairs), or several (same template and
+            image size; e.g. ``paper`` and ``folds`` pairs mixed).
         out: output folder (checkpoints, history, loss curve).
-        val_data: a separate validation split; else the last ``val_fraction`` of ``data`` is held out.
-        max_samples: use only the first N training pairs.
+        val_data: a separate validation split; else the last ``val_fraction`` of each split is held out.
+        max_samples: use only the first N training pairs of each split.
         bf16: bfloat16 autocast for the forward pass (2-2.5x faster on CPUs with AMX).
         init: start from this checkpoint's weights and config (fine-tuning; a fresh optimizer and
             schedule). Ignored when ``out`` already holds a run to resume.
@@ -134,39 +136,51 @@ def train_deformnet(
     torch.manual_seed(seed)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    datas = [data] if isinstance(data, (str, os.PathLike)) else list(data)
+    if not datas:
+        raise InputError("no training split given")
     # A split still being generated can be trained on: only its finished samples are used.
-    split = load_split(data, allow_incomplete=True)
-    template = split.template
-    done = np.nonzero(np.concatenate([np.asarray(p["done"]).reshape(-1) for p in split.parts]) != 0)[0].tolist()
-    if max_samples is not None:
-        done = done[: int(max_samples)]
-    n = len(done)
-    if n < 2:
-        raise InputError(f"{data}: only {n} finished samples; at least 2 are needed to train and validate")
-    if val_data is None:
-        n_val = max(1, int(round(val_fraction * n)))
-        train_idx, val_idx = done[: n - n_val], done[n - n_val:]
-        val_split = split
-    else:
+    splits = [load_split(d, allow_incomplete=True) for d in datas]
+    split, template = splits[0], splits[0].template
+    for d, s in zip(datas[1:], splits[1:]):
+        if template_signature(s.template) != template_signature(template):
+            raise InputError(f"{d}: uses another template than {datas[0]}")
+        if list(s.meta["image_size"]) != list(split.meta["image_size"]):
+            raise InputError(f"{d}: image size {s.meta['image_size']} differs from {datas[0]}'s {split.meta['image_size']}")
+    # Per split: its finished samples, the last val_fraction held out (unless a validation split is given).
+    train_parts, val_parts = [], []
+    for d, s in zip(datas, splits):
+        done = np.nonzero(np.concatenate([np.asarray(p["done"]).reshape(-1) for p in s.parts]) != 0)[0].tolist()
+        if max_samples is not None:
+            done = done[: int(max_samples)]
+        n = len(done)
+        if n < (1 if val_data is not None else 2):
+            raise InputError(f"{d}: only {n} finished samples; at least 2 are needed to train and validate")
+        n_val = 0 if val_data is not None else max(1, int(round(val_fraction * n)))
+        train_parts.append(done[: n - n_val])
+        val_parts.append(done[n - n_val:])
+        if not train_parts[-1]:
+            raise InputError(f"{d}: not enough samples to train ({n})")
+    if val_data is not None:
         val_split = load_split(val_data)
         if template_signature(val_split.template) != template_signature(template):
-            raise InputError(f"{val_data}: validation split uses another template than {data}")
-        train_idx, val_idx = done, list(range(len(val_split)))
-    if len(train_idx) < 1:
-        raise InputError(f"{data}: not enough samples to train ({n})")
+            raise InputError(f"{val_data}: validation split uses another template than {datas[0]}")
+    train_idx = [i for part in train_parts for i in part]
     height, width = split.meta["image_size"]
-    offset, scale = depth_stats(split, train_idx[:200])
+    stats = [depth_stats(s, part[: max(1, 200 // len(splits))]) for s, part in zip(splits, train_parts)]
+    offset, scale = float(np.mean([m for m, _ in stats])), float(np.mean([sd for _, sd in stats]))
+    data_names = str(datas[0]) if len(datas) == 1 else [str(d) for d in datas]
     config = DeformNetConfig(num_verts=template.num_verts, image_size=(height, width), encoder=encoder,
                              modalities=tuple(modalities), use_fourier=use_fourier, depth_offset=offset, depth_scale=scale,
                              output_scale=float(template.shorter_side), relative_to=relative_to,
-                             extra={"loss_weights": asdict(weights), "data": str(data), "train_samples": len(train_idx)})
+                             extra={"loss_weights": asdict(weights), "data": data_names, "train_samples": len(train_idx)})
     dev = torch.device(device)
     if init is not None and not (out / "last.pt").exists():
         from sft.learned.checkpoint import load_model
 
         model = load_model(init, template)  # refuses another template
         config = model.config
-        config.extra = {**config.extra, "init": str(init), "data": str(data), "train_samples": len(train_idx)}
+        config.extra = {**config.extra, "init": str(init), "data": data_names, "train_samples": len(train_idx)}
         model = model.to(dev).train()
     else:
         model = DeformNet(config, template.uvs).to(dev)
@@ -196,12 +210,21 @@ def train_deformnet(
         best = min((h["val_vertex_error"] for h in history), default=math.inf)
     net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
-    placed = _placements(split, train_idx + (val_idx if val_split is split else []), template, config.relative_to,
-                         out / "placements.pt", progress and rank == 0)
-    val_placed = placed if val_split is split else _placements(val_split, val_idx, template, config.relative_to,
-                                                               out / "placements-val.pt", progress and rank == 0)
-    train_set = _PlacedDataset(ClothDataset(split), train_idx, placed)
-    val_set = _PlacedDataset(ClothDataset(val_split), val_idx, val_placed)
+    show = progress and rank == 0
+    train_sets, val_sets = [], []
+    for k, (s, tr, va) in enumerate(zip(splits, train_parts, val_parts)):
+        # One cache per split (the first keeps the single-split name, so older runs resume).
+        cache = out / ("placements.pt" if k == 0 else f"placements-{k}.pt")
+        placed = _placements(s, tr + va, template, config.relative_to, cache, show)
+        train_sets.append(_PlacedDataset(ClothDataset(s), tr, placed))
+        if va:
+            val_sets.append(_PlacedDataset(ClothDataset(s), va, placed))
+    if val_data is not None:
+        val_idx = list(range(len(val_split)))
+        val_sets = [_PlacedDataset(ClothDataset(val_split), val_idx,
+                                   _placements(val_split, val_idx, template, config.relative_to, out / "placements-val.pt", show))]
+    train_set = train_sets[0] if len(train_sets) == 1 else torch.utils.data.ConcatDataset(train_sets)
+    val_set = val_sets[0] if len(val_sets) == 1 else torch.utils.data.ConcatDataset(val_sets)
     sampler = torch.utils.data.distributed.DistributedSampler(train_set, seed=seed) if world > 1 else None
     gen = torch.Generator().manual_seed(seed)
     faces, uvs, rest = template.faces.to(dev), template.uvs.to(dev), template.verts.to(dev)

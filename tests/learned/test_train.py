@@ -143,3 +143,26 @@ def test_fine_tune_from_a_checkpoint(tiny_split, tmp_path):
     # with a vanishing step the fine-tuned model starts (and stays) where the first run ended
     assert abs(result["history"][0]["val_vertex_error"] - state["history"][-1]["val_vertex_error"]) < 0.05
     assert load_checkpoint(tmp_path / "b" / "last.pt")["config"]["extra"]["init"].endswith("best.pt")
+
+
+def test_trains_on_several_splits(tiny_split, tmp_path):
+    from sft.data import generate_split
+
+    template = load_split(tiny_split).template
+    generate_split(tmp_path / "b", split="train", template=template, workers=1, seed=4, count=4, image_size=(32, 32),
+                   progress=False)
+    generate_split(tmp_path / "c", split="train", template=template, workers=1, seed=4, count=2, image_size=(24, 24),
+                   progress=False)
+    result = train_deformnet([tiny_split, tmp_path / "b" / "train"], tmp_path / "run", epochs=1, batch_size=4,
+                             val_fraction=0.25, progress=False)
+    extra = load_checkpoint(tmp_path / "run" / "last.pt")["config"]["extra"]
+    # 25% of each split held out: 2 of 6 and 1 of 4
+    assert extra["train_samples"] == 4 + 3 and len(extra["data"]) == 2
+    assert (tmp_path / "run" / "placements-1.pt").is_file() and result["history"]
+    with pytest.raises(InputError, match="image size"):
+        train_deformnet([tiny_split, tmp_path / "c" / "train"], tmp_path / "bad", epochs=1, progress=False)
+    other = sft.Template.grid(1.0, 1.4, 5, 8, texture_px_per_unit=32)
+    generate_split(tmp_path / "d", split="train", template=other, workers=1, seed=4, count=2, image_size=(32, 32),
+                   progress=False)
+    with pytest.raises(InputError, match="another template"):
+        train_deformnet([tiny_split, tmp_path / "d" / "train"], tmp_path / "bad2", epochs=1, progress=False)
