@@ -19,7 +19,8 @@ import torch
 from sft.camera import Camera
 from sft.errors import InputError
 from sft.observation import Observation, normals_from_depth
-from sft.rgbd.clean import clean_depth
+from sft.rgbd.align import align_depth_to_colour
+from sft.rgbd.clean import clean_depth, fill_small_holes
 from sft.rgbd.io import RGBD
 from sft.rgbd.scene import Scene, analyse_scene, template_area
 from sft.template import Template
@@ -77,6 +78,7 @@ def prepare_rgbd(
     metres_per_unit: float | None = 1.0,
     fit_scale: bool = False,
     clean: bool = True,
+    align: bool = True,
     working_size: int | None = 128,
     match_fov_deg: float | None = None,
     seed: int = 0,
@@ -87,6 +89,8 @@ def prepare_rgbd(
         metres_per_unit: the template's scale (1 for a metric template); ignored with ``fit_scale``.
         fit_scale: estimate the scale from the cloth's visible area (a lower bound when it folds
             over itself: hidden layers are not seen).
+        align: check the depth-to-colour registration against the cloth and correct a small
+            misregistration (:func:`sft.rgbd.align.align_depth_to_colour`).
         working_size: side of the square crop around the cloth; ``None`` keeps the full image.
         match_fov_deg: size the crop so that it spans this field of view (the simulated training
             cameras' by default, :func:`training_fov_deg`), so that the cloth appears at the size and
@@ -100,6 +104,11 @@ def prepare_rgbd(
     if working_size is not None and int(working_size) < 16:
         raise ValueError(f"working_size must be at least 16 pixels, got {working_size}")
     depth = clean_depth(frame.depth) if clean else frame.depth
+    registration = None
+    if align:
+        depth, registration = align_depth_to_colour(frame.rgb, depth, frame.camera, template, seed=seed)
+        if registration["evidence"] and clean:
+            depth = fill_small_holes(depth)  # pixels the re-registration left empty
     scene = analyse_scene(frame.rgb, depth, frame.camera, template, metres_per_unit=None if fit_scale else metres_per_unit, seed=seed)
     if fit_scale:
         metres_per_unit = math.sqrt(scene.visible_area / template_area(template))
@@ -108,7 +117,8 @@ def prepare_rgbd(
     rgb = np.where(mask[..., None], frame.rgb, 0).astype(np.uint8)
     d = np.where(mask, depth, 0.0).astype(np.float32) / mpu
     k = frame.camera.intrinsics[0].double().clone()
-    info = {"metres_per_unit": mpu, "scale_fitted": bool(fit_scale), "cleaned": bool(clean), "scene": scene.info}
+    info = {"metres_per_unit": mpu, "scale_fitted": bool(fit_scale), "cleaned": bool(clean), "registration": registration,
+            "scene": scene.info}
     if working_size is not None:
         size = int(working_size)
         x0, y0, side = crop_square(mask)

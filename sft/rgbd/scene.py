@@ -31,7 +31,8 @@ from sft.errors import InputError
 from sft.geometry import face_areas
 from sft.template import Template
 
-__all__ = ["Scene", "analyse_scene", "fit_table_plane", "visible_area", "texture_histogram", "texture_similarity", "template_area"]
+__all__ = ["Scene", "analyse_scene", "colour_likelihood", "fit_table_plane", "template_area", "texture_histogram",
+           "texture_similarity", "visible_area"]
 
 
 @dataclass
@@ -96,6 +97,17 @@ def texture_similarity(rgb: np.ndarray, mask: np.ndarray, texture_hist: np.ndarr
     """Bhattacharyya distance (0 = same, 1 = disjoint) between the hue-saturation histograms of the
     masked pixels and of the texture (:func:`texture_histogram`)."""
     return float(cv2.compareHist(_hs_histogram(rgb, mask), texture_hist, cv2.HISTCMP_BHATTACHARYYA))
+
+
+def colour_likelihood(rgb: np.ndarray, texture: Template | np.ndarray, within: np.ndarray | None = None) -> np.ndarray:
+    """(H, W) float32 log of p(colour | cloth) / p(colour | image), clipped to [-3, 3]: the
+    hue-saturation histogram of the template's texture (or ``texture``, a :func:`texture_histogram`)
+    against that of the image's pixels (those in ``within`` when given)."""
+    tex_hist = texture_histogram(texture) if isinstance(texture, Template) else texture
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    bins = (hsv[..., 0].astype(np.int64) * 30 // 180, hsv[..., 1].astype(np.int64) * 32 // 256)
+    ratio = np.maximum(tex_hist[bins], 1e-9) / np.maximum(_hs_histogram(rgb, within)[bins], 1e-9)
+    return np.clip(np.log(ratio), -3.0, 3.0).astype(np.float32)
 
 
 def visible_area(points: np.ndarray, mask: np.ndarray, *, stride: int = 1, max_edge: float = 0.05) -> float:
@@ -200,12 +212,7 @@ def analyse_scene(
 
     # --- grow the seeds with GrabCut (colour models of cloth and table), near the table only
     gc = np.full((h, w), cv2.GC_PR_BGD, np.uint8)
-    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
-    bins = (hsv[..., 0].astype(np.int64) * 30 // 180, hsv[..., 1].astype(np.int64) * 32 // 256)
-    likeness = tex_hist[bins]
-    base = _hs_histogram(rgb, valid)[bins]
-    ratio = likeness / np.maximum(base, 1e-9)  # p(colour | cloth) / p(colour | image)
-    gc[near_table & (ratio > 2.0)] = cv2.GC_PR_FGD
+    gc[near_table & (colour_likelihood(rgb, tex_hist, valid) > np.log(2.0))] = cv2.GC_PR_FGD  # twice as likely on cloth
     gc[seeds] = cv2.GC_FGD
     gc[avoid] = cv2.GC_BGD
     gc[valid & (heights < -3 * plane_distance * z_med)] = cv2.GC_BGD  # below the table: not on it
