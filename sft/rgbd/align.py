@@ -98,6 +98,11 @@ def estimate_depth_shift(
         "score_at_zero": s0, "evidence": bool}``, with ``height_contrast`` and
         ``height_difference_m`` once they are computed.
     """
+    if not isinstance(depth, np.ndarray) or depth.ndim != 2:
+        raise ValueError(f"depth must be an (H, W) array, got {getattr(depth, 'shape', type(depth).__name__)}")
+    if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.shape != (*depth.shape, 3):
+        raise ValueError(f"rgb must be a uint8 array of shape {(*depth.shape, 3)} (the depth's size), got "
+                         f"{getattr(rgb, 'dtype', type(rgb).__name__)} {getattr(rgb, 'shape', '')}")
     out = {"shift_px": [0.0, 0.0], "at_px": None, "score": None, "score_at_zero": None, "evidence": False}
     h, w = depth.shape
     if (depth > 0).sum() < 100:  # nothing to go on; the scene analysis says why

@@ -129,3 +129,14 @@ def test_prepare_reports_and_can_skip_the_check(template, rolled):
     on = prepare_rgbd(frame, template, metres_per_unit=MPU)
     off = prepare_rgbd(frame, template, metres_per_unit=MPU, align=False)
     assert on.info["registration"]["evidence"] and off.info["registration"] is None
+
+
+def test_bad_arrays_are_refused(template):
+    cam = _camera()
+    depth = np.ones((150, 200), np.float32)
+    with pytest.raises(ValueError, match=r"rgb must be a uint8 array of shape \(150, 200, 3\)"):
+        estimate_depth_shift(np.zeros((150, 100, 3), np.uint8), depth, cam, template)
+    with pytest.raises(ValueError, match="depth must be an"):
+        estimate_depth_shift(np.zeros((150, 200, 3), np.uint8), depth[None], cam, template)
+    # No valid depth: no evidence (the scene analysis then says why the frame is unusable).
+    assert not estimate_depth_shift(np.zeros((150, 200, 3), np.uint8), 0 * depth, cam, template)["evidence"]
