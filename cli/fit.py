@@ -43,13 +43,14 @@ def _raw_files(folder: Path) -> tuple[Path, Path, Path] | None:
 @click.option("--fit-scale", is_flag=True, help="Estimate the template's scale from the cloth's visible area.")
 @click.option("--no-clean", is_flag=True, help="Skip depth cleaning (flying pixels, holes, bilateral smoothing).")
 @click.option("--no-align", is_flag=True, help="Trust the depth-to-colour registration as given (no check against the cloth).")
+@click.option("--no-focal-check", is_flag=True, help="Trust the focal length as given (no check against the texture's distances).")
 @click.option("--template", "template_path", default=None, type=_PATH, help="Template mesh (OBJ/PLY with UVs); default: the 4 x 6 grid.")
 @click.option("--method", default="hybrid", show_default=True, help="Method name (see `sft fit --list-methods`).")
 @click.option("--out", default=Path("sft-fit"), show_default=True, type=_PATH, help="Output folder.")
 @click.option("--overwrite", is_flag=True, help="Replace results already in OUT.")
 @click.option("--list-methods", is_flag=True, help="List the available methods and exit.")
 def fit_command(obs_dir, example, rgb, depth, intrinsics, depth_scale, depth_intrinsics, depth_to_color, metres_per_unit,
-                fit_scale, no_clean, no_align, template_path, method, out, overwrite, list_methods) -> None:
+                fit_scale, no_clean, no_align, no_focal_check, template_path, method, out, overwrite, list_methods) -> None:
     """Fit the template to an observation and write mesh.obj, result.json and comparison.png.
 
     OBS_DIR is an observation folder (rgb.png, depth.png, camera.json with the pose, mask.png), or a
@@ -85,7 +86,8 @@ def fit_command(obs_dir, example, rgb, depth, intrinsics, depth_scale, depth_int
     if all(f is not None for f in files):
         summary = fit_rgbd(*files, out, template=template_path, method=method, overwrite=overwrite, depth_scale=depth_scale,
                            depth_intrinsics=depth_intrinsics, depth_to_color=depth_to_color, metres_per_unit=metres_per_unit,
-                           fit_scale=fit_scale, clean=not no_clean, align=not no_align)
+                           fit_scale=fit_scale, clean=not no_clean, align=not no_align,
+                           calibrate_focal=not no_focal_check)
     else:
         summary = fit_folder(folder, out, template=template_path, method=method, overwrite=overwrite)
     # The results are written either way (the comparison shows what went wrong); a method that

@@ -79,6 +79,7 @@ def fit_rgbd(
     fit_scale: bool = False,
     clean: bool = True,
     align: bool = True,
+    calibrate_focal: bool = True,
     working_size: int | None = 128,
     **options,
 ) -> str:
@@ -102,7 +103,8 @@ def fit_rgbd(
     frame = read_rgbd(rgb, depth, intrinsics, depth_scale=depth_scale, depth_intrinsics=depth_intrinsics,
                       depth_to_color=depth_to_color)
     prepared = prepare_rgbd(frame, tmpl, metres_per_unit=1.0 if metres_per_unit is None else metres_per_unit,
-                            fit_scale=fit_scale, clean=clean, align=align, working_size=working_size)
+                            fit_scale=fit_scale, clean=clean, align=align,
+                            calibrate_focal=calibrate_focal, working_size=working_size)
     obs = prepared.observation
     obs.save(out / "observation")
     result = fit(obs, tmpl, method=method, **options)

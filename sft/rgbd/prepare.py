@@ -79,6 +79,8 @@ def prepare_rgbd(
     fit_scale: bool = False,
     clean: bool = True,
     align: bool = True,
+    calibrate_focal: bool = True,
+    min_focal_change: float = 0.01,
     working_size: int | None = 128,
     match_fov_deg: float | None = None,
     seed: int = 0,
@@ -91,6 +93,10 @@ def prepare_rgbd(
             over itself: hidden layers are not seen).
         align: check the depth-to-colour registration against the cloth and correct a small
             misregistration (:func:`sft.rgbd.align.align_depth_to_colour`).
+        calibrate_focal: check the focal length against the template's texture
+            (:func:`sft.rgbd.focal.estimate_focal_scale`; needs the scale known, not ``fit_scale``,
+            and a textured cloth) and, when it is off by more than ``min_focal_change`` (relative),
+            prepare the frame again with the corrected focal length.
         working_size: side of the square crop around the cloth; ``None`` keeps the full image.
         match_fov_deg: size the crop so that it spans this field of view (the simulated training
             cameras' by default, :func:`training_fov_deg`), so that the cloth appears at the size and
@@ -155,4 +161,21 @@ def prepare_rgbd(
         raise InputError("the cloth mask is empty after cropping")
     normals = normals_from_depth(depth_t[None], camera)[0]
     obs = Observation(rgb=rgb_t, depth=depth_t, normals=normals, mask=mask_t, camera=camera)
+    # The focal length is checked against the texture's metric distances; that needs the scale.
+    if calibrate_focal and not fit_scale:
+        from sft.rgbd.focal import estimate_focal_scale
+
+        focal = estimate_focal_scale(obs, template)
+        focal["applied"] = focal["scale"] is not None and abs(focal["scale"] - 1.0) > min_focal_change
+        info["focal"] = focal
+        if focal["applied"]:
+            k_fixed = frame.camera.intrinsics.clone()
+            k_fixed[:, 0, 0] *= focal["scale"]
+            k_fixed[:, 1, 1] *= focal["scale"]
+            fixed = RGBD(rgb=frame.rgb, depth=frame.depth, depth_scale=frame.depth_scale,
+                         camera=Camera(k_fixed[0], None, width=frame.camera.width, height=frame.camera.height))
+            again = prepare_rgbd(fixed, template, metres_per_unit=mpu, clean=clean, align=align, calibrate_focal=False,
+                                 working_size=working_size, match_fov_deg=match_fov_deg, seed=seed)
+            again.info["focal"] = {**focal, "focal_px": [float(k_fixed[0, 0, 0]), float(k_fixed[0, 1, 1])]}
+            return again
     return Prepared(observation=obs, metres_per_unit=mpu, scene=scene, info=info)
