@@ -3,8 +3,8 @@ perturbations, each against the same samples without it.
 
 Each of the first ``--samples`` `paper` test samples is rendered through the simulated sensor
 (:mod:`sft.rgbd.sensor`) at 256 x 256 with a table, as a 0.4 x 0.6 m towel, then prepared
-(:func:`sft.rgbd.prepare.prepare_rgbd`: cleaning, table plane, cloth mask, world frame, crop) with
-the scale known (0.1 m per unit) and fitted. Conditions:
+(:func:`sft.rgbd.prepare.prepare_rgbd`: cleaning, the registration check, table plane, cloth mask,
+world frame, crop, the focal-length check) with the scale known (0.1 m per unit) and fitted. Conditions:
 
 - ``clean``: no sensor effects (exact depth to the millimetre), no distractor;
 - ``noise``: the default sensor model (depth noise 2 mm at 1 m growing with z^2, millimetre
