@@ -3,9 +3,12 @@
 - :mod:`sft.rgbd.io`: colour, 16-bit depth and intrinsics files as cameras write them; depth
   registered to colour; implausible depth units caught.
 - :mod:`sft.rgbd.clean`: flying pixels, speckle and small holes (OpenCV).
+- :mod:`sft.rgbd.align`: the depth-to-colour registration checked against the cloth (its heights
+  against its colours) and a small misregistration undone.
 - :mod:`sft.rgbd.scene`: the table plane (Open3D RANSAC), the cloth as the cluster above it (DBSCAN)
   that matches the template's size, the world frame from the plane, the cloth's scale.
 - :mod:`sft.rgbd.prepare`: all of the above, then a crop around the cloth at the working image size.
+- :mod:`sft.rgbd.focal`: the focal length checked against the template texture's metric distances.
 - :mod:`sft.rgbd.sensor`: a simulated depth sensor (noise, quantization, holes, flying pixels, a
   table and a distractor in view) for examples, tests and the robustness benchmark.
 """
