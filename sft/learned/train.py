@@ -184,8 +184,6 @@ def train_deformnet(
         model = model.to(dev).train()
     else:
         model = DeformNet(config, template.uvs).to(dev)
-    if channels_last:
-        model = model.to(memory_format=torch.channels_last)
 
     def optimizer(m):
         """AdamW with a cosine decay over the epochs."""
@@ -208,6 +206,8 @@ def train_deformnet(
         sched.load_state_dict(state["scheduler"])
         start_epoch, history = int(state["epoch"]), list(state["history"])
         best = min((h["val_vertex_error"] for h in history), default=math.inf)
+    if channels_last:  # after a resume too: the model is rebuilt there
+        model = model.to(memory_format=torch.channels_last)
     net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
     show = progress and rank == 0

@@ -166,3 +166,22 @@ def test_trains_on_several_splits(tiny_split, tmp_path):
                    progress=False)
     with pytest.raises(InputError, match="another template"):
         train_deformnet([tiny_split, tmp_path / "d" / "train"], tmp_path / "bad2", epochs=1, progress=False)
+
+
+def test_channels_last_holds_after_a_resume(tiny_split, tmp_path, monkeypatch):
+    seen = []
+    real = DeformNet.forward
+
+    def spy(self, *args, **kwargs):
+        if self.training:  # the weights' layout in each training step
+            conv = next(p for p in self.parameters() if p.dim() == 4)
+            seen.append(conv.is_contiguous(memory_format=torch.channels_last))
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(DeformNet, "forward", spy)
+    train_deformnet(tiny_split, tmp_path, epochs=1, batch_size=4, channels_last=True, progress=False)
+    assert seen and all(seen)
+    seen.clear()
+    result = train_deformnet(tiny_split, tmp_path, epochs=2, batch_size=4, channels_last=True, progress=False)
+    # the resumed run (epoch 2 only) trains the rebuilt model in channels_last as well
+    assert [h["epoch"] for h in result["history"]] == [1, 2] and seen and all(seen)
