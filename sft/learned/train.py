@@ -211,18 +211,28 @@ def train_deformnet(
     net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
     show = progress and rank == 0
+
+    def shared_placements(split_data, indices, cache):
+        """Rank 0 computes (and caches) the placements; the other ranks wait and read its cache."""
+        if world == 1:
+            return _placements(split_data, indices, template, config.relative_to, cache, show)
+        if rank == 0:
+            _placements(split_data, indices, template, config.relative_to, cache, show)
+        torch.distributed.barrier()
+        return _placements(split_data, indices, template, config.relative_to, cache, False)
+
     train_sets, val_sets = [], []
     for k, (s, tr, va) in enumerate(zip(splits, train_parts, val_parts)):
         # One cache per split (the first keeps the single-split name, so older runs resume).
         cache = out / ("placements.pt" if k == 0 else f"placements-{k}.pt")
-        placed = _placements(s, tr + va, template, config.relative_to, cache, show)
+        placed = shared_placements(s, tr + va, cache)
         train_sets.append(_PlacedDataset(ClothDataset(s), tr, placed))
         if va:
             val_sets.append(_PlacedDataset(ClothDataset(s), va, placed))
     if val_data is not None:
         val_idx = list(range(len(val_split)))
         val_sets = [_PlacedDataset(ClothDataset(val_split), val_idx,
-                                   _placements(val_split, val_idx, template, config.relative_to, out / "placements-val.pt", show))]
+                                   shared_placements(val_split, val_idx, out / "placements-val.pt"))]
     train_set = train_sets[0] if len(train_sets) == 1 else torch.utils.data.ConcatDataset(train_sets)
     val_set = val_sets[0] if len(val_sets) == 1 else torch.utils.data.ConcatDataset(val_sets)
     sampler = torch.utils.data.distributed.DistributedSampler(train_set, seed=seed) if world > 1 else None
