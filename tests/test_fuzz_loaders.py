@@ -389,6 +389,13 @@ def _file_mutation(data, name: str, original: bytes, *, image_size=None, npy_sha
     return data.draw(structured[0] if kind == "structured" else mutated_bytes(original), label=name)
 
 
+def _check_observation_folder(folder: Path, files: dict[str, bytes | None]) -> None:
+    """Write ``files`` into ``folder``: loading it gives an Observation or our InputError."""
+    _write(folder, files)
+    result = _call(folder, sft.Observation.load, folder)
+    assert isinstance(result, (sft.Observation, InputError))
+
+
 # --------------------------------------------------------------------------- the loaders
 @fuzz(500)
 @given(data=st.data())
@@ -403,10 +410,7 @@ def test_fuzz_observation_load(valid, scratch, data):
             npy_shape=size if name.endswith(".npy") else None,
             json_valid=valid["camera_sft"] if name.endswith(".json") else None,
         )
-    folder = scratch()
-    _write(folder, files)
-    result = _call(folder, sft.Observation.load, folder)
-    assert isinstance(result, (sft.Observation, InputError))
+    _check_observation_folder(scratch(), files)
 
 
 @fuzz(250)
@@ -418,10 +422,7 @@ def test_fuzz_observation_camera_fields(valid, scratch, data):
     key = data.draw(st.sampled_from(sorted(camera)), label="key")
     camera[key] = data.draw(st.sampled_from(SPECIAL_VALUES), label="value")
     files["camera.json"] = json.dumps(camera).encode()
-    folder = scratch()
-    _write(folder, files)
-    result = _call(folder, sft.Observation.load, folder)
-    assert isinstance(result, (sft.Observation, InputError))
+    _check_observation_folder(scratch(), files)
 
 
 @fuzz(200)

@@ -16,10 +16,10 @@ import math
 
 import cv2
 import numpy as np
-import torch
 
 from sft.camera import Camera
-from sft.rgbd.scene import colour_likelihood, fit_table_plane
+from sft.rgbd.io import camera_points, register_depth
+from sft.rgbd.scene import colour_likelihood, fit_table_plane, grid_sample
 from sft.template import Template
 
 __all__ = ["estimate_depth_shift", "shift_rotation", "align_depth_to_colour"]
@@ -31,11 +31,8 @@ def _heights(depth: np.ndarray, camera: Camera, plane_distance: float, seed: int
     millimetres of thickness are the signal here."""
     valid = depth > 0
     z_med = float(np.median(depth[valid]))
-    pts = camera.depth_to_points(torch.from_numpy(depth.astype(np.float64))[None, None], frame="camera")[0].numpy()
-    stride = max(1, int(np.ceil(np.sqrt(valid.sum() / 40000.0))))
-    sub = np.zeros_like(valid)
-    sub[::stride, ::stride] = True
-    q = pts[valid & sub]
+    pts = camera_points(depth, camera)
+    q = pts[valid & grid_sample(valid)]
     _, inliers = fit_table_plane(q, distance=plane_distance * z_med, seed=seed)
     q = q[inliers]
     centre = q.mean(0)
@@ -104,7 +101,7 @@ def estimate_depth_shift(
         raise ValueError(f"rgb must be a uint8 array of shape {(*depth.shape, 3)} (the depth's size), got "
                          f"{getattr(rgb, 'dtype', type(rgb).__name__)} {getattr(rgb, 'shape', '')}")
     out = {"shift_px": [0.0, 0.0], "at_px": None, "score": None, "score_at_zero": None, "evidence": False}
-    h, w = depth.shape
+    w = depth.shape[1]
     if (depth > 0).sum() < 100:  # nothing to go on; the scene analysis says why
         return out
     heights, z_med = _heights(depth, camera, plane_distance, seed)
@@ -129,11 +126,10 @@ def estimate_depth_shift(
             weight[y:y + bh, x:x + bw][piece] = 0.0
     # Is the cloth higher than the table around it at all? (Thickness or folds; a mesh lying exactly
     # on the table, as a synthetic one may, shows nothing and the scores would be noise.)
-    used = (depth > 0) & near_cloth & (weight != 0)
-    top, rest = heights[used & (like > 0)], heights[used & (like <= 0)]
+    used = (depth > 0) & (weight != 0)  # weight: the clipped heights near the cloth, other objects out
+    top, rest = weight[used & (like > 0)].astype(np.float64), weight[used & (like <= 0)].astype(np.float64)
     if len(top) < 30 or len(rest) < 30:
         return out
-    top, rest = (np.clip(x, -max_height * z_med, max_height * z_med) for x in (top, rest))
     contrast = float((top.mean() - rest.mean()) / np.sqrt(top.var() / len(top) + rest.var() / len(rest) + 1e-30))
     out["height_contrast"], out["height_difference_m"] = contrast, float(top.mean() - rest.mean())
     total = float(np.maximum(weight, 0.0).sum())
@@ -182,8 +178,6 @@ def align_depth_to_colour(rgb: np.ndarray, depth: np.ndarray, camera: Camera, te
     Pixels that the re-registration leaves without depth are 0 (fill them with
     :func:`sft.rgbd.clean.fill_small_holes`).
     """
-    from sft.rgbd.io import register_depth
-
     info = estimate_depth_shift(rgb, depth, camera, template, seed=seed, **kwargs)
     info["rotation_deg"] = 0.0
     if not info["evidence"]:

@@ -18,6 +18,7 @@ field of view off (a 4.6% error).
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from sft.observation import Observation
 from sft.template import Template
@@ -63,8 +64,8 @@ def estimate_focal_scale(
     out = {"scale": None, "matches": int(ok.sum()), "pairs": 0}
     if ok.sum() < 3:
         return out
-    w2c = obs.camera.world_to_camera[0].double().cpu().numpy()
-    pts = m.points[ok] @ w2c[:3, :3].T + w2c[:3, 3]  # camera frame: lateral = x, y
+    # camera frame: lateral = x, y
+    pts = obs.camera.to("cpu").world_to_camera_points(torch.from_numpy(m.points[ok])[None])[0].numpy()
     rest = m.surface_points(template.verts, template.faces)[ok]
     i, j = np.triu_indices(len(pts), 1)
     side = float(template.shorter_side)

@@ -23,7 +23,7 @@ from sft.camera import Camera
 from sft.errors import InputError
 from sft.io import read_json
 
-__all__ = ["RGBD", "read_rgbd", "read_extrinsics", "register_depth", "check_depth_range", "PLAUSIBLE_DEPTH_M"]
+__all__ = ["RGBD", "read_rgbd", "read_extrinsics", "register_depth", "camera_points", "check_depth_range", "PLAUSIBLE_DEPTH_M"]
 
 # What an RGB-D camera at a table can see, in metres: closer than 5 cm or farther than 20 m means the
 # depth unit is wrong, not the scene.
@@ -109,6 +109,11 @@ def check_depth_range(depth_m: np.ndarray, depth_scale: float, *, source: str = 
         )
 
 
+def camera_points(depth: np.ndarray, camera: Camera) -> np.ndarray:
+    """(H, W, 3) float64 camera-frame point of every pixel of a (H, W) z-depth image (0 where invalid)."""
+    return camera.depth_to_points(torch.from_numpy(depth.astype(np.float64))[None, None], frame="camera")[0].numpy()
+
+
 def register_depth(depth: np.ndarray, depth_camera: Camera, color_camera: Camera, depth_to_color: np.ndarray) -> np.ndarray:
     """Depth (H_d, W_d) seen by ``depth_camera`` -> z-depth in the colour camera's image (H_c, W_c).
 
@@ -117,8 +122,7 @@ def register_depth(depth: np.ndarray, depth_camera: Camera, color_camera: Camera
     Colour pixels that no depth pixel reaches stay 0 (holes, filled later by cleaning if small).
     """
     kc = color_camera.intrinsics[0].double().numpy()
-    d = torch.from_numpy(depth.astype(np.float64))[None, None]
-    pts = depth_camera.depth_to_points(d, frame="camera")[0].numpy()[depth > 0]
+    pts = camera_points(depth, depth_camera)[depth > 0]
     pts = pts @ depth_to_color[:3, :3].T + depth_to_color[:3, 3]
     front = pts[:, 2] > 1e-6
     pts = pts[front]

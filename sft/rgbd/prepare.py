@@ -21,6 +21,7 @@ from sft.errors import InputError
 from sft.observation import Observation, normals_from_depth
 from sft.rgbd.align import align_depth_to_colour
 from sft.rgbd.clean import clean_depth, fill_small_holes
+from sft.rgbd.focal import estimate_focal_scale
 from sft.rgbd.io import RGBD
 from sft.rgbd.scene import Scene, analyse_scene, template_area
 from sft.template import Template
@@ -163,8 +164,6 @@ def prepare_rgbd(
     obs = Observation(rgb=rgb_t, depth=depth_t, normals=normals, mask=mask_t, camera=camera)
     # The focal length is checked against the texture's metric distances; that needs the scale.
     if calibrate_focal and not fit_scale:
-        from sft.rgbd.focal import estimate_focal_scale
-
         focal = estimate_focal_scale(obs, template)
         focal["applied"] = focal["scale"] is not None and abs(focal["scale"] - 1.0) > min_focal_change
         info["focal"] = focal

@@ -23,16 +23,16 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-import torch
 
 from sft._open3d import o3d
 from sft.camera import Camera
 from sft.errors import InputError
+from sft.rgbd.io import camera_points
 from sft.geometry import face_areas
 from sft.template import Template
 
-__all__ = ["Scene", "analyse_scene", "colour_likelihood", "fit_table_plane", "template_area", "texture_histogram",
-           "texture_similarity", "visible_area"]
+__all__ = ["Scene", "analyse_scene", "colour_likelihood", "fit_table_plane", "grid_sample", "template_area",
+           "texture_histogram", "texture_similarity", "visible_area"]
 
 
 @dataclass
@@ -79,6 +79,15 @@ def fit_table_plane(points: np.ndarray, *, distance: float, iterations: int = 10
         raise InputError(f"no table plane found: the best plane holds {100 * mask.mean():.1f}% of the valid depth "
                          f"(at least {100 * min_fraction:.0f}% expected); is the table in view?")
     return plane, mask
+
+
+def grid_sample(valid: np.ndarray, max_points: int = 40000) -> np.ndarray:
+    """(H, W) bool: every ``stride``-th pixel of the grid in both directions, the stride chosen so
+    that about ``max_points`` of the ``valid`` pixels remain."""
+    stride = max(1, int(np.ceil(np.sqrt(valid.sum() / float(max_points)))))
+    sub = np.zeros_like(valid, dtype=bool)
+    sub[::stride, ::stride] = True
+    return sub
 
 
 def _hs_histogram(rgb: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
@@ -163,11 +172,8 @@ def analyse_scene(
     if valid.sum() < 100:
         raise InputError(f"depth has only {int(valid.sum())} valid pixels; nothing to analyse")
     z_med = float(np.median(depth[valid]))
-    pts = camera.depth_to_points(torch.from_numpy(depth.astype(np.float64))[None, None], frame="camera")[0].numpy()
-    # RANSAC and DBSCAN on at most ~40k points: subsample the pixel grid.
-    stride = max(1, int(np.ceil(np.sqrt(valid.sum() / 40000.0))))
-    sub = np.zeros_like(valid)
-    sub[::stride, ::stride] = True
+    pts = camera_points(depth, camera)
+    sub = grid_sample(valid)  # RANSAC and DBSCAN on at most ~40k points
     plane, _ = fit_table_plane(pts[valid & sub], distance=plane_distance * z_med, seed=seed)
     heights = np.where(valid, pts @ plane[:3] + plane[3], 0.0)
     above = valid & (heights > plane_distance * z_med)
