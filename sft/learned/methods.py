@@ -60,14 +60,30 @@ def estimate_deformnet(obs: Observation, template: Template, *, checkpoint: str 
     return FitResult(vertices=verts, method="deformnet", message="DeformNet prediction")
 
 
+_HYBRID_STARTS = ("auto", "all", "network")
+
+
 @register_method("hybrid", description="DeformNet prediction refined by differentiable rendering (the report's hybrid)")
 def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None,
-                    iterations: int = 300, weights: str = "default", **options) -> FitResult:
+                    iterations: int = 300, weights: str = "default", landmarks: bool = True, starts: str = "auto",
+                    **options) -> FitResult:
     """DeformNet initialisation, then :func:`sft.refine.refine`. Without a network for this template
     (the shipped one is for the default 4 x 6 grid at 128 x 128) it starts from the rigid placement,
-    as ``optimize`` does, and says so in its message."""
-    from sft.refine import refine
+    as ``optimize`` does, and says so in its message.
 
+    Args:
+        landmarks: tie the refinement to the texture matches (:func:`sft.classical.texture_matches`,
+            the ``landmarks`` loss term); they say which part of the cloth is where, which the
+            pixel and Chamfer terms cannot.
+        starts: ``'auto'``: when fewer than 60% of the matches agree (within 5% of the shorter side)
+            with the network's prediction, also try the starts of :func:`sft.classical.folds.fold_candidates`
+            (the texture turned round, flat folds from the matches and the silhouette) and refine
+            the best (:func:`sft.refine.best_start`); ``'all'``: always; ``'network'``: never.
+    """
+    from sft.refine import best_start, refine
+
+    if starts not in _HYBRID_STARTS:
+        raise ValueError(f"starts must be one of {_HYBRID_STARTS}, got {starts!r}")
     start = estimate_deformnet(obs, template, checkpoint=checkpoint)
     note = "DeformNet"
     if not start:
@@ -79,9 +95,27 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
         fallback = fallback if fallback else estimate_template(obs, template)
         note = f"{fallback.method} (DeformNet unavailable: {start.message})"
         start = fallback
-    result = refine(obs, template, start.vertices, iterations=iterations, weights=weights, **options)
+    init, info = start.vertices, {"start": "network"}
+    matches = None
+    if landmarks:
+        from sft.classical.folds import fold_candidates, landmark_inliers
+        from sft.classical.matching import texture_matches
+
+        matches = texture_matches(obs, template)
+        with_depth = int(matches.has_depth.sum())
+        agree = landmark_inliers(init, matches, template, 0.05 * template.shorter_side)
+        info.update(matches=with_depth, matches_agreeing=agree)
+        if starts == "all" or (starts == "auto" and agree < 0.6 * with_depth):
+            candidates = [("network", init)] + fold_candidates(obs, template, init, matches)
+            k, _, short = best_start(obs, template, [v for _, v in candidates], weights=weights, matches=matches, **options)
+            init = candidates[k][1]
+            info.update(start=candidates[k][0], starts_tried=len(candidates),
+                        short_losses={candidates[a][0]: b for a, b in short.items()})
+            if k:
+                note = f"{note} (start {candidates[k][0]} of {len(candidates)}: only {agree} of {with_depth} texture matches agreed)"
+    result = refine(obs, template, init, iterations=iterations, weights=weights, matches=matches, **options)
     last = result.history[-1] if result.history else {}
     return FitResult(vertices=result.vertices, method="hybrid",
                      message=f"{result.iterations} refinement iterations from {note}, final loss {last.get('total', float('nan')):.4g}",
                      info={"history": result.history, "iterations": result.iterations, "converged": result.converged,
-                           "used_depth": result.used_depth})
+                           "used_depth": result.used_depth, **info})

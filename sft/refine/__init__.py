@@ -2,5 +2,6 @@
 
 from sft.refine.losses import DEFAULT_WEIGHTS, PAPER_WEIGHTS, LossWeights, refinement_losses
 from sft.refine.refine import RefineResult, refine
+from sft.refine.starts import best_start
 
-__all__ = ["DEFAULT_WEIGHTS", "PAPER_WEIGHTS", "LossWeights", "RefineResult", "refine", "refinement_losses"]
+__all__ = ["DEFAULT_WEIGHTS", "PAPER_WEIGHTS", "LossWeights", "RefineResult", "best_start", "refine", "refinement_losses"]

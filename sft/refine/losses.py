@@ -10,7 +10,12 @@ With the estimate rendered by :func:`sft.render.splat.splat` and ``s`` the templ
 - smoothing (eq. 10): the uniform Laplacian's mean norm / s (``sft.geometry.laplacian_smoothing``);
 - edge (beyond the report): mean (L / L0 - 1)^2 over the edges, the metric-preservation term that
   a prototype found to matter most, with RGB;
-- table (beyond the report): mean of relu(-z / s)^2, the cloth stays above the table z = 0.
+- table (beyond the report): mean of relu(-z / s)^2, the cloth stays above the table z = 0;
+- landmarks (beyond the report): texture matches (:func:`sft.classical.texture_matches`) tie surface
+  points to observed 3D points; mean Geman-McClure cost of their distances / s at scale ``sigma``,
+  ``r^2 sigma^2 / (r^2 + sigma^2)``: quadratic near zero, flat for matches far beyond ``sigma``, so a
+  wrong match cannot drag the surface. The pixel and Chamfer terms only see where the surface is,
+  not which part of the cloth is there; the landmarks say which.
 """
 
 from __future__ import annotations
@@ -34,13 +39,16 @@ class LossWeights:
     smooth: float = 0.01
     edge: float = 0.0
     table: float = 0.0
+    landmarks: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 PAPER_WEIGHTS = LossWeights()  # the report's (rgb 0.2, depth 1, normals 0.1, chamfer 1, smooth 0.01)
-DEFAULT_WEIGHTS = LossWeights(rgb=0.2, depth=1.0, normals=0.1, silhouette=1.0, chamfer=1.0, smooth=0.01, edge=10.0, table=10.0)
+# landmarks act only when the refinement is given texture matches (`hybrid` does, `optimize` does not).
+DEFAULT_WEIGHTS = LossWeights(rgb=0.2, depth=1.0, normals=0.1, silhouette=1.0, chamfer=1.0, smooth=0.01, edge=10.0, table=10.0,
+                              landmarks=10.0)
 
 
 def refinement_losses(
@@ -54,6 +62,8 @@ def refinement_losses(
     edges: torch.Tensor,
     rest_lengths: torch.Tensor,
     scale: float,
+    landmarks: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+    landmark_sigma: float = 0.05,
 ) -> dict[str, torch.Tensor]:
     """Every term, unweighted, each a scalar.
 
@@ -66,6 +76,9 @@ def refinement_losses(
         surface_points: (1, Q, 3) points on the estimate's surface.
         faces, edges, rest_lengths: the template's topology and rest edge lengths.
         scale: the template's shorter side.
+        landmarks: ``(corners, bary, points)``: (M, 3) vertex ids of each matched face, (M, 3) its
+            barycentric coordinates, (M, 3) the observed world points; None or M = 0: the term is 0.
+        landmark_sigma: the Geman-McClure scale, in shorter sides.
     """
     mask = obs_images["mask"]
     valid = (mask & (obs_images["depth"] > 0)).to(verts.dtype)
@@ -86,4 +99,11 @@ def refinement_losses(
         out["chamfer"] = res.distance.mean()
     else:
         out["chamfer"] = verts.new_zeros(())
+    out["landmarks"] = verts.new_zeros(())
+    if landmarks is not None and landmarks[0].shape[0] > 0:
+        corners, bary, points = landmarks
+        surface = torch.einsum("mk,bmkc->bmc", bary.to(verts.dtype), verts[:, corners])
+        r2 = ((surface - points.to(verts.dtype)) ** 2).sum(-1) / scale**2
+        s2 = landmark_sigma**2
+        out["landmarks"] = (r2 * s2 / (r2 + s2)).mean()
     return out

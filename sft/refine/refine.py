@@ -49,6 +49,8 @@ def refine(
     settings: SplatSettings = SplatSettings(),
     max_points: int = 1500,
     coarse_fraction: float = 0.0,
+    matches=None,
+    landmark_sigma: tuple[float, float] = (0.25, 0.025),
     progress: bool = False,
 ) -> RefineResult:
     """Refine ``init_vertices`` (V, 3) to explain ``obs``.
@@ -64,6 +66,11 @@ def refine(
             0.013-0.19 to 0.047-0.27 (fewer fine steps, and the coarse images blur the texture).
         max_points: observed points kept for the Chamfer term (a fixed, seeded subset): the
             nearest-neighbour search dominates an iteration's cost otherwise.
+        matches: texture matches (:class:`sft.classical.Matches`) for the ``landmarks`` term; those
+            without depth are left out. None: no landmark term.
+        landmark_sigma: the term's robust scale (in shorter sides) at the first and the last
+            iteration, lowered geometrically in between (graduated non-convexity: far-off starts
+            feel every match, the end trusts only those that agree).
     """
     from tqdm import tqdm
 
@@ -92,6 +99,13 @@ def refine(
         keep = torch.randperm(len(pts), generator=torch.Generator().manual_seed(0))[:max_points]
         pts = pts[keep]
     observed = pts[None] if has_depth else None
+    landmarks = None
+    if matches is not None and w["landmarks"] > 0:
+        ok = matches.has_depth
+        landmarks = (template.faces[torch.as_tensor(matches.faces[ok], dtype=torch.long)],
+                     torch.as_tensor(matches.bary[ok], dtype=torch.float32),
+                     torch.as_tensor(matches.points[ok], dtype=torch.float32)[None])
+    sigma0, sigma1 = landmark_sigma
     bary = face_samples(1)  # one surface point per face (its centroid) for the Chamfer term
     texture = template.texture_tensor()
     edges, rest = template.edges, template.rest_edge_lengths
@@ -114,7 +128,8 @@ def refine(
         rendered = splat(verts, template.faces, camera, uvs=template.uvs, texture=texture, settings=settings)
         surface = torch.einsum("sk,bfkc->bfsc", bary, verts[:, template.faces]).reshape(1, -1, 3)
         terms = refinement_losses(verts, rendered, images, observed, surface, faces=template.faces, edges=edges,
-                                  rest_lengths=rest, scale=scale)
+                                  rest_lengths=rest, scale=scale, landmarks=landmarks,
+                                  landmark_sigma=sigma0 * (sigma1 / sigma0) ** (it / max(1, iterations - 1)))
         total = sum(w[k] * v for k, v in terms.items())
         total.backward()
         opt.step()

@@ -185,3 +185,17 @@ def test_channels_last_holds_after_a_resume(tiny_split, tmp_path, monkeypatch):
     result = train_deformnet(tiny_split, tmp_path, epochs=2, batch_size=4, channels_last=True, progress=False)
     # the resumed run (epoch 2 only) trains the rebuilt model in channels_last as well
     assert [h["epoch"] for h in result["history"]] == [1, 2] and seen and all(seen)
+
+
+def test_hybrid_start_options(tiny_split):
+    split = load_split(tiny_split)
+    obs = split.observation(0)
+    every = sft.fit(obs, split.template, method="hybrid", iterations=5, starts="all")
+    assert every and every.info["starts_tried"] >= 4  # the fallback start, 3 relabelings, flat bases
+    assert every.info["start"] in every.info["short_losses"]
+    only = sft.fit(obs, split.template, method="hybrid", iterations=5, starts="network")
+    assert only and only.info["start"] == "network" and "starts_tried" not in only.info
+    bare = sft.fit(obs, split.template, method="hybrid", iterations=5, landmarks=False)
+    assert bare and "matches" not in bare.info
+    with pytest.raises(ValueError, match="starts must be one of"):
+        sft.fit(obs, split.template, method="hybrid", starts="every")

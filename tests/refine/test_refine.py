@@ -114,3 +114,106 @@ def test_fit_optimize_on_the_example(tmp_path):
     icp = sft.fit(sft.Observation.load(sft.example_path("towel")), method="rigid-icp")
     truth = sft.Template.load(sft.example_path("towel") / "gt_mesh.obj").verts
     assert record["mean_vertex_error"] < float((icp.vertices - truth).norm(dim=-1).mean())
+
+
+def _exact_matches(t, verts, n=30, seed=0):
+    """n texture matches whose observed points lie exactly on the surface ``verts``."""
+    import numpy as np
+
+    from sft.classical.matching import Matches
+
+    rng = np.random.default_rng(seed)
+    faces = rng.integers(0, len(t.faces), n)
+    bary = rng.dirichlet(np.ones(3), n)
+    points = np.einsum("mk,mkd->md", bary, verts.double().numpy()[t.faces.numpy()[faces]])
+    return Matches(np.zeros((n, 2)), faces, bary, points, np.zeros(n, bool))
+
+
+def test_landmark_term_against_a_loop(setup):
+    t, truth, obs = setup
+    matches = _exact_matches(t, truth, n=12)
+    corners = t.faces[torch.as_tensor(matches.faces)]
+    bary = torch.as_tensor(matches.bary, dtype=torch.float32)
+    points = torch.as_tensor(matches.points, dtype=torch.float32)
+    verts = truth + 0.1 * torch.randn(truth.shape, generator=torch.Generator().manual_seed(0))
+    rendered = splat(verts[None], t.faces, obs.camera, uvs=t.uvs, texture=t.texture_tensor())
+    images = {"rgb": obs.rgb[None], "depth": obs.depth[None], "normals": obs.normals[None], "mask": obs.mask[None]}
+    sigma, s = 0.07, t.shorter_side
+    terms = refinement_losses(verts[None], rendered, images, None, None, faces=t.faces, edges=t.edges,
+                              rest_lengths=t.rest_edge_lengths, scale=s, landmarks=(corners, bary, points[None]),
+                              landmark_sigma=sigma)
+    expected = 0.0
+    for m in range(12):
+        p = sum(float(bary[m, k]) * verts[int(corners[m, k])] for k in range(3))
+        r2 = float(((p - points[m]) ** 2).sum()) / s**2
+        expected += r2 * sigma**2 / (r2 + sigma**2) / 12
+    assert float(terms["landmarks"]) == pytest.approx(expected, rel=1e-5)
+    # A match far beyond sigma costs at most sigma^2 and barely pulls.
+    far = verts.clone().requires_grad_()
+    rendered = splat(far[None], t.faces, obs.camera, uvs=t.uvs, texture=t.texture_tensor())
+    wild = points.clone()
+    wild[0] += 100.0
+    out = refinement_losses(far[None], rendered, images, None, None, faces=t.faces, edges=t.edges,
+                            rest_lengths=t.rest_edge_lengths, scale=s, landmarks=(corners[:1], bary[:1], wild[None, :1]),
+                            landmark_sigma=sigma)
+    out["landmarks"].backward()
+    assert float(out["landmarks"].detach()) <= sigma**2 and float(far.grad.norm()) < 1e-4
+    none = refinement_losses(verts[None], rendered, images, None, None, faces=t.faces, edges=t.edges,
+                             rest_lengths=t.rest_edge_lengths, scale=s)
+    assert float(none["landmarks"]) == 0.0
+
+
+def test_gradcheck_landmark_term():
+    t = sft.Template.grid(1.0, 1.0, 3, 3, texture_px_per_unit=8)
+    camera = sft.Camera.look_at(eye=(0.1, -0.2, 3.0), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), width=8, height=8, fov_deg=40.0).to(dtype=torch.float64)
+    images = {"rgb": torch.zeros(1, 3, 8, 8, dtype=torch.float64), "depth": torch.zeros(1, 1, 8, 8, dtype=torch.float64),
+              "normals": torch.zeros(1, 3, 8, 8, dtype=torch.float64), "mask": torch.zeros(1, 1, 8, 8, dtype=torch.bool)}
+    g = torch.Generator().manual_seed(0)
+    corners = t.faces[:5]
+    bary = torch.distributions.Dirichlet(torch.ones(3, dtype=torch.float64)).sample((5,))
+    points = torch.rand(1, 5, 3, dtype=torch.float64, generator=g)
+    rendered = splat(t.verts.double()[None], t.faces, camera, uvs=t.uvs.double(), texture=t.texture_tensor(dtype=torch.float64))
+
+    def fn(v):
+        return refinement_losses(v, rendered, images, None, None, faces=t.faces, edges=t.edges,
+                                 rest_lengths=t.rest_edge_lengths.double(), scale=1.3, landmarks=(corners, bary, points),
+                                 landmark_sigma=0.2)["landmarks"]
+
+    v = (t.verts.double() + 0.1 * torch.randn(t.num_verts, 3, dtype=torch.float64, generator=g))[None].requires_grad_()
+    assert torch.autograd.gradcheck(fn, (v,), eps=1e-6, atol=1e-7)
+
+
+def test_landmarks_stop_the_sliding(setup):
+    """Started slid along the cloth by a tenth of its length, the pixel terms undo the slide slowly
+    (the surface is matched, only the texture says that the wrong part of the cloth is there); with
+    the landmarks, 150 steps recover it."""
+    t, truth, obs = setup
+    matches = _exact_matches(t, truth, n=30)
+    start = truth.clone()
+    start[:, 1] += 0.3
+    start[:, 2] = 0.25 * torch.cos(1.2 * start[:, 1]) + 0.25
+    errors = {}
+    for name, m in (("without", None), ("with", matches)):
+        result = refine(obs, t, start, iterations=150, matches=m)
+        errors[name] = float((result.vertices - truth).norm(dim=-1).mean())
+    before = float((start - truth).norm(dim=-1).mean())
+    assert errors["with"] < 0.1 * before and errors["with"] < 0.5 * errors["without"], errors
+
+
+def test_best_start_picks_the_right_start(setup):
+    from sft.classical.folds import symmetric_relabelings
+    from sft.refine import best_start
+
+    t, truth, obs = setup
+    wrong = symmetric_relabelings(truth, t)  # the same surface, the texture turned round
+    near = truth + torch.tensor([0.03, -0.02, 0.01])
+    starts = wrong + [near]
+    k, initial, short = best_start(obs, t, starts, keep=4, iterations=10)
+    assert k == len(starts) - 1 and len(initial) == 4 and set(short) == {0, 1, 2, 3}
+    k, _, short = best_start(obs, t, starts, keep=1, iterations=5)
+    assert len(short) == 1
+    assert best_start(obs, t, [near])[0] == 0
+    with pytest.raises(ValueError, match="at least one"):
+        best_start(obs, t, [])
+    with pytest.raises(ValueError, match="keep"):
+        best_start(obs, t, starts, keep=0)
