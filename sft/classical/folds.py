@@ -226,8 +226,19 @@ def _to_pixels(h: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return q[:, :2] / np.clip(q[:, 2:], 1e-9, None)
 
 
+def _moved(base: PlanarMotion, dx: float, dy: float, dtheta: float, pivot: np.ndarray) -> PlanarMotion:
+    """``base`` turned by ``dtheta`` about the world point ``pivot``, then shifted by (dx, dy)."""
+    r = _rot2(dtheta)
+    return PlanarMotion(r @ base.rotation, r @ (base.translation - pivot) + pivot + np.array([dx, dy]), base.mirrored,
+                        base.height, base.inliers)
+
+
+def _rot2(a: float) -> np.ndarray:
+    return np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+
+
 def fold_line_starts(obs, template: Template, base: PlanarMotion, matches: Matches | None = None, *,
-                     angles: int = 48, offsets: int = 24, top: int = 2, min_flap: float = 0.05,
+                     angles: int = 48, offsets: int = 24, top: int = 2, polish: int = 6, min_flap: float = 0.05,
                      tolerance: float | None = None) -> list[torch.Tensor]:
     """Single-fold shapes found by their silhouette: the template, moved by ``base``, folded along
     a straight line so that one side lies turned over on the other.
@@ -236,7 +247,9 @@ def fold_line_starts(obs, template: Template, base: PlanarMotion, matches: Match
     the template) is scored by the intersection over union of its silhouette (two convex polygons,
     filled at the image's resolution) with the observed mask, plus a quarter of the share of the
     texture matches that the folded cloth explains (within ``tolerance``, default 5% of the shorter
-    side). Folds turning over less than ``min_flap`` of the area are left out. Returns the ``top``
+    side). Folds turning over less than ``min_flap`` of the area are left out. The ``polish`` best
+    are then improved by a pattern search over the line and the base placement together (a fold
+    shrinks the footprint, so a placement fitted to the unfolded cloth is off). Returns the ``top``
     best shapes (V, 3), best first, the flap 2% of the shorter side above the rest.
     """
     import cv2
@@ -251,7 +264,6 @@ def fold_line_starts(obs, template: Template, base: PlanarMotion, matches: Match
     if not mask.any():
         return []
     z0 = max(base.height, 0.0)
-    hom = _plane_homography(obs, base, z0)
     if matches is not None and matches.has_depth.any():
         ok = matches.has_depth
         mp = matches.surface_points(rest, template.faces.numpy())[ok, :2]
@@ -261,31 +273,61 @@ def fold_line_starts(obs, template: Template, base: PlanarMotion, matches: Match
     canvas = np.zeros(mask.shape, np.uint8)
     centre = outline.mean(0)
     reach = np.linalg.norm(outline - centre, axis=1).max()
+    pivot = base.apply(centre[None])[0]
+
+    def score(motion: PlanarMotion, theta: float, offset: float) -> float:
+        normal = np.array([np.cos(theta), np.sin(theta)])
+        stay = _clip(outline, normal, offset)  # side <= offset stays, the rest turns over
+        flap = _clip(outline, -normal, -offset)
+        if len(stay) < 3 or len(flap) < 3 or cv2.contourArea(flap.astype(np.float32)) < min_flap * area:
+            return -np.inf
+        hom = _plane_homography(obs, motion, z0)
+        canvas[:] = 0
+        for poly in (stay, _reflect(flap, normal, offset)):
+            cv2.fillConvexPoly(canvas, np.round(_to_pixels(hom, poly) * 16).astype(np.int32), 1, shift=4)
+        drawn = canvas.view(bool)
+        iou = np.count_nonzero(drawn & mask) / max(np.count_nonzero(drawn | mask), 1)
+        explained = 0.0
+        if len(mp):
+            on_flap = mp @ normal > offset
+            pred = motion.apply(np.where(on_flap[:, None], _reflect(mp, normal, offset), mp))
+            explained = ((np.linalg.norm(pred - mq, axis=1) < tolerance) & (on_flap == mflap)).mean()
+        return iou + 0.25 * explained
+
     scored = []
     for theta in np.arange(angles) * (2 * np.pi / angles):
-        normal = np.array([np.cos(theta), np.sin(theta)])
-        c = float(centre @ normal)
+        c = float(centre @ np.array([np.cos(theta), np.sin(theta)]))
         for offset in c + np.linspace(-reach, reach, offsets + 2)[1:-1]:
-            stay = _clip(outline, normal, offset)  # side <= offset stays, the rest turns over
-            flap = _clip(outline, -normal, -offset)
-            if len(stay) < 3 or len(flap) < 3 or cv2.contourArea(flap.astype(np.float32)) < min_flap * area:
-                continue
-            canvas[:] = 0
-            for poly in (stay, _reflect(flap, normal, offset)):
-                cv2.fillConvexPoly(canvas, np.round(_to_pixels(hom, poly) * 16).astype(np.int32), 1, shift=4)
-            drawn = canvas.view(bool)
-            iou = np.count_nonzero(drawn & mask) / max(np.count_nonzero(drawn | mask), 1)
-            explained = 0.0
-            if len(mp):
-                on_flap = mp @ normal > offset
-                pred = base.apply(np.where(on_flap[:, None], _reflect(mp, normal, offset), mp))
-                explained = ((np.linalg.norm(pred - mq, axis=1) < tolerance) & (on_flap == mflap)).mean()
-            scored.append((iou + 0.25 * explained, normal, offset))
+            value = score(base, theta, offset)
+            if np.isfinite(value):
+                scored.append((value, np.zeros(3), theta, offset))
     scored.sort(key=lambda t: -t[0])
+    # Pattern search: (dx, dy, dtheta) of the base about its centre, then the line's angle and offset.
+    steps0 = np.array([0.05 * scale, 0.05 * scale, np.radians(4.0), np.radians(4.0), 0.05 * scale])
+    polished = []
+    for value, _, theta, offset in scored[:polish]:
+        x = np.array([0.0, 0.0, 0.0, theta, offset])
+        steps = steps0.copy()
+        for _ in range(5):  # halvings
+            improved = True
+            while improved:
+                improved = False
+                for k in range(5):
+                    for sign in (1.0, -1.0):
+                        y = x.copy()
+                        y[k] += sign * steps[k]
+                        v = score(_moved(base, y[0], y[1], y[2], pivot), y[3], y[4])
+                        if v > value + 1e-9:
+                            x, value, improved = y, v, True
+            steps /= 2
+        polished.append((value, x))
+    polished.sort(key=lambda t: -t[0])
     starts = []
-    for _, normal, offset in scored[:top]:
-        on_flap = xy @ normal > offset
-        out = base.apply(np.where(on_flap[:, None], _reflect(xy, normal, offset), xy))
+    for _, x in polished[:top]:
+        motion = _moved(base, x[0], x[1], x[2], pivot)
+        normal = np.array([np.cos(x[3]), np.sin(x[3])])
+        on_flap = xy @ normal > x[4]
+        out = motion.apply(np.where(on_flap[:, None], _reflect(xy, normal, x[4]), xy))
         z = np.where(on_flap, z0 + 0.02 * scale, z0)
         starts.append(torch.as_tensor(np.concatenate([out, z[:, None]], 1), dtype=template.verts.dtype))
     return starts

@@ -110,7 +110,7 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
             k, _, short = best_start(obs, template, [v for _, v in candidates], weights=weights, matches=matches, **options)
             init = candidates[k][1]
             info.update(start=candidates[k][0], starts_tried=len(candidates),
-                        short_losses={candidates[a][0]: b for a, b in short.items()})
+                        short_scores={candidates[a][0]: b for a, b in short.items()})
             if k:
                 note = f"{note} (start {candidates[k][0]} of {len(candidates)}: only {agree} of {with_depth} texture matches agreed)"
     result = refine(obs, template, init, iterations=iterations, weights=weights, matches=matches, **options)
