@@ -1,1 +1,2 @@
-"""Classical (non-learned) estimates: the template baseline, and later rigid ICP and convex SfT."""
+"""Classical (non-learned) estimates: the template baseline, rigid and ARAP ICP, convex SfT, texture
+matches, and flat-fold starts from them (`folds`)."""

@@ -3,7 +3,7 @@
 A settled cloth that was folded is, to first order, *piecewise isometric and flat*: each piece of
 the template lies on the table moved by a planar rigid motion, proper where the cloth shows its
 front, a reflection where a flap was turned over and shows its back (the matches found on the
-mirrored texture, :func:`sft.classical.texture_matches`). Two pieces meet along a fold line, the
+mirrored texture, :func:`sft.classical.matching.texture_matches`). Two pieces meet along a fold line, the
 points that both motions take to the same place.
 
 :func:`fold_starts` finds those motions in the matches by sequential RANSAC (each motion from two
@@ -143,7 +143,7 @@ def fold_starts(matches: Matches, template: Template, *, tolerance: float | None
         tolerance: RANSAC inlier distance (default 5% of the template's shorter side).
     """
     if not isinstance(matches, Matches):
-        raise TypeError(f"matches must be sft.classical.Matches, got {type(matches).__name__}")
+        raise TypeError(f"matches must be sft.classical.matching.Matches, got {type(matches).__name__}")
     ok = matches.has_depth
     if ok.sum() < 3:
         return []

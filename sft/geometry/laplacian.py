@@ -187,10 +187,11 @@ def cotangent_laplacian(verts: torch.Tensor, faces: torch.Tensor, *, normalize: 
     return lap if batched else lap[0].coalesce()
 
 
-def _smoothing_vectors(verts: torch.Tensor, faces: torch.Tensor, method: str, detach_weights: bool):
+def _smoothing_vectors(verts: torch.Tensor, faces: torch.Tensor, method: str, detach_weights: bool,
+                       edges: torch.Tensor | None = None):
     """(L p) for L = I - D^{-1} W, and whether each vertex has neighbours (weight sum != 0)."""
     if method == "uniform":
-        edges = mesh_edges(faces)
+        edges = mesh_edges(faces) if edges is None else edges
         i, j = edges[:, 0], edges[:, 1]
         w = verts.new_ones((verts.shape[0], edges.shape[0]))
     else:
@@ -208,7 +209,8 @@ def _smoothing_vectors(verts: torch.Tensor, faces: torch.Tensor, method: str, de
 
 
 def laplacian_smoothing(
-    verts: torch.Tensor, faces: torch.Tensor, *, method: str = "uniform", detach_weights: bool = False
+    verts: torch.Tensor, faces: torch.Tensor, *, method: str = "uniform", detach_weights: bool = False,
+    edges: torch.Tensor | None = None,
 ) -> torch.Tensor:
     r"""Laplacian smoothing loss: the mean norm of :math:`(Lp)_i` per mesh.
 
@@ -232,6 +234,10 @@ def laplacian_smoothing(
         For ``method='cot'``: treat the weights as constants in the backward pass (only
         :math:`p` in :math:`Lp` gets a gradient), which is steadier when triangles become obtuse or
         degenerate during optimisation.
+    edges : torch.Tensor, optional
+        For ``method='uniform'``: the mesh's unique edges (E, 2) as :func:`mesh_edges` gives them,
+        when the caller holds them already (an optimisation loop: finding them takes a sort of all
+        face edges, 12% of a refinement step).
 
     Returns
     -------
@@ -241,7 +247,9 @@ def laplacian_smoothing(
     verts = check_points(verts, "verts")
     faces = check_faces(faces, verts.shape[1]).to(verts.device)
     method = check_choice(method, "method", ("uniform", "cot"))
-    lp, has = _smoothing_vectors(verts, faces, method, detach_weights)
+    if edges is not None:
+        edges = check_edges(edges, verts.shape[1]).to(verts.device)
+    lp, has = _smoothing_vectors(verts, faces, method, detach_weights, edges)
     n = safe_norm(lp)  # (B, V)
     hf = has.to(verts.dtype)
     return safe_divide((n * hf).sum(dim=1), hf.sum(dim=1))

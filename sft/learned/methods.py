@@ -65,14 +65,16 @@ _HYBRID_STARTS = ("auto", "all", "network")
 
 @register_method("hybrid", description="DeformNet prediction refined by differentiable rendering (the report's hybrid)")
 def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None,
-                    iterations: int = 300, weights: str = "default", landmarks: bool = True, starts: str = "auto",
+                    iterations: int = 200, weights: str = "default", landmarks: bool = True, starts: str = "auto",
                     **options) -> FitResult:
     """DeformNet initialisation, then :func:`sft.refine.refine`. Without a network for this template
     (the shipped one is for the default 4 x 6 grid at 128 x 128) it starts from the rigid placement,
     as ``optimize`` does, and says so in its message.
 
     Args:
-        landmarks: tie the refinement to the texture matches (:func:`sft.classical.texture_matches`,
+        iterations: the refinement's cap (200; the landmark term removed most of the early plateau
+            stops, and 300 took 13 s per `paper` observation against the 10 s budget).
+        landmarks: tie the refinement to the texture matches (:func:`sft.classical.matching.texture_matches`,
             the ``landmarks`` loss term); they say which part of the cloth is where, which the
             pixel and Chamfer terms cannot.
         starts: ``'auto'``: when fewer than 60% of the matches agree (within 5% of the shorter side)

@@ -11,7 +11,7 @@ With the estimate rendered by :func:`sft.render.splat.splat` and ``s`` the templ
 - edge (beyond the report): mean (L / L0 - 1)^2 over the edges, the metric-preservation term that
   a prototype found to matter most, with RGB;
 - table (beyond the report): mean of relu(-z / s)^2, the cloth stays above the table z = 0;
-- landmarks (beyond the report): texture matches (:func:`sft.classical.texture_matches`) tie surface
+- landmarks (beyond the report): texture matches (:func:`sft.classical.matching.texture_matches`) tie surface
   points to observed 3D points; mean Geman-McClure cost of their distances / s at scale ``sigma``,
   ``r^2 sigma^2 / (r^2 + sigma^2)``: quadratic near zero, flat for matches far beyond ``sigma``, so a
   wrong match cannot drag the surface. The pixel and Chamfer terms only see where the surface is,
@@ -90,7 +90,7 @@ def refinement_losses(
         "depth": ((((rendered.depth - obs_images["depth"]) / scale) ** 2) * both).sum() / n_both,
         "normals": (((rendered.normals - obs_images["normals"]) ** 2).sum(1, keepdim=True) * both).sum() / n_both,
         "silhouette": ((rendered.silhouette - mask.to(verts.dtype)) ** 2).mean(),
-        "smooth": laplacian_smoothing(verts, faces, method="uniform").mean() / scale,
+        "smooth": laplacian_smoothing(verts, faces, method="uniform", edges=edges).mean() / scale,
         "edge": ((edge_lengths(verts, edges) / rest_lengths - 1.0) ** 2).mean(),
         "table": (torch.relu(-verts[..., 2] / scale) ** 2).mean(),
     }

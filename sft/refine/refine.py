@@ -51,6 +51,7 @@ def refine(
     coarse_fraction: float = 0.0,
     matches=None,
     landmark_sigma: tuple[float, float] = (0.25, 0.025),
+    landmark_anneal: float = 0.3,
     progress: bool = False,
 ) -> RefineResult:
     """Refine ``init_vertices`` (V, 3) to explain ``obs``.
@@ -66,11 +67,13 @@ def refine(
             0.013-0.19 to 0.047-0.27 (fewer fine steps, and the coarse images blur the texture).
         max_points: observed points kept for the Chamfer term (a fixed, seeded subset): the
             nearest-neighbour search dominates an iteration's cost otherwise.
-        matches: texture matches (:class:`sft.classical.Matches`) for the ``landmarks`` term; those
+        matches: texture matches (:class:`sft.classical.matching.Matches`) for the ``landmarks`` term; those
             without depth are left out. None: no landmark term.
-        landmark_sigma: the term's robust scale (in shorter sides) at the first and the last
-            iteration, lowered geometrically in between (graduated non-convexity: far-off starts
-            feel every match, the end trusts only those that agree).
+        landmark_sigma: the term's robust scale (in shorter sides) at the first iteration and from
+            ``landmark_anneal`` of the cap on, lowered geometrically in between (graduated
+            non-convexity: far-off starts feel every match, the end trusts only those that agree).
+            While it falls the loss falls with it, so the plateau stop waits for its end: 0.3 rather
+            than 1 let 3 of 8 `paper` samples stop early (180-255 steps) at the same errors.
     """
     from tqdm import tqdm
 
@@ -85,6 +88,10 @@ def refine(
         raise ValueError(f"init_vertices must have shape {tuple(template.verts.shape)}, got {tuple(init.shape)}")
     if not obs.mask.any():
         raise ValueError("the observation's mask is empty: there is nothing to refine against")
+    if not (len(landmark_sigma) == 2 and all(x > 0 for x in landmark_sigma)):
+        raise ValueError(f"landmark_sigma must be two positive scales (first, last), got {landmark_sigma!r}")
+    if not 0.0 < landmark_anneal <= 1.0:
+        raise ValueError(f"landmark_anneal must lie in (0, 1], got {landmark_anneal!r}")
     scale = template.shorter_side
     lr = 0.005 * scale if lr is None else lr
     levels = {1: (obs.camera, _images(obs, 1))}
@@ -106,6 +113,7 @@ def refine(
                      torch.as_tensor(matches.bary[ok], dtype=torch.float32),
                      torch.as_tensor(matches.points[ok], dtype=torch.float32)[None])
     sigma0, sigma1 = landmark_sigma
+    anneal_steps = max(1.0, landmark_anneal * (iterations - 1))
     bary = face_samples(1)  # one surface point per face (its centroid) for the Chamfer term
     texture = template.texture_tensor()
     edges, rest = template.edges, template.rest_edge_lengths
@@ -129,7 +137,7 @@ def refine(
         surface = torch.einsum("sk,bfkc->bfsc", bary, verts[:, template.faces]).reshape(1, -1, 3)
         terms = refinement_losses(verts, rendered, images, observed, surface, faces=template.faces, edges=edges,
                                   rest_lengths=rest, scale=scale, landmarks=landmarks,
-                                  landmark_sigma=sigma0 * (sigma1 / sigma0) ** (it / max(1, iterations - 1)))
+                                  landmark_sigma=sigma0 * (sigma1 / sigma0) ** min(1.0, it / anneal_steps))
         total = sum(w[k] * v for k, v in terms.items())
         total.backward()
         opt.step()

@@ -238,3 +238,14 @@ class TestNeighborDistance:
     def test_exception(self):
         with pytest.raises(TypeError, match="verts must be a torch.Tensor, got ndarray"):
             neighbor_distance(np.zeros((1, 3, 3)), torch.tensor([[0, 1, 2]]))
+
+
+def test_smoothing_with_given_edges_matches_and_checks_them():
+    import sft
+    from sft.geometry import mesh_edges
+
+    t = sft.Template.grid(1.0, 1.5, 4, 5, texture_px_per_unit=4)
+    verts = (t.verts + 0.05 * torch.randn(t.verts.shape, generator=torch.Generator().manual_seed(0)))[None]
+    torch.testing.assert_close(laplacian_smoothing(verts, t.faces, edges=mesh_edges(t.faces)), laplacian_smoothing(verts, t.faces))
+    with pytest.raises(ValueError, match="edges"):
+        laplacian_smoothing(verts, t.faces, edges=torch.tensor([[0, 99]]))

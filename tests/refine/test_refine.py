@@ -217,3 +217,11 @@ def test_best_start_picks_the_right_start(setup):
         best_start(obs, t, [])
     with pytest.raises(ValueError, match="keep"):
         best_start(obs, t, starts, keep=0)
+
+
+def test_landmark_options_are_checked(setup):
+    t, truth, obs = setup
+    with pytest.raises(ValueError, match="landmark_sigma"):
+        refine(obs, t, truth, iterations=1, landmark_sigma=(0.1, 0.0))
+    with pytest.raises(ValueError, match="landmark_anneal"):
+        refine(obs, t, truth, iterations=1, landmark_anneal=0.0)
