@@ -50,6 +50,12 @@ class PlanarMotion:
         return xy @ self.linear().T + self.translation
 
 
+def _is_flat(template: Template) -> bool:
+    """Whether the template's rest shape lies in a plane z = const (the flat-fold model needs it)."""
+    z = template.verts[:, 2].double().numpy()
+    return bool(np.ptp(z) <= 1e-6 * template.shorter_side)
+
+
 def _kabsch_2d(p: np.ndarray, q: np.ndarray, mirrored: bool) -> tuple[np.ndarray, np.ndarray]:
     """Rotation and translation with q ~ R S p + t, least squares."""
     ps = p @ _FLIP if mirrored else p
@@ -150,8 +156,8 @@ def fold_starts(matches: Matches, template: Template, *, tolerance: float | None
     scale = template.shorter_side
     tolerance = 0.05 * scale if tolerance is None else tolerance
     rest = template.verts.double().numpy()
-    if np.ptp(rest[:, 2]) > 1e-6 * scale:
-        raise ValueError("fold_starts needs a flat template (rest z constant)")
+    if not _is_flat(template):
+        raise ValueError("fold_starts needs a flat template (rest z constant); this one's rest shape is not flat")
     p = matches.surface_points(rest, template.faces.numpy())[ok, :2]
     motions = fit_planar_motions(p, matches.points[ok], matches.mirrored[ok], tolerance=tolerance, seed=seed)
     if not motions:
@@ -254,6 +260,8 @@ def fold_line_starts(obs, template: Template, base: PlanarMotion, matches: Match
     """
     import cv2
 
+    if not _is_flat(template):
+        raise ValueError("fold_line_starts needs a flat template (rest z constant); this one's rest shape is not flat")
     scale = template.shorter_side
     tolerance = 0.05 * scale if tolerance is None else tolerance
     rest = template.verts.double().numpy()
@@ -340,8 +348,11 @@ def fold_candidates(obs, template: Template, prediction: torch.Tensor, matches: 
     Named shapes (V, 3): ``symmetry-k``, the prediction with its texture turned by the template's
     symmetries; ``pieces-k``, :func:`fold_starts` from the matches; and for each base placement
     (the matches' main motion, and the rigid planar fit to the prediction under each symmetry),
-    ``flat-b`` and its best single folds ``fold-b-k`` (:func:`fold_line_starts`).
+    ``flat-b`` and its best single folds ``fold-b-k`` (:func:`fold_line_starts`). A template whose
+    rest shape is not flat (a mesh brought by the user) has none of these: [].
     """
+    if not _is_flat(template):
+        return []
     scale = template.shorter_side
     tolerance = 0.05 * scale if tolerance is None else tolerance
     rest_xy = template.verts[:, :2].double().numpy()
@@ -380,9 +391,9 @@ def symmetric_relabelings(verts: torch.Tensor, template: Template) -> list[torch
     surface with the texture placed the other way round. The identity is not included."""
     from scipy.spatial import cKDTree
 
-    xy = template.verts[:, :2].double().numpy()
-    if np.ptp(template.verts[:, 2].double().numpy()) > 1e-6 * template.shorter_side:
+    if not _is_flat(template):
         return []
+    xy = template.verts[:, :2].double().numpy()
     centre = 0.5 * (xy.min(0) + xy.max(0))
     local = xy - centre
     tree = cKDTree(local)

@@ -134,3 +134,17 @@ def test_fold_candidates_names_and_shapes(template, top_camera, observe):
     assert all(v.shape == template.verts.shape for _, v in candidates)
     best = min(float((v - truth).norm(dim=1).mean()) for _, v in candidates)
     assert best < 0.05
+
+
+def test_a_template_that_is_not_flat_gets_no_fold_starts(template, top_camera, observe):
+    bent_verts = template.verts.clone()
+    bent_verts[:, 2] = 0.1 * bent_verts[:, 0] ** 2
+    bent = sft.Template(bent_verts, template.faces, template.uvs, template.texture)
+    obs = observe(bent, bent_verts, top_camera)
+    matches = _matches(bent, bent_verts, 10, 0)
+    assert fold_candidates(obs, bent, bent_verts, matches) == []
+    with pytest.raises(ValueError, match="flat template"):
+        fold_starts(matches, bent)
+    identity = PlanarMotion(np.eye(2), np.zeros(2), False, 0.0, np.zeros(0, np.int64))
+    with pytest.raises(ValueError, match="flat template"):
+        fold_line_starts(obs, bent, identity)
