@@ -207,7 +207,8 @@ def _reflect(xy: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray:
 
 
 def _rest_outline(template: Template) -> np.ndarray:
-    """(K, 2) convex hull of the flat template, counter-clockwise."""
+    """(K, 2) the convex hull of the flat template: its outline when rectangular; for other outlines an
+    approximation, which only makes the fold-line scores rougher."""
     import cv2
 
     xy = template.verts[:, :2].double().numpy()
