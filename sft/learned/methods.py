@@ -97,7 +97,8 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
         fallback = fallback if fallback else estimate_template(obs, template)
         note = f"{fallback.method} (DeformNet unavailable: {start.message})"
         start = fallback
-    init, info = start.vertices, {"start": "network"}
+    first = "network" if note == "DeformNet" else start.method  # the name of the default start
+    init, info = start.vertices, {"start": first}
     matches = None
     if landmarks:
         from sft.classical.folds import fold_candidates, landmark_inliers
@@ -108,7 +109,7 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
         agree = landmark_inliers(init, matches, template, 0.05 * template.shorter_side)
         info.update(matches=with_depth, matches_agreeing=agree)
         if starts == "all" or (starts == "auto" and agree < 0.6 * with_depth):
-            candidates = [("network", init)] + fold_candidates(obs, template, init, matches)
+            candidates = [(first, init)] + fold_candidates(obs, template, init, matches)
             k, _, short = best_start(obs, template, [v for _, v in candidates], weights=weights, matches=matches, **options)
             init = candidates[k][1]
             info.update(start=candidates[k][0], starts_tried=len(candidates),

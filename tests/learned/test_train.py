@@ -192,9 +192,10 @@ def test_hybrid_start_options(tiny_split):
     obs = split.observation(0)
     every = sft.fit(obs, split.template, method="hybrid", iterations=5, starts="all")
     assert every and every.info["starts_tried"] >= 4  # the fallback start, 3 relabelings, flat bases
-    assert every.info["start"] in every.info["short_scores"] and "network" in every.info["short_scores"]
+    # No network for this template: the default start is the rigid fallback's, and it is always refined.
+    assert every.info["start"] in every.info["short_scores"] and "rigid-icp" in every.info["short_scores"]
     only = sft.fit(obs, split.template, method="hybrid", iterations=5, starts="network")
-    assert only and only.info["start"] == "network" and "starts_tried" not in only.info
+    assert only and only.info["start"] == "rigid-icp" and "starts_tried" not in only.info
     bare = sft.fit(obs, split.template, method="hybrid", iterations=5, landmarks=False)
     assert bare and "matches" not in bare.info
     with pytest.raises(ValueError, match="starts must be one of"):
