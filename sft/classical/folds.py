@@ -56,6 +56,12 @@ def _is_flat(template: Template) -> bool:
     return bool(np.ptp(z) <= 1e-6 * template.shorter_side)
 
 
+def _lifted(xy: np.ndarray, z: np.ndarray | float, template: Template) -> torch.Tensor:
+    """(V, 3) shape in the template's dtype from planar positions (V, 2) and heights."""
+    z = np.broadcast_to(np.asarray(z, np.float64), (len(xy),))
+    return torch.as_tensor(np.concatenate([xy, z[:, None]], 1), dtype=template.verts.dtype)
+
+
 def _kabsch_2d(p: np.ndarray, q: np.ndarray, mirrored: bool) -> tuple[np.ndarray, np.ndarray]:
     """Rotation and translation with q ~ R S p + t, least squares."""
     ps = p @ _FLIP if mirrored else p
@@ -137,6 +143,34 @@ def _fold_side(base: PlanarMotion, flap: PlanarMotion, xy: np.ndarray, flap_poin
     return side * flap_side > 0
 
 
+def _matched_rest_points(matches: Matches, template: Template) -> np.ndarray:
+    """(M', 2) rest positions on the flat template of the matches that have depth."""
+    return matches.surface_points(template.verts.double().numpy(), template.faces.numpy())[matches.has_depth, :2]
+
+
+def _pieces(motions: list[PlanarMotion], p: np.ndarray, template: Template) -> list[torch.Tensor]:
+    """The shapes of :func:`fold_starts` from its motions (``p``: the matched rest points)."""
+    xy = template.verts[:, :2].double().numpy()
+    base = motions[0]
+    starts = [_lifted(base.apply(xy), max(base.height, 0.0), template)]
+    for flap in motions[1:]:
+        on_flap = _fold_side(base, flap, xy, p[flap.inliers])
+        if on_flap is None or not on_flap.any() or on_flap.all():
+            continue
+        out = np.where(on_flap[:, None], flap.apply(xy), base.apply(xy))
+        starts.append(_lifted(out, np.where(on_flap, max(flap.height, base.height), max(base.height, 0.0)), template))
+    return starts
+
+
+def _fold_motions(matches: Matches, template: Template, tolerance: float, seed: int) -> tuple[np.ndarray, list[PlanarMotion]]:
+    """The matched rest points and the planar motions that :func:`fold_starts` builds from."""
+    ok = matches.has_depth
+    if ok.sum() < 3:
+        return np.zeros((0, 2)), []
+    p = _matched_rest_points(matches, template)
+    return p, fit_planar_motions(p, matches.points[ok], matches.mirrored[ok], tolerance=tolerance, seed=seed)
+
+
 def fold_starts(matches: Matches, template: Template, *, tolerance: float | None = None,
                 seed: int = 0) -> list[torch.Tensor]:
     """Flat-fold shapes (each (V, 3)) that explain the texture matches; [] without enough matches.
@@ -150,34 +184,13 @@ def fold_starts(matches: Matches, template: Template, *, tolerance: float | None
     """
     if not isinstance(matches, Matches):
         raise TypeError(f"matches must be sft.classical.matching.Matches, got {type(matches).__name__}")
-    ok = matches.has_depth
-    if ok.sum() < 3:
+    if matches.has_depth.sum() < 3:
         return []
-    scale = template.shorter_side
-    tolerance = 0.05 * scale if tolerance is None else tolerance
-    rest = template.verts.double().numpy()
     if not _is_flat(template):
         raise ValueError("fold_starts needs a flat template (rest z constant); this one's rest shape is not flat")
-    p = matches.surface_points(rest, template.faces.numpy())[ok, :2]
-    motions = fit_planar_motions(p, matches.points[ok], matches.mirrored[ok], tolerance=tolerance, seed=seed)
-    if not motions:
-        return []
-    xy = rest[:, :2]
-    dtype = template.verts.dtype
-
-    def shape(xy_out: np.ndarray, z: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.concatenate([xy_out, z[:, None]], 1), dtype=dtype)
-
-    base = motions[0]
-    starts = [shape(base.apply(xy), np.full(len(xy), max(base.height, 0.0)))]
-    for flap in motions[1:]:
-        on_flap = _fold_side(base, flap, xy, p[flap.inliers])
-        if on_flap is None or not on_flap.any() or on_flap.all():
-            continue
-        out = np.where(on_flap[:, None], flap.apply(xy), base.apply(xy))
-        z = np.where(on_flap, max(flap.height, base.height), max(base.height, 0.0))
-        starts.append(shape(out, z))
-    return starts
+    tolerance = 0.05 * template.shorter_side if tolerance is None else tolerance
+    p, motions = _fold_motions(matches, template, tolerance, seed)
+    return _pieces(motions, p, template) if motions else []
 
 
 def landmark_inliers(verts: torch.Tensor, matches: Matches, template: Template, tolerance: float) -> int:
@@ -275,7 +288,7 @@ def fold_line_starts(obs, template: Template, base: PlanarMotion, matches: Match
     z0 = max(base.height, 0.0)
     if matches is not None and matches.has_depth.any():
         ok = matches.has_depth
-        mp = matches.surface_points(rest, template.faces.numpy())[ok, :2]
+        mp = _matched_rest_points(matches, template)
         mq, mflap = matches.points[ok, :2], matches.mirrored[ok] != base.mirrored
     else:
         mp, mq, mflap = np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, bool)
@@ -309,12 +322,12 @@ def fold_line_starts(obs, template: Template, base: PlanarMotion, matches: Match
         for offset in c + np.linspace(-reach, reach, offsets + 2)[1:-1]:
             value = score(base, theta, offset)
             if np.isfinite(value):
-                scored.append((value, np.zeros(3), theta, offset))
+                scored.append((value, theta, offset))
     scored.sort(key=lambda t: -t[0])
     # Pattern search: (dx, dy, dtheta) of the base about its centre, then the line's angle and offset.
     steps0 = np.array([0.05 * scale, 0.05 * scale, np.radians(4.0), np.radians(4.0), 0.05 * scale])
     polished = []
-    for value, _, theta, offset in scored[:polish]:
+    for value, theta, offset in scored[:polish]:
         x = np.array([0.0, 0.0, 0.0, theta, offset])
         steps = steps0.copy()
         for _ in range(5):  # halvings
@@ -337,8 +350,7 @@ def fold_line_starts(obs, template: Template, base: PlanarMotion, matches: Match
         normal = np.array([np.cos(x[3]), np.sin(x[3])])
         on_flap = xy @ normal > x[4]
         out = motion.apply(np.where(on_flap[:, None], _reflect(xy, normal, x[4]), xy))
-        z = np.where(on_flap, z0 + 0.02 * scale, z0)
-        starts.append(torch.as_tensor(np.concatenate([out, z[:, None]], 1), dtype=template.verts.dtype))
+        starts.append(_lifted(out, np.where(on_flap, z0 + 0.02 * scale, z0), template))
     return starts
 
 
@@ -354,18 +366,15 @@ def fold_candidates(obs, template: Template, prediction: torch.Tensor, matches: 
     """
     if not _is_flat(template):
         return []
-    scale = template.shorter_side
-    tolerance = 0.05 * scale if tolerance is None else tolerance
+    tolerance = 0.05 * template.shorter_side if tolerance is None else tolerance
     rest_xy = template.verts[:, :2].double().numpy()
-    out = [(f"symmetry-{k}", v) for k, v in enumerate(symmetric_relabelings(prediction, template))]
-    out += [(f"pieces-{k}", v) for k, v in enumerate(fold_starts(matches, template, tolerance=tolerance, seed=seed))]
-    bases = []
-    ok = matches.has_depth
-    if ok.sum() >= 3:
-        p = matches.surface_points(template.verts.double().numpy(), template.faces.numpy())[ok, :2]
-        bases += fit_planar_motions(p, matches.points[ok], matches.mirrored[ok], tolerance=tolerance, max_motions=1, seed=seed)
+    relabelled = symmetric_relabelings(prediction, template)
+    out = [(f"symmetry-{k}", v) for k, v in enumerate(relabelled)]
+    p, motions = _fold_motions(matches, template, tolerance, seed)
+    out += [(f"pieces-{k}", v) for k, v in enumerate(_pieces(motions, p, template) if motions else [])]
+    bases = motions[:1]  # the matches' main motion
     height = float(np.median(prediction[:, 2].double().numpy()))
-    for k, shape in enumerate([prediction] + symmetric_relabelings(prediction, template)):
+    for shape in [prediction] + relabelled:
         pred_xy = shape[:, :2].double().numpy()
         fits = []
         for mirrored in (False, True):
@@ -375,8 +384,7 @@ def fold_candidates(obs, template: Template, prediction: torch.Tensor, matches: 
         # The handedness that fits: a flat cloth seen from its back is the mirrored motion.
         bases.append(min(fits, key=lambda f: f[0])[1])
     for b, base in enumerate(bases):
-        out.append((f"flat-{b}", torch.as_tensor(np.concatenate([base.apply(rest_xy), np.full((len(rest_xy), 1), max(base.height, 0.0))], 1),
-                                                 dtype=template.verts.dtype)))
+        out.append((f"flat-{b}", _lifted(base.apply(rest_xy), max(base.height, 0.0), template)))
         out += [(f"fold-{b}-{k}", v) for k, v in enumerate(fold_line_starts(obs, template, base, matches, tolerance=tolerance))]
     # The matches' main motion is also pieces-0: keep the first of equal shapes.
     unique: list[tuple[str, torch.Tensor]] = []

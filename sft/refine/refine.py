@@ -18,7 +18,7 @@ from sft.refine.losses import DEFAULT_WEIGHTS, PAPER_WEIGHTS, LossWeights, refin
 from sft.render.splat import SplatSettings, face_samples, splat
 from sft.template import Template
 
-__all__ = ["RefineResult", "refine", "estimate_optimize"]
+__all__ = ["RefineResult", "refine", "resolve_weights", "estimate_optimize"]
 
 _PRESETS = {"default": DEFAULT_WEIGHTS, "paper": PAPER_WEIGHTS}
 
@@ -34,6 +34,15 @@ class RefineResult:
     iterations: int = 0
     converged: bool = False
     used_depth: bool = True
+
+
+def resolve_weights(weights: LossWeights | str) -> LossWeights:
+    """``weights`` itself, or the preset it names ({'default', 'paper'})."""
+    if isinstance(weights, str):
+        if weights not in _PRESETS:
+            raise ValueError(f"weights must be a LossWeights or one of {sorted(_PRESETS)}, got {weights!r}")
+        return _PRESETS[weights]
+    return weights
 
 
 def refine(
@@ -79,10 +88,7 @@ def refine(
 
     from sft.classical.pointcloud import observed_points
 
-    if isinstance(weights, str):
-        if weights not in _PRESETS:
-            raise ValueError(f"weights must be a LossWeights or one of {sorted(_PRESETS)}, got {weights!r}")
-        weights = _PRESETS[weights]
+    weights = resolve_weights(weights)
     init = torch.as_tensor(init_vertices, dtype=torch.float32)
     if init.shape != template.verts.shape:
         raise ValueError(f"init_vertices must have shape {tuple(template.verts.shape)}, got {tuple(init.shape)}")

@@ -37,7 +37,7 @@ def best_start(obs: Observation, template: Template, starts: Sequence[torch.Tens
         ``(index, initial_scores, short_scores)``: the winner, every start's initial score, and the
         final score of each start refined (by index).
     """
-    from sft.refine.refine import _PRESETS, refine
+    from sft.refine.refine import refine, resolve_weights
 
     if len(starts) == 0:
         raise ValueError("best_start needs at least one start, got none")
@@ -46,9 +46,7 @@ def best_start(obs: Observation, template: Template, starts: Sequence[torch.Tens
     if len(starts) == 1:
         return 0, [], {}
     options = {k: v for k, v in refine_options.items() if k not in ("iterations", "patience", "progress")}
-    weights = options.get("weights", "default")
-    weights = (_PRESETS[weights] if isinstance(weights, str) and weights in _PRESETS else weights)
-    extra = max(0.0, texture_weight - weights.rgb) if hasattr(weights, "rgb") else 0.0  # refine() rejects bad weights
+    extra = max(0.0, texture_weight - resolve_weights(options.get("weights", "default")).rgb)
 
     def score(step: dict) -> float:
         return step["total"] + extra * step["rgb"]
