@@ -16,17 +16,22 @@ With the estimate rendered by :func:`sft.render.splat.splat` and ``s`` the templ
   ``r^2 sigma^2 / (r^2 + sigma^2)``: quadratic near zero, flat for matches far beyond ``sigma``, so a
   wrong match cannot drag the surface. The pixel and Chamfer terms only see where the surface is,
   not which part of the cloth is there; the landmarks say which.
+- rgb_coarse (beyond the report): the RGB term on colours averaged over a Gaussian window of
+  ``coarse_sigma`` pixels inside the compared pixels: the texture's slowly varying base colours keep
+  a slope where the fine texture's term has flattened out (a slide of a few pixels or more).
+- flow (beyond the report): the landmarks' cost on dense correspondences from optical flow between
+  the estimate's exact render and the observed image (:mod:`sft.refine.flow`).
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import torch
 
 from sft.geometry import chamfer_distance, edge_lengths, laplacian_smoothing
 
-__all__ = ["LossWeights", "PAPER_WEIGHTS", "DEFAULT_WEIGHTS", "refinement_losses"]
+__all__ = ["LossWeights", "PAPER_WEIGHTS", "DEFAULT_WEIGHTS", "WIDE_WEIGHTS", "refinement_losses"]
 
 
 @dataclass(frozen=True)
@@ -40,6 +45,8 @@ class LossWeights:
     edge: float = 0.0
     table: float = 0.0
     landmarks: float = 0.0
+    rgb_coarse: float = 0.0
+    flow: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -49,6 +56,11 @@ PAPER_WEIGHTS = LossWeights()  # the report's (rgb 0.2, depth 1, normals 0.1, ch
 # landmarks act only when the refinement is given texture matches (`hybrid` does, `optimize` does not).
 DEFAULT_WEIGHTS = LossWeights(rgb=0.2, depth=1.0, normals=0.1, silhouette=1.0, chamfer=1.0, smooth=0.01, edge=10.0, table=10.0,
                               landmarks=10.0)
+# The default plus the two wide-reach terms: window-averaged colours and optical-flow correspondences
+# (the flow term acts only when `refine` is told how often to recompute them, `flow_every`). Not
+# `hybrid`'s default: on the `folds` samples it changed which start won as often as it helped
+# (docs/model.md).
+WIDE_WEIGHTS = replace(DEFAULT_WEIGHTS, rgb_coarse=10.0, flow=300.0)
 
 
 def refinement_losses(
@@ -64,6 +76,9 @@ def refinement_losses(
     scale: float,
     landmarks: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
     landmark_sigma: float = 0.05,
+    coarse_sigma: float | None = 4.0,
+    flow: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+    flow_sigma: float = 0.1,
 ) -> dict[str, torch.Tensor]:
     """Every term, unweighted, each a scalar.
 
@@ -79,6 +94,10 @@ def refinement_losses(
         landmarks: ``(corners, bary, points)``: (M, 3) vertex ids of each matched face, (M, 3) its
             barycentric coordinates, (M, 3) the observed world points; None or M = 0: the term is 0.
         landmark_sigma: the Geman-McClure scale, in shorter sides.
+        coarse_sigma: the ``rgb_coarse`` term's Gaussian window, in pixels; None: the term is 0
+            (and not computed: about 5 ms an iteration at 128 x 128).
+        flow: ``(corners, bary, points)`` of the optical-flow correspondences
+            (:func:`sft.refine.flow.flow_matches`), scored like the landmarks at ``flow_sigma``.
     """
     mask = obs_images["mask"]
     valid = (mask & (obs_images["depth"] > 0)).to(verts.dtype)
@@ -94,16 +113,37 @@ def refinement_losses(
         "edge": ((edge_lengths(verts, edges) / rest_lengths - 1.0) ** 2).mean(),
         "table": (torch.relu(-verts[..., 2] / scale) ** 2).mean(),
     }
+    out["rgb_coarse"] = (_coarse_rgb(rendered.rgb, obs_images["rgb"], both, coarse_sigma) / n_both
+                         if coarse_sigma is not None else verts.new_zeros(()))
     if observed_points is not None and surface_points is not None and observed_points.shape[1] > 0:
         res = chamfer_distance(observed_points / scale, surface_points / scale)
         out["chamfer"] = res.distance.mean()
     else:
         out["chamfer"] = verts.new_zeros(())
-    out["landmarks"] = verts.new_zeros(())
-    if landmarks is not None and landmarks[0].shape[0] > 0:
-        corners, bary, points = landmarks
-        surface = torch.einsum("mk,bmkc->bmc", bary.to(verts.dtype), verts[:, corners])
-        r2 = ((surface - points.to(verts.dtype)) ** 2).sum(-1) / scale**2
-        s2 = landmark_sigma**2
-        out["landmarks"] = (r2 * s2 / (r2 + s2)).mean()
+    out["landmarks"] = _landmark_cost(verts, landmarks, landmark_sigma, scale)
+    out["flow"] = _landmark_cost(verts, flow, flow_sigma, scale)
     return out
+
+
+def _landmark_cost(verts, landmarks, sigma: float, scale: float) -> torch.Tensor:
+    """Mean Geman-McClure cost of the distances (/ ``scale``) between surface points and their targets."""
+    if landmarks is None or landmarks[0].shape[0] == 0:
+        return verts.new_zeros(())
+    corners, bary, points = landmarks
+    surface = torch.einsum("mk,bmkc->bmc", bary.to(verts.dtype), verts[:, corners])
+    r2 = ((surface - points.to(verts.dtype)) ** 2).sum(-1) / scale**2
+    return (r2 * sigma**2 / (r2 + sigma**2)).mean()
+
+
+def _coarse_rgb(rendered: torch.Tensor, observed: torch.Tensor, weight: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Sum over the pixels in ``weight`` of the squared difference of the two images' colours,
+    each averaged over a Gaussian window of ``sigma`` pixels inside ``weight`` (normalised
+    convolution): the cloth's slowly varying base colours say which part of it lies where over a
+    wider reach than the texture's fine detail."""
+    from kornia.filters import gaussian_blur2d
+
+    k = 2 * int(3 * sigma) + 1
+    blur = lambda x: gaussian_blur2d(x, (k, k), (sigma, sigma), border_type="constant")  # noqa: E731
+    norm = blur(weight).clamp(min=1e-3)
+    diff = (blur(rendered * weight) - blur(observed.to(rendered.dtype) * weight)) / norm
+    return ((diff**2).sum(1, keepdim=True) * weight).sum()

@@ -14,13 +14,14 @@ import torch
 
 from sft.estimate import FitResult, register_method
 from sft.observation import Observation
-from sft.refine.losses import DEFAULT_WEIGHTS, PAPER_WEIGHTS, LossWeights, refinement_losses
+from sft.refine.losses import DEFAULT_WEIGHTS, WIDE_WEIGHTS, PAPER_WEIGHTS, LossWeights, refinement_losses
 from sft.render.splat import SplatSettings, face_samples, splat
 from sft.template import Template
 
 __all__ = ["RefineResult", "refine", "resolve_weights", "estimate_optimize"]
 
-_PRESETS = {"default": DEFAULT_WEIGHTS, "paper": PAPER_WEIGHTS}
+_WIDE = ("rgb_coarse", "flow")  # terms with a wide reach and a coarse end, faded out by `wide_until`
+_PRESETS = {"default": DEFAULT_WEIGHTS, "paper": PAPER_WEIGHTS, "wide": WIDE_WEIGHTS}
 
 
 @dataclass
@@ -37,7 +38,7 @@ class RefineResult:
 
 
 def resolve_weights(weights: LossWeights | str) -> LossWeights:
-    """``weights`` itself, or the preset it names ({'default', 'paper'})."""
+    """``weights`` itself, or the preset it names ({'default', 'paper', 'wide'})."""
     if isinstance(weights, str):
         if weights not in _PRESETS:
             raise ValueError(f"weights must be a LossWeights or one of {sorted(_PRESETS)}, got {weights!r}")
@@ -61,12 +62,16 @@ def refine(
     matches=None,
     landmark_sigma: tuple[float, float] = (0.25, 0.025),
     landmark_anneal: float = 0.3,
+    rgb_sigma: float = 4.0,
+    flow_every: int = 0,
+    flow_sigma: float = 0.1,
+    wide_until: float = 1.0,
     progress: bool = False,
 ) -> RefineResult:
     """Refine ``init_vertices`` (V, 3) to explain ``obs``.
 
     Args:
-        weights: a :class:`LossWeights` or a preset name {'default', 'paper'}.
+        weights: a :class:`LossWeights` or a preset name {'default', 'paper', 'wide'}.
         iterations: cap on Adam steps.
         lr: Adam step (default 0.005 of the template's shorter side).
         patience, min_improvement: stop when the best loss has not improved by ``min_improvement``
@@ -83,10 +88,17 @@ def refine(
             non-convexity: far-off starts feel every match, the end trusts only those that agree).
             While it falls the loss falls with it, so the plateau stop waits for its end: 0.3 rather
             than 1 let 3 of 8 `paper` samples stop early (180-255 steps) at the same errors.
+        rgb_sigma: window (Gaussian sigma, pixels) of the ``rgb_coarse`` term's colour averages.
+        flow_every: recompute the ``flow`` term's correspondences (:func:`sft.refine.flow.flow_matches`,
+            from the current estimate's render) every this many iterations; 0: no flow term.
+        flow_sigma: the flow term's Geman-McClure scale, in shorter sides.
+        wide_until: the ``rgb_coarse`` and ``flow`` terms' weights fall linearly to 0 at this share
+            of the cap (1: never): they widen the basin, and the end is the other terms' fit.
     """
     from tqdm import tqdm
 
     from sft.classical.pointcloud import observed_points
+    from sft.refine.flow import flow_matches
 
     weights = resolve_weights(weights)
     init = torch.as_tensor(init_vertices, dtype=torch.float32)
@@ -98,6 +110,12 @@ def refine(
         raise ValueError(f"landmark_sigma must be two positive scales (first, last), got {landmark_sigma!r}")
     if not 0.0 < landmark_anneal <= 1.0:
         raise ValueError(f"landmark_anneal must lie in (0, 1], got {landmark_anneal!r}")
+    if not (isinstance(flow_every, int) and flow_every >= 0):
+        raise ValueError(f"flow_every must be an integer >= 0 (0: no flow term), got {flow_every!r}")
+    if not 0.0 < wide_until <= 1.0:
+        raise ValueError(f"wide_until must lie in (0, 1], got {wide_until!r}")
+    if flow_sigma <= 0 or rgb_sigma <= 0:
+        raise ValueError(f"flow_sigma and rgb_sigma must be positive, got {flow_sigma!r}, {rgb_sigma!r}")
     scale = template.shorter_side
     lr = 0.005 * scale if lr is None else lr
     levels = {1: (obs.camera, _images(obs, 1))}
@@ -112,12 +130,8 @@ def refine(
         keep = torch.randperm(len(pts), generator=torch.Generator().manual_seed(0))[:max_points]
         pts = pts[keep]
     observed = pts[None] if has_depth else None
-    landmarks = None
-    if matches is not None and w["landmarks"] > 0:
-        ok = matches.has_depth
-        landmarks = (template.faces[torch.as_tensor(matches.faces[ok], dtype=torch.long)],
-                     torch.as_tensor(matches.bary[ok], dtype=torch.float32),
-                     torch.as_tensor(matches.points[ok], dtype=torch.float32)[None])
+    landmarks = _as_landmarks(matches, template) if matches is not None and w["landmarks"] > 0 else None
+    flow = None
     sigma0, sigma1 = landmark_sigma
     anneal_steps = max(1.0, landmark_anneal * (iterations - 1))
     bary = face_samples(1)  # one surface point per face (its centroid) for the Chamfer term
@@ -139,12 +153,17 @@ def refine(
         camera, images = levels[2] if coarse else levels[1]
         if 2 in levels and it == switch:
             best, since = float("inf"), 0  # the fine level's loss is on another scale: start afresh
+        if flow_every > 0 and w["flow"] > 0 and it % flow_every == 0:
+            flow = _as_landmarks(flow_matches(obs, template, verts.detach()[0]), template)
         rendered = splat(verts, template.faces, camera, uvs=template.uvs, texture=texture, settings=settings)
         surface = torch.einsum("sk,bfkc->bfsc", bary, verts[:, template.faces]).reshape(1, -1, 3)
         terms = refinement_losses(verts, rendered, images, observed, surface, faces=template.faces, edges=edges,
                                   rest_lengths=rest, scale=scale, landmarks=landmarks,
-                                  landmark_sigma=sigma0 * (sigma1 / sigma0) ** min(1.0, it / anneal_steps))
-        total = sum(w[k] * v for k, v in terms.items())
+                                  landmark_sigma=sigma0 * (sigma1 / sigma0) ** min(1.0, it / anneal_steps),
+                                  coarse_sigma=rgb_sigma if w["rgb_coarse"] > 0 else None, flow=flow, flow_sigma=flow_sigma)
+        # The wide-reach terms guide the first part only; the end is the default objective's fit.
+        fade = max(0.0, 1.0 - it / max(1.0, wide_until * iterations)) if wide_until < 1.0 else 1.0
+        total = sum(w[k] * (fade if k in _WIDE else 1.0) * v for k, v in terms.items())
         total.backward()
         opt.step()
         sched.step()
@@ -161,6 +180,14 @@ def refine(
         bar.set_postfix(loss=f"{value:.4g}")
     return RefineResult(vertices=best_verts, history=history, iterations=it + 1, converged=since >= patience,
                         used_depth=has_depth)
+
+
+def _as_landmarks(matches, template: Template) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(corners (M, 3), barycentrics (M, 3), world points (1, M, 3)) of the matches with depth."""
+    ok = matches.has_depth
+    return (template.faces[torch.as_tensor(matches.faces[ok], dtype=torch.long)],
+            torch.as_tensor(matches.bary[ok], dtype=torch.float32),
+            torch.as_tensor(matches.points[ok], dtype=torch.float32)[None])
 
 
 def _scaled_camera(camera, factor: int):

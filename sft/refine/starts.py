@@ -46,10 +46,13 @@ def best_start(obs: Observation, template: Template, starts: Sequence[torch.Tens
     if len(starts) == 1:
         return 0, [], {}
     options = {k: v for k, v in refine_options.items() if k not in ("iterations", "patience", "progress")}
-    extra = max(0.0, texture_weight - resolve_weights(options.get("weights", "default")).rgb)
+    weights = resolve_weights(options.get("weights", "default"))
+    extra = max(0.0, texture_weight - weights.rgb)
 
     def score(step: dict) -> float:
-        return step["total"] + extra * step["rgb"]
+        # The flow term is left out: it ties each start to what its own render finds, so a wrong
+        # start whose flow finds little to agree on would score low on it.
+        return step["total"] - weights.flow * step.get("flow", 0.0) + extra * step["rgb"]
 
     initial = [score(refine(obs, template, s, iterations=1, **options).history[0]) for s in starts]
     chosen = [0] + [int(k) for k in np.argsort(initial[1:], kind="stable")[: keep - 1] + 1]

@@ -1,0 +1,96 @@
+"""Dense correspondences by render and compare: optical flow from the estimate's image to the observed one.
+
+The texture matches (:func:`sft.classical.matching.texture_matches`) are few on a 128 x 128 image (5
+to 25 on the `folds` test images) because each must be found in the whole texture. Once the
+estimate is near, the search is local: render the estimate exactly, with its texture, and the
+optical flow from that image to the observed one says where each rendered surface point was seen.
+Flow is run both ways and a pixel kept only where the two agree (forward-backward check), which
+drops the parts that the estimate shows but the camera does not (another layer on top, or the
+background).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from sft.classical.matching import Matches
+from sft.observation import Observation
+from sft.template import Template
+
+__all__ = ["flow_matches"]
+
+_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+            "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+
+
+def flow_matches(obs: Observation, template: Template, verts: torch.Tensor, *, max_matches: int = 400,
+                 consistency_px: float = 1.0, preset: str = "fast", seed: int = 0) -> Matches:
+    """Correspondences between points of the estimate's surface and observed 3D points.
+
+    Args:
+        verts: (V, 3) the estimate.
+        max_matches: at most this many (a seeded random subset of the consistent pixels).
+        consistency_px: largest forward-backward flow disagreement kept, in pixels.
+        preset: OpenCV DIS optical flow preset {'ultrafast', 'fast', 'medium'}.
+
+    Returns:
+        :class:`~sft.classical.matching.Matches`: for each kept pixel of the estimate's render, its
+        face and barycentric coordinates on the estimate, and the observed point where the flow
+        lands (nearest pixel's depth); only pixels landing inside the mask with valid depth.
+    """
+    from sft.render.raycast import render_template
+
+    if preset not in _PRESETS:
+        raise ValueError(f"preset must be one of {sorted(_PRESETS)}, got {preset!r}")
+    if max_matches < 1 or consistency_px <= 0:
+        raise ValueError(f"max_matches must be >= 1 and consistency_px > 0, got {max_matches}, {consistency_px}")
+    verts = torch.as_tensor(verts).detach().cpu().float()
+    if verts.shape != template.verts.shape:
+        raise ValueError(f"verts must have shape {tuple(template.verts.shape)}, got {tuple(verts.shape)}")
+    camera = obs.camera.to(dtype=torch.float64)
+    render = render_template(template, obs.camera.to(dtype=torch.float32), verts)
+    ours, theirs = _grey(render.rgb[0]), _grey(obs.rgb)
+    dis = cv2.DISOpticalFlow_create(_PRESETS[preset])
+    forward, backward = dis.calc(ours, theirs, None), dis.calc(theirs, ours, None)
+
+    h, w = ours.shape
+    ys, xs = np.nonzero(render.mask[0, 0].numpy())
+    tx, ty = xs + forward[ys, xs, 0], ys + forward[ys, xs, 1]
+    ti, tj = np.round(ty).astype(np.int64), np.round(tx).astype(np.int64)
+    keep = (ti >= 0) & (ti < h) & (tj >= 0) & (tj < w)
+    ys, xs, tx, ty, ti, tj = (a[keep] for a in (ys, xs, tx, ty, ti, tj))
+    disagreement = np.hypot(tx + backward[ti, tj, 0] - xs, ty + backward[ti, tj, 1] - ys)
+    depth = obs.depth[0].cpu().numpy()
+    keep = (disagreement < consistency_px) & obs.mask[0].cpu().numpy()[ti, tj] & (depth[ti, tj] > 0)
+    ys, xs, tx, ty, ti, tj = (a[keep] for a in (ys, xs, tx, ty, ti, tj))
+    if len(ys) > max_matches:
+        pick = np.sort(np.random.default_rng(seed).choice(len(ys), max_matches, replace=False))
+        ys, xs, tx, ty, ti, tj = (a[pick] for a in (ys, xs, tx, ty, ti, tj))
+
+    faces = render.face_ids[0, 0].numpy()[ys, xs]
+    unproject = lambda px, z: camera.unproject(torch.from_numpy(px)[None], torch.from_numpy(z)[None])[0].numpy()  # noqa: E731
+    seen = unproject(np.stack([xs, ys], 1).astype(np.float64), render.depth[0, 0].numpy()[ys, xs].astype(np.float64))
+    bary = _barycentric(seen, verts.double().numpy()[template.faces.numpy()[faces]])
+    points = unproject(np.stack([tj, ti], 1).astype(np.float64), depth[ti, tj].astype(np.float64))
+    return Matches(np.stack([tx, ty], 1), faces.astype(np.int64), bary, points, np.zeros(len(ys), bool),
+                   {"rendered": int(render.mask.sum()), "consistent": int(keep.sum()), "kept": len(ys)})
+
+
+def _grey(rgb: torch.Tensor) -> np.ndarray:
+    """(3, H, W) float image in [0, 1] -> (H, W) uint8 luminance."""
+    img = (rgb.detach().cpu().float().clamp(0, 1).permute(1, 2, 0).numpy() * 255.0).round().astype(np.uint8)
+    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+
+def _barycentric(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(N, 3) barycentric coordinates of points (N, 3) in the planes of triangles (N, 3, 3), clipped
+    to the triangle (the hit points lie in it up to rounding)."""
+    e0, e1, d = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], points - tri[:, 0]
+    d00, d01, d11 = (e0 * e0).sum(1), (e0 * e1).sum(1), (e1 * e1).sum(1)
+    d20, d21 = (d * e0).sum(1), (d * e1).sum(1)
+    den = np.where(np.abs(d00 * d11 - d01 * d01) > 1e-18, d00 * d11 - d01 * d01, 1e-18)
+    b1, b2 = (d11 * d20 - d01 * d21) / den, (d00 * d21 - d01 * d20) / den
+    bary = np.clip(np.stack([1.0 - b1 - b2, b1, b2], 1), 0.0, None)
+    return bary / bary.sum(1, keepdims=True).clip(min=1e-12)

@@ -1,0 +1,146 @@
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+import sft
+from sft.refine import DEFAULT_WEIGHTS, WIDE_WEIGHTS, refine, refinement_losses
+from sft.refine.flow import flow_matches
+from sft.render import render_template
+from sft.render.splat import splat
+
+
+@pytest.fixture
+def setup():
+    t = sft.Template.grid(2.0, 3.0, 9, 13, texture_px_per_unit=48)
+    truth = t.verts.clone()
+    truth[:, 2] = 0.25 * torch.cos(1.2 * truth[:, 1]) + 0.25
+    camera = sft.Camera.look_at(eye=(0.3, -3.5, 5.0), target=(0.0, 0.0, 0.2), width=64, height=64, fov_deg=45.0)
+    r = render_template(t, camera, truth)
+    obs = sft.Observation(rgb=r.rgb[0], depth=r.depth[0], normals=r.normals[0], mask=r.mask[0], camera=camera)
+    return t, truth, obs
+
+
+def _slid(truth, dy):
+    start = truth.clone()
+    start[:, 1] += dy
+    start[:, 2] = 0.25 * torch.cos(1.2 * start[:, 1]) + 0.25  # the same surface, the cloth slid along it
+    return start
+
+
+def _residuals(matches, verts, t):
+    return np.linalg.norm(matches.surface_points(verts, t.faces) - matches.points, axis=1)
+
+
+def test_flow_matches_at_the_truth(setup):
+    t, truth, obs = setup
+    m = flow_matches(obs, t, truth, max_matches=200)
+    assert len(m) == 200 and m.has_depth.all() and not m.mirrored.any()
+    assert np.allclose(m.bary.sum(1), 1.0) and (m.bary >= 0).all()
+    assert np.median(_residuals(m, truth, t)) < 0.01  # the surface point seen where it is drawn
+    assert len(flow_matches(obs, t, truth, max_matches=50)) == 50
+
+
+def test_flow_matches_point_to_where_the_texture_went(setup):
+    """Started slid by 0.12 (about 2 pixels), the flow says where each drawn point was seen."""
+    t, truth, obs = setup
+    start = _slid(truth, 0.12)
+    m = flow_matches(obs, t, start)
+    assert len(m) > 100
+    assert np.median(_residuals(m, start, t)) > 0.08
+    assert np.median(_residuals(m, truth, t)) < 0.03
+
+
+def test_flow_term_undoes_a_slide(setup):
+    t, truth, obs = setup
+    start = _slid(truth, 0.3)
+    before = float((start - truth).norm(dim=-1).mean())
+    weights = dataclasses.replace(DEFAULT_WEIGHTS, flow=300.0)
+    errors = {}
+    for name, every in (("without", 0), ("with", 25)):
+        result = refine(obs, t, start, iterations=100, weights=weights, flow_every=every)
+        errors[name] = float((result.vertices - truth).norm(dim=-1).mean())
+    assert errors["with"] < 0.2 * before and errors["with"] < 0.6 * errors["without"], errors
+
+
+def test_flow_input_errors(setup):
+    t, truth, obs = setup
+    with pytest.raises(ValueError, match="preset"):
+        flow_matches(obs, t, truth, preset="slow")
+    with pytest.raises(ValueError, match="shape"):
+        flow_matches(obs, t, truth[:-1])
+    with pytest.raises(ValueError, match="max_matches"):
+        flow_matches(obs, t, truth, max_matches=0)
+    with pytest.raises(ValueError, match="flow_every"):
+        refine(obs, t, truth, iterations=1, flow_every=-1)
+    with pytest.raises(ValueError, match="wide_until"):
+        refine(obs, t, truth, iterations=1, wide_until=0.0)
+    with pytest.raises(ValueError, match="flow_sigma"):
+        refine(obs, t, truth, iterations=1, flow_sigma=0.0)
+
+
+def test_wide_terms_fade_out(setup):
+    t, truth, obs = setup
+    weights = WIDE_WEIGHTS.to_dict()
+    result = refine(obs, t, _slid(truth, 0.1), iterations=10, weights="wide", flow_every=5, wide_until=0.5, patience=100)
+    for it, step in enumerate(result.history):
+        fade = max(0.0, 1.0 - it / 5.0)
+        expected = sum(w * (fade if k in ("rgb_coarse", "flow") else 1.0) * step[k] for k, w in weights.items())
+        assert step["total"] == pytest.approx(expected, rel=1e-5)
+    assert result.history[0]["flow"] > 0 and result.history[0]["rgb_coarse"] > 0
+    plain = refine(obs, t, truth, iterations=2, weights="default", flow_every=5)
+    assert plain.history[0]["flow"] == 0.0  # no flow weight, no flow correspondences
+
+
+def _gaussian_window_loop(img, weight, sigma):
+    """Slow reference of the normalised Gaussian average at every pixel (zero outside the image)."""
+    h, w = weight.shape
+    k = int(3 * sigma)
+    g = np.exp(-0.5 * (np.arange(-k, k + 1) / sigma) ** 2)
+    g /= g.sum()
+    out = np.zeros_like(img)
+    for y in range(h):
+        for x in range(w):
+            num, den = np.zeros(img.shape[0]), 0.0
+            for dy in range(-k, k + 1):
+                for dx in range(-k, k + 1):
+                    yy, xx = y + dy, x + dx
+                    if 0 <= yy < h and 0 <= xx < w:
+                        num += g[dy + k] * g[dx + k] * weight[yy, xx] * img[:, yy, xx]
+                        den += g[dy + k] * g[dx + k] * weight[yy, xx]
+            out[:, y, x] = num / max(den, 1e-3)
+    return out
+
+
+def test_coarse_rgb_against_a_loop():
+    from sft.refine.losses import _coarse_rgb
+
+    gen = torch.Generator().manual_seed(0)
+    a, b = torch.rand(1, 3, 9, 11, generator=gen, dtype=torch.float64), torch.rand(1, 3, 9, 11, generator=gen, dtype=torch.float64)
+    weight = (torch.rand(1, 1, 9, 11, generator=gen) > 0.3).double()
+    sigma = 1.5
+    got = float(_coarse_rgb(a, b, weight, sigma))
+    wa = _gaussian_window_loop(a[0].numpy(), weight[0, 0].numpy(), sigma)
+    wb = _gaussian_window_loop(b[0].numpy(), weight[0, 0].numpy(), sigma)
+    expected = float((((wa - wb) ** 2).sum(0) * weight[0, 0].numpy()).sum())
+    assert got == pytest.approx(expected, rel=1e-6)
+    assert float(_coarse_rgb(a, a, weight, sigma)) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_coarse_rgb_reaches_further_than_the_fine_term(setup):
+    """Slid along the cloth by 0.35 and by 0.7 (about 6 and 12 pixels): the fine texture's term has
+    all but flattened out (no slope left to follow), the window-averaged colours still grow."""
+    t, truth, obs = setup
+    images = {"rgb": obs.rgb[None], "depth": obs.depth[None], "normals": obs.normals[None], "mask": obs.mask[None]}
+
+    def terms(verts):
+        rendered = splat(verts[None], t.faces, obs.camera, uvs=t.uvs, texture=t.texture_tensor())
+        return refinement_losses(verts[None], rendered, images, None, None, faces=t.faces, edges=t.edges,
+                                 rest_lengths=t.rest_edge_lengths, scale=t.shorter_side, coarse_sigma=3.0)
+
+    at, near, far = terms(truth), terms(_slid(truth, 0.35)), terms(_slid(truth, 0.7))
+    assert float(far["rgb"]) < 1.2 * float(near["rgb"])
+    assert float(far["rgb_coarse"]) > 2.0 * float(near["rgb_coarse"]) > 2.0 * 10 * float(at["rgb_coarse"])
