@@ -65,8 +65,9 @@ _HYBRID_STARTS = ("auto", "all", "network")
 
 @register_method("hybrid", description="DeformNet prediction refined by differentiable rendering (the report's hybrid)")
 def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None,
-                    iterations: int = 200, weights: str = "default", landmarks: bool = True, starts: str = "auto",
-                    flow_every: int = 0, **options) -> FitResult:
+                    iterations: int = 200, weights: str = "wide", landmarks: bool = True, starts: str = "auto",
+                    flow_every: int = 40, wide_until: float = 0.6, short_half_resolution: bool = False,
+                    **options) -> FitResult:
     """DeformNet initialisation, then :func:`sft.refine.refine`. Without a network for this template
     (the shipped one is for the default 4 x 6 grid at 128 x 128) it starts from the rigid placement,
     as ``optimize`` does, and says so in its message.
@@ -81,10 +82,16 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
             with the network's prediction, also try the starts of :func:`sft.classical.folds.fold_candidates`
             (the texture turned round, flat folds from the matches and the silhouette) and refine
             the best (:func:`sft.refine.best_start`); ``'all'``: always; ``'network'``: never.
-        weights: the refinement's loss weights (:func:`sft.refine.refine`); ``'wide'`` adds to the
-            default ones the window-averaged colour term and the optical-flow correspondences, which
-            act with ``flow_every`` > 0 (tried on `folds`, not the default: ``docs/model.md``).
+        weights: the refinement's loss weights (:func:`sft.refine.refine`): ``'wide'``, the
+            default ones plus the window-averaged colour term and the optical-flow correspondences
+            (``'default'``: without them, as before).
         flow_every: how often (iterations) the flow correspondences are recomputed; 0: none.
+        wide_until: the final refinement fades those two terms out by this share of its steps, so
+            that it ends on the default terms' fit; the short runs that choose the start keep them
+            throughout. On the first 50 `folds` samples: 0.199 (median 0.070), against 0.213 with
+            the default weights and 0.209 without the fade (``docs/model.md``).
+        short_half_resolution: run :func:`sft.refine.best_start`'s short refinements at half
+            resolution (faster, off by default: ``docs/model.md``).
     """
     from sft.refine import best_start, refine
 
@@ -115,14 +122,14 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
         if starts == "all" or (starts == "auto" and agree < 0.6 * with_depth):
             candidates = [(first, init)] + fold_candidates(obs, template, init, matches)
             k, _, short = best_start(obs, template, [v for _, v in candidates], weights=weights, matches=matches,
-                                     flow_every=flow_every, **options)
+                                     flow_every=flow_every, half_resolution=short_half_resolution, **options)
             init = candidates[k][1]
             info.update(start=candidates[k][0], starts_tried=len(candidates),
                         short_scores={candidates[a][0]: b for a, b in short.items()})
             if k:
                 note = f"{note} (start {candidates[k][0]} of {len(candidates)}: only {agree} of {with_depth} texture matches agreed)"
     result = refine(obs, template, init, iterations=iterations, weights=weights, matches=matches,
-                    flow_every=flow_every, **options)
+                    flow_every=flow_every, wide_until=wide_until, **options)
     last = result.history[-1] if result.history else {}
     return FitResult(vertices=result.vertices, method="hybrid",
                      message=f"{result.iterations} refinement iterations from {note}, final loss {last.get('total', float('nan')):.4g}",

@@ -57,9 +57,7 @@ PAPER_WEIGHTS = LossWeights()  # the report's (rgb 0.2, depth 1, normals 0.1, ch
 DEFAULT_WEIGHTS = LossWeights(rgb=0.2, depth=1.0, normals=0.1, silhouette=1.0, chamfer=1.0, smooth=0.01, edge=10.0, table=10.0,
                               landmarks=10.0)
 # The default plus the two wide-reach terms: window-averaged colours and optical-flow correspondences
-# (the flow term acts only when `refine` is told how often to recompute them, `flow_every`). Not
-# `hybrid`'s default: on the `folds` samples it changed which start won as often as it helped
-# (docs/model.md).
+# (the flow term acts only when `refine` is told how often to recompute them, `flow_every`); `hybrid`'s.
 WIDE_WEIGHTS = replace(DEFAULT_WEIGHTS, rgb_coarse=10.0, flow=300.0)
 
 
@@ -136,14 +134,21 @@ def _landmark_cost(verts, landmarks, sigma: float, scale: float) -> torch.Tensor
 
 
 def _coarse_rgb(rendered: torch.Tensor, observed: torch.Tensor, weight: torch.Tensor, sigma: float) -> torch.Tensor:
-    """Sum over the pixels in ``weight`` of the squared difference of the two images' colours,
-    each averaged over a Gaussian window of ``sigma`` pixels inside ``weight`` (normalised
-    convolution): the cloth's slowly varying base colours say which part of it lies where over a
-    wider reach than the texture's fine detail."""
-    from kornia.filters import gaussian_blur2d
+    """Squared difference of the two images' colours averaged over a Gaussian window of ``sigma``
+    pixels inside ``weight`` (normalised convolution), summed over the pixels in ``weight``: the
+    cloth's slowly varying base colours say which part of it lies where over a wider reach than
+    the texture's fine detail. Computed on 2 x 2 block means at half the window, the three images
+    in one separable filtering (at full resolution through ``gaussian_blur2d`` a 4-pixel window
+    cost 6 ms a step at 128 x 128; this way about 1.5 ms)."""
+    import torch.nn.functional as F
+    from kornia.filters import filter2d_separable, get_gaussian_kernel1d
 
-    k = 2 * int(3 * sigma) + 1
-    blur = lambda x: gaussian_blur2d(x, (k, k), (sigma, sigma), border_type="constant")  # noqa: E731
-    norm = blur(weight).clamp(min=1e-3)
-    diff = (blur(rendered * weight) - blur(observed.to(rendered.dtype) * weight)) / norm
-    return ((diff**2).sum(1, keepdim=True) * weight).sum()
+    h, w = (weight.shape[-2] // 2) * 2, (weight.shape[-1] // 2) * 2
+    pool = lambda x: F.avg_pool2d(x[..., :h, :w], 2)  # noqa: E731
+    s = sigma / 2.0
+    kernel = get_gaussian_kernel1d(2 * int(3 * s) + 1, s, device=rendered.device, dtype=rendered.dtype)
+    wp = pool(weight)
+    stack = torch.cat([pool(rendered * weight), pool(observed.to(rendered.dtype) * weight), wp], dim=1)
+    ours, theirs, norm = filter2d_separable(stack, kernel, kernel, border_type="constant").split([3, 3, 1], dim=1)
+    diff = (ours - theirs) / norm.clamp(min=1e-3)
+    return 4.0 * ((diff**2).sum(1, keepdim=True) * wp).sum()

@@ -153,16 +153,20 @@ def refine(
         camera, images = levels[2] if coarse else levels[1]
         if 2 in levels and it == switch:
             best, since = float("inf"), 0  # the fine level's loss is on another scale: start afresh
-        if flow_every > 0 and w["flow"] > 0 and it % flow_every == 0:
+        # The wide-reach terms guide the first part only; the end is the default objective's fit
+        # (and once faded out they are not computed).
+        fade = max(0.0, 1.0 - it / max(1.0, wide_until * iterations)) if wide_until < 1.0 else 1.0
+        if fade == 0.0:
+            flow = None
+        elif flow_every > 0 and w["flow"] > 0 and it % flow_every == 0:
             flow = _as_landmarks(flow_matches(obs, template, verts.detach()[0]), template)
         rendered = splat(verts, template.faces, camera, uvs=template.uvs, texture=texture, settings=settings)
         surface = torch.einsum("sk,bfkc->bfsc", bary, verts[:, template.faces]).reshape(1, -1, 3)
         terms = refinement_losses(verts, rendered, images, observed, surface, faces=template.faces, edges=edges,
                                   rest_lengths=rest, scale=scale, landmarks=landmarks,
                                   landmark_sigma=sigma0 * (sigma1 / sigma0) ** min(1.0, it / anneal_steps),
-                                  coarse_sigma=rgb_sigma if w["rgb_coarse"] > 0 else None, flow=flow, flow_sigma=flow_sigma)
-        # The wide-reach terms guide the first part only; the end is the default objective's fit.
-        fade = max(0.0, 1.0 - it / max(1.0, wide_until * iterations)) if wide_until < 1.0 else 1.0
+                                  coarse_sigma=rgb_sigma if w["rgb_coarse"] > 0 and fade > 0 else None, flow=flow,
+                                  flow_sigma=flow_sigma)
         total = sum(w[k] * (fade if k in _WIDE else 1.0) * v for k, v in terms.items())
         total.backward()
         opt.step()

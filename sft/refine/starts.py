@@ -20,7 +20,7 @@ __all__ = ["best_start"]
 
 
 def best_start(obs: Observation, template: Template, starts: Sequence[torch.Tensor], *, keep: int = 6,
-               iterations: int = 60, texture_weight: float = 1.0,
+               iterations: int = 60, texture_weight: float = 1.0, half_resolution: bool = False,
                **refine_options) -> tuple[int, list[float], dict[int, float]]:
     """Index of the start (each (V, 3)) whose short refinement reaches the lowest score.
 
@@ -31,7 +31,9 @@ def best_start(obs: Observation, template: Template, starts: Sequence[torch.Tens
     so all end on the same schedule), and the lowest final score wins. On the 30 of the first 50
     `folds` test samples where `hybrid` tries its other starts, weighting RGB at 1 rather than the
     refinement's 0.2 and refining 6 rather than 4 starts lowered the mean error of the chosen short
-    run from 0.45 to 0.36 (``docs/model.md``).
+    run from 0.45 to 0.36 (``docs/model.md``). ``half_resolution``: score and refine every start on
+    the half-resolution images (``refine``'s coarse level): on the first 50 `folds` samples 15.3 s
+    per `hybrid` fit against about 17 s, the same choices but one (a sample no start was near).
 
     Returns:
         ``(index, initial_scores, short_scores)``: the winner, every start's initial score, and the
@@ -45,7 +47,9 @@ def best_start(obs: Observation, template: Template, starts: Sequence[torch.Tens
         raise ValueError(f"keep and iterations must be >= 1, got keep={keep}, iterations={iterations}")
     if len(starts) == 1:
         return 0, [], {}
-    options = {k: v for k, v in refine_options.items() if k not in ("iterations", "patience", "progress")}
+    options = {k: v for k, v in refine_options.items() if k not in ("iterations", "patience", "progress", "coarse_fraction")}
+    if half_resolution:
+        options["coarse_fraction"] = 1.0  # every step on the half-resolution images
     weights = resolve_weights(options.get("weights", "default"))
     extra = max(0.0, texture_weight - weights.rgb)
 

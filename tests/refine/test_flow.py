@@ -95,13 +95,17 @@ def test_wide_terms_fade_out(setup):
     assert plain.history[0]["flow"] == 0.0  # no flow weight, no flow correspondences
 
 
-def _gaussian_window_loop(img, weight, sigma):
-    """Slow reference of the normalised Gaussian average at every pixel (zero outside the image)."""
-    h, w = weight.shape
-    k = int(3 * sigma)
-    g = np.exp(-0.5 * (np.arange(-k, k + 1) / sigma) ** 2)
+def _window_means_loop(img, weight, sigma):
+    """Slow reference: 2 x 2 block means (the odd last row / column dropped), then at each block the
+    normalised Gaussian average (window sigma / 2, zero outside the image)."""
+    h, w = weight.shape[0] // 2, weight.shape[1] // 2
+    blocks = lambda x: x[..., : 2 * h, : 2 * w].reshape(*x.shape[:-2], h, 2, w, 2).mean(axis=(-3, -1))  # noqa: E731
+    wimg, wp = blocks(img * weight), blocks(weight)
+    s = sigma / 2.0
+    k = int(3 * s)
+    g = np.exp(-0.5 * (np.arange(-k, k + 1) / s) ** 2)
     g /= g.sum()
-    out = np.zeros_like(img)
+    out = np.zeros((img.shape[0], h, w))
     for y in range(h):
         for x in range(w):
             num, den = np.zeros(img.shape[0]), 0.0
@@ -109,29 +113,31 @@ def _gaussian_window_loop(img, weight, sigma):
                 for dx in range(-k, k + 1):
                     yy, xx = y + dy, x + dx
                     if 0 <= yy < h and 0 <= xx < w:
-                        num += g[dy + k] * g[dx + k] * weight[yy, xx] * img[:, yy, xx]
-                        den += g[dy + k] * g[dx + k] * weight[yy, xx]
+                        num += g[dy + k] * g[dx + k] * wimg[:, yy, xx]
+                        den += g[dy + k] * g[dx + k] * wp[yy, xx]
             out[:, y, x] = num / max(den, 1e-3)
-    return out
+    return out, wp
 
 
 def test_coarse_rgb_against_a_loop():
     from sft.refine.losses import _coarse_rgb
 
     gen = torch.Generator().manual_seed(0)
-    a, b = torch.rand(1, 3, 9, 11, generator=gen, dtype=torch.float64), torch.rand(1, 3, 9, 11, generator=gen, dtype=torch.float64)
-    weight = (torch.rand(1, 1, 9, 11, generator=gen) > 0.3).double()
-    sigma = 1.5
-    got = float(_coarse_rgb(a, b, weight, sigma))
-    wa = _gaussian_window_loop(a[0].numpy(), weight[0, 0].numpy(), sigma)
-    wb = _gaussian_window_loop(b[0].numpy(), weight[0, 0].numpy(), sigma)
-    expected = float((((wa - wb) ** 2).sum(0) * weight[0, 0].numpy()).sum())
-    assert got == pytest.approx(expected, rel=1e-6)
-    assert float(_coarse_rgb(a, a, weight, sigma)) == pytest.approx(0.0, abs=1e-12)
+    for shape in ((9, 11), (10, 12)):
+        a = torch.rand(1, 3, *shape, generator=gen, dtype=torch.float64)
+        b = torch.rand(1, 3, *shape, generator=gen, dtype=torch.float64)
+        weight = (torch.rand(1, 1, *shape, generator=gen) > 0.3).double()
+        sigma = 3.0
+        got = float(_coarse_rgb(a, b, weight, sigma))
+        wa, wp = _window_means_loop(a[0].numpy(), weight[0, 0].numpy(), sigma)
+        wb, _ = _window_means_loop(b[0].numpy(), weight[0, 0].numpy(), sigma)
+        expected = 4.0 * float((((wa - wb) ** 2).sum(0) * wp).sum())
+        assert got == pytest.approx(expected, rel=1e-6), shape
+        assert float(_coarse_rgb(a, a, weight, sigma)) == pytest.approx(0.0, abs=1e-12)
 
 
 def test_coarse_rgb_reaches_further_than_the_fine_term(setup):
-    """Slid along the cloth by 0.35 and by 0.7 (about 6 and 12 pixels): the fine texture's term has
+    """Slid along the cloth by 0.35 and by 0.7 (about 5 and 9 pixels): the fine texture's term has
     all but flattened out (no slope left to follow), the window-averaged colours still grow."""
     t, truth, obs = setup
     images = {"rgb": obs.rgb[None], "depth": obs.depth[None], "normals": obs.normals[None], "mask": obs.mask[None]}

@@ -210,6 +210,8 @@ def test_best_start_picks_the_right_start(setup):
     starts = wrong + [near]
     k, initial, short = best_start(obs, t, starts, keep=4, iterations=10)
     assert k == len(starts) - 1 and len(initial) == 4 and set(short) == {0, 1, 2, 3}
+    k_half, _, _ = best_start(obs, t, starts, keep=4, iterations=10, half_resolution=True)
+    assert k_half == len(starts) - 1  # the same choice on the half-resolution images
     k, _, short = best_start(obs, t, starts, keep=1, iterations=5)
     assert k == 0 and list(short) == [0]  # the first start is always refined
     assert best_start(obs, t, [near])[0] == 0
