@@ -90,6 +90,14 @@ def main() -> None:
     report = json.loads(args.json.read_text()) if args.json.is_file() else {}
     runs = report.get("runs", {})
     variants = {"options": options} if args.no_baseline else {"defaults": {}, "options": options}
+    report.update(
+        command="OMP_NUM_THREADS=1 python benchmarks/hybrid_options.py " + " ".join(
+            [f"--protocol {args.protocol}", f"--limit {args.limit}", f"--workers {args.workers}"]
+            + (["--no-baseline"] if args.no_baseline else [])
+            + [f"--option {o}" for o in args.option] + [f"--json {args.json}"]),
+        protocol=args.protocol, machine={"cpus": os.cpu_count(), "platform": platform.platform(),
+                                         "torch_threads_per_worker": 1, "workers": args.workers},
+        versions=library_versions(), runs=runs)
     from tqdm import tqdm
 
     for name, opts in variants.items():
@@ -103,14 +111,6 @@ def main() -> None:
                 run["rows"].append(row)
                 run["rows"].sort(key=lambda r: r["index"])
                 run["summary"] = summary(run["rows"])
-                report.update(
-                    command="OMP_NUM_THREADS=1 python benchmarks/hybrid_options.py " + " ".join(
-                        [f"--protocol {args.protocol}", f"--limit {args.limit}", f"--workers {args.workers}"]
-                        + (["--no-baseline"] if args.no_baseline else [])
-                        + [f"--option {o}" for o in args.option] + [f"--json {args.json}"]),
-                    protocol=args.protocol, machine={"cpus": os.cpu_count(), "platform": platform.platform(),
-                                                     "torch_threads_per_worker": 1, "workers": args.workers},
-                    versions=library_versions(), runs=runs)
                 atomic_write_json(args.json, report)  # after every sample: a crash loses at most one
     print(json.dumps({name: run.get("summary") for name, run in runs.items()}, indent=2))
 

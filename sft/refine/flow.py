@@ -70,10 +70,9 @@ def flow_matches(obs: Observation, template: Template, verts: torch.Tensor, *, m
         ys, xs, tx, ty, ti, tj = (a[pick] for a in (ys, xs, tx, ty, ti, tj))
 
     faces = render.face_ids[0, 0].numpy()[ys, xs]
-    unproject = lambda px, z: camera.unproject(torch.from_numpy(px)[None], torch.from_numpy(z)[None])[0].numpy()  # noqa: E731
-    seen = unproject(np.stack([xs, ys], 1).astype(np.float64), render.depth[0, 0].numpy()[ys, xs].astype(np.float64))
-    bary = _barycentric(seen, verts.double().numpy()[template.faces.numpy()[faces]])
-    points = unproject(np.stack([tj, ti], 1).astype(np.float64), depth[ti, tj].astype(np.float64))
+    bary = render.bary[0].numpy()[:, ys, xs].T.astype(np.float64)
+    points = camera.unproject(torch.from_numpy(np.stack([tj, ti], 1).astype(np.float64))[None],
+                              torch.from_numpy(depth[ti, tj].astype(np.float64))[None])[0].numpy()
     return Matches(np.stack([tx, ty], 1), faces.astype(np.int64), bary, points, np.zeros(len(ys), bool),
                    {"rendered": int(render.mask.sum()), "consistent": int(keep.sum()), "kept": len(ys)})
 
@@ -83,14 +82,3 @@ def _grey(rgb: torch.Tensor) -> np.ndarray:
     img = (rgb.detach().cpu().float().clamp(0, 1).permute(1, 2, 0).numpy() * 255.0).round().astype(np.uint8)
     return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
 
-
-def _barycentric(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """(N, 3) barycentric coordinates of points (N, 3) in the planes of triangles (N, 3, 3), clipped
-    to the triangle (the hit points lie in it up to rounding)."""
-    e0, e1, d = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], points - tri[:, 0]
-    d00, d01, d11 = (e0 * e0).sum(1), (e0 * e1).sum(1), (e1 * e1).sum(1)
-    d20, d21 = (d * e0).sum(1), (d * e1).sum(1)
-    den = np.where(np.abs(d00 * d11 - d01 * d01) > 1e-18, d00 * d11 - d01 * d01, 1e-18)
-    b1, b2 = (d11 * d20 - d01 * d21) / den, (d00 * d21 - d01 * d20) / den
-    bary = np.clip(np.stack([1.0 - b1 - b2, b1, b2], 1), 0.0, None)
-    return bary / bary.sum(1, keepdims=True).clip(min=1e-12)

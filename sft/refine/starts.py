@@ -47,7 +47,10 @@ def best_start(obs: Observation, template: Template, starts: Sequence[torch.Tens
         raise ValueError(f"keep and iterations must be >= 1, got keep={keep}, iterations={iterations}")
     if len(starts) == 1:
         return 0, [], {}
-    options = {k: v for k, v in refine_options.items() if k not in ("iterations", "patience", "progress", "coarse_fraction")}
+    # No fade of the wide-reach terms in the short runs (`wide_until`): the score below takes the
+    # flow term's full weight back out of the total.
+    options = {k: v for k, v in refine_options.items()
+               if k not in ("iterations", "patience", "progress", "coarse_fraction", "wide_until")}
     if half_resolution:
         options["coarse_fraction"] = 1.0  # every step on the half-resolution images
     weights = resolve_weights(options.get("weights", "default"))
@@ -56,9 +59,12 @@ def best_start(obs: Observation, template: Template, starts: Sequence[torch.Tens
     def score(step: dict) -> float:
         # The flow term is left out: it ties each start to what its own render finds, so a wrong
         # start whose flow finds little to agree on would score low on it.
-        return step["total"] - weights.flow * step.get("flow", 0.0) + extra * step["rgb"]
+        return step["total"] - weights.flow * step["flow"] + extra * step["rgb"]
 
-    initial = [score(refine(obs, template, s, iterations=1, **options).history[0]) for s in starts]
+    # The first step's score comes before any update, so the flow term it leaves out need not be
+    # computed (a render and two optical flows per start).
+    first = {**options, "flow_every": 0}
+    initial = [score(refine(obs, template, s, iterations=1, **first).history[0]) for s in starts]
     chosen = [0] + [int(k) for k in np.argsort(initial[1:], kind="stable")[: keep - 1] + 1]
     short = {}
     for k in chosen:

@@ -35,6 +35,8 @@ class RenderOutput:
         normals: (B, 3, H, W) unit camera-frame normals facing the camera; 0 where nothing is hit.
         mask: (B, 1, H, W) bool, True where the mesh is hit.
         face_ids: (B, 1, H, W) int64 face index, -1 where nothing is hit.
+        bary: (B, 3, H, W) barycentric coordinates of the hit point in that face (weights of its
+            three corners, in the order of ``faces``); 0 where nothing is hit.
     """
 
     rgb: torch.Tensor
@@ -42,10 +44,11 @@ class RenderOutput:
     normals: torch.Tensor
     mask: torch.Tensor
     face_ids: torch.Tensor
+    bary: torch.Tensor
 
     def __getitem__(self, index: int) -> RenderOutput:
         sl = slice(index, index + 1 if index != -1 else None)
-        return RenderOutput(self.rgb[sl], self.depth[sl], self.normals[sl], self.mask[sl], self.face_ids[sl])
+        return RenderOutput(self.rgb[sl], self.depth[sl], self.normals[sl], self.mask[sl], self.face_ids[sl], self.bary[sl])
 
 
 def camera_rays(camera: Camera, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -127,7 +130,7 @@ def raycast(
 
     h, w = camera.height, camera.width
     faces_np = faces.detach().cpu().numpy().astype(np.uint32)
-    out = {name: [] for name in ("rgb", "depth", "normals", "mask", "face_ids")}
+    out = {name: [] for name in ("rgb", "depth", "normals", "mask", "face_ids", "bary")}
     for b in range(batch):
         vb = verts[b if len(verts) > 1 else 0].detach().cpu().float().numpy()
         rays, d_cam, rot = camera_rays(camera, b if len(camera) > 1 else 0)
@@ -139,11 +142,14 @@ def raycast(
         fid = np.where(mask, hit["primitive_ids"].numpy().astype(np.int64), -1)
         n_cam = facing_normals(hit, d_cam, rot)
         depth = np.where(mask, t, 0.0)
+        # Open3D's primitive_uvs (u, v) weigh the face's corners 1 and 2; corner 0 gets 1 - u - v.
+        uv_prim = hit["primitive_uvs"].numpy().astype(np.float64)
+        bary = np.where(mask[:, None], np.concatenate([1.0 - uv_prim.sum(1, keepdims=True), uv_prim], 1), 0.0)
 
         normals_t = torch.from_numpy(n_cam).float()
         if texture is not None:
             tri = faces_np[np.where(mask, fid, 0)].astype(np.int64)
-            uv_hit = hit_uvs(hit["primitive_uvs"].numpy().astype(np.float64), tri, uvs.detach().cpu().double().numpy())
+            uv_hit = hit_uvs(uv_prim, tri, uvs.detach().cpu().double().numpy())
             albedo = sample_texture(texture.detach().cpu().float(), torch.from_numpy(uv_hit).float()[None])[0]
         else:
             albedo = torch.full((h * w, 3), 0.8)
@@ -154,6 +160,7 @@ def raycast(
         out["normals"].append(normals_t.T.reshape(3, h, w))
         out["mask"].append(torch.from_numpy(mask).reshape(1, h, w))
         out["face_ids"].append(torch.from_numpy(fid).reshape(1, h, w))
+        out["bary"].append(torch.from_numpy(bary.T.copy()).float().reshape(3, h, w))
     device = verts.device
     return RenderOutput(**{k: torch.stack(v).to(device) for k, v in out.items()})
 

@@ -151,6 +151,21 @@ class TestBatch:
         both = out.mask[0, 0] & out.mask[1, 0]
         assert torch.allclose((out.depth[0, 0] - out.depth[1, 0])[both], torch.tensor(0.5), atol=1e-4)
 
+    def test_barycentrics_rebuild_the_hit_points(self, small_template, oblique_camera):
+        v = small_template.verts.clone()
+        v[:, 2] = 0.2 * torch.sin(1.5 * v[:, 0])  # not flat, so a wrong corner order would show
+        out = render_template(small_template, oblique_camera, v)
+        ys, xs = torch.nonzero(out.mask[0, 0], as_tuple=True)
+        bary = out.bary[0][:, ys, xs].T.double()
+        assert (bary >= -1e-6).all() and torch.allclose(bary.sum(1), torch.ones(len(ys), dtype=torch.float64), atol=1e-5)
+        corners = v.double()[small_template.faces[out.face_ids[0, 0, ys, xs]]]
+        rebuilt = torch.einsum("nk,nkc->nc", bary, corners)
+        pixels = torch.stack([xs, ys], 1).double()[None]
+        seen = oblique_camera.to(dtype=torch.float64).unproject(pixels, out.depth[0, 0, ys, xs].double()[None])[0]
+        assert (rebuilt - seen).norm(dim=1).max() < 1e-4
+        assert (out.bary[0][:, ~out.mask[0, 0]] == 0).all()
+        assert out[0].bary.shape == out.bary.shape
+
     def test_exception(self, small_template, top_camera):
         with pytest.raises(ValueError, match=r"verts must have shape \(B, V, 3\)"):
             raycast(torch.zeros(3, 2), small_template.faces, top_camera)
