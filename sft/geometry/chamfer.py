@@ -7,12 +7,15 @@ with the minima over valid points only, and weights :math:`w_i, v_j` (1 by defau
 points). With unit weights and no masks this is eq. 9 exactly: the mean over each set of the squared
 distance to the nearest point of the other set, summed over the two directions.
 
-The nearest neighbours are searched without autograd, in chunks of rows so that one block of the
-(N, M) distance matrix stays under about 128 MiB (B x rows x M values); the distances to the
-chosen neighbours are then recomputed exactly from the gathered points. The gradient is therefore
+The nearest neighbours are searched without autograd, then the distances to the chosen neighbours
+are recomputed exactly from the gathered points. The search on CPU builds a KD-tree (SciPy's
+``cKDTree``) over the valid target points: 1.5 ms for both directions between 1,500 and 1,200
+points on one thread, where the dense search takes 8.8 ms (most of it filling the distance matrix).
+On other devices (or with ``search='matmul'``) it is one batched matmul per chunk of rows, so that
+one block of the (N, M) distance matrix stays under about 128 MiB (B x rows x M values). The gradient is therefore
 that of :math:`\|x_i - y_{\pi(i)}\|^2` with the neighbour assignment :math:`\pi` held fixed, which
 is the gradient of the minimum wherever the minimum is unique, and nothing of size N x M is kept for
-the backward pass. The search costs about 1.3 s per direction for 20k x 20k points on one CPU
+the backward pass. The dense search costs about 1.3 s per direction for 20k x 20k points on one CPU
 thread.
 """
 
@@ -27,6 +30,8 @@ from ._checks import check_choice, check_float, check_points, check_tensor, safe
 __all__ = ["ChamferResult", "chamfer_distance"]
 
 _CHUNK_BYTES = 128 * 2**20  # budget for one block of pairwise distances
+_SEARCHES = ("auto", "kdtree", "matmul")
+_KDTREE_MIN_POINTS = 64  # below this the dense search is as fast and needs no copy to NumPy
 
 
 @dataclass(frozen=True)
@@ -87,6 +92,22 @@ def _nearest(src: torch.Tensor, dst: torch.Tensor, dst_valid: torch.Tensor) -> t
     return torch.cat(out, dim=1)
 
 
+def _nearest_kdtree(src: torch.Tensor, dst: torch.Tensor, dst_valid: torch.Tensor) -> torch.Tensor:
+    """As :func:`_nearest`, by a KD-tree over each batch element's valid dst points (CPU tensors)."""
+    from scipy.spatial import cKDTree
+
+    b, n, _ = src.shape
+    out = torch.zeros((b, n), dtype=torch.long)
+    src_np, dst_np, valid_np = src.detach().double().numpy(), dst.detach().double().numpy(), dst_valid.numpy()
+    for i in range(b):
+        keep = valid_np[i].nonzero()[0]
+        if n == 0 or len(keep) == 0:
+            continue
+        _, idx = cKDTree(dst_np[i, keep]).query(src_np[i])
+        out[i] = torch.from_numpy(keep[idx])
+    return out
+
+
 def _direction(
     src: torch.Tensor,
     dst: torch.Tensor,
@@ -94,8 +115,9 @@ def _direction(
     dst_valid: torch.Tensor,
     src_w: torch.Tensor | None,
     squared: bool,
+    kdtree: bool,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    nn = _nearest(src, dst, dst_valid)
+    nn = _nearest_kdtree(src, dst, dst_valid) if kdtree else _nearest(src, dst, dst_valid)
     valid = src_valid & dst_valid.any(dim=1, keepdim=True)  # nothing to match against -> not counted
     if dst.shape[1] == 0:
         return src.new_zeros(src.shape[0]), torch.full_like(nn, -1)
@@ -142,6 +164,7 @@ def chamfer_distance(
     y_weights: torch.Tensor | None = None,
     squared: bool = True,
     reduction: str = "mean",
+    search: str = "auto",
 ) -> ChamferResult:
     r"""Two-sided Chamfer distance (report eq. 9), see the module docstring for the formula.
 
@@ -161,6 +184,10 @@ def chamfer_distance(
         zero gradient, not NaN).
     reduction : {'mean', 'sum', 'none'}, default 'mean'
         How ``distance`` combines the batch: mean, sum, or per element (B,).
+    search : {'auto', 'kdtree', 'matmul'}, default 'auto'
+        How nearest neighbours are found: a KD-tree (CPU tensors only), the chunked dense search, or
+        ``'auto'``: the KD-tree on CPU when both sets have at least 64 points, all finite, else
+        dense. Both are exact; they can differ only in which of equally near points they pick.
 
     Returns
     -------
@@ -189,15 +216,25 @@ def chamfer_distance(
     if y.device != x.device:
         raise ValueError(f"x and y must be on the same device, got {x.device} and {y.device}")
     reduction = check_choice(reduction, "reduction", ("mean", "sum", "none"))
+    search = check_choice(search, "search", _SEARCHES)
+    if search == "kdtree" and x.device.type != "cpu":
+        raise ValueError(f"search='kdtree' needs CPU tensors, got {x.device}; use 'matmul' or 'auto'")
     b, n, _ = x.shape
     m = y.shape[1]
+    finite = bool(torch.isfinite(x).all()) and bool(torch.isfinite(y).all())
+    if search == "kdtree" and not finite:
+        raise ValueError("search='kdtree' needs finite points, got NaN or inf in x or y")
+    # The dense search tolerates non-finite points (they match arbitrarily), a KD-tree does not.
+    kdtree = search == "kdtree" or (
+        search == "auto" and finite and x.device.type == "cpu" and min(n, m) >= _KDTREE_MIN_POINTS
+    )
     xm = _check_mask(x_mask, "x_mask", (b, n), x.device)
     ym = _check_mask(y_mask, "y_mask", (b, m), x.device)
     xw = _check_weights(x_weights, "x_weights", (b, n), x)
     yw = _check_weights(y_weights, "y_weights", (b, m), x)
 
-    x_to_y, x_nn = _direction(x, y, xm, ym, xw, squared)
-    y_to_x, y_nn = _direction(y, x, ym, xm, yw, squared)
+    x_to_y, x_nn = _direction(x, y, xm, ym, xw, squared, kdtree)
+    y_to_x, y_nn = _direction(y, x, ym, xm, yw, squared, kdtree)
     per = x_to_y + y_to_x
     if reduction == "mean":
         distance = per.mean() if b > 0 else per.sum()

@@ -131,7 +131,7 @@ class TestChamferDistance:
 
     def test_chunking(self, clouds, monkeypatch):
         x, y, x_mask, y_mask, x_w, y_w = clouds
-        kwargs = dict(x_mask=x_mask, y_mask=y_mask, x_weights=x_w, y_weights=y_w, reduction="none")
+        kwargs = dict(x_mask=x_mask, y_mask=y_mask, x_weights=x_w, y_weights=y_w, reduction="none", search="matmul")
         full = chamfer_distance(x, y, **kwargs)
         monkeypatch.setattr(chamfer_module, "_CHUNK_BYTES", 3 * 9 * 8 * 2)  # two rows per block
         chunked = chamfer_distance(x, y, **kwargs)
@@ -153,7 +153,7 @@ class TestChamferDistance:
         g = torch.Generator().manual_seed(0)
         x = torch.rand(1, n, 3, generator=g)
         y = torch.rand(1, 20000, 3, generator=g)
-        res = chamfer_distance(x, y)
+        res = chamfer_distance(x, y, search="matmul")
         assert max(blocks) <= 128 * 2**20 and len(blocks) > 2
         assert torch.isfinite(res.distance)
 
@@ -198,3 +198,62 @@ class TestChamferDistance:
             chamfer_distance(x, y, reduction="avg")
         with pytest.raises(TypeError, match="x must be a floating point tensor"):
             chamfer_distance(x.long(), y)
+
+
+class TestChamferSearch:
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+    def test_kdtree_matches_dense(self, dtype):
+        # random clouds have no ties: both searches must pick the same neighbours
+        g = torch.Generator().manual_seed(1)
+        x = torch.rand(2, 300, 3, generator=g, dtype=dtype)
+        y = torch.rand(2, 250, 3, generator=g, dtype=dtype)
+        x_mask = torch.rand(2, 300, generator=g) > 0.2
+        y_mask = torch.rand(2, 250, generator=g) > 0.2
+        kw = dict(x_mask=x_mask, y_mask=y_mask, reduction="none")
+        tree = chamfer_distance(x, y, search="kdtree", **kw)
+        dense = chamfer_distance(x, y, search="matmul", **kw)
+        assert torch.equal(tree.x_nn, dense.x_nn) and torch.equal(tree.y_nn, dense.y_nn)
+        torch.testing.assert_close(tree.distance, dense.distance, rtol=0, atol=0)
+        assert (tree.x_nn[~x_mask] == -1).all() and (tree.y_nn[~y_mask] == -1).all()
+
+    def test_kdtree_against_loop(self, clouds):
+        x, y, x_mask, y_mask, x_w, y_w = clouds
+        res = chamfer_distance(x, y, x_mask=x_mask, y_mask=y_mask, x_weights=x_w, y_weights=y_w,
+                               reduction="none", search="kdtree")
+        ref = _chamfer_reference(x, y, x_mask, y_mask, x_w, y_w)
+        torch.testing.assert_close(torch.stack([res.x_to_y, res.y_to_x], 1), ref)
+
+    def test_kdtree_gradient_equals_dense(self):
+        g = torch.Generator().manual_seed(2)
+        x = torch.rand(1, 100, 3, generator=g, dtype=torch.float64, requires_grad=True)
+        y = torch.rand(1, 120, 3, generator=g, dtype=torch.float64)
+        grads = []
+        for search in ("kdtree", "matmul"):
+            (gx,) = torch.autograd.grad(chamfer_distance(x, y, search=search).distance, x)
+            grads.append(gx)
+        torch.testing.assert_close(grads[0], grads[1], rtol=0, atol=0)
+
+    def test_auto_picks_by_size_and_finiteness(self, monkeypatch):
+        calls = []
+        real = chamfer_module._nearest_kdtree
+        monkeypatch.setattr(chamfer_module, "_nearest_kdtree", lambda *a: calls.append(1) or real(*a))
+        big = torch.rand(1, 100, 3)
+        chamfer_distance(big, big + 0.1)
+        assert len(calls) == 2  # one search per direction
+        chamfer_distance(big[:, :10], big)  # too small for a tree
+        bad = big.clone()
+        bad[0, 0, 0] = float("nan")
+        chamfer_distance(bad, big)  # NaN: the dense search, no error
+        assert len(calls) == 2
+
+    def test_search_errors(self):
+        x = torch.rand(1, 100, 3)
+        with pytest.raises(ValueError, match="search must be one of"):
+            chamfer_distance(x, x, search="ball")
+        bad = x.clone()
+        bad[0, 3, 1] = float("inf")
+        with pytest.raises(ValueError, match="search='kdtree' needs finite points"):
+            chamfer_distance(bad, x, search="kdtree")
+        if torch.cuda.is_available():
+            with pytest.raises(ValueError, match="needs CPU tensors"):
+                chamfer_distance(x.cuda(), x.cuda(), search="kdtree")
