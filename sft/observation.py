@@ -186,8 +186,9 @@ class Observation:
             raise ValueError(f"depth_format must be 'png' or 'npy', got {depth_format!r}")
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        rgb = (self.rgb.detach().cpu().clamp(0, 1) * 255.0).round().to(torch.uint8).permute(1, 2, 0).numpy()
-        atomic_write_image(folder / "rgb.png", rgb)
+        from sft.texture import rgb_to_uint8
+
+        atomic_write_image(folder / "rgb.png", rgb_to_uint8(self.rgb))
         depth = self.depth.detach().cpu()[0].double().numpy()
         if depth_format == "png":
             scaled = np.round(depth * self.depth_scale)

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["TEXTURE_KINDS", "make_texture", "sample_texture"]
+__all__ = ["TEXTURE_KINDS", "make_texture", "sample_texture", "rgb_to_uint8"]
 
 TEXTURE_KINDS = ("textured", "plain")
 
@@ -90,3 +90,15 @@ def sample_texture(texture: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     grid = torch.stack([2.0 * uv[..., 0] - 1.0, 1.0 - 2.0 * uv[..., 1]], dim=-1).unsqueeze(1)
     out = F.grid_sample(texture.to(uv.dtype), grid, mode="bilinear", padding_mode="border", align_corners=False)
     return out.squeeze(2).transpose(1, 2)
+
+
+def rgb_to_uint8(rgb: torch.Tensor) -> np.ndarray:
+    """(3, H, W) float image in [0, 1] -> (H, W, 3) uint8 array, rounded to the nearest level.
+
+    The one conversion every OpenCV consumer (texture matching, optical flow, the saved PNG) uses,
+    so that they see the same bytes; values outside [0, 1] are clipped.
+    """
+    if not isinstance(rgb, torch.Tensor) or rgb.ndim != 3 or rgb.shape[0] != 3:
+        shape = tuple(rgb.shape) if isinstance(rgb, torch.Tensor) else type(rgb).__name__
+        raise ValueError(f"rgb must be a (3, H, W) tensor, got {shape}")
+    return (rgb.detach().cpu().float().clamp(0, 1) * 255.0).round().to(torch.uint8).permute(1, 2, 0).numpy()

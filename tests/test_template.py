@@ -6,7 +6,7 @@ import torch
 
 import sft
 from sft.errors import InputError
-from sft.texture import make_texture, sample_texture
+from sft.texture import make_texture, rgb_to_uint8, sample_texture
 
 
 class TestGrid:
@@ -81,6 +81,20 @@ class TestTexture:
         out = sample_texture(tex, uv)[0]
         expected = torch.tensor([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], dtype=torch.float32)
         assert torch.allclose(out, expected)
+
+    def test_rgb_to_uint8(self):
+        levels = torch.arange(256, dtype=torch.float32) / 255.0
+        img = torch.stack([levels, levels.flip(0), levels]).reshape(3, 16, 16)
+        out = rgb_to_uint8(img)
+        assert out.shape == (16, 16, 3) and out.dtype == np.uint8
+        assert np.array_equal(out[..., 0].ravel(), np.arange(256))  # every level survives the round trip
+        # rounded to the nearest level (not truncated), clipped outside [0, 1]
+        odd = torch.tensor([0.4999 / 255, 0.5001 / 255, 254.6 / 255, -0.2, 1.7]).reshape(1, 1, 5).expand(3, 1, 5)
+        assert rgb_to_uint8(odd)[0, :, 0].tolist() == [0, 1, 255, 0, 255]
+        with pytest.raises(ValueError, match=r"rgb must be a \(3, H, W\) tensor, got \(1, 4, 4\)"):
+            rgb_to_uint8(torch.zeros(1, 4, 4))
+        with pytest.raises(ValueError, match="got ndarray"):
+            rgb_to_uint8(np.zeros((3, 4, 4)))
 
     def test_gradcheck(self):
         tex = torch.rand(3, 5, 4, dtype=torch.float64, requires_grad=True)

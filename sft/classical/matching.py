@@ -27,6 +27,7 @@ import torch
 
 from sft.observation import Observation
 from sft.template import Template
+from sft.texture import rgb_to_uint8
 
 __all__ = ["Matches", "texture_matches", "uv_to_surface", "barycentric_matrix"]
 
@@ -208,7 +209,7 @@ def texture_matches(
     if upscale < 1:
         raise ValueError(f"upscale must be >= 1, got {upscale}")
     sift = cv2.SIFT_create()
-    rgb = (obs.rgb.detach().cpu().permute(1, 2, 0).numpy() * 255.0).clip(0, 255).astype(np.uint8)
+    rgb = rgb_to_uint8(obs.rgb)
     mask = obs.mask[0].cpu().numpy().astype(np.uint8) * 255
     counts = {"image_keypoints": 0, "texture_keypoints": 0, "ratio_test": 0, "on_surface": 0, "geometric": 0}
     if not mask.any():

@@ -67,7 +67,7 @@ _HYBRID_STARTS = ("auto", "all", "network")
 def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None,
                     iterations: int = 200, weights: str = "wide", landmarks: bool = True, starts: str = "auto",
                     flow_every: int = 40, wide_until: float = 0.6, short_half_resolution: bool = False,
-                    **options) -> FitResult:
+                    iterations_after_starts: int | None = None, **options) -> FitResult:
     """DeformNet initialisation, then :func:`sft.refine.refine`. Without a network for this template
     (the shipped one is for the default 4 x 6 grid at 128 x 128) it starts from the rigid placement,
     as ``optimize`` does, and says so in its message.
@@ -92,13 +92,17 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
             the default weights and 0.209 without the fade (``docs/model.md``).
         short_half_resolution: run :func:`sft.refine.best_start`'s short refinements at half
             resolution (faster, off by default: ``docs/model.md``).
+        iterations_after_starts: the final refinement's cap when the other starts were tried (None:
+            ``iterations``); those are the fits far from the network's start.
     """
     from sft.refine import best_start, refine
 
     if starts not in _HYBRID_STARTS:
         raise ValueError(f"starts must be one of {_HYBRID_STARTS}, got {starts!r}")
+    if iterations_after_starts is not None and not (isinstance(iterations_after_starts, int) and iterations_after_starts >= 1):
+        raise ValueError(f"iterations_after_starts must be an integer >= 1 or None, got {iterations_after_starts!r}")
     start = estimate_deformnet(obs, template, checkpoint=checkpoint)
-    note = "DeformNet"
+    note, first = "DeformNet", "network"  # how the message and the start table name the default start
     if not start:
         # No network for this template (or image size): refine from the rigid placement instead,
         # the `optimize` method's start, and say so.
@@ -107,8 +111,7 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
         fallback = estimate_rigid_icp(obs, template)
         fallback = fallback if fallback else estimate_template(obs, template)
         note = f"{fallback.method} (DeformNet unavailable: {start.message})"
-        start = fallback
-    first = "network" if note == "DeformNet" else start.method  # the name of the default start
+        start, first = fallback, fallback.method
     init, info = start.vertices, {"start": first}
     matches = None
     if landmarks:
@@ -124,6 +127,7 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
             k, _, short = best_start(obs, template, [v for _, v in candidates], weights=weights, matches=matches,
                                      flow_every=flow_every, half_resolution=short_half_resolution, **options)
             init = candidates[k][1]
+            iterations = iterations if iterations_after_starts is None else iterations_after_starts
             info.update(start=candidates[k][0], starts_tried=len(candidates),
                         short_scores={candidates[a][0]: b for a, b in short.items()})
             if k:

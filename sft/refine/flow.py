@@ -18,6 +18,7 @@ import torch
 from sft.classical.matching import Matches
 from sft.observation import Observation
 from sft.template import Template
+from sft.texture import rgb_to_uint8
 
 __all__ = ["flow_matches"]
 
@@ -79,6 +80,5 @@ def flow_matches(obs: Observation, template: Template, verts: torch.Tensor, *, m
 
 def _grey(rgb: torch.Tensor) -> np.ndarray:
     """(3, H, W) float image in [0, 1] -> (H, W) uint8 luminance."""
-    img = (rgb.detach().cpu().float().clamp(0, 1).permute(1, 2, 0).numpy() * 255.0).round().astype(np.uint8)
-    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    return cv2.cvtColor(rgb_to_uint8(rgb), cv2.COLOR_RGB2GRAY)
 

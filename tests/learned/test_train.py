@@ -200,3 +200,13 @@ def test_hybrid_start_options(tiny_split):
     assert bare and "matches" not in bare.info
     with pytest.raises(ValueError, match="starts must be one of"):
         sft.fit(obs, split.template, method="hybrid", starts="every")
+    # a longer final refinement where the other starts were tried, only there
+    longer = sft.fit(obs, split.template, method="hybrid", iterations=5, starts="all", iterations_after_starts=8,
+                     patience=100)
+    assert longer.info["iterations"] == 8
+    same = sft.fit(obs, split.template, method="hybrid", iterations=5, starts="network", iterations_after_starts=8,
+                   patience=100)
+    assert same.info["iterations"] == 5
+    for bad in (0, 2.5):
+        with pytest.raises(ValueError, match="iterations_after_starts must be an integer >= 1 or None"):
+            sft.fit(obs, split.template, method="hybrid", iterations_after_starts=bad)
