@@ -2,6 +2,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -71,3 +73,25 @@ def test_observed_points(camera, observe):
     assert (pts.normals[:, 2].abs() > 0.999).all()
     to_camera = camera.center[0] - pts.points
     assert ((pts.normals * to_camera).sum(-1) > 0).all()  # facing the camera
+
+
+def test_observed_points_canonical_order(camera, observe, monkeypatch):
+    # Open3D's parallel back-projection hands the points back in a varying order; observed_points
+    # sorts them, so a shuffled Open3D result gives the same cloud in the same order.
+    import sft.classical.pointcloud as pc
+
+    template = sft.Template.grid(2.0, 3.0, 5, 7, texture_px_per_unit=16)
+    obs = observe(template, template.verts + torch.tensor([0.0, 0.0, 0.25]), camera)
+    first = observed_points(obs)
+    p = first.points.numpy()
+    assert (np.lexsort(p.T[::-1]) == np.arange(len(p))).all()
+    real = pc.o3d.t.geometry.PointCloud.create_from_depth_image
+
+    def shuffled(*args, **kwargs):
+        pcd = real(*args, **kwargs)
+        pos = pcd.point.positions.numpy()[::-1].copy()
+        return pc.o3d.t.geometry.PointCloud(pc.o3d.core.Tensor(pos))
+
+    monkeypatch.setattr(pc.o3d.t.geometry.PointCloud, "create_from_depth_image", shuffled)
+    again = observed_points(obs)
+    assert torch.equal(again.points, first.points) and torch.equal(again.normals, first.normals)
