@@ -8,11 +8,12 @@ points). With unit weights and no masks this is eq. 9 exactly: the mean over eac
 distance to the nearest point of the other set, summed over the two directions.
 
 The nearest neighbours are searched without autograd, then the distances to the chosen neighbours
-are recomputed exactly from the gathered points. The search on CPU builds a KD-tree (SciPy's
-``cKDTree``) over the valid target points: 1.5 ms for both directions between 1,500 and 1,200
-points on one thread, where the dense search takes 8.8 ms (most of it filling the distance matrix).
-On other devices (or with ``search='matmul'``) it is one batched matmul per chunk of rows, so that
-one block of the (N, M) distance matrix stays under about 128 MiB (B x rows x M values). The gradient is therefore
+are recomputed exactly from the gathered points. On CPU the search builds a KD-tree (SciPy's
+``cKDTree``) over the valid target points: at the refinement's sizes (1,500 and 1,200 points) a
+forward and backward pass takes half the time of the dense search (3.0 against 6.0 ms on one
+thread, ``benchmarks/chamfer_search.py``), 58 times less at 20k points. On other devices (or with
+``search='matmul'``) it is one batched matmul per chunk of rows, so that one block of the (N, M)
+distance matrix stays under about 128 MiB (B x rows x M values). The gradient is therefore
 that of :math:`\|x_i - y_{\pi(i)}\|^2` with the neighbour assignment :math:`\pi` held fixed, which
 is the gradient of the minimum wherever the minimum is unique, and nothing of size N x M is kept for
 the backward pass. The dense search costs about 1.3 s per direction for 20k x 20k points on one CPU
@@ -221,13 +222,12 @@ def chamfer_distance(
         raise ValueError(f"search='kdtree' needs CPU tensors, got {x.device}; use 'matmul' or 'auto'")
     b, n, _ = x.shape
     m = y.shape[1]
-    finite = bool(torch.isfinite(x).all()) and bool(torch.isfinite(y).all())
-    if search == "kdtree" and not finite:
-        raise ValueError("search='kdtree' needs finite points, got NaN or inf in x or y")
+    kdtree = search == "kdtree" or (search == "auto" and x.device.type == "cpu" and min(n, m) >= _KDTREE_MIN_POINTS)
     # The dense search tolerates non-finite points (they match arbitrarily), a KD-tree does not.
-    kdtree = search == "kdtree" or (
-        search == "auto" and finite and x.device.type == "cpu" and min(n, m) >= _KDTREE_MIN_POINTS
-    )
+    if kdtree and not (bool(torch.isfinite(x).all()) and bool(torch.isfinite(y).all())):
+        if search == "kdtree":
+            raise ValueError("search='kdtree' needs finite points, got NaN or inf in x or y")
+        kdtree = False
     xm = _check_mask(x_mask, "x_mask", (b, n), x.device)
     ym = _check_mask(y_mask, "y_mask", (b, m), x.device)
     xw = _check_weights(x_weights, "x_weights", (b, n), x)
