@@ -67,7 +67,7 @@ _HYBRID_STARTS = ("auto", "all", "network")
 def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None,
                     iterations: int = 200, weights: str = "wide", landmarks: bool = True, starts: str = "auto",
                     flow_every: int = 40, wide_until: float = 0.6, short_half_resolution: bool = False,
-                    iterations_after_starts: int | None = 300, **options) -> FitResult:
+                    iterations_after_starts: int | None = None, **options) -> FitResult:
     """DeformNet initialisation, then :func:`sft.refine.refine`. Without a network for this template
     (the shipped one is for the default 4 x 6 grid at 128 x 128) it starts from the rigid placement,
     as ``optimize`` does, and says so in its message.
@@ -93,7 +93,7 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
         short_half_resolution: run :func:`sft.refine.best_start`'s short refinements at half
             resolution (faster, off by default: ``docs/model.md``).
         iterations_after_starts: the final refinement's cap when the other starts were tried (None:
-            ``iterations``); those are the fits far from the network's start. 300 against 200 on
+            1.5 x ``iterations``, 300 by default); those are the fits far from the network's start. 300 against 200 on
             the first 50 `folds` samples: the 30 that tried them 0.294 -> 0.286 (19 better by over
             0.005, 3 worse), about 3 s more each; `paper` tries them on 2% of its samples.
     """
@@ -129,7 +129,7 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
             k, _, short = best_start(obs, template, [v for _, v in candidates], weights=weights, matches=matches,
                                      flow_every=flow_every, half_resolution=short_half_resolution, **options)
             init = candidates[k][1]
-            iterations = iterations if iterations_after_starts is None else iterations_after_starts
+            iterations = iterations * 3 // 2 if iterations_after_starts is None else iterations_after_starts
             info.update(start=candidates[k][0], starts_tried=len(candidates),
                         short_scores={candidates[a][0]: b for a, b in short.items()})
             if k:

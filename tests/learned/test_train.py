@@ -91,7 +91,7 @@ def test_methods_with_a_trained_checkpoint(tiny_split, tmp_path):
     net = sft.fit(obs, split.template, method="deformnet", checkpoint=tmp_path / "best.pt")
     assert net and net.vertices.shape == split.template.verts.shape
     hybrid = sft.fit(obs, split.template, method="hybrid", checkpoint=tmp_path / "best.pt", iterations=20)
-    assert hybrid and hybrid.info["iterations"] <= 20
+    assert hybrid and hybrid.info["iterations"] <= (30 if "starts_tried" in hybrid.info else 20)
     missing = sft.fit(obs, split.template, method="deformnet", checkpoint=tmp_path / "nothing.pt")
     assert not missing and "no DeformNet weights" in missing.message
 
@@ -200,7 +200,9 @@ def test_hybrid_start_options(tiny_split):
     assert bare and "matches" not in bare.info
     with pytest.raises(ValueError, match="starts must be one of"):
         sft.fit(obs, split.template, method="hybrid", starts="every")
-    # a longer final refinement where the other starts were tried, only there
+    # a longer final refinement where the other starts were tried, only there: 1.5 x the cap by default
+    default = sft.fit(obs, split.template, method="hybrid", iterations=6, starts="all", patience=100)
+    assert default.info["iterations"] == 9
     longer = sft.fit(obs, split.template, method="hybrid", iterations=5, starts="all", iterations_after_starts=8,
                      patience=100)
     assert longer.info["iterations"] == 8
