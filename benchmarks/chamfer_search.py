@@ -69,20 +69,21 @@ def refine_timings(samples: int) -> dict:
     template = split.template
     per = {"kdtree": [], "matmul": []}
     diffs = []
+    shipped = chamfer_module._KDTREE_MIN_POINTS
     for i in range(samples):
         obs = split.observation(i)
         init, matches = predict(obs, template), texture_matches(obs, template)
         out = {}
         for search in per:
             # 'auto' is the shipped choice; the dense one is forced through the size threshold
-            chamfer_module._KDTREE_MIN_POINTS = 64 if search == "kdtree" else 10**12
+            chamfer_module._KDTREE_MIN_POINTS = shipped if search == "kdtree" else 10**12
             t0 = time.perf_counter()
             out[search] = refine(obs, template, init, iterations=200, weights="wide", matches=matches,
                                  flow_every=40, wide_until=0.6).vertices
             per[search].append(time.perf_counter() - t0)
         diffs.append(float((out["kdtree"] - out["matmul"]).norm(dim=-1).max()))
         print(i, {k: round(v[-1], 2) for k, v in per.items()}, f"max vertex difference {diffs[-1]:.2g}", flush=True)
-    chamfer_module._KDTREE_MIN_POINTS = 64
+    chamfer_module._KDTREE_MIN_POINTS = shipped
     med = {k: statistics.median(v) for k, v in per.items()}
     return {"samples": samples, "kdtree_s": med["kdtree"], "matmul_s": med["matmul"],
             "speedup": med["matmul"] / med["kdtree"], "per_sample_s": per, "max_vertex_difference": diffs}

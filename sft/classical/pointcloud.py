@@ -61,8 +61,9 @@ def observed_points(
     # run (seen on 13 of 40 `paper` samples over 4 processes): sort them, so that callers that take
     # a seeded subset (the refinement's Chamfer term) get the same points every time.
     positions = pcd.point.positions.numpy()
-    pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(positions[np.lexsort(positions.T[::-1])])))
-    points = torch.from_numpy(pcd.point.positions.numpy().astype(np.float32))
+    positions = np.ascontiguousarray(positions[np.lexsort(positions.T[::-1])])
+    pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(positions))
+    points = torch.from_numpy(positions.astype(np.float32))
     if normals and len(points) >= 3:
         pcd.estimate_normals(max_nn=16)
         pcd.orient_normals_towards_camera_location(o3d.core.Tensor(obs.camera.center[0].double().numpy()))

@@ -25,7 +25,7 @@ from sft.data.scenes import CameraSampling, sample_camera
 from sft.data.storage import SplitStore, field_spec
 from sft.errors import InputError
 from sft.template import Template
-from sft.texture import TEXTURE_KINDS
+from sft.texture import TEXTURE_KINDS, rgb_to_uint8
 
 __all__ = ["SPLITS", "generate_split", "split_folder", "parse_shard", "quality_report"]
 
@@ -99,7 +99,7 @@ class _SampleMaker:
         if depth.max() > np.iinfo(np.uint16).max:
             raise RuntimeError(f"sample {index}: depth overflows 16 bits at depth_scale {self.depth_scale}")
         sample = {
-            "rgb": (images.rgb[0].permute(1, 2, 0).clamp(0, 1).numpy() * 255.0).round().astype(np.uint8),
+            "rgb": rgb_to_uint8(images.rgb[0]),
             "depth": np.round(depth).astype(np.uint16),
             "normals": np.round(images.normals[0].permute(1, 2, 0).numpy() * 127.0).astype(np.int8),
             "mask": images.mask[0, 0].numpy(),

@@ -93,9 +93,10 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
         short_half_resolution: run :func:`sft.refine.best_start`'s short refinements at half
             resolution (faster, off by default: ``docs/model.md``).
         iterations_after_starts: the final refinement's cap when the other starts were tried (None:
-            1.5 x ``iterations``, 300 by default); those are the fits far from the network's start. 300 against 200 on
-            the first 50 `folds` samples: the 30 that tried them 0.294 -> 0.286 (19 better by over
-            0.005, 3 worse), about 3 s more each; `paper` tries them on 2% of its samples.
+            1.5 x ``iterations``, 300 by default); those are the fits far from the network's
+            start. 300 against 200 on the first 50 `folds` samples: the 30 that tried them 0.294
+            -> 0.286 (19 better by over 0.005, 3 worse), about 3 s more each; `paper` tries them on
+            2% of its samples.
     """
     from sft.refine import best_start, refine
 

@@ -81,4 +81,3 @@ def flow_matches(obs: Observation, template: Template, verts: torch.Tensor, *, m
 def _grey(rgb: torch.Tensor) -> np.ndarray:
     """(3, H, W) float image in [0, 1] -> (H, W) uint8 luminance."""
     return cv2.cvtColor(rgb_to_uint8(rgb), cv2.COLOR_RGB2GRAY)
-
