@@ -4,9 +4,15 @@ Each match ties an observed pixel to a point on the template surface (a face and
 coordinates, found through the UV map) and, where the depth is valid, to a 3D world point.
 
 Choices measured on the `paper` test images (128 x 128, the cloth covering a few thousand pixels):
+- descriptors in opponent colours (one SIFT descriptor per channel, R - G, R + G - 2B and
+  R + G + B, at keypoints found in grey): the textured cloth's colours tell apart features that
+  look alike in grey. On the first 50 `folds` test samples the share of matches within 0.2 of the
+  truth rose from about half to nearly all (``benchmarks/texture_descriptors.py``); ``'gray'``
+  keeps the plain SIFT descriptor;
 - the observed image is upscaled 3x before detection (3x more raw matches than at its own size);
 - the texture is detected at a few scales around the cloth's apparent size (the mask area against
-  the texture area), since its fine grain is invisible in the observation;
+  the texture area, rounded to an eighth of an octave), since its fine grain is invisible in the
+  observation; its features at each scale are kept for the next call (most of a call's time);
 - the ratio test compares the best match against the best one that lies elsewhere on the cloth
   (more than ``distinct_uv`` away in UV), because one texture feature found at two scales would
   otherwise veto itself;
@@ -19,6 +25,8 @@ Choices measured on the `paper` test images (128 x 128, the cloth covering a few
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import cv2
@@ -135,25 +143,72 @@ def _barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
     return out
 
 
+_DESCRIPTORS = ("opponent", "gray")
+
+
 def _gray(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
 
 
-def _detect_texture(gray: np.ndarray, scales: list[float], sift) -> tuple[np.ndarray, np.ndarray]:
-    """Keypoints of the texture at several scales, in full-resolution texture pixels."""
-    pts, desc = [], []
-    for s in scales:
-        small = cv2.resize(gray, None, fx=s, fy=s, interpolation=cv2.INTER_AREA) if s < 1 else gray
-        s_eff = small.shape[1] / gray.shape[1]
-        kps, d = sift.detectAndCompute(small, None)
-        if d is None:
-            continue
-        xy = np.array([k.pt for k in kps], dtype=np.float64)
-        pts.append((xy + 0.5) / s_eff - 0.5)
-        desc.append(d)
-    if not pts:
-        return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
-    return np.concatenate(pts), np.concatenate(desc)
+def _opponent(rgb: np.ndarray) -> list[np.ndarray]:
+    """The three opponent colour channels (R - G, R + G - 2B, R + G + B), each scaled to uint8."""
+    r, g, b = (rgb[..., c].astype(np.float32) for c in range(3))
+    o1 = (r - g + 255.0) / 2.0
+    o2 = (r + g - 2.0 * b + 510.0) / 4.0
+    o3 = (r + g + b) / 3.0
+    return [np.clip(np.round(o), 0, 255).astype(np.uint8) for o in (o1, o2, o3)]
+
+
+def _channels(rgb: np.ndarray, descriptor: str) -> list[np.ndarray]:
+    """The grey image (where keypoints are found) first, then the channels to describe them on."""
+    gray = _gray(rgb)
+    return [gray] + ([gray] if descriptor == "gray" else _opponent(rgb))
+
+
+def _detect_describe(channels: list[np.ndarray], mask: np.ndarray | None, sift) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT keypoints (K, 2) (x, y) found on ``channels[0]`` and described on each of the others:
+    (K, 128) for one channel; for several (the opponent colours) one unit-length descriptor per
+    channel at the same keypoints, concatenated (van de Sande et al., PAMI 2010)."""
+    described = channels[1:]
+    kps = sift.detect(channels[0], mask)
+    if not kps:
+        return np.zeros((0, 2)), np.zeros((0, 128 * len(described)), np.float32)
+    parts = []
+    for channel in described:
+        kept, d = sift.compute(channel, kps)
+        if d is None or len(kept) != len(kps):  # SIFT describes every keypoint it found; say so if not
+            raise RuntimeError("OpenCV SIFT dropped keypoints while describing them")
+        parts.append(d / np.linalg.norm(d, axis=1, keepdims=True).clip(min=1e-6) if len(described) > 1 else d)
+    xy = np.array([k.pt for k in kps], dtype=np.float64)
+    return xy, np.concatenate(parts, 1).astype(np.float32)
+
+
+# Texture features at one scale, by (texture digest, descriptor, mirrored, scale): they depend on
+# nothing else, and a fit of one frame after another (or a benchmark worker) meets the same scales
+# again. Each entry holds about a thousand descriptors (up to 1.5 MB at 384 floats).
+_TEXTURE_FEATURES: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+_MAX_TEXTURE_FEATURES = 24
+
+
+def _texture_features(tex: np.ndarray, digest: str, flip: bool, scale: float, sift, descriptor: str) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints (K, 2) of the texture (RGB uint8, mirrored left-right when ``flip``), found at
+    ``scale`` and given in full-resolution pixels of the texture as it is, and their descriptors."""
+    key = (digest, descriptor, flip, round(scale, 6))
+    if key in _TEXTURE_FEATURES:
+        _TEXTURE_FEATURES.move_to_end(key)
+        return _TEXTURE_FEATURES[key]
+    channels = _channels(np.ascontiguousarray(tex[:, ::-1]) if flip else tex, descriptor)
+    small = [cv2.resize(c, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) for c in channels] if scale < 1 else channels
+    xy, desc = _detect_describe(small, None, sift)
+    xy = (xy + 0.5) / (small[0].shape[1] / channels[0].shape[1]) - 0.5
+    if flip:
+        xy[:, 0] = tex.shape[1] - 1 - xy[:, 0]
+    xy.setflags(write=False)
+    desc.setflags(write=False)
+    _TEXTURE_FEATURES[key] = (xy, desc)
+    while len(_TEXTURE_FEATURES) > _MAX_TEXTURE_FEATURES:
+        _TEXTURE_FEATURES.popitem(last=False)
+    return xy, desc
 
 
 def _ratio_matches(d_img, d_tex, uv_tex, ratio: float, distinct_uv: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -189,6 +244,7 @@ def texture_matches(
     distinct_uv: float = 0.03,
     stretch_tolerance: float = 0.05,
     affine_tolerance_px: float = 2.0,
+    descriptor: str = "opponent",
 ) -> Matches:
     """SIFT matches between the template texture (and its mirror image) and the observed RGB.
 
@@ -200,6 +256,8 @@ def texture_matches(
         distinct_uv: two texture features closer than this in UV count as one for the ratio test.
         stretch_tolerance: the inextensibility check allows this relative stretch plus two pixels' footprint.
         affine_tolerance_px: without depth, the residual allowed against the neighbours' affine map.
+        descriptor: ``'opponent'`` (SIFT on the three opponent colour channels, 384 values) or
+            ``'gray'`` (SIFT on the grey image, 128).
 
     Returns:
         :class:`Matches`; empty (with ``counts`` saying where they were lost) on a plain texture.
@@ -208,34 +266,38 @@ def texture_matches(
         raise TypeError(f"obs must be an sft.Observation, got {type(obs).__name__}")
     if upscale < 1:
         raise ValueError(f"upscale must be >= 1, got {upscale}")
+    if descriptor not in _DESCRIPTORS:
+        raise ValueError(f"descriptor must be one of {_DESCRIPTORS}, got {descriptor!r}")
     sift = cv2.SIFT_create()
     rgb = rgb_to_uint8(obs.rgb)
     mask = obs.mask[0].cpu().numpy().astype(np.uint8) * 255
     counts = {"image_keypoints": 0, "texture_keypoints": 0, "ratio_test": 0, "on_surface": 0, "geometric": 0}
     if not mask.any():
         return _empty(counts)
-    big = cv2.resize(_gray(rgb), None, fx=upscale, fy=upscale, interpolation=cv2.INTER_CUBIC)
+    big = [cv2.resize(c, None, fx=upscale, fy=upscale, interpolation=cv2.INTER_CUBIC) for c in _channels(rgb, descriptor)]
     big_mask = cv2.resize(mask, None, fx=upscale, fy=upscale, interpolation=cv2.INTER_NEAREST)
-    kps, d_img = sift.detectAndCompute(big, big_mask)
-    counts["image_keypoints"] = len(kps)
-    if d_img is None or len(kps) == 0:
+    img_xy, d_img = _detect_describe(big, big_mask, sift)
+    counts["image_keypoints"] = len(img_xy)
+    if len(img_xy) == 0:
         return _empty(counts)
-    img_xy = (np.array([k.pt for k in kps], dtype=np.float64) + 0.5) / upscale - 0.5
+    img_xy = (img_xy + 0.5) / upscale - 0.5
 
     tex = template.texture.numpy()
     th, tw = tex.shape[:2]
     # The texture at the cloth's apparent size: mask area (upscaled) against the texture's area.
-    base = min(1.0, float(np.sqrt(mask.astype(bool).sum() * upscale**2 / (th * tw))))
+    # Rounded to an eighth of an octave, so that the texture's features at these scales can be reused.
+    base = float(np.sqrt(mask.astype(bool).sum() * upscale**2 / (th * tw)))
+    base = min(1.0, 2.0 ** (round(8.0 * np.log2(base)) / 8.0))
     scales = sorted({min(1.0, base * s) for s in texture_scales})
+    digest = hashlib.blake2b(tex.tobytes(), digest_size=16).hexdigest()
     candidates = []  # (image index, texture uv, mirrored, descriptor distance)
     for flip in ((False, True) if mirrored else (False,)):
-        gray = _gray(tex[:, ::-1].copy() if flip else tex)
-        tex_xy, d_tex = _detect_texture(gray, scales, sift)
+        found = [_texture_features(tex, digest, flip, s, sift, descriptor) for s in scales]
+        tex_xy = np.concatenate([xy for xy, _ in found])
+        d_tex = np.concatenate([d for _, d in found])
         counts["texture_keypoints"] += len(tex_xy)
         if len(tex_xy) == 0:
             continue
-        if flip:
-            tex_xy[:, 0] = tw - 1 - tex_xy[:, 0]
         uv = np.stack([(tex_xy[:, 0] + 0.5) / tw, 1.0 - (tex_xy[:, 1] + 0.5) / th], 1)
         qi, ti, dist = _ratio_matches(d_img, d_tex, uv, ratio, distinct_uv)
         candidates += [(q, uv[t], flip, d) for q, t, d in zip(qi, ti, dist)]

@@ -75,7 +75,10 @@ def refine(
         iterations: cap on Adam steps.
         lr: Adam step (default 0.005 of the template's shorter side).
         patience, min_improvement: stop when the best loss has not improved by ``min_improvement``
-            (relative) for ``patience`` iterations.
+            (relative) for ``patience`` iterations, counted once the objective stops changing (the
+            landmark scale has fallen and the wide-reach terms have faded out): before that a
+            rise is the objective's, not the fit's. Counted from the first step, 4 of the first
+            200 `paper` samples stopped after 31 steps at 0.033 (0.010 when run to the cap).
         coarse_fraction: share of the iterations run at half the image resolution first (0: none).
             Off by default: on the first 4 ``paper`` test samples, 0.3 raised the error from
             0.013-0.19 to 0.047-0.27 (fewer fine steps, and the coarse images blur the texture).
@@ -144,6 +147,10 @@ def refine(
     best, best_verts, since = float("inf"), init.clone(), 0
     history = []
     switch = int(coarse_fraction * iterations)
+    # The step from which the objective is fixed: losses before it are not compared.
+    wide_active = wide_until < 1.0 and (w["rgb_coarse"] > 0 or (w["flow"] > 0 and flow_every > 0))
+    fixed_from = max(switch if 2 in levels else 0, int(anneal_steps) if landmarks is not None and sigma0 != sigma1 else 0,
+                     int(wide_until * iterations) if wide_active else 0)
     bar = tqdm(range(iterations), disable=not progress, unit="it")
     it = 0
     for it in bar:
@@ -151,8 +158,6 @@ def refine(
         # Coarse to fine: the first iterations at half resolution (wider basins, cheaper steps).
         coarse = 2 in levels and it < switch
         camera, images = levels[2] if coarse else levels[1]
-        if 2 in levels and it == switch:
-            best, since = float("inf"), 0  # the fine level's loss is on another scale: start afresh
         # The wide-reach terms guide the first part only; the end is the default objective's fit
         # (and once faded out they are not computed).
         fade = max(0.0, 1.0 - it / max(1.0, wide_until * iterations)) if wide_until < 1.0 else 1.0
@@ -173,10 +178,11 @@ def refine(
         sched.step()
         value = float(total.detach())
         history.append({"total": value, **{k: float(v.detach()) for k, v in terms.items()}})
-        if value < best * (1.0 - min_improvement):
+        if it < fixed_from:
+            # No plateau stop (nor a best to keep) while the objective changes or before the fine level.
+            best, best_verts, since = float("inf"), verts.detach()[0].clone(), 0
+        elif value < best * (1.0 - min_improvement):
             best, best_verts, since = value, verts.detach()[0].clone(), 0
-        elif coarse:
-            best_verts = verts.detach()[0].clone()  # no plateau stop before the fine level
         else:
             since += 1
             if since >= patience:

@@ -82,6 +82,81 @@ def test_plain_texture_has_no_matches(camera, observe):
     assert len(m) == 0 and m.counts["texture_keypoints"] == 0
 
 
-def test_bad_input(textured):
+def test_bad_input(textured, camera, observe):
     with pytest.raises(TypeError, match="sft.Observation"):
         texture_matches("obs", textured)
+    obs = observe(textured, textured.verts, camera)
+    with pytest.raises(ValueError, match="descriptor must be one of"):
+        texture_matches(obs, textured, descriptor="rgb")
+    with pytest.raises(ValueError, match="upscale must be >= 1"):
+        texture_matches(obs, textured, upscale=0)
+
+
+def test_opponent_channels_against_the_formula():
+    from sft.classical.matching import _opponent
+
+    rgb = np.array([[[0, 0, 0], [255, 255, 255], [255, 0, 0], [0, 255, 0], [0, 0, 255], [10, 200, 90]]], np.uint8)
+    o1, o2, o3 = (c[0].astype(float) for c in _opponent(rgb))
+    r, g, b = (rgb[0, :, k].astype(float) for k in range(3))
+    np.testing.assert_allclose(o1, np.round((r - g + 255) / 2), atol=0.5)
+    np.testing.assert_allclose(o2, np.round((r + g - 2 * b + 510) / 4), atol=0.5)
+    np.testing.assert_allclose(o3, np.round((r + g + b) / 3), atol=0.5)
+    # A grey image has no colour: the two colour channels sit at their middle.
+    grey = np.repeat(np.arange(0, 256, 51, dtype=np.uint8)[None, :, None], 3, axis=2)
+    o1, o2, o3 = _opponent(grey)
+    assert (np.abs(o1.astype(int) - 128) <= 1).all() and (np.abs(o2.astype(int) - 128) <= 1).all()
+    np.testing.assert_array_equal(o3, grey[..., 0])
+
+
+def _same_grey_halves(h: int, w: int, seed: int = 0) -> np.ndarray:
+    """A texture whose left and right halves have the same grey image but independent colours."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    blobs = lambda: cv2.GaussianBlur(rng.uniform(-1, 1, (h, w // 2)).astype(np.float32), (0, 0), 3.0)  # noqa: E731
+    norm = lambda x: x / np.abs(x).max()  # noqa: E731
+    y = 128 + 70 * norm(blobs())
+    halves = []
+    for _ in range(2):
+        ycrcb = np.stack([y, 128 + 40 * norm(blobs()), 128 + 40 * norm(blobs())], -1)
+        halves.append(cv2.cvtColor(np.clip(np.round(ycrcb), 0, 255).astype(np.uint8), cv2.COLOR_YCrCb2RGB))
+    return np.ascontiguousarray(np.concatenate(halves, 1))
+
+
+def test_colour_descriptors_tell_apart_what_grey_cannot(camera, observe):
+    import cv2
+
+    template = sft.Template.grid(2.0, 3.0, 9, 13, texture_px_per_unit=128)
+    template = template.with_texture(_same_grey_halves(*template.texture.shape[:2]))
+    left, right = np.split(template.texture.numpy(), 2, axis=1)
+    grey_gap = np.abs(cv2.cvtColor(left, cv2.COLOR_RGB2GRAY).astype(int) - cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)).mean()
+    assert grey_gap < 2.0  # the premise: the halves look the same in grey
+    truth = template.verts.clone()
+    truth[:, 2] = 0.15 * torch.sin(1.5 * truth[:, 1]) + 0.2
+    obs = observe(template, truth, camera)
+    colour = texture_matches(obs, template)  # opponent colours, the default
+    grey = texture_matches(obs, template, descriptor="gray")
+    good = _reprojection(colour, template, truth, camera) < 1.5
+    assert good.sum() >= 15 and good.mean() > 0.9, colour.counts
+    # Each grey feature has a twin in the other half, so the ratio test rejects nearly all of them.
+    assert len(grey) < 0.5 * good.sum(), (grey.counts, colour.counts)
+
+
+def test_texture_features_are_reused_and_bounded(textured, camera, observe, monkeypatch):
+    from sft.classical import matching
+
+    obs = observe(textured, textured.verts, camera)
+    monkeypatch.setattr(matching, "_TEXTURE_FEATURES", type(matching._TEXTURE_FEATURES)())
+    first = texture_matches(obs, textured)
+    cached = dict(matching._TEXTURE_FEATURES)
+    assert len(cached) == 6  # 3 scales x (front, mirrored), none of them at 1.0 twice
+    again = texture_matches(obs, textured)
+    assert all(matching._TEXTURE_FEATURES[k] is v for k, v in cached.items())  # taken, not recomputed
+    for a, b in ((first.pixels, again.pixels), (first.faces, again.faces), (first.bary, again.bary)):
+        np.testing.assert_array_equal(a, b)
+    # Another texture, same scales: its own entries; the oldest go once the cache is full.
+    monkeypatch.setattr(matching, "_MAX_TEXTURE_FEATURES", 8)
+    other = textured.with_texture("textured", seed=1)
+    texture_matches(observe(other, other.verts, camera), other)
+    assert len(matching._TEXTURE_FEATURES) == 8
+    assert sum(k in matching._TEXTURE_FEATURES for k in cached) == 2

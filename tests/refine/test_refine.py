@@ -227,3 +227,18 @@ def test_landmark_options_are_checked(setup):
         refine(obs, t, truth, iterations=1, landmark_sigma=(0.1, 0.0))
     with pytest.raises(ValueError, match="landmark_anneal"):
         refine(obs, t, truth, iterations=1, landmark_anneal=0.0)
+
+
+def test_no_plateau_stop_while_the_objective_changes(setup):
+    """With an improvement no step can reach (half the loss), the plateau stop comes ``patience``
+    steps after the first step that is compared: the first one without landmarks, the end of the
+    landmark scale's fall (30% of 40 steps: step 11) with them, the end of the wide terms' fade
+    (at 25 of 40) when that comes later."""
+    t, truth, obs = setup
+    start = truth + torch.tensor([0.05, -0.03, 0.02])
+    matches = _exact_matches(t, truth, n=20)
+    common = dict(iterations=40, patience=3, min_improvement=0.5)
+    assert refine(obs, t, start, **common).iterations == 4
+    assert refine(obs, t, start, matches=matches, **common).iterations == 11 + 4
+    faded = refine(obs, t, start, matches=matches, weights="wide", wide_until=25 / 40, **common)
+    assert faded.iterations == 25 + 4 and faded.converged and len(faded.history) == 29
