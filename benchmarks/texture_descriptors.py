@@ -4,7 +4,8 @@ For the first ``--limit`` test samples of each protocol, :func:`sft.classical.ma
 runs with each descriptor; a match counts as correct when its observed 3D point lies within
 ``--tolerance`` (template units) of the true surface point it names. Prints and writes per protocol
 the mean number of matches, of correct ones, the share correct, the samples with no correct match,
-and the seconds per call (both descriptors timed interleaved in one process of one thread).
+and the seconds per call in one process of one thread: cold (the texture's features computed in the
+call) and warm (taken from the cache that keeps them, as in a run of several fits).
 
     OMP_NUM_THREADS=1 SFT_DATA=/tmp/sft-data python benchmarks/texture_descriptors.py \\
         --protocols paper,folds --limit 50 --json benchmarks/results/texture_descriptors.json
@@ -28,7 +29,7 @@ DESCRIPTORS = ("gray", "opponent")
 def measure(protocol: str, limit: int, tolerance: float, data: str | None) -> dict:
     from tqdm import tqdm
 
-    from sft.classical.matching import texture_matches
+    from sft.classical.matching import _TEXTURE_FEATURES, texture_matches
     from sft.data import load_split
     from sft.eval.protocols import get_protocol, protocol_data
 
@@ -39,12 +40,17 @@ def measure(protocol: str, limit: int, tolerance: float, data: str | None) -> di
         obs, truth = split.observation(i), split.verts(i).numpy()
         row = {"index": i}
         for name in DESCRIPTORS:
+            _TEXTURE_FEATURES.clear()  # cold: the texture's features computed in the call
             t0 = time.perf_counter()
             m = texture_matches(obs, split.template, descriptor=name)
-            seconds = time.perf_counter() - t0
+            cold = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            texture_matches(obs, split.template, descriptor=name)  # warm: taken from the cache
+            warm = time.perf_counter() - t0
             ok = m.has_depth
             dist = np.linalg.norm(m.surface_points(truth, faces) - m.points, axis=1)[ok]
-            row[name] = {"matches": int(ok.sum()), "correct": int((dist < tolerance).sum()), "seconds": seconds}
+            row[name] = {"matches": int(ok.sum()), "correct": int((dist < tolerance).sum()), "seconds_cold": cold,
+                         "seconds_warm": warm}
         rows.append(row)
     summary = {}
     for name in DESCRIPTORS:
@@ -54,7 +60,8 @@ def measure(protocol: str, limit: int, tolerance: float, data: str | None) -> di
                          "share_correct": float(c.sum() / max(1, n.sum())),
                          "samples_without_a_correct_match": int((c == 0).sum()),
                          "samples_under_half_correct": int((c < 0.5 * np.maximum(n, 1)).sum()),
-                         "seconds_median": float(np.median([r[name]["seconds"] for r in rows]))}
+                         "seconds_cold_median": float(np.median([r[name]["seconds_cold"] for r in rows])),
+                         "seconds_warm_median": float(np.median([r[name]["seconds_warm"] for r in rows]))}
     return {"samples": limit, "summary": summary, "rows": rows}
 
 

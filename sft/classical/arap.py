@@ -214,13 +214,15 @@ def arap_icp(
 
 
 @register_method("arap-icp", description="ARAP-regularised non-rigid ICP to the observed depth, from convex-sft (or rigid-icp)")
-def estimate_arap_icp(obs: Observation, template: Template, *, iterations: int = 15, start: str = "convex-sft", **options) -> FitResult:
+def estimate_arap_icp(obs: Observation, template: Template, *, iterations: int = 15, start: str = "convex-sft",
+                      matches=None, **options) -> FitResult:
     """Non-rigid ICP with an ARAP regulariser and gated texture landmarks.
 
     Args:
         iterations: local/global iterations (stops earlier when the largest step falls below ``tol``).
         start: ``'convex-sft'`` (falling back to ``'rigid-icp'`` when it fails, e.g. too few matches)
             or ``'rigid-icp'``.
+        matches: precomputed :func:`~sft.classical.matching.texture_matches` (computed when None).
         **options: weights and gates of :func:`arap_icp`.
     """
     from sft.classical.convex import estimate_convex_sft
@@ -235,7 +237,7 @@ def estimate_arap_icp(obs: Observation, template: Template, *, iterations: int =
     if len(points) < 10:
         return FitResult(vertices=template.verts.clone(), method="arap-icp", success=False,
                          message=f"too few observed points with valid depth ({len(points)}); ARAP-ICP needs depth")
-    matches = texture_matches(obs, template)
+    matches = texture_matches(obs, template) if matches is None else matches
     init = estimate_convex_sft(obs, template, matches=matches) if start == "convex-sft" else None
     note = ""
     if init is None or not init:

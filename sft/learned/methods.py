@@ -67,7 +67,7 @@ _HYBRID_STARTS = ("auto", "all", "network")
 def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None,
                     iterations: int = 200, weights: str = "wide", landmarks: bool = True, starts: str = "auto",
                     flow_every: int = 40, wide_until: float = 0.6, short_half_resolution: bool = False,
-                    iterations_after_starts: int | None = None, **options) -> FitResult:
+                    iterations_after_starts: int | None = None, classical_start: bool = False, **options) -> FitResult:
     """DeformNet initialisation, then :func:`sft.refine.refine`. Without a network for this template
     (the shipped one is for the default 4 x 6 grid at 128 x 128) it starts from the rigid placement,
     as ``optimize`` does, and says so in its message.
@@ -97,6 +97,8 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
             start. 300 against 200 on the first 50 `folds` samples: the 30 that tried them 0.294
             -> 0.286 (19 better by over 0.005, 3 worse), about 3 s more each; `paper` tries them on
             2% of its samples.
+        classical_start: where the other starts are tried, also try the ``arap-icp`` estimate
+            (:func:`sft.classical.arap.estimate_arap_icp`, from the same texture matches; about 3 s).
     """
     from sft.refine import best_start, refine
 
@@ -127,6 +129,11 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
         info.update(matches=with_depth, matches_agreeing=agree)
         if starts == "all" or (starts == "auto" and agree < 0.6 * with_depth):
             candidates = [(first, init)] + fold_candidates(obs, template, init, matches)
+            if classical_start:
+                from sft.classical.arap import estimate_arap_icp
+
+                arap = estimate_arap_icp(obs, template, matches=matches)
+                candidates += [("arap-icp", arap.vertices)] if arap else []
             k, _, short = best_start(obs, template, [v for _, v in candidates], weights=weights, matches=matches,
                                      flow_every=flow_every, half_resolution=short_half_resolution, **options)
             init = candidates[k][1]

@@ -212,3 +212,26 @@ def test_hybrid_start_options(tiny_split):
     for bad in (0, 2.5):
         with pytest.raises(ValueError, match="iterations_after_starts must be an integer >= 1 or None"):
             sft.fit(obs, split.template, method="hybrid", iterations_after_starts=bad)
+
+
+def test_hybrid_classical_start(tiny_split, monkeypatch):
+    """``classical_start`` adds the ``arap-icp`` estimate, made from hybrid's own matches, to the starts."""
+    import sft.classical.arap as arap
+
+    split = load_split(tiny_split)
+    obs = split.observation(0)
+    seen = []
+    real = arap.estimate_arap_icp
+
+    def spy(obs, template, **kwargs):
+        seen.append(kwargs.get("matches"))
+        return real(obs, template, **kwargs)
+
+    monkeypatch.setattr(arap, "estimate_arap_icp", spy)
+    plain = sft.fit(obs, split.template, method="hybrid", iterations=3, starts="all")
+    assert not seen
+    with_arap = sft.fit(obs, split.template, method="hybrid", iterations=3, starts="all", classical_start=True)
+    assert len(seen) == 1 and seen[0] is not None and int(seen[0].has_depth.sum()) == with_arap.info["matches"]
+    assert with_arap.info["starts_tried"] == plain.info["starts_tried"] + 1
+    network_only = sft.fit(obs, split.template, method="hybrid", iterations=3, starts="network", classical_start=True)
+    assert len(seen) == 1 and "starts_tried" not in network_only.info  # only where the other starts are tried
