@@ -6,9 +6,9 @@ coordinates, found through the UV map) and, where the depth is valid, to a 3D wo
 Choices measured on the `paper` test images (128 x 128, the cloth covering a few thousand pixels):
 - descriptors in opponent colours (one SIFT descriptor per channel, R - G, R + G - 2B and
   R + G + B, at keypoints found in grey): the textured cloth's colours tell apart features that
-  look alike in grey. On the first 50 `folds` test samples the share of matches within 0.2 of the
-  truth rose from about half to nearly all (``benchmarks/texture_descriptors.py``); ``'gray'``
-  keeps the plain SIFT descriptor;
+  look alike in grey. On the first 50 test samples the share of matches within 0.2 of the truth
+  rose from 77% to 99.5% on `folds` and from 87% to 99.5% on `paper`, with 2-2.5x as many
+  (``benchmarks/texture_descriptors.py``); ``'gray'`` keeps the plain SIFT descriptor;
 - the observed image is upscaled 3x before detection (3x more raw matches than at its own size);
 - the texture is detected at a few scales around the cloth's apparent size (the mask area against
   the texture area, rounded to an eighth of an octave), since its fine grain is invisible in the

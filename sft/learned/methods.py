@@ -99,6 +99,8 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
             2% of its samples.
         classical_start: where the other starts are tried, also try the ``arap-icp`` estimate
             (:func:`sft.classical.arap.estimate_arap_icp`, from the same texture matches; about 3 s).
+            Off by default, not yet measured beyond the first 50 `folds` samples: 0.1026 against
+            0.1114 (6 better by over 0.01, 2 worse; ``docs/model.md``).
     """
     from sft.refine import best_start, refine
 
