@@ -48,7 +48,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from sft.data import load_split
-    from sft.data.generate import SPLITS
+    from sft.data.generate import SPLITS, sample_seed_sequences
     from sft.eval.protocols import get_protocol, protocol_data
     from sft.fitting import library_versions
     from sft.io import atomic_write_json
@@ -64,7 +64,7 @@ def main() -> None:
         truth = split.verts(i).numpy()
         row = {"index": i}
         for name, preset in changed_presets(args.change).items():
-            sim_seq, _ = np.random.SeedSequence(seed, spawn_key=(SPLITS["test"], i)).spawn(2)
+            sim_seq, _ = sample_seed_sequences(seed, SPLITS["test"], i)
             t0 = time.process_time()
             result = simulate_sample(split.template, np.random.default_rng(sim_seq), preset=preset, scene=scene)
             row[name] = {"mean_vertex_distance": float(np.linalg.norm(result.verts - truth, axis=1).mean()),

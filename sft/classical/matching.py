@@ -160,16 +160,18 @@ def _opponent(rgb: np.ndarray) -> list[np.ndarray]:
 
 
 def _channels(rgb: np.ndarray, descriptor: str) -> list[np.ndarray]:
-    """The grey image (where keypoints are found) first, then the channels to describe them on."""
+    """The grey image (where keypoints are found) first, then the channels to describe them on;
+    for ``'gray'`` only the grey image, which serves for both."""
     gray = _gray(rgb)
-    return [gray] + ([gray] if descriptor == "gray" else _opponent(rgb))
+    return [gray] if descriptor == "gray" else [gray] + _opponent(rgb)
 
 
 def _detect_describe(channels: list[np.ndarray], mask: np.ndarray | None, sift) -> tuple[np.ndarray, np.ndarray]:
-    """SIFT keypoints (K, 2) (x, y) found on ``channels[0]`` and described on each of the others:
-    (K, 128) for one channel; for several (the opponent colours) one unit-length descriptor per
-    channel at the same keypoints, concatenated (van de Sande et al., PAMI 2010)."""
-    described = channels[1:]
+    """SIFT keypoints (K, 2) (x, y) found on ``channels[0]`` and described on each of the others
+    (on ``channels[0]`` itself when it is alone): (K, 128) for one channel; for several (the
+    opponent colours) one unit-length descriptor per channel at the same keypoints, concatenated
+    (van de Sande et al., PAMI 2010)."""
+    described = channels[1:] or channels[:1]
     kps = sift.detect(channels[0], mask)
     if not kps:
         return np.zeros((0, 2)), np.zeros((0, 128 * len(described)), np.float32)

@@ -64,6 +64,13 @@ def _shard_range(count: int, shard: tuple[int, int] | None) -> tuple[int, int]:
 
 
 # ------------------------------------------------------------------------- one sample
+def sample_seed_sequences(seed: int, split_id: int, index: int) -> tuple[np.random.SeedSequence, np.random.SeedSequence]:
+    """The simulator's and the camera's random streams of sample ``index`` of split ``split_id``
+    (:data:`SPLITS`) for dataset seed ``seed``."""
+    sim_seq, cam_seq = np.random.SeedSequence(seed, spawn_key=(split_id, index)).spawn(2)
+    return sim_seq, cam_seq
+
+
 class _SampleMaker:
     """Everything a worker needs to make samples; builds its simulator scene once."""
 
@@ -88,7 +95,7 @@ class _SampleMaker:
         from sft.sim import simulate_sample
 
         start = time.perf_counter()
-        sim_seq, cam_seq = np.random.SeedSequence(self.seed, spawn_key=(self.split_id, index)).spawn(2)
+        sim_seq, cam_seq = sample_seed_sequences(self.seed, self.split_id, index)
         result = simulate_sample(self.template, np.random.default_rng(sim_seq), preset=self.preset, scene=self.scene)
         camera = sample_camera(
             np.random.default_rng(cam_seq), result.verts, shorter_side=self.template.shorter_side,
