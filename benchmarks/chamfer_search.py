@@ -22,7 +22,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import torch
 
 import sft.geometry.chamfer as chamfer_module
-from sft.fitting import library_versions
+from sft.versions import library_versions
 from sft.geometry import chamfer_distance
 from sft.io import atomic_write_json
 
@@ -60,7 +60,7 @@ def search_timings(sizes: list[tuple[int, int]], repeats: int) -> list[dict]:
 def refine_timings(samples: int) -> dict:
     from sft.classical.matching import texture_matches
     from sft.eval.protocols import get_protocol, protocol_data
-    from sft.learned.methods import predict
+    from sft.learned.predict import predict
     from sft.refine import refine
 
     from sft.data import load_split

@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 
 from sft.data import generate_split, load_split  # noqa: E402
 from sft.data.storage import DATA_FIELDS  # noqa: E402
-from sft.fitting import library_versions  # noqa: E402
+from sft.versions import library_versions  # noqa: E402
 from sft.io import atomic_write_json  # noqa: E402
 
 

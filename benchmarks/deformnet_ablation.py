@@ -37,13 +37,13 @@ import torch
 
 from sft.eval.metrics import evaluate
 from sft.eval.protocols import get_protocol, protocol_data
-from sft.fitting import library_versions
+from sft.versions import library_versions
 from sft.eval.figures import save_figure
 from sft.io import atomic_write_json
 from sft.learned.checkpoint import load_checkpoint
 from sft.learned.losses import DISPLACEMENT_ONLY, ISOMETRY_1, DeformLossWeights
-from sft.learned.methods import predict
-from sft.learned.train import train_deformnet
+from sft.learned.predict import predict
+from sft.training.train import train_deformnet
 
 ALL = ("rgb", "depth", "normals")
 NO_ISOMETRY = DeformLossWeights(1.0, 0.3, 1000.0, 0.0)

@@ -20,10 +20,10 @@ import numpy as np
 import torch
 
 from sft.eval.protocols import get_protocol, protocol_data
-from sft.fitting import library_versions
+from sft.versions import library_versions
 from sft.io import atomic_write_json
 from sft.learned.checkpoint import load_model
-from sft.learned.methods import DEFAULT_CHECKPOINT, predict
+from sft.learned.predict import DEFAULT_CHECKPOINT, predict
 
 
 def main() -> None:

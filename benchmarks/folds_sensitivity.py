@@ -50,7 +50,7 @@ def main() -> None:
     from sft.data import load_split
     from sft.data.generate import SPLITS, sample_seed_sequences
     from sft.eval.protocols import get_protocol, protocol_data
-    from sft.fitting import library_versions
+    from sft.versions import library_versions
     from sft.io import atomic_write_json
     from sft.sim import ClothScene, simulate_sample
 

@@ -50,7 +50,7 @@ def _run(job: tuple[str, int, dict]) -> dict:
 
     torch.set_num_threads(1)
     from sft.data import load_split
-    from sft.learned.methods import estimate_hybrid
+    from sft.pipeline.hybrid import estimate_hybrid
 
     root, index, options = job
     split = load_split(root, allow_incomplete=True)
@@ -82,7 +82,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from sft.eval.protocols import get_protocol, protocol_data
-    from sft.fitting import library_versions
+    from sft.versions import library_versions
     from sft.io import atomic_write_json
 
     options = parse_options(args.option)

@@ -90,7 +90,7 @@ _STATE: dict = {}
 
 def _init(data: str) -> None:
     torch.set_num_threads(1)
-    import sft.estimate  # noqa: F401  (registers the methods)
+    import sft.pipeline.registry  # noqa: F401  (registers the methods)
     from sft.data import load_split
 
     _STATE["split"] = load_split(data, allow_incomplete=True)
@@ -98,7 +98,7 @@ def _init(data: str) -> None:
 
 def run_one(job) -> dict:
     index, condition, method = job
-    from sft.estimate import fit
+    from sft.pipeline.registry import fit
     from sft.rgbd.prepare import prepare_rgbd
 
     split = _STATE["split"]
@@ -154,7 +154,7 @@ def main() -> None:
     from tqdm import tqdm
 
     from sft.eval.protocols import get_protocol, protocol_data
-    from sft.fitting import library_versions
+    from sft.versions import library_versions
     from sft.io import atomic_write_json
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]

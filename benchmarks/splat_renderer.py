@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from sft.eval.protocols import get_protocol, protocol_data
-from sft.fitting import library_versions
+from sft.versions import library_versions
 from sft.io import atomic_write_json
 from sft.render import render_template
 from sft.render.splat import SplatSettings, splat

@@ -78,7 +78,7 @@ def main() -> None:
 
     import torch
 
-    from sft.fitting import library_versions
+    from sft.versions import library_versions
     from sft.io import atomic_write_json
 
     torch.set_num_threads(1)

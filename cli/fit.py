@@ -64,7 +64,7 @@ def fit_command(obs_dir, example, rgb, depth, intrinsics, depth_scale, depth_int
       sft fit obs/ --template towel.obj --method template --out fit-out
     """
     import sft
-    from sft.fitting import fit_folder, fit_rgbd
+    from sft.pipeline.folder import fit_folder, fit_rgbd
 
     if list_methods:
         for name, desc in sft.available_methods().items():

@@ -43,7 +43,7 @@ def train_command(data, out, epochs, encoder, modalities, batch_size, lr, loss_p
     import torch
 
     from sft.learned.losses import DEFAULT_DEFORM_WEIGHTS, DISPLACEMENT_ONLY, ISOMETRY_1, PAPER_DEFORM_WEIGHTS
-    from sft.learned.train import train_deformnet
+    from sft.training.train import train_deformnet
 
     presets = {"default": DEFAULT_DEFORM_WEIGHTS, "paper": PAPER_DEFORM_WEIGHTS, "displacement": DISPLACEMENT_ONLY,
                "isometry1": ISOMETRY_1}

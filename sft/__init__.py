@@ -9,12 +9,12 @@ Recover a deformed cloth as a deformed copy of a known template mesh from one RG
 
 from sft.camera import Camera
 from sft.errors import InputError
-from sft.estimate import FitResult, available_methods, fit, get_method, register_method
+from sft.pipeline.registry import available_methods, fit, get_method, register_method
+from sft.result import FitResult
 from sft.examples import example_path
 from sft.observation import Observation
 from sft.template import Template
-
-__version__ = "0.1.0"
+from sft.versions import __version__
 
 __all__ = [
     "Camera",

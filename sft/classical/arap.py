@@ -28,8 +28,8 @@ import torch
 from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
-from sft.classical.matching import Matches, barycentric_matrix
-from sft.estimate import FitResult, register_method
+from sft.geometry.correspondences import Matches, barycentric_matrix
+from sft.result import FitResult
 from sft.observation import Observation
 from sft.template import Template
 
@@ -133,7 +133,7 @@ def arap_icp(
     ``gate`` and ``landmark_gate`` are fractions of the shorter side. Returns the (V, 3) float64
     vertices and a per-iteration history (mean residuals, correspondence and landmark counts).
     """
-    from sft.eval.metrics import visible_vertices
+    from sft.geometry.surface import visible_vertices
     from sft.render.raycast import render_template
 
     s = template.shorter_side
@@ -213,7 +213,6 @@ def arap_icp(
     return x, history
 
 
-@register_method("arap-icp", description="ARAP-regularised non-rigid ICP to the observed depth, from convex-sft (or rigid-icp)")
 def estimate_arap_icp(obs: Observation, template: Template, *, iterations: int = 15, start: str = "convex-sft",
                       matches=None, **options) -> FitResult:
     """Non-rigid ICP with an ARAP regulariser and gated texture landmarks.
@@ -227,7 +226,7 @@ def estimate_arap_icp(obs: Observation, template: Template, *, iterations: int =
     """
     from sft.classical.convex import estimate_convex_sft
     from sft.classical.matching import texture_matches
-    from sft.classical.pointcloud import observed_points
+    from sft.pointcloud import observed_points
     from sft.classical.rigid import estimate_rigid_icp
 
     if start not in ("convex-sft", "rigid-icp"):

@@ -29,8 +29,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from sft.classical.matching import Matches, texture_matches
-from sft.estimate import FitResult, register_method
+from sft.classical.matching import texture_matches
+from sft.geometry.correspondences import Matches
+from sft.result import FitResult
 from sft.observation import Observation
 from sft.template import Template
 
@@ -124,7 +125,7 @@ def solve_convex_sft(
 def coarse_candidates(obs: Observation, template: Template) -> list[torch.Tensor]:
     """Rigid placements to vet matches against: rigid ICP from each rectangle symmetry (with depth)
     or the flat placements (without)."""
-    from sft.classical.pointcloud import observed_points
+    from sft.pointcloud import observed_points
     from sft.classical.rigid import flat_placements, rigid_icp_candidates
 
     points = observed_points(obs, normals=False).points
@@ -172,7 +173,7 @@ def dense_anchors(obs: Observation, template: Template, verts: np.ndarray, point
     """
     from scipy.spatial import cKDTree
 
-    from sft.eval.metrics import visible_vertices
+    from sft.geometry.surface import visible_vertices
     from sft.render.raycast import render_template
 
     render = render_template(template, obs.camera, torch.from_numpy(verts).float())
@@ -186,7 +187,6 @@ def dense_anchors(obs: Observation, template: Template, verts: np.ndarray, point
     return np.concatenate([idx[ok], nearest_vertex]), np.concatenate([points[nn[ok]], sub])
 
 
-@register_method("convex-sft", description="inextensible convex SfT (SOCP, cvxpy + Clarabel) from SIFT texture matches")
 def estimate_convex_sft(
     obs: Observation,
     template: Template,
@@ -217,7 +217,7 @@ def estimate_convex_sft(
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    from sft.classical.pointcloud import observed_points
+    from sft.pointcloud import observed_points
 
     matches = texture_matches(obs, template) if matches is None else matches
     info = {"matches": len(matches), "match_counts": dict(matches.counts)}

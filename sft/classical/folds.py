@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from sft.classical.matching import Matches
+from sft.geometry.correspondences import Matches
 from sft.template import Template
 
 __all__ = ["PlanarMotion", "fit_planar_motions", "fold_starts", "fold_line_starts", "fold_candidates",
@@ -183,7 +183,7 @@ def fold_starts(matches: Matches, template: Template, *, tolerance: float | None
         tolerance: RANSAC inlier distance (default 5% of the template's shorter side).
     """
     if not isinstance(matches, Matches):
-        raise TypeError(f"matches must be sft.classical.matching.Matches, got {type(matches).__name__}")
+        raise TypeError(f"matches must be sft.geometry.correspondences.Matches, got {type(matches).__name__}")
     if matches.has_depth.sum() < 3:
         return []
     if not _is_flat(template):

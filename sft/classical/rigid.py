@@ -17,7 +17,7 @@ import math
 import numpy as np
 import torch
 
-from sft.estimate import FitResult, register_method
+from sft.result import FitResult
 from sft.observation import Observation
 from sft.template import Template
 
@@ -32,7 +32,7 @@ def footprint(obs: Observation) -> np.ndarray:
     raw centroid is pulled towards the camera; the points are therefore binned on a grid a little
     coarser than the farthest pixel's footprint and the occupied cells returned instead.
     """
-    from sft.classical.pointcloud import observed_points
+    from sft.pointcloud import observed_points
 
     cam = obs.camera.to(dtype=torch.float64)
     pts = observed_points(obs, normals=False).points.double()
@@ -116,7 +116,6 @@ def _render_score(verts: torch.Tensor, template: Template, obs: Observation) -> 
     return (1.0 - iou) + rgb + depth
 
 
-@register_method("template", description="the flat rest template at the observed footprint's centroid and principal axes")
 def estimate_template(obs: Observation, template: Template) -> FitResult:
     """Place the flat template face up; of the two half-turns keep the one whose render matches best.
 
@@ -130,7 +129,6 @@ def estimate_template(obs: Observation, template: Template) -> FitResult:
                      info={"candidate": best, "scores": scores})
 
 
-@register_method("rigid-icp", description="Open3D point-to-point ICP of the template to the observed points (rectangle flips tried)")
 def estimate_rigid_icp(
     obs: Observation, template: Template, *, max_distance: float | None = None, iterations: int = 50, surface_points: int = 4000
 ) -> FitResult:
@@ -141,7 +139,7 @@ def estimate_rigid_icp(
         iterations: ICP iterations per candidate.
         surface_points: points sampled on the template's surface as the ICP source.
     """
-    from sft.classical.pointcloud import observed_points
+    from sft.pointcloud import observed_points
 
     observed = observed_points(obs, normals=False)
     if len(observed) < 10:
@@ -166,7 +164,7 @@ def rigid_icp_candidates(
     ``points`` (P, 3) are the observed world points (at least a few).
     """
     from sft._open3d import o3d
-    from sft.eval.metrics import sample_surface
+    from sft.geometry.surface import sample_surface
 
     max_distance = 0.25 * template.shorter_side if max_distance is None else float(max_distance)
     # Open3D's legacy ICP: about 50x faster here than the tensor-API version for these sizes.

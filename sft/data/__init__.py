@@ -2,7 +2,7 @@
 
 from sft.data.dataset import ClothDataset, SplitData, export_sample, load_split
 from sft.data.generate import SPLITS, generate_split, parse_shard
-from sft.data.scenes import CameraSampling, sample_camera
+from sft.render.cameras import CameraSampling, sample_camera
 
 __all__ = [
     "SPLITS", "CameraSampling", "ClothDataset", "SplitData", "export_sample", "generate_split", "load_split",

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from sft.data.quality import sample_quality, summarize_quality
-from sft.data.scenes import CameraSampling, sample_camera
+from sft.render.cameras import CameraSampling, sample_camera
 from sft.data.storage import SplitStore, field_spec
 from sft.errors import InputError
 from sft.template import Template
@@ -139,7 +139,7 @@ def _work(index: int):
 def _versions() -> dict[str, str]:
     import mujoco
 
-    from sft.fitting import library_versions
+    from sft.versions import library_versions
 
     return {**library_versions(), "mujoco": mujoco.__version__, "platform": platform.platform()}
 
@@ -176,7 +176,7 @@ def generate_split(
         image_size: (height, width).
         template: a grid template (default: the 4 x 6 cloth); its texture is replaced per ``texture``.
         sim_settings: ``sft.sim.SimSettings`` (default: the tuned defaults).
-        camera_sampling: :class:`~sft.data.scenes.CameraSampling`.
+        camera_sampling: :class:`~sft.render.cameras.CameraSampling`.
         overwrite: replace a dataset made with other settings instead of refusing.
         progress: show a progress bar.
         limit: make only the samples with index < ``limit`` for now (the split keeps its ``count``;

@@ -245,7 +245,7 @@ def run_bench(
         threads={"torch": torch.get_num_threads(), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")},
         git_revision=_git_revision(),
     )
-    from sft.fitting import library_versions
+    from sft.versions import library_versions
 
     summary["versions"] = library_versions()
     atomic_write_json(out / "results.json", _clean(summary))

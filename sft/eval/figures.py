@@ -7,40 +7,29 @@ distribution per method; (d) error against the occluded fraction of the cloth.
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from sft.io import atomic_write_bytes
+from sft.plotting import new_figure, save_png
 
 __all__ = ["write_figures", "save_figure"]
 
 
 def save_figure(fig, path: Path) -> None:
-    """Save a matplotlib figure as PNG atomically and close it."""
-    import matplotlib.pyplot as plt
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    """Save a figure from :func:`sft.plotting.new_figure` as PNG, atomically."""
+    save_png(fig, path, dpi=90, bbox_inches="tight")
 
 
 def write_figures(out: Path, split, records: list[dict], methods: list[str], *, samples: list[int]) -> dict[str, str]:
     """Write the four figures into ``out``; returns ``{title: file name}``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     ok = {m: [r for r in records if r["method"] == m and r.get("success")] for m in methods}
     errors = {m: np.array([r["mean_vertex_error"] for r in ok[m]]) for m in methods}
     figures = {}
 
     # (a) mean and std
-    fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(methods), 3.6))
+    fig, ax = new_figure(figsize=(1.2 + 1.1 * len(methods), 3.6))
     means = [errors[m].mean() if errors[m].size else np.nan for m in methods]
     stds = [errors[m].std() if errors[m].size else 0.0 for m in methods]
     ax.bar(methods, means, yerr=stds, capsize=4, color="#4c78a8")
@@ -51,7 +40,7 @@ def write_figures(out: Path, split, records: list[dict], methods: list[str], *, 
     figures["Mean vertex error per method"] = "fig_mean_error.png"
 
     # (c) distribution
-    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    fig, ax = new_figure(figsize=(5.5, 3.6))
     for m in methods:
         if errors[m].size:
             e = np.sort(errors[m])
@@ -64,7 +53,7 @@ def write_figures(out: Path, split, records: list[dict], methods: list[str], *, 
     figures["Error distribution"] = "fig_error_cdf.png"
 
     # (d) error against occlusion
-    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    fig, ax = new_figure(figsize=(5.5, 3.6))
     for m in methods:
         occ = np.array([r.get("occluded_fraction", np.nan) for r in ok[m]], dtype=float)
         if occ.size:
@@ -82,7 +71,7 @@ def write_figures(out: Path, split, records: list[dict], methods: list[str], *, 
     rows = ["truth"] + methods
     if samples:
         # One row per mesh (truth, then each method); per sample three columns: RGB, depth, normals.
-        fig, axes = plt.subplots(len(rows), len(samples) * 3, figsize=(1.5 * 3 * len(samples), 1.5 * len(rows)), squeeze=False)
+        fig, axes = new_figure(len(rows), len(samples) * 3, figsize=(1.5 * 3 * len(samples), 1.5 * len(rows)), squeeze=False)
         for s_i, index in enumerate(samples):
             obs = split.observation(index)
             for r_i, name in enumerate(rows):

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import torch
 
-from sft.classical.matching import Matches
+from sft.geometry.correspondences import Matches
 from sft.observation import Observation
 from sft.template import Template
 from sft.texture import rgb_to_uint8
@@ -37,7 +37,7 @@ def flow_matches(obs: Observation, template: Template, verts: torch.Tensor, *, m
         preset: OpenCV DIS optical flow preset {'ultrafast', 'fast', 'medium'}.
 
     Returns:
-        :class:`~sft.classical.matching.Matches`: for each kept pixel of the estimate's render, its
+        :class:`~sft.geometry.correspondences.Matches`: for each kept pixel of the estimate's render, its
         face and barycentric coordinates on the estimate, and the observed point where the flow
         lands (nearest pixel's depth); only pixels landing inside the mask with valid depth.
     """

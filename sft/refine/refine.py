@@ -12,13 +12,12 @@ from dataclasses import dataclass, field
 
 import torch
 
-from sft.estimate import FitResult, register_method
 from sft.observation import Observation
 from sft.refine.losses import DEFAULT_WEIGHTS, WIDE_WEIGHTS, PAPER_WEIGHTS, LossWeights, refinement_losses
 from sft.render.splat import SplatSettings, face_samples, splat
 from sft.template import Template
 
-__all__ = ["RefineResult", "refine", "resolve_weights", "estimate_optimize"]
+__all__ = ["RefineResult", "refine", "resolve_weights"]
 
 _WIDE = ("rgb_coarse", "flow")  # terms with a wide reach and a coarse end, faded out by `wide_until`
 _PRESETS = {"default": DEFAULT_WEIGHTS, "paper": PAPER_WEIGHTS, "wide": WIDE_WEIGHTS}
@@ -84,7 +83,7 @@ def refine(
             0.013-0.19 to 0.047-0.27 (fewer fine steps, and the coarse images blur the texture).
         max_points: observed points kept for the Chamfer term (a fixed, seeded subset): the
             nearest-neighbour search dominates an iteration's cost otherwise.
-        matches: texture matches (:class:`sft.classical.matching.Matches`) for the ``landmarks`` term; those
+        matches: texture matches (:class:`sft.geometry.correspondences.Matches`) for the ``landmarks`` term; those
             without depth are left out. None: no landmark term.
         landmark_sigma: the term's robust scale (in shorter sides) at the first iteration and from
             ``landmark_anneal`` of the cap on, lowered geometrically in between (graduated
@@ -100,7 +99,7 @@ def refine(
     """
     from tqdm import tqdm
 
-    from sft.classical.pointcloud import observed_points
+    from sft.pointcloud import observed_points
     from sft.refine.flow import flow_matches
 
     weights = resolve_weights(weights)
@@ -230,22 +229,3 @@ def _images(obs: Observation, factor: int) -> dict[str, torch.Tensor]:
         "normals": normals_c / normals_c.norm(dim=1, keepdim=True).clamp(min=1e-6),
         "mask": pool(m) > 0.5,
     }
-
-
-@register_method("optimize", description="refinement by differentiable rendering from the rigid-ICP placed template (pure optimization)")
-def estimate_optimize(obs: Observation, template: Template, *, iterations: int = 300, weights: str = "default", **options) -> FitResult:
-    """The report's pure optimization, started from the template rigidly aligned by ``rigid-icp``."""
-    from sft.classical.rigid import estimate_rigid_icp, estimate_template
-
-    start = estimate_rigid_icp(obs, template)
-    if not start:
-        start = estimate_template(obs, template)
-    result = refine(obs, template, start.vertices, iterations=iterations, weights=weights, **options)
-    last = result.history[-1] if result.history else {}
-    return FitResult(
-        vertices=result.vertices, method="optimize",
-        message=f"{result.iterations} iterations from {start.method}, final loss {last.get('total', float('nan')):.4g}"
-        + ("" if result.used_depth else "; no valid depth: RGB and silhouette terms only"),
-        info={"iterations": result.iterations, "converged": result.converged, "start": start.method,
-              "history": result.history},
-    )

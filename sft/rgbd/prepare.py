@@ -66,8 +66,8 @@ def _crop(image: np.ndarray, x0: int, y0: int, side: int, size: int, interpolati
 
 
 def training_fov_deg() -> float:
-    """Horizontal field of view of the simulated training cameras (:class:`sft.data.scenes.CameraSampling`)."""
-    from sft.data.scenes import CameraSampling
+    """Horizontal field of view of the simulated training cameras (:class:`sft.render.cameras.CameraSampling`)."""
+    from sft.render.cameras import CameraSampling
 
     return CameraSampling().fov_deg
 

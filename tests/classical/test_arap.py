@@ -7,7 +7,7 @@ import torch
 
 import sft
 from sft.classical.arap import _rotations, arap_icp
-from sft.classical.pointcloud import observed_points
+from sft.pointcloud import observed_points
 
 
 def _rigid(verts, angle_deg, shift):

@@ -6,7 +6,7 @@ import torch
 
 import sft
 from sft.classical.convex import solve_convex_sft
-from sft.classical.matching import Matches
+from sft.geometry.correspondences import Matches
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import torch
 import sft
 from sft.classical.folds import (PlanarMotion, fit_planar_motions, fold_candidates, fold_line_starts, fold_starts,
                                  landmark_inliers, symmetric_relabelings)
-from sft.classical.matching import Matches
+from sft.geometry.correspondences import Matches
 
 
 def _rot(deg: float) -> np.ndarray:

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import sft
-from sft.classical.pointcloud import observed_points
+from sft.pointcloud import observed_points
 
 
 def _moved(template, angle_deg, shift):
@@ -78,7 +78,7 @@ def test_observed_points(camera, observe):
 def test_observed_points_canonical_order(camera, observe, monkeypatch):
     # Open3D's parallel back-projection hands the points back in a varying order; observed_points
     # sorts them, so a shuffled Open3D result gives the same cloud in the same order.
-    import sft.classical.pointcloud as pc
+    import sft.pointcloud as pc
 
     template = sft.Template.grid(2.0, 3.0, 5, 7, texture_px_per_unit=16)
     obs = observe(template, template.verts + torch.tensor([0.0, 0.0, 0.25]), camera)

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 import sft
 from sft.data import generate_split
 from sft.errors import InputError
-from sft.estimate import FitResult
+from sft.result import FitResult
 from sft.eval.bench import read_records, run_bench
 from sft_cli.main import cli
 

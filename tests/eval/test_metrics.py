@@ -6,7 +6,8 @@ import pytest
 import torch
 
 import sft
-from sft.eval.metrics import evaluate, hausdorff_distance, sample_surface, surface_chamfer, visible_vertices
+from sft.eval.metrics import evaluate, hausdorff_distance, surface_chamfer
+from sft.geometry.surface import sample_surface, visible_vertices
 from sft.render import raycast, render_template
 
 

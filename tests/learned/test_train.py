@@ -14,7 +14,7 @@ from sft.errors import InputError
 from sft.learned.checkpoint import load_checkpoint, load_model, save_checkpoint
 from sft.learned.losses import DISPLACEMENT_ONLY
 from sft.learned.model import DeformNet, DeformNetConfig
-from sft.learned.train import train_deformnet
+from sft.training.train import train_deformnet
 
 
 def _rest_error(split):
@@ -129,7 +129,7 @@ def test_hybrid_falls_back_without_a_network_for_the_template(tiny_split):
 
 
 def test_shipped_weights_load_for_the_default_template():
-    from sft.learned.methods import DEFAULT_CHECKPOINT
+    from sft.learned.predict import DEFAULT_CHECKPOINT
 
     model = load_model(DEFAULT_CHECKPOINT, sft.Template.grid())
     assert model.config.image_size == (128, 128) and DEFAULT_CHECKPOINT.stat().st_size < 10e6
@@ -216,7 +216,7 @@ def test_hybrid_start_options(tiny_split):
 
 def test_hybrid_classical_start(tiny_split, monkeypatch):
     """``classical_start`` adds the ``arap-icp`` estimate, made from hybrid's own matches, to the starts."""
-    import sft.classical.arap as arap
+    import sft.pipeline.hybrid as arap
 
     split = load_split(tiny_split)
     obs = split.observation(0)

@@ -21,7 +21,7 @@ def setup():
 
 
 def _terms(t, obs, verts):
-    from sft.classical.pointcloud import observed_points
+    from sft.pointcloud import observed_points
 
     rendered = splat(verts[None], t.faces, obs.camera, uvs=t.uvs, texture=t.texture_tensor())
     images = {"rgb": obs.rgb[None], "depth": obs.depth[None], "normals": obs.normals[None], "mask": obs.mask[None]}
@@ -120,7 +120,7 @@ def _exact_matches(t, verts, n=30, seed=0):
     """n texture matches whose observed points lie exactly on the surface ``verts``."""
     import numpy as np
 
-    from sft.classical.matching import Matches
+    from sft.geometry.correspondences import Matches
 
     rng = np.random.default_rng(seed)
     faces = rng.integers(0, len(t.faces), n)
@@ -202,7 +202,7 @@ def test_landmarks_stop_the_sliding(setup):
 
 def test_best_start_picks_the_right_start(setup):
     from sft.classical.folds import symmetric_relabelings
-    from sft.refine import best_start
+    from sft.pipeline.starts import best_start
 
     t, truth, obs = setup
     wrong = symmetric_relabelings(truth, t)  # the same surface, the texture turned round

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import sft
-from sft.data.scenes import sample_camera
+from sft.render.cameras import sample_camera
 from sft.errors import InputError
 from sft.render import render_template
 from sft.rgbd.sensor import (

@@ -297,23 +297,13 @@ def train_deformnet(
 
 
 def _loss_curve(history: list[dict], path: Path) -> None:
-    import io
+    from sft.plotting import new_figure, save_png
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from sft.io import atomic_write_bytes
-
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
+    fig, ax = new_figure(1, 2, figsize=(9, 3.2))
     e = [h["epoch"] for h in history]
     ax[0].semilogy(e, [h["train_total"] for h in history], "o-")
     ax[0].set(xlabel="epoch", ylabel="train loss", title="training loss")
     ax[1].plot(e, [h["val_vertex_error"] for h in history], "o-", color="C1")
     ax[1].set(xlabel="epoch", ylabel="mean vertex error", title="validation")
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    save_png(fig, path, dpi=100)

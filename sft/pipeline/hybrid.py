@@ -1,69 +1,27 @@
-"""The learned methods: ``deformnet`` (the network alone) and ``hybrid`` (its prediction refined by
-differentiable rendering, report section 3)."""
+"""The ``hybrid`` method: DeformNet's prediction refined by differentiable rendering (report
+section 3), with texture-match landmarks and, where the matches disagree with the network, other
+starts chosen by a short refinement."""
 
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
-import torch
-
-from sft.errors import InputError
-from sft.estimate import FitResult, register_method
+from sft.classical.arap import estimate_arap_icp
+from sft.classical.folds import fold_candidates, landmark_inliers
+from sft.classical.matching import texture_matches
+from sft.classical.rigid import estimate_rigid_icp, estimate_template
+from sft.learned.predict import estimate_deformnet
 from sft.observation import Observation
+from sft.pipeline.starts import best_start
+from sft.refine.refine import refine
+from sft.result import FitResult
 from sft.template import Template
 
-__all__ = ["DEFAULT_CHECKPOINT", "predict", "estimate_deformnet", "estimate_hybrid"]
-
-DEFAULT_CHECKPOINT = Path(__file__).parent / "weights" / "deformnet.pt"
-
-
-# Loaded models, newest last, keyed by checkpoint file (path and mtime) and template signature.
-_MODELS: dict[tuple, torch.nn.Module] = {}
-_MAX_MODELS = 4
-
-
-def _model_for(template: Template, checkpoint: str | os.PathLike | None):
-    from sft.learned.checkpoint import load_model, template_signature
-
-    path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
-    if not path.is_file():
-        raise InputError(f"no DeformNet weights at {path}; train some with `sft train` and pass checkpoint=PATH")
-    key = (str(path), path.stat().st_mtime, tuple(sorted((k, str(v)) for k, v in template_signature(template).items())))
-    if key not in _MODELS:
-        if len(_MODELS) >= _MAX_MODELS:
-            _MODELS.pop(next(iter(_MODELS)))
-        _MODELS[key] = load_model(path, template)
-    return _MODELS[key]
-
-
-def predict(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None) -> torch.Tensor:
-    """(V, 3) vertices predicted by DeformNet from one observation."""
-    model = _model_for(template, checkpoint)
-    with torch.no_grad():
-        disp = model(obs.rgb[None].float(), obs.depth[None].float(), obs.normals[None].float())[0].float()
-    if model.config.relative_to == "placement":
-        from sft.learned.placement import placement
-
-        placed, rot = placement(obs, template)
-        return placed + disp @ rot.T
-    return template.verts + disp
-
-
-@register_method("deformnet", description="DeformNet alone: image encoders + UV Fourier features -> per-vertex displacements")
-def estimate_deformnet(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None) -> FitResult:
-    """DeformNet's prediction (the shipped weights unless ``checkpoint`` names others)."""
-    try:
-        verts = predict(obs, template, checkpoint=checkpoint)
-    except ValueError as exc:  # no weights, another template, another image size
-        return FitResult(vertices=template.verts.clone(), method="deformnet", success=False, message=str(exc))
-    return FitResult(vertices=verts, method="deformnet", message="DeformNet prediction")
-
+__all__ = ["estimate_hybrid"]
 
 _HYBRID_STARTS = ("auto", "all", "network")
 
 
-@register_method("hybrid", description="DeformNet prediction refined by differentiable rendering (the report's hybrid)")
 def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None,
                     iterations: int = 200, weights: str = "wide", landmarks: bool = True, starts: str = "auto",
                     flow_every: int = 40, wide_until: float = 0.6, short_half_resolution: bool = False,
@@ -81,7 +39,7 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
         starts: ``'auto'``: when fewer than 60% of the matches agree (within 5% of the shorter side)
             with the network's prediction, also try the starts of :func:`sft.classical.folds.fold_candidates`
             (the texture turned round, flat folds from the matches and the silhouette) and refine
-            the best (:func:`sft.refine.best_start`); ``'all'``: always; ``'network'``: never.
+            the best (:func:`sft.pipeline.starts.best_start`); ``'all'``: always; ``'network'``: never.
         weights: the refinement's loss weights (:func:`sft.refine.refine`): ``'wide'``, the
             default ones plus the window-averaged colour term and the optical-flow correspondences
             (``'default'``: without them, as before).
@@ -90,7 +48,7 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
             that it ends on the default terms' fit; the short runs that choose the start keep them
             throughout. On the first 50 `folds` samples: 0.199 (median 0.070), against 0.213 with
             the default weights and 0.209 without the fade (``docs/model.md``).
-        short_half_resolution: run :func:`sft.refine.best_start`'s short refinements at half
+        short_half_resolution: run :func:`sft.pipeline.starts.best_start`'s short refinements at half
             resolution (faster, off by default: ``docs/model.md``).
         iterations_after_starts: the final refinement's cap when the other starts were tried (None:
             1.5 x ``iterations``, 300 by default); those are the fits far from the network's
@@ -102,7 +60,6 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
             Off by default, not yet measured beyond the first 50 `folds` samples: 0.1026 against
             0.1114 (6 better by over 0.01, 2 worse; ``docs/model.md``).
     """
-    from sft.refine import best_start, refine
 
     if starts not in _HYBRID_STARTS:
         raise ValueError(f"starts must be one of {_HYBRID_STARTS}, got {starts!r}")
@@ -113,8 +70,6 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
     if not start:
         # No network for this template (or image size): refine from the rigid placement instead,
         # the `optimize` method's start, and say so.
-        from sft.classical.rigid import estimate_rigid_icp, estimate_template
-
         fallback = estimate_rigid_icp(obs, template)
         fallback = fallback if fallback else estimate_template(obs, template)
         note = f"{fallback.method} (DeformNet unavailable: {start.message})"
@@ -122,9 +77,6 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
     init, info = start.vertices, {"start": first}
     matches = None
     if landmarks:
-        from sft.classical.folds import fold_candidates, landmark_inliers
-        from sft.classical.matching import texture_matches
-
         matches = texture_matches(obs, template)
         with_depth = int(matches.has_depth.sum())
         agree = landmark_inliers(init, matches, template, 0.05 * template.shorter_side)
@@ -132,8 +84,6 @@ def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | o
         if starts == "all" or (starts == "auto" and agree < 0.6 * with_depth):
             candidates = [(first, init)] + fold_candidates(obs, template, init, matches)
             if classical_start:
-                from sft.classical.arap import estimate_arap_icp
-
                 arap = estimate_arap_icp(obs, template, matches=matches)
                 candidates += [("arap-icp", arap.vertices)] if arap else []
             k, _, short = best_start(obs, template, [v for _, v in candidates], weights=weights, matches=matches,

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import sft
-from sft.estimate import FitResult
+from sft.result import FitResult
 
 
 def test_registry_and_fit(small_template):

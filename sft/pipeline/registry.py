@@ -8,44 +8,19 @@ from __future__ import annotations
 
 import importlib
 import time
-from dataclasses import dataclass, field
 from typing import Callable
 
 import torch
 
 from sft.observation import Observation
+from sft.result import FitResult
 from sft.template import Template
 
 __all__ = ["FitResult", "register_method", "get_method", "available_methods", "fit"]
 
-# Modules whose import registers the built-in methods; imported on first use of the registry so
+# The module whose import registers the built-in methods; imported on first use of the registry so
 # that `import sft` stays light.
-_BUILTIN_MODULES = ("sft.classical.rigid", "sft.classical.convex", "sft.classical.arap", "sft.refine.refine", "sft.learned.methods")
-
-
-@dataclass
-class FitResult:
-    """What a method returns.
-
-    Attributes:
-        vertices: (V, 3) estimated world positions (the template's rest shape when the method failed).
-        method: registry name of the method.
-        success: False when the method could not produce an estimate; ``message`` says why.
-        message: a human-readable reason or summary.
-        info: method-specific details (losses, match counts, solver status, timings), JSON-serialisable.
-
-    A failed result is falsy, so ``if not result: print(result.message)`` works.
-    """
-
-    vertices: torch.Tensor
-    method: str
-    success: bool = True
-    message: str = ""
-    info: dict = field(default_factory=dict)
-
-    def __bool__(self) -> bool:
-        return self.success
-
+_BUILTIN_MODULES = ("sft.pipeline.methods",)
 
 _REGISTRY: dict[str, tuple[Callable[..., FitResult], str]] = {}
 

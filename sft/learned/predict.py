@@ -1,0 +1,59 @@
+"""DeformNet inference: the shipped or a given checkpoint's prediction for one observation (the
+``deformnet`` method)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+from sft.errors import InputError
+from sft.result import FitResult
+from sft.observation import Observation
+from sft.template import Template
+
+__all__ = ["DEFAULT_CHECKPOINT", "predict", "estimate_deformnet"]
+
+DEFAULT_CHECKPOINT = Path(__file__).parent / "weights" / "deformnet.pt"
+
+
+# Loaded models, newest last, keyed by checkpoint file (path and mtime) and template signature.
+_MODELS: dict[tuple, torch.nn.Module] = {}
+_MAX_MODELS = 4
+
+
+def _model_for(template: Template, checkpoint: str | os.PathLike | None):
+    from sft.learned.checkpoint import load_model, template_signature
+
+    path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
+    if not path.is_file():
+        raise InputError(f"no DeformNet weights at {path}; train some with `sft train` and pass checkpoint=PATH")
+    key = (str(path), path.stat().st_mtime, tuple(sorted((k, str(v)) for k, v in template_signature(template).items())))
+    if key not in _MODELS:
+        if len(_MODELS) >= _MAX_MODELS:
+            _MODELS.pop(next(iter(_MODELS)))
+        _MODELS[key] = load_model(path, template)
+    return _MODELS[key]
+
+
+def predict(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None) -> torch.Tensor:
+    """(V, 3) vertices predicted by DeformNet from one observation."""
+    model = _model_for(template, checkpoint)
+    with torch.no_grad():
+        disp = model(obs.rgb[None].float(), obs.depth[None].float(), obs.normals[None].float())[0].float()
+    if model.config.relative_to == "placement":
+        from sft.learned.placement import placement
+
+        placed, rot = placement(obs, template)
+        return placed + disp @ rot.T
+    return template.verts + disp
+
+
+def estimate_deformnet(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None) -> FitResult:
+    """DeformNet's prediction (the shipped weights unless ``checkpoint`` names others)."""
+    try:
+        verts = predict(obs, template, checkpoint=checkpoint)
+    except ValueError as exc:  # no weights, another template, another image size
+        return FitResult(vertices=template.verts.clone(), method="deformnet", success=False, message=str(exc))
+    return FitResult(vertices=verts, method="deformnet", message="DeformNet prediction")

@@ -1,0 +1,1 @@
+"""Training DeformNet on splits made by ``sft generate`` (``sft train``)."""
