@@ -108,6 +108,8 @@ def compare(args: argparse.Namespace) -> None:
         per_method = {}
         for method, samples in run_a["results"].items():
             other = run_b["results"].get(method, {})
+            if args.common_only:  # compare the samples both runs hold (a shorter check run)
+                samples = {i: s for i, s in samples.items() if i in other}
             identical = sum(other.get(i, {}).get("sha256") == s.get("sha256") and s.get("sha256") for i, s in samples.items())
             errors_a = [s.get("mean_vertex_error") for s in samples.values()]
             errors_b = [other.get(i, {}).get("mean_vertex_error") for i in samples]
@@ -142,6 +144,7 @@ def main() -> None:
     c.add_argument("before")
     c.add_argument("after")
     c.add_argument("--json", help="write the comparison here")
+    c.add_argument("--common-only", action="store_true", help="compare only the samples both digests hold")
     c.set_defaults(fn=compare)
     args = parser.parse_args()
     args.fn(args)

@@ -61,7 +61,7 @@ def refine_timings(samples: int) -> dict:
     from sft.classical.matching import texture_matches
     from sft.eval.protocols import get_protocol, protocol_data
     from sft.learned.predict import predict
-    from sft.refine import refine
+    from sft.refine import RefineSettings, refine
 
     from sft.data import load_split
 
@@ -78,8 +78,7 @@ def refine_timings(samples: int) -> dict:
             # 'auto' is the shipped choice; the dense one is forced through the size threshold
             chamfer_module._KDTREE_MIN_POINTS = shipped if search == "kdtree" else 10**12
             t0 = time.perf_counter()
-            out[search] = refine(obs, template, init, iterations=200, weights="wide", matches=matches,
-                                 flow_every=40, wide_until=0.6).vertices
+            out[search] = refine(obs, template, init, RefineSettings(iterations=200, weights="wide", flow_every=40, wide_until=0.6), matches=matches).vertices
             per[search].append(time.perf_counter() - t0)
         diffs.append(float((out["kdtree"] - out["matmul"]).norm(dim=-1).max()))
         print(i, {k: round(v[-1], 2) for k, v in per.items()}, f"max vertex difference {diffs[-1]:.2g}", flush=True)

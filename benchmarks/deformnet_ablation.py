@@ -43,7 +43,7 @@ from sft.io import atomic_write_json
 from sft.learned.checkpoint import load_checkpoint
 from sft.learned.losses import DISPLACEMENT_ONLY, ISOMETRY_1, DeformLossWeights
 from sft.learned.predict import predict
-from sft.training.train import train_deformnet
+from sft.training.train import TrainConfig, train_deformnet
 
 ALL = ("rgb", "depth", "normals")
 NO_ISOMETRY = DeformLossWeights(1.0, 0.3, 1000.0, 0.0)
@@ -159,8 +159,9 @@ def main() -> None:
         if first is not None and (first / "placements.pt").exists() and not (run / "placements.pt").exists():
             shutil.copy2(first / "placements.pt", run / "placements.pt")  # same split: placements are shared
         t0 = time.perf_counter()
-        result = train_deformnet(args.data, run, epochs=args.epochs, batch_size=args.batch_size, weights=weights,
-                                 use_fourier=fourier, modalities=modalities, max_samples=args.max_samples, seed=0)
+        config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, weights=weights, use_fourier=fourier,
+                             modalities=modalities, max_samples=args.max_samples, seed=0)
+        result = train_deformnet(args.data, run, config)
         first = first or run
         history = result["history"]
         report["train_samples"] = int(load_checkpoint(run / "best.pt")["config"]["extra"]["train_samples"])

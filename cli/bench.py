@@ -8,6 +8,8 @@ from pathlib import Path
 
 import click
 
+from sft_cli._settings import bench_settings_from_cli, settings_options
+
 __all__ = ["bench_command"]
 
 
@@ -22,19 +24,27 @@ __all__ = ["bench_command"]
 @click.option("--no-hausdorff", is_flag=True, help="Skip the (slowest) Hausdorff metric.")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Results folder (resumes when re-run).")
 @click.option("--report", default=None, type=click.Path(path_type=Path), help="Markdown report path (default OUT/report.md).")
-def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdorff, out, report) -> None:
+@settings_options
+def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdorff, out, report, assignments, settings_file) -> None:
     """Run METHODS on the same samples and write samples.jsonl, results.json/.csv, report.md and figures.
 
     \b
     Examples:
       sft bench --protocol paper --methods template,rigid-icp --limit 100 --out bench-paper
       sft bench --data data --split test --methods template --out bench-mine
+      sft bench --protocol folds --methods hybrid,optimize --set refine.iterations=300 --out bench-300
+      sft bench --protocol paper --methods hybrid,arap-icp --set hybrid:starts=all --out bench-all
+
+    --set KEY=VALUE changes a setting of every method; --set METHOD:KEY=VALUE of one. --settings
+    FILE is a JSON object {method: settings}.
     """
     from sft.eval.bench import run_bench
     from sft.eval.protocols import get_protocol, protocol_data
 
     if protocol is None and data_root is None:
         raise click.UsageError("give --data DIR or --protocol NAME")
+    names = [m.strip() for m in methods.split(",") if m.strip()]
+    settings = bench_settings_from_cli(names, settings_file, assignments)  # checked before any data is made
     proto = None
     if protocol is not None:
         proto = get_protocol(protocol)
@@ -42,8 +52,7 @@ def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdo
         folder = protocol_data(proto, data_root, limit=limit, workers=None)
     else:
         folder = data_root / split
-    names = [m.strip() for m in methods.split(",") if m.strip()]
-    summary = run_bench(folder, methods=names, out=out, limit=limit, workers=workers,
+    summary = run_bench(folder, methods=names, out=out, limit=limit, workers=workers, settings=settings,
                         protocol=None if proto is None else proto.to_dict(), hausdorff=not no_hausdorff,
                         report=report, command="sft " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
     for name in names:

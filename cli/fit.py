@@ -7,6 +7,8 @@ from pathlib import Path
 
 import click
 
+from sft_cli._settings import method_settings_from_cli, settings_options
+
 __all__ = ["fit_command"]
 
 _PATH = click.Path(path_type=Path)
@@ -49,8 +51,11 @@ def _raw_files(folder: Path) -> tuple[Path, Path, Path] | None:
 @click.option("--out", default=Path("sft-fit"), show_default=True, type=_PATH, help="Output folder.")
 @click.option("--overwrite", is_flag=True, help="Replace results already in OUT.")
 @click.option("--list-methods", is_flag=True, help="List the available methods and exit.")
+@click.option("--show-settings", is_flag=True, help="Print the method's settings (after --settings and --set) as JSON and exit.")
+@settings_options
 def fit_command(obs_dir, example, rgb, depth, intrinsics, depth_scale, depth_intrinsics, depth_to_color, metres_per_unit,
-                fit_scale, no_clean, no_align, no_focal_check, template_path, method, out, overwrite, list_methods) -> None:
+                fit_scale, no_clean, no_align, no_focal_check, template_path, method, out, overwrite, list_methods,
+                show_settings, assignments, settings_file) -> None:
     """Fit the template to an observation and write mesh.obj, result.json and comparison.png.
 
     OBS_DIR is an observation folder (rgb.png, depth.png, camera.json with the pose, mask.png), or a
@@ -62,6 +67,9 @@ def fit_command(obs_dir, example, rgb, depth, intrinsics, depth_scale, depth_int
       sft fit --example towel --out fit-out
       sft fit --rgb color.png --depth depth.png --intrinsics intrinsics.json --fit-scale --out fit-out
       sft fit obs/ --template towel.obj --method template --out fit-out
+      sft fit obs/ --set refine.iterations=300 --set starts=all --out fit-out
+      sft fit obs/ --settings fit-out/result.json --out fit-again
+      sft fit --method hybrid --show-settings
     """
     import sft
     from sft.pipeline.folder import fit_folder, fit_rgbd
@@ -69,6 +77,10 @@ def fit_command(obs_dir, example, rgb, depth, intrinsics, depth_scale, depth_int
     if list_methods:
         for name, desc in sft.available_methods().items():
             click.echo(f"{name:12s} {desc}")
+        return
+    settings = method_settings_from_cli(method, settings_file, assignments)
+    if show_settings:
+        click.echo(settings.to_json())
         return
     files = [rgb, depth, intrinsics]
     if any(f is not None for f in files):
@@ -87,9 +99,9 @@ def fit_command(obs_dir, example, rgb, depth, intrinsics, depth_scale, depth_int
         summary = fit_rgbd(*files, out, template=template_path, method=method, overwrite=overwrite, depth_scale=depth_scale,
                            depth_intrinsics=depth_intrinsics, depth_to_color=depth_to_color, metres_per_unit=metres_per_unit,
                            fit_scale=fit_scale, clean=not no_clean, align=not no_align,
-                           calibrate_focal=not no_focal_check)
+                           calibrate_focal=not no_focal_check, settings=settings)
     else:
-        summary = fit_folder(folder, out, template=template_path, method=method, overwrite=overwrite)
+        summary = fit_folder(folder, out, template=template_path, method=method, overwrite=overwrite, settings=settings)
     # The results are written either way (the comparison shows what went wrong); a method that
     # could not produce an estimate must still fail the command, so scripts notice.
     if json.loads((Path(out) / "result.json").read_text()).get("success") is False:

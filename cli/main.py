@@ -7,6 +7,7 @@ import sys
 import click
 
 import sft
+from sft.errors import InputError
 from sft_cli.bench import bench_command
 from sft_cli.export_sample import export_sample_command
 from sft_cli.fit import fit_command
@@ -17,19 +18,34 @@ from sft_cli.train import train_command
 
 __all__ = ["cli"]
 
-# Errors that mean "your input is unusable": shown as one line and exit code 2, unless --debug.
-_USER_ERRORS = (ValueError, TypeError, FileNotFoundError, IsADirectoryError, PermissionError)
+# The error policy (sft.pipeline.registry says how methods fail):
+# - InputError: the user's input is unusable. One line, exit code 2.
+# - click's own usage errors: exit code 2, as click does.
+# - anything else is a bug in sft: a short "internal error" line naming the exception, how to get
+#   the traceback (--debug), exit code 1.
+EXIT_INPUT, EXIT_INTERNAL = 2, 1
 
 
 class _Group(click.Group):
     def invoke(self, ctx: click.Context):
+        debug = bool(ctx.params.get("debug") or (ctx.obj or {}).get("debug"))
         try:
             return super().invoke(ctx)
-        except _USER_ERRORS as exc:
-            if ctx.params.get("debug") or (ctx.obj or {}).get("debug"):
+        except InputError as exc:
+            if debug:
                 raise
             click.echo(f"Error: {exc}", err=True)
-            sys.exit(2)
+            sys.exit(EXIT_INPUT)
+        except (click.exceptions.ClickException, click.exceptions.Exit, click.exceptions.Abort, KeyboardInterrupt, SystemExit):
+            raise
+        except Exception as exc:
+            if debug:
+                raise
+            name = ctx.invoked_subcommand or "sft"
+            click.echo(f"Internal error in `sft {name}`: {type(exc).__name__}: {exc}\n"
+                       f"This is a bug in sft, not in your input. Run `sft --debug {name} ...` for the traceback "
+                       "and report it.", err=True)
+            sys.exit(EXIT_INTERNAL)
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})

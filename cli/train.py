@@ -43,17 +43,19 @@ def train_command(data, out, epochs, encoder, modalities, batch_size, lr, loss_p
     import torch
 
     from sft.learned.losses import DEFAULT_DEFORM_WEIGHTS, DISPLACEMENT_ONLY, ISOMETRY_1, PAPER_DEFORM_WEIGHTS
-    from sft.training.train import train_deformnet
+    from sft.training.train import TrainConfig, train_deformnet
 
     presets = {"default": DEFAULT_DEFORM_WEIGHTS, "paper": PAPER_DEFORM_WEIGHTS, "displacement": DISPLACEMENT_ONLY,
                "isometry1": ISOMETRY_1}
     if loss_preset not in presets:
         raise click.BadParameter(f"must be one of {sorted(presets)}", param_hint="--loss")
+    # A bad value raises InputError: the group prints it as one line and exits with 2.
+    config = TrainConfig(epochs=epochs, encoder=encoder, modalities=tuple(m.strip() for m in modalities.split(",")),
+                         batch_size=batch_size, lr=lr, weights=presets[loss_preset], use_fourier=not no_fourier,
+                         max_samples=max_samples, bf16=bf16, seed=seed)
     if threads:
         torch.set_num_threads(threads)
-    result = train_deformnet(list(data), out, epochs=epochs, encoder=encoder, modalities=tuple(m.strip() for m in modalities.split(",")),
-                             batch_size=batch_size, lr=lr, weights=presets[loss_preset], use_fourier=not no_fourier,
-                             val_data=val_data, max_samples=max_samples, device=device, bf16=bf16, channels_last=channels_last,
-                             seed=seed, init=init)
+    result = train_deformnet(list(data), out, config, val_data=val_data, init=init, device=device,
+                             channels_last=channels_last)
     if int(os.environ.get("RANK", "0")) == 0:  # one line per run, not per process
         click.echo(f"best validation mean vertex error {result['best_val_vertex_error']:.4f}; checkpoints in {out}")

@@ -54,29 +54,29 @@ class Camera:
         if intrinsics.ndim == 2:
             intrinsics = intrinsics[None]
         if intrinsics.ndim != 3 or intrinsics.shape[1:] != (3, 3):
-            raise ValueError(f"intrinsics must have shape (B, 3, 3) or (3, 3), got {tuple(intrinsics.shape)}")
+            raise InputError(f"intrinsics must have shape (B, 3, 3) or (3, 3), got {tuple(intrinsics.shape)}")
         if world_to_camera is None:
             world_to_camera = torch.eye(4, dtype=intrinsics.dtype, device=intrinsics.device).expand(len(intrinsics), 4, 4)
         world_to_camera = torch.as_tensor(world_to_camera, dtype=intrinsics.dtype, device=intrinsics.device)
         if world_to_camera.ndim == 2:
             world_to_camera = world_to_camera[None]
         if world_to_camera.ndim != 3 or world_to_camera.shape[1:] != (4, 4):
-            raise ValueError(f"world_to_camera must have shape (B, 4, 4) or (4, 4), got {tuple(world_to_camera.shape)}")
+            raise InputError(f"world_to_camera must have shape (B, 4, 4) or (4, 4), got {tuple(world_to_camera.shape)}")
         if world_to_camera.shape[0] != intrinsics.shape[0]:
-            raise ValueError(
+            raise InputError(
                 f"intrinsics and world_to_camera batch sizes differ: {intrinsics.shape[0]} vs {world_to_camera.shape[0]}"
             )
         if int(width) != width or int(height) != height or width < 1 or height < 1:
-            raise ValueError(f"width and height must be positive integers, got {width} x {height}")
+            raise InputError(f"width and height must be positive integers, got {width} x {height}")
         if not torch.isfinite(intrinsics).all() or not torch.isfinite(world_to_camera).all():
-            raise ValueError("camera matrices must be finite")
+            raise InputError("camera matrices must be finite")
         fx, fy = intrinsics[:, 0, 0], intrinsics[:, 1, 1]
         if (fx <= 0).any() or (fy <= 0).any():
-            raise ValueError(f"focal lengths must be positive, got fx={fx.tolist()}, fy={fy.tolist()}")
+            raise InputError(f"focal lengths must be positive, got fx={fx.tolist()}, fy={fy.tolist()}")
         rot = world_to_camera[:, :3, :3].double()
         eye = torch.eye(3, dtype=torch.float64, device=rot.device)
         if (rot @ rot.transpose(1, 2) - eye).abs().max() > 1e-4 or (torch.linalg.det(rot) < 0).any():
-            raise ValueError("world_to_camera must be a rigid transform (its 3 x 3 block a rotation)")
+            raise InputError("world_to_camera must be a rigid transform (its 3 x 3 block a rotation)")
         self.intrinsics = intrinsics.contiguous()
         self.world_to_camera = world_to_camera.contiguous()
         self.width = int(width)
@@ -109,14 +109,14 @@ class Camera:
         target_t = torch.as_tensor(target, dtype=torch.float32).reshape(-1, 3).expand_as(eye_t)
         up_t = torch.as_tensor(up, dtype=torch.float32).reshape(1, 3).expand_as(eye_t)
         if not 0.0 < fov_deg < 180.0:
-            raise ValueError(f"fov_deg must be in (0, 180), got {fov_deg}")
+            raise InputError(f"fov_deg must be in (0, 180), got {fov_deg}")
         forward = target_t - eye_t
         if (forward.norm(dim=-1) < 1e-9).any():
-            raise ValueError("eye and target must differ")
+            raise InputError("eye and target must differ")
         z = forward / forward.norm(dim=-1, keepdim=True)
         x = torch.linalg.cross(z, up_t)
         if (x.norm(dim=-1) < 1e-6).any():
-            raise ValueError("the viewing direction is parallel to `up`; choose another up vector")
+            raise InputError("the viewing direction is parallel to `up`; choose another up vector")
         x = x / x.norm(dim=-1, keepdim=True)
         y = torch.linalg.cross(z, x)  # image y points down, away from `up`
         rot = torch.stack([x, y, z], dim=1)  # rows are the camera axes in world coordinates
@@ -143,7 +143,7 @@ class Camera:
             raise ValueError("need at least one camera to stack")
         sizes = {(c.width, c.height) for c in cameras}
         if len(sizes) != 1:
-            raise ValueError(f"cameras must share one image size to be stacked, got {sorted(sizes)}")
+            raise InputError(f"cameras must share one image size to be stacked, got {sorted(sizes)}")
         return Camera(
             torch.cat([c.intrinsics for c in cameras]),
             torch.cat([c.world_to_camera for c in cameras]),
@@ -207,7 +207,7 @@ class Camera:
         """Pixels (B, N, 2) with z-depth (B, N) or (B, N, 1) -> world points (B, N, 3).
 
         Closed form (``K^-1`` and the rigid inverse) rather than kornia's general 4 x 4 inverse,
-        which loses precision (about 1e-7 relative, even in float64).
+        which loses precision, even in float64.
         """
         _check_points(pixels, len(self), 2, "pixels")
         if depth.ndim == 2:
@@ -306,7 +306,7 @@ class Camera:
             k = self.intrinsics[index].double()
             data = {"width": self.width, "height": self.height, "intrinsic_matrix": k.T.reshape(-1).tolist()}
         else:
-            raise ValueError(f"format must be 'sft' or 'open3d', got {format!r}")
+            raise InputError(f"format must be 'sft' or 'open3d', got {format!r}")
         return atomic_write_text(path, json.dumps(data, indent=2) + "\n")
 
     @classmethod

@@ -54,20 +54,20 @@ class Observation:
     def __post_init__(self) -> None:
         h, w = self.camera.height, self.camera.width
         if len(self.camera) != 1:
-            raise ValueError(f"an observation has one camera, got a batch of {len(self.camera)}")
+            raise InputError(f"an observation has one camera, got a batch of {len(self.camera)}")
         for name, value, channels in (("rgb", self.rgb, 3), ("depth", self.depth, 1), ("normals", self.normals, 3), ("mask", self.mask, 1)):
             if not isinstance(value, torch.Tensor):
                 raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
             if value.shape != (channels, h, w):
-                raise ValueError(f"{name} must have shape ({channels}, {h}, {w}) to match the camera, got {tuple(value.shape)}")
+                raise InputError(f"{name} must have shape ({channels}, {h}, {w}) to match the camera, got {tuple(value.shape)}")
         if self.mask.dtype != torch.bool:
             raise TypeError(f"mask must be bool, got {self.mask.dtype}")
         if not torch.isfinite(self.depth).all():
-            raise ValueError("depth must be finite (use 0 for invalid pixels)")
+            raise InputError("depth must be finite (use 0 for invalid pixels)")
         if (self.depth < 0).any():
-            raise ValueError("depth must be >= 0 (0 marks invalid pixels)")
+            raise InputError("depth must be >= 0 (0 marks invalid pixels)")
         if not self.depth_scale > 0:
-            raise ValueError(f"depth_scale must be positive, got {self.depth_scale}")
+            raise InputError(f"depth_scale must be positive, got {self.depth_scale}")
 
     @property
     def height(self) -> int:
@@ -183,7 +183,7 @@ class Observation:
     def save(self, folder: str | os.PathLike, *, depth_format: str = "png") -> Path:
         """Write the folder format; ``depth_format`` is {'png', 'npy'}. Each file is written atomically."""
         if depth_format not in ("png", "npy"):
-            raise ValueError(f"depth_format must be 'png' or 'npy', got {depth_format!r}")
+            raise InputError(f"depth_format must be 'png' or 'npy', got {depth_format!r}")
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         from sft.texture import rgb_to_uint8
@@ -193,7 +193,7 @@ class Observation:
         if depth_format == "png":
             scaled = np.round(depth * self.depth_scale)
             if scaled.max() > np.iinfo(np.uint16).max:
-                raise ValueError(
+                raise InputError(
                     f"depth {depth.max():.4g} x depth_scale {self.depth_scale:g} overflows 16 bits; "
                     "lower depth_scale or save depth as npy"
                 )

@@ -58,7 +58,7 @@ def observed_points(
     if remove_outliers and len(pcd.point.positions) > nb_neighbors:
         pcd, _ = pcd.remove_statistical_outliers(nb_neighbors=nb_neighbors, std_ratio=std_ratio)
     # Open3D's parallel back-projection returns the same points in an order that varies from run to
-    # run (seen on 13 of 40 `paper` samples over 4 processes): sort them, so that callers that take
+    # run (it depends on the thread schedule): sort them, so that callers that take
     # a seeded subset (the refinement's Chamfer term) get the same points every time.
     positions = pcd.point.positions.numpy()
     positions = np.ascontiguousarray(positions[np.lexsort(positions.T[::-1])])

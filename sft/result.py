@@ -19,6 +19,8 @@ class FitResult:
         success: False when the method could not produce an estimate; ``message`` says why.
         message: a human-readable reason or summary.
         info: method-specific details (losses, match counts, solver status, timings), JSON-serialisable.
+        settings: the method's settings as JSON (:meth:`sft.settings.Settings.to_dict`), set by
+            :func:`sft.fit`; ``sft.get_method(method).settings.from_dict(settings)`` rebuilds them.
 
     A failed result is falsy, so ``if not result: print(result.message)`` works.
     """
@@ -28,6 +30,7 @@ class FitResult:
     success: bool = True
     message: str = ""
     info: dict = field(default_factory=dict)
+    settings: dict | None = None
 
     def __bool__(self) -> bool:
         return self.success

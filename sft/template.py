@@ -1,5 +1,8 @@
 """The cloth template: a triangle mesh with per-vertex UVs and a texture, at rest on the table.
 
+Longer than 400 lines on purpose: the module is one concept, :class:`Template` with its construction
+and file I/O, and the private OBJ/PLY checks below serve only :meth:`Template.load`.
+
 The default is the report's 4 x 6 cloth: a regular 21 x 31 vertex grid with spacing 0.2 lying on the
 table plane z = 0, centred at the origin, x along the width and y along the height. Vertex
 ``j * nx + i`` sits at column ``i`` and row ``j`` and has ``uv = (i / (nx - 1), j / (ny - 1))``.
@@ -51,21 +54,21 @@ class Template:
             if not isinstance(value, torch.Tensor):
                 raise TypeError(f"Template.{field} must be a torch.Tensor, got {type(value).__name__}")
         if self.verts.ndim != 2 or self.verts.shape[1] != 3 or self.verts.shape[0] < 3:
-            raise ValueError(f"verts must have shape (V, 3) with V >= 3, got {tuple(self.verts.shape)}")
+            raise InputError(f"verts must have shape (V, 3) with V >= 3, got {tuple(self.verts.shape)}")
         if self.faces.ndim != 2 or self.faces.shape[1] != 3 or self.faces.shape[0] < 1:
-            raise ValueError(f"faces must have shape (F, 3) with F >= 1, got {tuple(self.faces.shape)}")
+            raise InputError(f"faces must have shape (F, 3) with F >= 1, got {tuple(self.faces.shape)}")
         if self.faces.dtype != torch.int64:
             raise TypeError(f"faces must be int64, got {self.faces.dtype}")
         if int(self.faces.min()) < 0 or int(self.faces.max()) >= self.verts.shape[0]:
-            raise ValueError(f"faces index vertices outside [0, {self.verts.shape[0]})")
+            raise InputError(f"faces index vertices outside [0, {self.verts.shape[0]})")
         if self.uvs.shape != (self.verts.shape[0], 2):
-            raise ValueError(f"uvs must have shape ({self.verts.shape[0]}, 2), got {tuple(self.uvs.shape)}")
+            raise InputError(f"uvs must have shape ({self.verts.shape[0]}, 2), got {tuple(self.uvs.shape)}")
         if self.texture.ndim != 3 or self.texture.shape[2] != 3 or self.texture.dtype != torch.uint8:
-            raise ValueError(
+            raise InputError(
                 f"texture must be a (Ht, Wt, 3) uint8 image, got {tuple(self.texture.shape)} {self.texture.dtype}"
             )
         if not torch.isfinite(self.verts).all() or not torch.isfinite(self.uvs).all():
-            raise ValueError("verts and uvs must be finite")
+            raise InputError("verts and uvs must be finite")
 
     # ----------------------------------------------------------------- construction
     @classmethod
@@ -95,9 +98,9 @@ class Template:
             ((651, 3), (1200, 3))
         """
         if not (width > 0 and height > 0):
-            raise ValueError(f"width and height must be positive, got {width} x {height}")
+            raise InputError(f"width and height must be positive, got {width} x {height}")
         if int(nx) != nx or int(ny) != ny or nx < 2 or ny < 2:
-            raise ValueError(f"nx and ny must be integers >= 2, got nx={nx}, ny={ny}")
+            raise InputError(f"nx and ny must be integers >= 2, got nx={nx}, ny={ny}")
         nx, ny = int(nx), int(ny)
         u = np.linspace(0.0, 1.0, nx)
         v = np.linspace(0.0, 1.0, ny)
@@ -273,12 +276,12 @@ class Template:
         path = Path(path)
         suffix = path.suffix.lower()
         if suffix not in _MESH_SUFFIXES:
-            raise ValueError(f"mesh path must end in one of {_MESH_SUFFIXES}, got {path.name!r}")
+            raise InputError(f"mesh path must end in one of {_MESH_SUFFIXES}, got {path.name!r}")
         positions = self.verts if verts is None else torch.as_tensor(verts)
         if positions.shape != self.verts.shape:
-            raise ValueError(f"verts must have shape {tuple(self.verts.shape)}, got {tuple(positions.shape)}")
+            raise InputError(f"verts must have shape {tuple(self.verts.shape)}, got {tuple(positions.shape)}")
         if not torch.isfinite(positions).all():
-            raise ValueError("verts must be finite to be saved")
+            raise InputError("verts must be finite to be saved")
         path.parent.mkdir(parents=True, exist_ok=True)
         texture_name = f"{path.stem}_texture.png"
         with tempfile.TemporaryDirectory(dir=path.parent, prefix=f".{path.stem}.") as tmp:
@@ -312,7 +315,7 @@ class Template:
 def _check_texture_array(texture: np.ndarray) -> np.ndarray:
     image = np.asarray(texture)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"texture image must be (Ht, Wt, 3) uint8, got {image.shape} {image.dtype}")
+        raise InputError(f"texture image must be (Ht, Wt, 3) uint8, got {image.shape} {image.dtype}")
     return image
 
 
@@ -363,8 +366,8 @@ _PLY_TYPE_BYTES = {
 
 def _check_ply_counts(path: Path) -> None:
     """Refuse a header without ``end_header``, or whose element counts are not integers or need more
-    bytes than the file has: the reader allocates for the declared counts first (10^8 vertices:
-    gigabytes and half a minute)."""
+    bytes than the file has: the reader allocates for the declared counts first (a forged header
+    can ask for gigabytes)."""
     with open(path, "rb") as fh:
         head = fh.read(1 << 16)
     if not head.startswith(b"ply"):

@@ -79,21 +79,21 @@ def grid_template(
     """
     for label, value in (("width", width), ("height", height), ("spacing", spacing)):
         if not (isinstance(value, numbers.Real) and math.isfinite(value) and value > 0):
-            raise ValueError(f"{label} must be a positive number, got {value!r}")
+            raise InputError(f"{label} must be a positive number, got {value!r}")
     counts = []
     for label, value in (("width", width), ("height", height)):
         steps = value / spacing
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
-            raise ValueError(
+            raise InputError(
                 f"{label} {value:g} is not a multiple of the spacing {spacing:g} ({steps:.4g} steps); "
                 f"try a spacing of {value / max(1, round(steps)):g}"
             )
         counts.append(round(steps) + 1)
     nx, ny = counts
     if nx < 2 or ny < 2:
-        raise ValueError(f"the grid needs at least 2 vertices per side, got {nx} x {ny}")
+        raise InputError(f"the grid needs at least 2 vertices per side, got {nx} x {ny}")
     if nx * ny > MAX_TEMPLATE_VERTS:
-        raise ValueError(
+        raise InputError(
             f"a {nx} x {ny} grid has {nx * ny} vertices, more than {MAX_TEMPLATE_VERTS}; use a larger spacing"
         )
     image = texture if isinstance(texture, str) and texture in TEXTURE_KINDS else _user_texture(texture)
@@ -142,7 +142,7 @@ def template_from_mesh(
     """
     path = Path(path)
     if spacing is not None and not (isinstance(spacing, numbers.Real) and math.isfinite(spacing) and spacing > 0):
-        raise ValueError(f"spacing must be a positive number, got {spacing!r}")
+        raise InputError(f"spacing must be a positive number, got {spacing!r}")
     ms = _load_clean(path)
     verts = ms.current_mesh().vertex_matrix().astype(np.float64)
     faces = ms.current_mesh().face_matrix().astype(np.int64)
@@ -213,7 +213,7 @@ def _user_texture(texture) -> np.ndarray:
     """An image given as an array or a path (anything but a texture kind)."""
     if isinstance(texture, np.ndarray):
         if texture.ndim != 3 or texture.shape[2] != 3 or texture.dtype != np.uint8:
-            raise ValueError(f"texture image must be (Ht, Wt, 3) uint8, got {texture.shape} {texture.dtype}")
+            raise InputError(f"texture image must be (Ht, Wt, 3) uint8, got {texture.shape} {texture.dtype}")
         return texture
     if isinstance(texture, (str, os.PathLike)):
         return load_texture_image(texture)

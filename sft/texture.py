@@ -8,6 +8,8 @@ against the template finds almost nothing; every renderer in ``sft`` samples thr
 
 from __future__ import annotations
 
+from sft.errors import InputError
+
 import cv2
 import numpy as np
 import torch
@@ -34,9 +36,9 @@ def make_texture(kind: str = "textured", *, width: int = 512, height: int = 768,
         uint8 array of shape (height, width, 3), RGB.
     """
     if kind not in TEXTURE_KINDS:
-        raise ValueError(f"texture kind must be one of {TEXTURE_KINDS}, got {kind!r}")
+        raise InputError(f"texture kind must be one of {TEXTURE_KINDS}, got {kind!r}")
     if width < 8 or height < 8:
-        raise ValueError(f"texture must be at least 8 x 8 pixels, got {width} x {height}")
+        raise InputError(f"texture must be at least 8 x 8 pixels, got {width} x {height}")
     if kind == "plain":
         return np.broadcast_to(np.array(_PLAIN_RGB, np.uint8), (height, width, 3)).copy()
 

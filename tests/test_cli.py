@@ -128,3 +128,41 @@ def test_fit_fails_with_a_message_when_the_method_fails(tmp_path, oblique_camera
                               "--out", str(tmp_path / "fit")])
     assert res.exit_code != 0 and "too few texture matches" in res.output
     assert json.loads((tmp_path / "fit" / "result.json").read_text())["success"] is False
+
+
+def test_internal_error_exit_code(tmp_path, monkeypatch):
+    """A bug (any exception that is not an InputError) says "internal error", names the exception,
+    points to --debug and exits 1; an InputError exits 2."""
+    import sft.pipeline.folder as folder
+
+    def bug(*args, **kwargs):
+        raise KeyError("oops")
+
+    monkeypatch.setattr(folder, "fit", bug)
+    res = CliRunner().invoke(cli, ["fit", "--example", "towel", "--method", "template", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 1, res.output
+    assert "Internal error in `sft fit`: KeyError: 'oops'" in res.output and "--debug" in res.output
+    res = CliRunner().invoke(cli, ["--debug", "fit", "--example", "towel", "--method", "template", "--out", str(tmp_path / "p")])
+    assert isinstance(res.exception, KeyError)
+
+
+def test_set_and_settings_options(tmp_path):
+    runner = CliRunner()
+    res = runner.invoke(cli, ["fit", "--example", "towel", "--method", "rigid-icp", "--set", "iterations=7",
+                              "--out", str(tmp_path / "a")])
+    assert res.exit_code == 0, res.output
+    record = json.loads((tmp_path / "a" / "result.json").read_text())
+    assert record["settings"] == {"max_distance": None, "iterations": 7, "surface_points": 4000}
+    # a result.json reproduces its fit
+    res = runner.invoke(cli, ["fit", "--example", "towel", "--method", "rigid-icp", "--settings",
+                              str(tmp_path / "a" / "result.json"), "--out", str(tmp_path / "b")])
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "b" / "result.json").read_text())["settings"] == record["settings"]
+    res = runner.invoke(cli, ["fit", "--method", "hybrid", "--show-settings", "--set", "refine.iterations=9"])
+    assert res.exit_code == 0 and json.loads(res.output)["refine"]["iterations"] == 9
+    # an unknown key: exit 2, one line, nothing written
+    res = runner.invoke(cli, ["fit", "--example", "towel", "--set", "refine.iteratons=5", "--out", str(tmp_path / "c")])
+    assert res.exit_code == 2 and "unknown setting 'refine.iteratons'" in res.output and not (tmp_path / "c").exists()
+    res = runner.invoke(cli, ["bench", "--data", str(tmp_path), "--methods", "template", "--set", "hybrid:starts=all",
+                              "--out", str(tmp_path / "d")])
+    assert res.exit_code == 2 and "method 'hybrid' is not in --methods template" in res.output

@@ -28,6 +28,7 @@ import torch
 from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
+from sft.classical.settings import ArapSettings
 from sft.geometry.correspondences import Matches, barycentric_matrix
 from sft.result import FitResult
 from sft.observation import Observation
@@ -106,6 +107,122 @@ def _closest_surface_points(verts: np.ndarray, faces: np.ndarray, points: np.nda
     return barycentric_matrix(faces[fid], bary, len(verts))
 
 
+# ----------------------------------------------------------------- set-up, once per fit
+
+
+def _cover_points(points: np.ndarray, normals: np.ndarray | None, max_points: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """Every k-th observed point (P', 3) and its normal (P', 3) or None, with k = max(1, P // max_points)."""
+    step = max(1, len(points) // max_points)
+    return points[::step], None if normals is None else normals[::step]
+
+
+def _slide_length(tree: cKDTree, points: np.ndarray) -> float:
+    """1.5 times the median nearest-neighbour spacing of the first 2000 ``points`` (P, 3) in ``tree``.
+
+    A pair whose residual has a tangential part beyond this pulls point-to-point (see :func:`_pair_rows`).
+    """
+    return 1.5 * float(np.median(tree.query(points[: 2000], k=2)[0][:, 1]))
+
+
+def _edge_differences(edges: np.ndarray, num_verts: int) -> tuple[np.ndarray, sp.csr_matrix]:
+    """The directed edges (2E, 2) (each edge of ``edges`` (E, 2) both ways) and the (2E, V) matrix
+    whose row e gives ``X_i - X_j`` for directed edge e = (i, j)."""
+    both = np.concatenate([edges, edges[:, ::-1]])
+    ne = len(both)
+    d = sp.csr_matrix((np.r_[np.ones(ne), -np.ones(ne)], (np.r_[np.arange(ne), np.arange(ne)], np.r_[both[:, 0], both[:, 1]])),
+                      shape=(ne, num_verts))
+    return both, d
+
+
+def _landmarks(matches: Matches | None, faces: np.ndarray, num_verts: int) -> tuple[Matches | None, sp.csr_matrix | None]:
+    """The matches with depth and their (M, V) barycentric rows; (None, None) when there are none."""
+    if matches is not None and len(matches) and matches.has_depth.any():
+        land = matches.subset(matches.has_depth)
+        return land, land.barycentric_matrix(faces, num_verts)
+    return None, None
+
+
+# ----------------------------------------------------------------- one iteration
+
+
+def _visible_mask(obs: Observation, template: Template, x: np.ndarray) -> np.ndarray:
+    """(V,) bool: the vertices of ``x`` (V, 3) whose faces show in the exact render from ``obs.camera``."""
+    from sft.geometry.surface import visible_vertices
+    from sft.render.raycast import render_template
+
+    render = render_template(template, obs.camera, torch.from_numpy(x).float())
+    return visible_vertices(render.face_ids[0], template.faces, len(x)).numpy()
+
+
+def _data_pairs(tree: cKDTree, x: np.ndarray, vis: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest observed point of each visible vertex ``vis`` of ``x`` (V, 3), kept when nearer than ``max_distance``.
+
+    Returns the kept vertex indices (K,), the indices (K,) of their points in ``tree`` and their distances (K,).
+    """
+    dist, nn = tree.query(x[vis])
+    keep = dist < max_distance
+    return vis[keep], nn[keep], dist[keep]
+
+
+def _arap_rows(d: sp.csr_matrix, both: np.ndarray, rot: np.ndarray, rest_e: np.ndarray,
+               weight: float) -> tuple[sp.spmatrix, np.ndarray]:
+    """Rows of the ARAP term: ``(X_i - X_j) - R_i (Xr_i - Xr_j)`` for each directed edge (i, j).
+
+    ``d`` and ``both`` from :func:`_edge_differences`, ``rot`` (V, 3, 3) from :func:`_rotations`,
+    ``rest_e`` (2E, 3) the rest edge vectors ``Xr_i - Xr_j``; scaled to a mean over the edges.
+    """
+    ne = len(both)
+    target = np.einsum("eij,ej->ei", rot[both[:, 0]], rest_e)
+    i3 = sp.identity(3, format="csr")
+    return np.sqrt(weight / ne) * sp.kron(d, i3), np.sqrt(weight / ne) * target.reshape(-1)
+
+
+def _landmark_rows(b_land: sp.csr_matrix, targets: np.ndarray, x: np.ndarray, max_residual: float,
+                   weight: float) -> tuple[sp.spmatrix | None, np.ndarray | None, int]:
+    """Point-to-point rows pulling the matched surface points ``b_land @ X`` to ``targets`` (M, 3).
+
+    Only the landmarks whose residual on ``x`` (V, 3) is below ``max_residual`` count. Returns the
+    rows and right-hand side (None when no landmark passes) and how many passed.
+    """
+    resid = np.linalg.norm(b_land @ x - targets, axis=1)
+    ok = resid < max_residual
+    n_land = int(ok.sum())
+    if not n_land:
+        return None, None, 0
+    i3 = sp.identity(3, format="csr")
+    return np.sqrt(weight / n_land) * sp.kron(b_land[ok], i3), np.sqrt(weight / n_land) * targets[ok].reshape(-1), n_land
+
+
+def _prior_rows(hidden: np.ndarray, x0: np.ndarray, weight: float) -> tuple[sp.spmatrix, np.ndarray]:
+    """Rows holding the (non-empty) vertices ``hidden`` at their start ``x0`` (V, 3), as a mean over them."""
+    i3 = sp.identity(3, format="csr")
+    scale = np.sqrt(weight / len(hidden))
+    return scale * sp.kron(_selection(hidden, len(x0)), i3), scale * x0[hidden].reshape(-1)
+
+
+def _damping_rows(x: np.ndarray, weight: float) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Rows pulling every vertex to its current position ``x`` (V, 3), as a mean over the vertices.
+
+    Levenberg-Marquardt style damping: the switch between point-to-plane and point-to-point pairs
+    otherwise makes the edges oscillate.
+    """
+    v = len(x)
+    return np.sqrt(weight / v) * sp.identity(3 * v, format="csr"), np.sqrt(weight / v) * x.reshape(-1)
+
+
+def _solve(rows: list, rhs: list, x: np.ndarray) -> np.ndarray:
+    """(V, 3) least-squares solution of the stacked rows (over the 3V unknowns ``3 * vertex + axis``).
+
+    Solved by the normal equations; a tiny Tikhonov term towards ``x`` (V, 3) keeps the system
+    definite when the data leave a direction free.
+    """
+    v = len(x)
+    a = sp.vstack(rows).tocsr()
+    b = np.concatenate(rhs)
+    lhs = (a.T @ a + 1e-9 * sp.identity(3 * v)).tocsc()
+    return np.asarray(spsolve(lhs, a.T @ b + 1e-9 * x.reshape(-1))).reshape(v, 3)
+
+
 def arap_icp(
     obs: Observation,
     template: Template,
@@ -133,9 +250,6 @@ def arap_icp(
     ``gate`` and ``landmark_gate`` are fractions of the shorter side. Returns the (V, 3) float64
     vertices and a per-iteration history (mean residuals, correspondence and landmark counts).
     """
-    from sft.geometry.surface import visible_vertices
-    from sft.render.raycast import render_template
-
     s = template.shorter_side
     rest = template.verts.double().numpy()
     x0 = init.double().cpu().numpy()
@@ -144,39 +258,25 @@ def arap_icp(
     edges = template.edges.numpy()
     v = len(rest)
     tree = cKDTree(points)
-    step_pts = max(1, len(points) // max_cover_points)
-    cover = points[::step_pts]
-    cover_normals = None if normals is None else normals[::step_pts]
-    # Residuals with a tangential part beyond this (1.5 point spacings) pull point-to-point.
-    slide = 1.5 * float(np.median(tree.query(points[: 2000], k=2)[0][:, 1]))
-    # ARAP: one row per directed edge, X_i - X_j.
-    both = np.concatenate([edges, edges[:, ::-1]])
-    ne = len(both)
-    d = sp.csr_matrix((np.r_[np.ones(ne), -np.ones(ne)], (np.r_[np.arange(ne), np.arange(ne)], np.r_[both[:, 0], both[:, 1]])), shape=(ne, v))
+    cover, cover_normals = _cover_points(points, normals, max_cover_points)
+    slide = _slide_length(tree, points)
+    both, d = _edge_differences(edges, v)
     rest_e = rest[both[:, 0]] - rest[both[:, 1]]
-    if matches is not None and len(matches) and matches.has_depth.any():
-        land = matches.subset(matches.has_depth)
-        b_land = land.barycentric_matrix(faces, v)
-    else:
-        land, b_land = None, None
-    i3 = sp.identity(3, format="csr")
+    land, b_land = _landmarks(matches, faces, v)
     history = []
     for _ in range(iterations):
-        render = render_template(template, obs.camera, torch.from_numpy(x).float())
-        visible = visible_vertices(render.face_ids[0], template.faces, v).numpy()
+        # Correspondences: visible vertices to observed points, observed points to the surface.
+        visible = _visible_mask(obs, template, x)
         vis = np.nonzero(visible)[0]
-        dist, nn = tree.query(x[vis])
-        keep = dist < gate * s
-        data_idx, data_tgt = vis[keep], points[nn[keep]]
+        data_idx, data_nn, data_dist = _data_pairs(tree, x, vis, gate * s)
         b_cover = _closest_surface_points(x, faces, cover)
         rot = _rotations(rest, x, edges)
-        arap_tgt = np.einsum("eij,ej->ei", rot[both[:, 0]], rest_e)
 
-        # Unknowns flattened as 3 * vertex + axis.
-        rows = [np.sqrt(w_arap / ne) * sp.kron(d, i3)]
-        rhs = [np.sqrt(w_arap / ne) * arap_tgt.reshape(-1)]
+        # The rows of the linear system, term by term.
+        r, q = _arap_rows(d, both, rot, rest_e, w_arap)
+        rows, rhs = [r], [q]
         if len(data_idx):
-            r, q = _pair_rows(_selection(data_idx, v), data_tgt, None if normals is None else normals[nn[keep]], x, slide, w_data)
+            r, q = _pair_rows(_selection(data_idx, v), points[data_nn], None if normals is None else normals[data_nn], x, slide, w_data)
             rows.append(r)
             rhs.append(q)
         r, q = _pair_rows(b_cover, cover, cover_normals, x, slide, w_cover)
@@ -184,67 +284,60 @@ def arap_icp(
         rhs.append(q)
         n_land = 0
         if land is not None:
-            resid = np.linalg.norm(b_land @ x - land.points, axis=1)
-            ok = resid < landmark_gate * s
-            n_land = int(ok.sum())
+            r, q, n_land = _landmark_rows(b_land, land.points, x, landmark_gate * s, w_land)
             if n_land:
-                rows.append(np.sqrt(w_land / n_land) * sp.kron(b_land[ok], i3))
-                rhs.append(np.sqrt(w_land / n_land) * land.points[ok].reshape(-1))
+                rows.append(r)
+                rhs.append(q)
         hidden = np.nonzero(~visible)[0]
         if len(hidden):
-            rows.append(np.sqrt(w_prior / len(hidden)) * sp.kron(_selection(hidden, v), i3))
-            rhs.append(np.sqrt(w_prior / len(hidden)) * x0[hidden].reshape(-1))
-        # Damping towards the current estimate (Levenberg-Marquardt style): the switch between
-        # point-to-plane and point-to-point pairs otherwise makes the edges oscillate.
-        rows.append(np.sqrt(w_step / v) * sp.identity(3 * v, format="csr"))
-        rhs.append(np.sqrt(w_step / v) * x.reshape(-1))
-        a = sp.vstack(rows).tocsr()
-        b = np.concatenate(rhs)
-        # A tiny Tikhonov term keeps the system definite when the data leave a direction free.
-        lhs = (a.T @ a + 1e-9 * sp.identity(3 * v)).tocsc()
-        x_new = np.asarray(spsolve(lhs, a.T @ b + 1e-9 * x.reshape(-1))).reshape(v, 3)
+            r, q = _prior_rows(hidden, x0, w_prior)
+            rows.append(r)
+            rhs.append(q)
+        r, q = _damping_rows(x, w_step)
+        rows.append(r)
+        rhs.append(q)
+
+        # The solve, then the table's half-space.
+        x_new = _solve(rows, rhs, x)
         x_new[:, 2] = np.maximum(x_new[:, 2], 0.0)
         step = float(np.linalg.norm(x_new - x, axis=1).max()) / s
         x = x_new
-        history.append({"data_pairs": int(len(data_idx)), "data_rms": float(np.sqrt((dist[keep] ** 2).mean())) if keep.any() else None,
+        history.append({"data_pairs": int(len(data_idx)), "data_rms": float(np.sqrt((data_dist ** 2).mean())) if len(data_dist) else None,
                         "landmarks": n_land, "visible": int(len(vis)), "max_step": step})
         if step < tol:
             break
     return x, history
 
 
-def estimate_arap_icp(obs: Observation, template: Template, *, iterations: int = 15, start: str = "convex-sft",
-                      matches=None, **options) -> FitResult:
-    """Non-rigid ICP with an ARAP regulariser and gated texture landmarks.
+def estimate_arap_icp(obs: Observation, template: Template, settings: ArapSettings | None = None, *,
+                      matches: Matches | None = None) -> FitResult:
+    """Non-rigid ICP with an ARAP regulariser and gated texture landmarks
+    (:class:`~sft.classical.settings.ArapSettings`), from ``convex-sft`` or ``rigid-icp``.
 
-    Args:
-        iterations: local/global iterations (stops earlier when the largest step falls below ``tol``).
-        start: ``'convex-sft'`` (falling back to ``'rigid-icp'`` when it fails, e.g. too few matches)
-            or ``'rigid-icp'``.
-        matches: precomputed :func:`~sft.classical.matching.texture_matches` (computed when None).
-        **options: weights and gates of :func:`arap_icp`.
+    ``matches``: precomputed :func:`~sft.classical.matching.texture_matches` (computed when None).
+    Without depth the result fails and says so.
     """
     from sft.classical.convex import estimate_convex_sft
     from sft.classical.matching import texture_matches
-    from sft.pointcloud import observed_points
     from sft.classical.rigid import estimate_rigid_icp
+    from sft.pointcloud import observed_points
 
-    if start not in ("convex-sft", "rigid-icp"):
-        raise ValueError(f"start must be 'convex-sft' or 'rigid-icp', got {start!r}")
+    s = ArapSettings() if settings is None else settings
+    start = s.start
     observed = observed_points(obs)
     points, normals = observed.points.double().numpy(), observed.normals.double().numpy()
     if len(points) < 10:
         return FitResult(vertices=template.verts.clone(), method="arap-icp", success=False,
                          message=f"too few observed points with valid depth ({len(points)}); ARAP-ICP needs depth")
     matches = texture_matches(obs, template) if matches is None else matches
-    init = estimate_convex_sft(obs, template, matches=matches) if start == "convex-sft" else None
+    init = estimate_convex_sft(obs, template, s.convex, matches=matches) if start == "convex-sft" else None
     note = ""
     if init is None or not init:
         note = f" (convex-sft failed: {init.message})" if init is not None else ""
         init = estimate_rigid_icp(obs, template)
         if not init:
             return FitResult(vertices=template.verts.clone(), method="arap-icp", success=False, message=init.message)
-    x, history = arap_icp(obs, template, init.vertices, points, normals=normals, matches=matches, iterations=iterations, **options)
+    x, history = arap_icp(obs, template, init.vertices, points, normals=normals, matches=matches, **s.icp_options())
     return FitResult(vertices=torch.from_numpy(x).float(), method="arap-icp",
                      message=f"{len(history)} ARAP-ICP iterations from {init.method}{note}",
                      info={"start": init.method, "start_info": init.info, "icp_history": history, "matches": len(matches)})

@@ -19,9 +19,9 @@ the image error of the match scaled by its depth (a length). The residual norms 
 hard bounds: a hard reprojection bound lets a depth maximisation push points off along their rays,
 and an L1 sum shrugs off the matches that slipped through the geometric check. Something must make
 the surface taut where no match holds it. Salzmann and Fua maximise depth (``w_far``); under an
-oblique camera with the table in the way that slides the cloth's near edge towards the far one
-(0.49 mean error on 8 `paper` samples), so by default the tautness term does it instead (0.10),
-pulling every edge to full length along its direction in the rigid placement, and ``w_far`` is 0.
+oblique camera with the table in the way that slides the cloth's near edge towards the far one,
+so by default the tautness term does it instead, pulling every edge to full length along its
+direction in the rigid placement, and ``w_far`` is 0.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from sft.classical.matching import texture_matches
+from sft.classical.settings import ConvexSettings
 from sft.geometry.correspondences import Matches
 from sft.result import FitResult
 from sft.observation import Observation
@@ -37,7 +38,6 @@ from sft.template import Template
 
 __all__ = ["solve_convex_sft", "estimate_convex_sft"]
 
-MODES = ("auto", "rgbd", "monocular")
 
 
 def solve_convex_sft(
@@ -187,36 +187,16 @@ def dense_anchors(obs: Observation, template: Template, verts: np.ndarray, point
     return np.concatenate([idx[ok], nearest_vertex]), np.concatenate([points[nn[ok]], sub])
 
 
-def estimate_convex_sft(
-    obs: Observation,
-    template: Template,
-    *,
-    mode: str = "auto",
-    min_matches: int = 6,
-    w_reproj: float = 1.0,
-    w_depth: float = 1.0,
-    w_far: float = 0.0,
-    w_taut: float = 10.0,
-    w_anchor: float = 0.1,
-    dense_rounds: int = 2,
-    gate: float = 0.25,
-    matches: Matches | None = None,
-) -> FitResult:
-    """Convex SfT from texture matches.
+def estimate_convex_sft(obs: Observation, template: Template, settings: ConvexSettings | None = None, *,
+                        matches: Matches | None = None) -> FitResult:
+    """Convex SfT from texture matches (:class:`~sft.classical.settings.ConvexSettings`).
 
-    Args:
-        mode: ``'rgbd'`` (reprojection, matched depth and the dense depth term), ``'monocular'`` (RGB
-            only), or ``'auto'`` (RGB-D when the observation has valid depth at enough matches).
-        min_matches: fewer matches than this (after gating) and the method fails instead of guessing.
-        w_reproj, w_depth, w_far, w_anchor: weights of the reprojection, matched-depth,
-            depth-maximisation and dense depth terms.
-        dense_rounds: RGB-D only: re-solves, each with visible vertices anchored to their nearest
-            observed points on the previous solution.
-        gate: match outlier gate, as a fraction of the template's shorter side.
-        matches: precomputed :func:`~sft.classical.matching.texture_matches` (computed when None).
+    ``matches``: precomputed :func:`~sft.classical.matching.texture_matches` (computed when None).
+    Too few matches, or an infeasible solve, give a failed result that says why.
     """
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    s = ConvexSettings() if settings is None else settings
+    mode, min_matches, gate, dense_rounds = s.mode, s.min_matches, s.gate, s.dense_rounds
+    w_reproj, w_depth, w_far, w_taut, w_anchor = s.w_reproj, s.w_depth, s.w_far, s.w_taut, s.w_anchor
     from sft.pointcloud import observed_points
 
     matches = texture_matches(obs, template) if matches is None else matches

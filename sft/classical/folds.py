@@ -1,5 +1,9 @@
 """Flat-fold starts from texture matches: the cloth as a few rigid pieces lying on the table.
 
+Longer than 400 lines on purpose: the module is one concept, the flat-fold starts; the RANSAC pieces
+and the silhouette-scored single folds share the planar motions and are combined by
+:func:`fold_candidates`.
+
 A settled cloth that was folded is, to first order, *piecewise isometric and flat*: each piece of
 the template lies on the table moved by a planar rigid motion, proper where the cloth shows its
 front, a reflection where a flap was turned over and shows its back (the matches found on the

@@ -3,13 +3,12 @@
 Each match ties an observed pixel to a point on the template surface (a face and barycentric
 coordinates, found through the UV map) and, where the depth is valid, to a 3D world point.
 
-Choices measured on the `paper` test images (128 x 128, the cloth covering a few thousand pixels):
+Choices made for small views of the cloth (a few thousand pixels):
 - descriptors in opponent colours (one SIFT descriptor per channel, R - G, R + G - 2B and
   R + G + B, at keypoints found in grey): the textured cloth's colours tell apart features that
-  look alike in grey. On the first 50 test samples the share of matches within 0.2 of the truth
-  rose from 77% to 99.5% on `folds` and from 87% to 99.5% on `paper`, with 2-2.5x as many
-  (``benchmarks/texture_descriptors.py``); ``'gray'`` keeps the plain SIFT descriptor;
-- the observed image is upscaled 3x before detection (3x more raw matches than at its own size);
+  look alike in grey, so more of the matches are right and more survive; ``'gray'`` keeps the
+  plain SIFT descriptor;
+- the observed image is upscaled 3x before detection (more raw matches than at its own size);
 - the texture is detected at a few scales around the cloth's apparent size (the mask area against
   the texture area, rounded to an eighth of an octave), since its fine grain is invisible in the
   observation; its features at each scale are kept for the next call (most of a call's time);
@@ -33,6 +32,7 @@ import cv2
 import numpy as np
 import torch
 
+from sft.errors import InputError
 from sft.geometry.correspondences import Matches
 from sft.observation import Observation
 from sft.template import Template
@@ -217,9 +217,9 @@ def texture_matches(
     if not isinstance(obs, Observation):
         raise TypeError(f"obs must be an sft.Observation, got {type(obs).__name__}")
     if upscale < 1:
-        raise ValueError(f"upscale must be >= 1, got {upscale}")
+        raise InputError(f"upscale must be >= 1, got {upscale}")
     if descriptor not in _DESCRIPTORS:
-        raise ValueError(f"descriptor must be one of {_DESCRIPTORS}, got {descriptor!r}")
+        raise InputError(f"descriptor must be one of {_DESCRIPTORS}, got {descriptor!r}")
     sift = cv2.SIFT_create()
     rgb = rgb_to_uint8(obs.rgb)
     mask = obs.mask[0].cpu().numpy().astype(np.uint8) * 255

@@ -17,8 +17,10 @@ import math
 import numpy as np
 import torch
 
-from sft.result import FitResult
+from sft.errors import InputError
+from sft.classical.settings import RigidIcpSettings, TemplateSettings
 from sft.observation import Observation
+from sft.result import FitResult
 from sft.template import Template
 
 __all__ = ["footprint", "flat_placements", "rigid_icp_candidates", "estimate_template", "estimate_rigid_icp"]
@@ -39,7 +41,7 @@ def footprint(obs: Observation) -> np.ndarray:
     if len(pts) < 3:
         ys, xs = torch.nonzero(obs.mask[0].cpu(), as_tuple=True)
         if len(xs) < 3:
-            raise ValueError("the observation's mask is empty: nothing to place the template on")
+            raise InputError("the observation's mask is empty: nothing to place the template on")
         pix = torch.stack([xs, ys], -1).double()[None]
         near = cam.unproject(pix, torch.ones(1, len(xs), dtype=torch.float64))[0]
         centre = cam.center[0]
@@ -116,7 +118,7 @@ def _render_score(verts: torch.Tensor, template: Template, obs: Observation) -> 
     return (1.0 - iou) + rgb + depth
 
 
-def estimate_template(obs: Observation, template: Template) -> FitResult:
+def estimate_template(obs: Observation, template: Template, settings: TemplateSettings | None = None) -> FitResult:
     """Place the flat template face up; of the two half-turns keep the one whose render matches best.
 
     (Face-down candidates are left to ``rigid-icp``: on a flat placement the colour cue alone picks
@@ -129,24 +131,19 @@ def estimate_template(obs: Observation, template: Template) -> FitResult:
                      info={"candidate": best, "scores": scores})
 
 
-def estimate_rigid_icp(
-    obs: Observation, template: Template, *, max_distance: float | None = None, iterations: int = 50, surface_points: int = 4000
-) -> FitResult:
-    """Rigid ICP of the template onto the back-projected depth, from each flat placement.
-
-    Args:
-        max_distance: correspondence gate (default: 0.25 of the shorter side).
-        iterations: ICP iterations per candidate.
-        surface_points: points sampled on the template's surface as the ICP source.
-    """
+def estimate_rigid_icp(obs: Observation, template: Template, settings: RigidIcpSettings | None = None) -> FitResult:
+    """Rigid ICP of the template onto the back-projected depth, from each flat placement
+    (:class:`~sft.classical.settings.RigidIcpSettings`). Without depth the result fails and says so."""
     from sft.pointcloud import observed_points
+
+    s = RigidIcpSettings() if settings is None else settings
 
     observed = observed_points(obs, normals=False)
     if len(observed) < 10:
         return FitResult(vertices=template.verts.clone(), method="rigid-icp", success=False,
                          message=f"too few observed points with valid depth ({len(observed)}); rigid ICP needs depth")
-    results = rigid_icp_candidates(obs, template, observed.points, max_distance=max_distance, iterations=iterations,
-                                   surface_points=surface_points)
+    results = rigid_icp_candidates(obs, template, observed.points, max_distance=s.max_distance, iterations=s.iterations,
+                                   surface_points=s.surface_points)
     scores = [_render_score(v, template, obs) for v, _, _ in results]
     best = int(np.argmin(scores))
     v, fitness, rmse = results[best]
@@ -167,7 +164,7 @@ def rigid_icp_candidates(
     from sft.geometry.surface import sample_surface
 
     max_distance = 0.25 * template.shorter_side if max_distance is None else float(max_distance)
-    # Open3D's legacy ICP: about 50x faster here than the tensor-API version for these sizes.
+    # Open3D's legacy ICP: faster here than the tensor-API version for these sizes.
     target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.double().numpy()))
     results = []
     for k, start in enumerate(flat_placements(obs, template)):

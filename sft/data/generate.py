@@ -45,9 +45,9 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
     try:
         k, n = (int(x) for x in text.split("/"))
     except ValueError:
-        raise ValueError(f"shard must look like K/N (e.g. 0/4), got {text!r}") from None
+        raise InputError(f"shard must look like K/N (e.g. 0/4), got {text!r}") from None
     if n < 1 or not 0 <= k < n:
-        raise ValueError(f"shard K/N needs 0 <= K < N, got {text!r}")
+        raise InputError(f"shard K/N needs 0 <= K < N, got {text!r}")
     return k, n
 
 
@@ -185,21 +185,21 @@ def generate_split(
     from sft.sim import PRESETS, SimSettings
 
     if split not in SPLITS:
-        raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
+        raise InputError(f"split must be one of {list(SPLITS)}, got {split!r}")
     if preset not in PRESETS:
-        raise ValueError(f"preset must be one of {list(PRESETS)}, got {preset!r}")
+        raise InputError(f"preset must be one of {list(PRESETS)}, got {preset!r}")
     if texture not in TEXTURE_KINDS:
-        raise ValueError(f"texture must be one of {list(TEXTURE_KINDS)}, got {texture!r}")
+        raise InputError(f"texture must be one of {list(TEXTURE_KINDS)}, got {texture!r}")
     if int(count) != count or count <= 0:
-        raise ValueError(f"count must be a positive integer, got {count}")
+        raise InputError(f"count must be a positive integer, got {count}")
     if workers is not None and workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+        raise InputError(f"workers must be >= 1, got {workers}")
     height, width = (int(x) for x in image_size)
     if height < 8 or width < 8:
-        raise ValueError(f"image size must be at least 8 x 8, got {height} x {width}")
+        raise InputError(f"image size must be at least 8 x 8, got {height} x {width}")
     base = Template.grid() if template is None else template
     if base.grid_shape is None:
-        raise ValueError(f"template {base.name!r} is not a regular grid; the cloth simulator needs one")
+        raise InputError(f"template {base.name!r} is not a regular grid; the cloth simulator needs one")
     template = base.with_texture(texture)
     sim_settings = SimSettings() if sim_settings is None else sim_settings
     camera_sampling = CameraSampling() if camera_sampling is None else camera_sampling

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sft.errors import InputError
 from sft.io import atomic_write_json
 
 __all__ = ["field_spec", "SplitStore", "DATA_FIELDS"]
@@ -84,7 +85,7 @@ class SplitStore:
             path = folder / f"{name}.npy"
             arr = np.load(path, mmap_mode="r+")
             if arr.shape != (count,) + tuple(shape) or arr.dtype != dtype:
-                raise ValueError(f"{path}: expected {dtype} {(count,) + tuple(shape)}, found {arr.dtype} {arr.shape}")
+                raise InputError(f"{path}: expected {dtype} {(count,) + tuple(shape)}, found {arr.dtype} {arr.shape}")
             arrays[name] = arr
         return cls(folder, arrays, start)
 

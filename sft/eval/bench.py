@@ -92,11 +92,11 @@ def _append_record(path: Path, record: dict) -> None:
 
 # ------------------------------------------------------------------------- one (method, sample)
 class _Evaluator:
-    def __init__(self, data: str, options: dict[str, dict], hausdorff: bool):
+    def __init__(self, data: str, settings: dict, hausdorff: bool):
         from sft.data import load_split
 
         self.split = load_split(data, allow_incomplete=True)
-        self.options = options
+        self.settings = settings
         self.hausdorff = hausdorff
         self._cache: tuple[int, object] | None = None
 
@@ -119,7 +119,7 @@ class _Evaluator:
         record = {"method": method, "index": index}
         start = time.perf_counter()
         try:
-            result = sft.fit(obs, self.split.template, method=method, **self.options.get(method, {}))
+            result = sft.fit(obs, self.split.template, method=method, settings=self.settings.get(method))
         except Exception as exc:  # a method that raises on one sample must not stop the benchmark
             record.update(success=False, error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc(limit=3))
             record["seconds"] = time.perf_counter() - start
@@ -140,10 +140,10 @@ class _Evaluator:
 _EVALUATOR: _Evaluator | None = None
 
 
-def _init(data: str, options: dict, hausdorff: bool) -> None:
+def _init(data: str, settings: dict, hausdorff: bool) -> None:
     global _EVALUATOR
     torch.set_num_threads(1)
-    _EVALUATOR = _Evaluator(data, options, hausdorff)
+    _EVALUATOR = _Evaluator(data, settings, hausdorff)
 
 
 def _job(job):
@@ -158,7 +158,7 @@ def run_bench(
     out: str | os.PathLike,
     limit: int | None = None,
     workers: int = 1,
-    options: dict[str, dict] | None = None,
+    settings: dict | None = None,
     protocol: dict | None = None,
     hausdorff: bool = True,
     figure_samples: int = 3,
@@ -174,7 +174,9 @@ def run_bench(
         out: output folder (resumed when it holds earlier records of the same data).
         limit: number of samples (from index 0); all when None.
         workers: processes; 1 runs here.
-        options: ``{method: {option: value}}`` passed to each method.
+        settings: ``{method: settings}`` (each a settings object or a mapping of its fields); a
+            method left out runs with its defaults. Recorded in ``run.json`` and ``results.json``;
+            resuming with other settings is refused.
         protocol: the protocol's settings, recorded in the summary.
         hausdorff: compute the Hausdorff distance (pymeshlab; the slowest metric).
         figure_samples: samples shown in the render grid.
@@ -187,30 +189,38 @@ def run_bench(
     import sft
     from sft.data import load_split
 
+    from sft.errors import InputError
+    from sft.pipeline.registry import method_settings
+
     available = sft.available_methods()
     unknown = [m for m in methods if m not in available]
     if unknown or not methods:
-        raise ValueError(f"unknown method(s) {unknown}; available: {', '.join(available)}")
+        raise InputError(f"unknown method(s) {unknown}; available: {', '.join(available)}")
     if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+        raise InputError(f"workers must be >= 1, got {workers}")
+    settings = {m: method_settings(m, (settings or {}).get(m)) for m in methods}
     split = load_split(data, allow_incomplete=True)
     count = len(split) if limit is None else min(int(limit), len(split))
     if count <= 0:
-        raise ValueError(f"limit must be positive, got {limit}")
+        raise InputError(f"limit must be positive, got {limit}")
     missing = int((np.asarray(split.field("done"))[:count] == 0).sum())
     if missing:
-        from sft.errors import InputError
-
         raise InputError(f"{data}: {missing} of the first {count} samples are not made yet; finish `sft generate` first")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     jsonl = out / "samples.jsonl"
     run_info = {"data": str(Path(data).resolve()), "data_meta": {k: split.meta.get(k) for k in ("split", "count", "preset", "texture", "seed")}}
     info_path = out / "run.json"
-    if info_path.is_file() and json.loads(info_path.read_text())["data_meta"] != run_info["data_meta"]:
-        from sft.errors import InputError
-
-        raise InputError(f"{out}: holds results of another dataset; choose another --out")
+    wanted = {m: s.to_dict() for m, s in settings.items()}
+    if info_path.is_file():
+        before = json.loads(info_path.read_text())
+        if before["data_meta"] != run_info["data_meta"]:
+            raise InputError(f"{out}: holds results of another dataset; choose another --out")
+        changed = sorted(m for m in methods if m in before.get("settings", {}) and before["settings"][m] != wanted[m])
+        if changed:
+            raise InputError(f"{out}: holds results of {', '.join(changed)} with other settings; choose another --out")
+        wanted = {**before.get("settings", {}), **wanted}
+    run_info["settings"] = wanted
     atomic_write_json(info_path, run_info)
 
     _drop_torn_line(jsonl)
@@ -225,20 +235,21 @@ def run_bench(
             atomic_save_npy(out / "estimates" / record["method"] / f"{record['index']:05d}.npy", verts)
         bar.update()
 
-    opts = options or {}
     if workers == 1 or len(jobs) <= 1:
-        evaluator = _Evaluator(str(data), opts, hausdorff)
+        evaluator = _Evaluator(str(data), settings, hausdorff)
         for job in jobs:
             store(*evaluator(job))
     else:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init, initargs=(str(data), opts, hausdorff)) as pool:
+        with ctx.Pool(workers, initializer=_init, initargs=(str(data), settings, hausdorff)) as pool:
             for record, verts in pool.imap(_job, jobs, chunksize=1):
                 store(record, verts)
     bar.close()
 
     records = [r for r in read_records(jsonl) if r["index"] < count and r["method"] in methods]
     summary = summarize(records, methods)
+    for m in methods:
+        summary["methods"][m]["settings"] = settings[m].to_dict()
     summary.update(
         data=run_info["data"], data_meta=run_info["data_meta"], protocol=protocol, samples=count,
         wall_seconds_this_run=time.perf_counter() - start, workers=workers,

@@ -1,7 +1,7 @@
 """Per-sample accuracy of an estimate against the true cloth.
 
 Geometric errors are in template units; :func:`evaluate` also reports the vertex errors as a
-fraction of the template's shorter side (the report's 0.58 and 0.13 are on a 4-unit-wide cloth).
+fraction of the template's shorter side, so that errors on cloths of different sizes compare.
 
 Visibility: a vertex is *visible* when one of its faces shows in the exact render of the true mesh
 (its face-id image); the others are *occluded* (under a fold, or on the far side of a curl).

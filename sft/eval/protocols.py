@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+from sft.errors import InputError
+
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -42,7 +44,7 @@ PROTOCOLS = {
 
 def get_protocol(name: str) -> Protocol:
     if name not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {name!r}; available: {', '.join(PROTOCOLS)}")
+        raise InputError(f"unknown protocol {name!r}; available: {', '.join(PROTOCOLS)}")
     return PROTOCOLS[name]
 
 

@@ -9,15 +9,13 @@ distance to the nearest point of the other set, summed over the two directions.
 
 The nearest neighbours are searched without autograd, then the distances to the chosen neighbours
 are recomputed exactly from the gathered points. On CPU the search builds a KD-tree (SciPy's
-``cKDTree``) over the valid target points: at the refinement's sizes (1,500 and 1,200 points) a
-forward and backward pass takes half the time of the dense search (3.0 against 6.0 ms on one
-thread, ``benchmarks/chamfer_search.py``), 58 times less at 20k points. On other devices (or with
+``cKDTree``) over the valid target points, which is cheaper than the dense search at the
+refinement's sizes and far cheaper on large clouds. On other devices (or with
 ``search='matmul'``) it is one batched matmul per chunk of rows, so that one block of the (N, M)
 distance matrix stays under about 128 MiB (B x rows x M values). The gradient is therefore
 that of :math:`\|x_i - y_{\pi(i)}\|^2` with the neighbour assignment :math:`\pi` held fixed, which
 is the gradient of the minimum wherever the minimum is unique, and nothing of size N x M is kept for
-the backward pass. The dense search costs about 1.3 s per direction for 20k x 20k points on one CPU
-thread.
+the backward pass.
 """
 
 from __future__ import annotations

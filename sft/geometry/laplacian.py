@@ -237,7 +237,7 @@ def laplacian_smoothing(
     edges : torch.Tensor, optional
         For ``method='uniform'``: the mesh's unique edges (E, 2) as :func:`mesh_edges` gives them,
         when the caller holds them already (an optimisation loop: finding them takes a sort of all
-        face edges, 12% of a refinement step).
+        face edges).
 
     Returns
     -------

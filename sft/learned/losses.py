@@ -30,9 +30,8 @@ class DeformLossWeights:
 
 
 PAPER_DEFORM_WEIGHTS = DeformLossWeights()
-# The report's displacement, normal and curvature weights without the isometry term: in the ablation
-# (benchmarks/deformnet_ablation.py) adding it at weight 1 tripled the validation error after the same
-# 6 epochs, and at 100 (the report's) it held the prediction at the rest shape. Kept as an option.
+# The report's displacement, normal and curvature weights without the isometry term, which pulls the
+# prediction towards the rest shape (at the report's weight it holds it there). Kept as an option.
 DEFAULT_DEFORM_WEIGHTS = DeformLossWeights(1.0, 0.3, 1000.0, 0.0)
 ISOMETRY_1 = DeformLossWeights(1.0, 0.3, 1000.0, 1.0)
 DISPLACEMENT_ONLY = DeformLossWeights(1.0, 0.0, 0.0, 0.0)
@@ -70,7 +69,7 @@ def deformnet_losses(
         g = metric_tensor(pred, faces, uvs)
         g0 = metric_tensor(rest[None].to(pred), faces, uvs)
         # Relative to the template's metric, so the term does not depend on the UV or length units
-        # (an absolute ||G' - G|| with this template's G ~ diag(16, 36) made 100 x it swamp the rest).
+        # (an absolute ||G' - G|| grows with the template's metric and would swamp the other terms).
         out["isometry"] = ((g - g0).flatten(-2).norm(dim=-1) / g0.flatten(-2).norm(dim=-1)).mean()
     else:
         out["isometry"] = zero

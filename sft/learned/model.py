@@ -2,16 +2,18 @@
 decoder of per-vertex displacements from the template's rest shape.
 
 Encoders (``encoder``):
-- ``'small'``: one 6-layer strided CNN per modality (trains an epoch of 10k pairs in minutes on CPU);
+- ``'small'``: one 6-layer strided CNN per modality (small enough to train on a CPU);
 - ``'resnet18'``: one ResNet-18 per modality (the report's), written here in plain torch so that no
   torchvision is needed; no pretrained weights (none can be downloaded here);
 - ``'resnet18-half'``: one half-width ResNet-18 shared by the stacked channels.
 
 The decoder's first layer is factored: ``W [g; f_i] = W_g g + W_f f_i``, so the global feature is
-projected once per image instead of once per vertex (same function, about 3x cheaper).
+projected once per image instead of once per vertex (same function, less work).
 """
 
 from __future__ import annotations
+
+from sft.errors import InputError
 
 import math
 from dataclasses import asdict, dataclass, field
@@ -58,14 +60,14 @@ class DeformNetConfig:
         self.image_size = tuple(int(x) for x in self.image_size)
         self.modalities = tuple(self.modalities)
         if self.encoder not in ENCODERS:
-            raise ValueError(f"encoder must be one of {ENCODERS}, got {self.encoder!r}")
+            raise InputError(f"encoder must be one of {ENCODERS}, got {self.encoder!r}")
         bad = [m for m in self.modalities if m not in MODALITIES]
         if bad or not self.modalities:
-            raise ValueError(f"modalities must be a non-empty subset of {MODALITIES}, got {self.modalities}")
+            raise InputError(f"modalities must be a non-empty subset of {MODALITIES}, got {self.modalities}")
         if self.relative_to not in ("rest", "placement"):
-            raise ValueError(f"relative_to must be 'rest' or 'placement', got {self.relative_to!r}")
+            raise InputError(f"relative_to must be 'rest' or 'placement', got {self.relative_to!r}")
         if self.decoder_layers < 2:
-            raise ValueError(f"decoder_layers must be >= 2, got {self.decoder_layers}")
+            raise InputError(f"decoder_layers must be >= 2, got {self.decoder_layers}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -159,7 +161,7 @@ class DeformNet(nn.Module):
             if x.ndim != 4 or x.shape[1] != ch:
                 raise ValueError(f"{name} must have shape (B, {ch}, H, W), got {tuple(x.shape)}")
             if tuple(x.shape[-2:]) != c.image_size:
-                raise ValueError(f"{name} is {tuple(x.shape[-2:])} (H, W) but the model was trained on {c.image_size}")
+                raise InputError(f"{name} is {tuple(x.shape[-2:])} (H, W) but the model was trained on {c.image_size}")
         valid = (depth > 0).to(depth.dtype)
         d = torch.where(depth > 0, (depth - c.depth_offset) / c.depth_scale, torch.zeros_like(depth))
         return {"rgb": rgb * 2.0 - 1.0, "depth": torch.cat([d, valid], 1), "normals": normals}

@@ -1,10 +1,10 @@
 """The rigid placement DeformNet predicts its deformation from.
 
 Global average pooling makes an image encoder blind to where the cloth is, and the grasps move the
-cloth by about a third of its size: learning the placement from pooled features failed here (the
-validation error stayed at the rest template's, about 1.4, over several epochs). So the network
-predicts the deformation relative to the flat template placed at the observed footprint (the
-``template`` baseline: mask centroid and principal axes, about 30 ms), in that placement's frame:
+cloth by about a third of its size, so the placement is not learned from pooled features: the
+network predicts the deformation relative to the flat template placed at the observed footprint
+(the ``template`` baseline: mask centroid and principal axes, cheap to compute), in that
+placement's frame:
 ``verts = placed + R_placed @ displacement``.
 """
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -11,9 +12,10 @@ import torch
 from sft.errors import InputError
 from sft.result import FitResult
 from sft.observation import Observation
+from sft.settings import Settings
 from sft.template import Template
 
-__all__ = ["DEFAULT_CHECKPOINT", "predict", "estimate_deformnet"]
+__all__ = ["DEFAULT_CHECKPOINT", "DeformNetSettings", "predict", "estimate_deformnet"]
 
 DEFAULT_CHECKPOINT = Path(__file__).parent / "weights" / "deformnet.pt"
 
@@ -50,8 +52,26 @@ def predict(obs: Observation, template: Template, *, checkpoint: str | os.PathLi
     return template.verts + disp
 
 
-def estimate_deformnet(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None) -> FitResult:
-    """DeformNet's prediction (the shipped weights unless ``checkpoint`` names others)."""
+@dataclass(frozen=True)
+class DeformNetSettings(Settings):
+    """Attributes: ``checkpoint``, the weights' file (None: the shipped ones)."""
+
+    checkpoint: str | None = None
+
+    def _check(self) -> None:
+        if self.checkpoint is not None and not isinstance(self.checkpoint, (str, os.PathLike)):
+            raise InputError(f"network.checkpoint must be a file path or null, got {self.checkpoint!r}")
+
+    def to_dict(self) -> dict:
+        return {"checkpoint": None if self.checkpoint is None else os.fspath(self.checkpoint)}
+
+
+def estimate_deformnet(obs: Observation, template: Template, settings: DeformNetSettings | None = None) -> FitResult:
+    """DeformNet's prediction (the shipped weights unless ``settings.checkpoint`` names others).
+
+    A missing checkpoint, or one made for another template or image size, gives a failed result
+    that says why."""
+    checkpoint = None if settings is None else settings.checkpoint
     try:
         verts = predict(obs, template, checkpoint=checkpoint)
     except ValueError as exc:  # no weights, another template, another image size

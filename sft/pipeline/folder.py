@@ -1,6 +1,6 @@
 """Fit an observation folder and write the results (what `sft fit` does).
 
-Outputs in ``out``: ``mesh.obj`` (+ material and texture), ``result.json`` (method, options,
+Outputs in ``out``: ``mesh.obj`` (+ material and texture), ``result.json`` (method, settings,
 success, timings, versions, and the vertex error when the folder holds ``gt_mesh.obj``) and
 ``comparison.png`` (observed against rendered RGB, depth and normals).
 """
@@ -32,15 +32,24 @@ def fit_folder(
     *,
     template: str | os.PathLike | Template | None = None,
     method: str = "hybrid",
+    settings=None,
     overwrite: bool = False,
-    **options,
 ) -> str:
-    """Load ``folder``, fit it with ``method`` and write the results to ``out``; returns a summary line."""
+    """Load ``folder``, fit it with ``method`` (its ``settings``: an object, a mapping, or None for
+    the defaults) and write the results to ``out``; returns a summary line.
+
+    Raises:
+        InputError: an unusable folder, template or settings, or ``out`` already holding results
+            (without ``overwrite``); nothing is written then.
+    """
+    from sft.pipeline.registry import method_settings
+
     out = Path(out)
     _refuse_overwrite(out, overwrite)
+    settings = method_settings(method, settings)
     obs = Observation.load(folder)
     tmpl = _template(template)
-    result = fit(obs, tmpl, method=method, **options)
+    result = fit(obs, tmpl, method=method, settings=settings)
     record = {"observation": str(Path(folder).resolve())}
     gt_path = Path(folder) / "gt_mesh.obj"
     if gt_path.is_file():
@@ -49,7 +58,7 @@ def fit_folder(
             err = (result.vertices.detach().cpu() - gt.verts).norm(dim=-1)
             record["mean_vertex_error"] = float(err.mean())
             record["mean_vertex_error_fraction"] = float(err.mean()) / tmpl.shorter_side
-    return write_results(out, obs, tmpl, result, method=method, options=options, record=record)
+    return write_results(out, obs, tmpl, result, method=method, record=record)
 
 
 def fit_rgbd(
@@ -70,7 +79,7 @@ def fit_rgbd(
     align: bool = True,
     calibrate_focal: bool = True,
     working_size: int | None = 128,
-    **options,
+    settings=None,
 ) -> str:
     """Fit a camera's colour + depth files (what `sft fit --rgb --depth --intrinsics` does).
 
@@ -83,11 +92,13 @@ def fit_rgbd(
         metres_per_unit: the template's scale; default 1 (a metric template, e.g. from
             ``sft template grid``) unless ``fit_scale``.
     """
+    from sft.pipeline.registry import method_settings
     from sft.rgbd.io import read_rgbd
     from sft.rgbd.prepare import prepare_rgbd
 
     out = Path(out)
     _refuse_overwrite(out, overwrite)
+    settings = method_settings(method, settings)
     tmpl = _template(template)
     frame = read_rgbd(rgb, depth, intrinsics, depth_scale=depth_scale, depth_intrinsics=depth_intrinsics,
                       depth_to_color=depth_to_color)
@@ -96,7 +107,7 @@ def fit_rgbd(
                             calibrate_focal=calibrate_focal, working_size=working_size)
     obs = prepared.observation
     obs.save(out / "observation")
-    result = fit(obs, tmpl, method=method, **options)
+    result = fit(obs, tmpl, method=method, settings=settings)
     mpu = prepared.metres_per_unit
     w2c = obs.camera.world_to_camera[0].double().clone()
     w2c[:3, 3] *= mpu
@@ -105,7 +116,7 @@ def fit_rgbd(
               "metres_per_unit": mpu, "mesh_units": "metres", "world_to_camera_metres": w2c.tolist(),
               "preparation": prepared.info}
     record.update(_sensor_truth_error(Path(rgb).parent / "truth.json", result.vertices.detach().cpu().double() * mpu, w2c, tmpl))
-    return write_results(out, obs, tmpl, result, method=method, options=options, record=record, mesh_scale=mpu)
+    return write_results(out, obs, tmpl, result, method=method, record=record, mesh_scale=mpu)
 
 
 def _sensor_truth_error(path: Path, verts_m: torch.Tensor, world_to_camera_m: torch.Tensor, tmpl: Template) -> dict:
@@ -139,16 +150,17 @@ def _refuse_overwrite(out: Path, overwrite: bool) -> None:
         raise InputError(f"{out}: already holds fit results; pass --overwrite to replace them")
 
 
-def write_results(out: str | os.PathLike, obs: Observation, tmpl: Template, result, *, method: str, options: dict,
+def write_results(out: str | os.PathLike, obs: Observation, tmpl: Template, result, *, method: str,
                   record: dict | None = None, mesh_scale: float = 1.0) -> str:
     """Write ``mesh.obj`` (vertices x ``mesh_scale``), ``result.json``, ``comparison.png`` and the
-    loss curve of one fit; returns the summary line."""
+    loss curve of one fit; returns the summary line. ``result.json``'s ``settings`` are the
+    method's settings as JSON (``sft fit --settings result.json`` reproduces the fit)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tmpl.save(out / "mesh.obj", verts=result.vertices.detach().cpu() * mesh_scale)
     record = {
         "method": method,
-        "options": {k: repr(v) for k, v in options.items()},
+        "settings": result.settings,
         "success": result.success,
         "message": result.message,
         "info": result.info,

@@ -1,101 +1,125 @@
 """The ``hybrid`` method: DeformNet's prediction refined by differentiable rendering (report
 section 3), with texture-match landmarks and, where the matches disagree with the network, other
-starts chosen by a short refinement."""
+starts chosen by a short refinement.
+
+The phases: the network's start (the rigid placement when no network fits the template), the
+texture matches and how many agree with that start, the other starts and the choice among them
+(:func:`sft.pipeline.starts.best_start`), and the final refinement.
+"""
 
 from __future__ import annotations
 
-import os
+from dataclasses import dataclass
 
 from sft.classical.arap import estimate_arap_icp
 from sft.classical.folds import fold_candidates, landmark_inliers
 from sft.classical.matching import texture_matches
 from sft.classical.rigid import estimate_rigid_icp, estimate_template
-from sft.learned.predict import estimate_deformnet
+from sft.errors import InputError
+from sft.learned.predict import DeformNetSettings, estimate_deformnet
 from sft.observation import Observation
-from sft.pipeline.starts import best_start
-from sft.refine.refine import refine
+from sft.pipeline.starts import StartSearch, best_start
+from sft.refine.refine import RefineSettings, refine
 from sft.result import FitResult
+from sft.settings import Settings, check_choice, check_range
 from sft.template import Template
 
-__all__ = ["estimate_hybrid"]
+__all__ = ["HybridSettings", "STARTS", "estimate_hybrid"]
 
-_HYBRID_STARTS = ("auto", "all", "network")
+STARTS = ("auto", "all", "network")
 
 
-def estimate_hybrid(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None,
-                    iterations: int = 200, weights: str = "wide", landmarks: bool = True, starts: str = "auto",
-                    flow_every: int = 40, wide_until: float = 0.6, short_half_resolution: bool = False,
-                    iterations_after_starts: int | None = None, classical_start: bool = False, **options) -> FitResult:
-    """DeformNet initialisation, then :func:`sft.refine.refine`. Without a network for this template
-    (the shipped one is for the default 4 x 6 grid at 128 x 128) it starts from the rigid placement,
-    as ``optimize`` does, and says so in its message.
+@dataclass(frozen=True)
+class HybridSettings(Settings):
+    """Settings of ``hybrid``.
 
-    Args:
-        iterations: the refinement's cap (200; the landmark term removed most of the early plateau
-            stops, and 300 took 13 s per `paper` observation against the 10 s budget).
-        landmarks: tie the refinement to the texture matches (:func:`sft.classical.matching.texture_matches`,
-            the ``landmarks`` loss term); they say which part of the cloth is where, which the
-            pixel and Chamfer terms cannot.
-        starts: ``'auto'``: when fewer than 60% of the matches agree (within 5% of the shorter side)
-            with the network's prediction, also try the starts of :func:`sft.classical.folds.fold_candidates`
-            (the texture turned round, flat folds from the matches and the silhouette) and refine
-            the best (:func:`sft.pipeline.starts.best_start`); ``'all'``: always; ``'network'``: never.
-        weights: the refinement's loss weights (:func:`sft.refine.refine`): ``'wide'``, the
-            default ones plus the window-averaged colour term and the optical-flow correspondences
-            (``'default'``: without them, as before).
-        flow_every: how often (iterations) the flow correspondences are recomputed; 0: none.
-        wide_until: the final refinement fades those two terms out by this share of its steps, so
-            that it ends on the default terms' fit; the short runs that choose the start keep them
-            throughout. On the first 50 `folds` samples: 0.199 (median 0.070), against 0.213 with
-            the default weights and 0.209 without the fade (``docs/model.md``).
-        short_half_resolution: run :func:`sft.pipeline.starts.best_start`'s short refinements at half
-            resolution (faster, off by default: ``docs/model.md``).
-        iterations_after_starts: the final refinement's cap when the other starts were tried (None:
-            1.5 x ``iterations``, 300 by default); those are the fits far from the network's
-            start. 300 against 200 on the first 50 `folds` samples: the 30 that tried them 0.294
-            -> 0.286 (19 better by over 0.005, 3 worse), about 3 s more each; `paper` tries them on
-            2% of its samples.
+    Attributes:
+        network: the DeformNet checkpoint (the shipped one by default).
+        refine: the final refinement's settings (200 steps, the ``'wide'`` weights with the flow
+            term recomputed every 40 steps and both wide-reach terms faded out by 60% of the run).
+            The short runs of the start search use them too, without the fade.
+        landmarks: tie the refinement to the texture matches
+            (:func:`sft.classical.matching.texture_matches`, the ``landmarks`` term); they say which
+            part of the cloth is where, which the pixel and Chamfer terms cannot.
+        starts: ``'auto'``: when fewer than ``agreement`` of the matches agree (within 5% of the
+            shorter side) with the network's prediction, also try the starts of
+            :func:`sft.classical.folds.fold_candidates` (the texture turned round, flat folds from
+            the matches and the silhouette) and refine the best; ``'all'``: always; ``'network'``: never.
+        agreement: the share of matches that must agree with the network's start in ``'auto'``.
+        search: the start search's settings (:class:`~sft.pipeline.starts.StartSearch`).
+        iterations_after_starts: the final refinement's cap when the other starts were tried
+            (None: 1.5 x ``refine.iterations``); those are the fits far from the network's start.
         classical_start: where the other starts are tried, also try the ``arap-icp`` estimate
-            (:func:`sft.classical.arap.estimate_arap_icp`, from the same texture matches; about 3 s).
-            Off by default, not yet measured beyond the first 50 `folds` samples: 0.1026 against
-            0.1114 (6 better by over 0.01, 2 worse; ``docs/model.md``).
+            (:func:`sft.classical.arap.estimate_arap_icp`, from the same texture matches).
     """
 
-    if starts not in _HYBRID_STARTS:
-        raise ValueError(f"starts must be one of {_HYBRID_STARTS}, got {starts!r}")
-    if iterations_after_starts is not None and not (isinstance(iterations_after_starts, int) and iterations_after_starts >= 1):
-        raise ValueError(f"iterations_after_starts must be an integer >= 1 or None, got {iterations_after_starts!r}")
-    start = estimate_deformnet(obs, template, checkpoint=checkpoint)
-    note, first = "DeformNet", "network"  # how the message and the start table name the default start
-    if not start:
-        # No network for this template (or image size): refine from the rigid placement instead,
-        # the `optimize` method's start, and say so.
-        fallback = estimate_rigid_icp(obs, template)
-        fallback = fallback if fallback else estimate_template(obs, template)
-        note = f"{fallback.method} (DeformNet unavailable: {start.message})"
-        start, first = fallback, fallback.method
+    network: DeformNetSettings = DeformNetSettings()
+    refine: RefineSettings = RefineSettings(iterations=200, weights="wide", flow_every=40, wide_until=0.6)
+    landmarks: bool = True
+    starts: str = "auto"
+    agreement: float = 0.6
+    search: StartSearch = StartSearch()
+    iterations_after_starts: int | None = None
+    classical_start: bool = False
+
+    def _check(self) -> None:
+        check_choice("starts", self.starts, STARTS)
+        check_range("agreement", self.agreement, 0.0, 1.0)
+        for name in ("landmarks", "classical_start"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        n = self.iterations_after_starts
+        if n is not None and not (isinstance(n, int) and not isinstance(n, bool) and n >= 1):
+            raise InputError(f"iterations_after_starts must be an integer >= 1 or null, got {n!r}")
+
+
+def _network_start(obs: Observation, template: Template, settings: HybridSettings) -> tuple[FitResult, str, str]:
+    """``(start, its name, how the message names it)``: DeformNet's prediction, or the rigid
+    placement (``optimize``'s start) when no network fits this template or image size."""
+    start = estimate_deformnet(obs, template, settings.network)
+    if start:
+        return start, "network", "DeformNet"
+    fallback = estimate_rigid_icp(obs, template)
+    fallback = fallback if fallback else estimate_template(obs, template)
+    return fallback, fallback.method, f"{fallback.method} (DeformNet unavailable: {start.message})"
+
+
+def _other_starts(obs: Observation, template: Template, settings: HybridSettings, first: str, init, matches) -> list:
+    """``[(name, (V, 3) vertices)]``: the default start, the fold candidates and (with
+    ``classical_start``) the ``arap-icp`` estimate."""
+    candidates = [(first, init)] + fold_candidates(obs, template, init, matches)
+    if settings.classical_start:
+        arap = estimate_arap_icp(obs, template, matches=matches)
+        candidates += [("arap-icp", arap.vertices)] if arap else []
+    return candidates
+
+
+def estimate_hybrid(obs: Observation, template: Template, settings: HybridSettings | None = None) -> FitResult:
+    """DeformNet initialisation, then :func:`sft.refine.refine` (see :class:`HybridSettings`).
+    Without a network for this template it starts from the rigid placement, as ``optimize`` does,
+    and says so in its message."""
+    settings = HybridSettings() if settings is None else settings
+    start, first, note = _network_start(obs, template, settings)
     init, info = start.vertices, {"start": first}
+    final = settings.refine
     matches = None
-    if landmarks:
+    if settings.landmarks:
         matches = texture_matches(obs, template)
         with_depth = int(matches.has_depth.sum())
         agree = landmark_inliers(init, matches, template, 0.05 * template.shorter_side)
         info.update(matches=with_depth, matches_agreeing=agree)
-        if starts == "all" or (starts == "auto" and agree < 0.6 * with_depth):
-            candidates = [(first, init)] + fold_candidates(obs, template, init, matches)
-            if classical_start:
-                arap = estimate_arap_icp(obs, template, matches=matches)
-                candidates += [("arap-icp", arap.vertices)] if arap else []
-            k, _, short = best_start(obs, template, [v for _, v in candidates], weights=weights, matches=matches,
-                                     flow_every=flow_every, half_resolution=short_half_resolution, **options)
+        if settings.starts == "all" or (settings.starts == "auto" and agree < settings.agreement * with_depth):
+            candidates = _other_starts(obs, template, settings, first, init, matches)
+            k, _, short = best_start(obs, template, [v for _, v in candidates], refine_settings=settings.refine,
+                                     search=settings.search, matches=matches)
             init = candidates[k][1]
-            iterations = iterations * 3 // 2 if iterations_after_starts is None else iterations_after_starts
+            after = settings.iterations_after_starts
+            final = final.replace(iterations=final.iterations * 3 // 2 if after is None else after)
             info.update(start=candidates[k][0], starts_tried=len(candidates),
                         short_scores={candidates[a][0]: b for a, b in short.items()})
             if k:
                 note = f"{note} (start {candidates[k][0]} of {len(candidates)}: only {agree} of {with_depth} texture matches agreed)"
-    result = refine(obs, template, init, iterations=iterations, weights=weights, matches=matches,
-                    flow_every=flow_every, wide_until=wide_until, **options)
+    result = refine(obs, template, init, final, matches=matches)
     last = result.history[-1] if result.history else {}
     return FitResult(vertices=result.vertices, method="hybrid",
                      message=f"{result.iterations} refinement iterations from {note}, final loss {last.get('total', float('nan')):.4g}",

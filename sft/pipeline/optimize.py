@@ -2,21 +2,33 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from sft.classical.rigid import estimate_rigid_icp, estimate_template
 from sft.observation import Observation
-from sft.refine.refine import refine
+from sft.refine.refine import RefineSettings, refine
 from sft.result import FitResult
+from sft.settings import Settings
 from sft.template import Template
 
-__all__ = ["estimate_optimize"]
+__all__ = ["OptimizeSettings", "estimate_optimize"]
 
 
-def estimate_optimize(obs: Observation, template: Template, *, iterations: int = 300, weights: str = "default", **options) -> FitResult:
-    """The report's pure optimization, started from the template rigidly aligned by ``rigid-icp``."""
+@dataclass(frozen=True)
+class OptimizeSettings(Settings):
+    """Attributes: ``refine``, the refinement's settings (300 steps, the ``'default'`` weights)."""
+
+    refine: RefineSettings = RefineSettings(iterations=300, weights="default")
+
+
+def estimate_optimize(obs: Observation, template: Template, settings: OptimizeSettings | None = None) -> FitResult:
+    """The report's pure optimization, started from the template rigidly aligned by ``rigid-icp``
+    (the flat placement when ICP fails)."""
+    settings = OptimizeSettings() if settings is None else settings
     start = estimate_rigid_icp(obs, template)
     if not start:
         start = estimate_template(obs, template)
-    result = refine(obs, template, start.vertices, iterations=iterations, weights=weights, **options)
+    result = refine(obs, template, start.vertices, settings.refine)
     last = result.history[-1] if result.history else {}
     return FitResult(
         vertices=result.vertices, method="optimize",

@@ -1,37 +1,71 @@
 """The method registry and :func:`fit`, the one entry point that the CLI and the benchmark call.
 
-Every method has one signature, ``estimate(obs, template, **options) -> FitResult``, and is looked up
-by name, so ``sft fit --method NAME``, ``sft bench --methods A,B`` and library users share it.
+Every method is ``estimate(obs, template, settings) -> FitResult`` with its own frozen settings
+dataclass (a :class:`~sft.settings.Settings`), registered by name, so ``sft fit --method NAME
+--set key=value``, ``sft bench --methods A,B`` and library users share it.
+
+How a method fails (the rule every method follows):
+
+- an *expected* failure on usable input (too few texture matches, no depth where the method needs
+  it, a solver that ends infeasible, no network for this template) returns a failed
+  :class:`~sft.result.FitResult` (``success=False``, falsy) whose ``message`` says why; a pipeline
+  may then fall back to another estimate;
+- input that no method could use (an empty mask, vertices of the wrong shape, a bad setting)
+  raises :class:`~sft.errors.InputError` (or a subclass), whose message says what was expected and
+  what came;
+- anything else that escapes is a bug.
 """
 
 from __future__ import annotations
 
 import importlib
 import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from typing import Callable
 
-import torch
-
+from sft.errors import InputError
 from sft.observation import Observation
 from sft.result import FitResult
+from sft.settings import Settings
 from sft.template import Template
 
-__all__ = ["FitResult", "register_method", "get_method", "available_methods", "fit"]
+__all__ = ["Method", "register_method", "get_method", "available_methods", "method_settings", "fit"]
 
 # The module whose import registers the built-in methods; imported on first use of the registry so
 # that `import sft` stays light.
 _BUILTIN_MODULES = ("sft.pipeline.methods",)
 
-_REGISTRY: dict[str, tuple[Callable[..., FitResult], str]] = {}
+
+@dataclass(frozen=True)
+class Method:
+    """A registered method: its ``name``, ``estimate(obs, template, settings) -> FitResult``, its
+    ``settings`` class (constructible with no arguments: the defaults) and a one-line ``description``."""
+
+    name: str
+    estimate: Callable[[Observation, Template, Settings], FitResult]
+    settings: type[Settings]
+    description: str = ""
 
 
-def register_method(name: str, *, description: str = "") -> Callable:
-    """Decorator adding ``estimate(obs, template, **options) -> FitResult`` to the registry."""
+_REGISTRY: dict[str, Method] = {}
+
+
+def register_method(name: str, *, settings: type[Settings], description: str = "") -> Callable:
+    """Decorator adding ``estimate(obs, template, settings) -> FitResult`` to the registry under
+    ``name``, with its settings class.
+
+    Raises:
+        ValueError: another function is already registered under ``name``, or ``settings`` is not a
+            :class:`~sft.settings.Settings` subclass.
+    """
+    if not (isinstance(settings, type) and issubclass(settings, Settings)):
+        raise ValueError(f"settings must be a Settings subclass, got {settings!r}")
 
     def decorator(fn: Callable[..., FitResult]) -> Callable[..., FitResult]:
-        if name in _REGISTRY and _REGISTRY[name][0] is not fn:
+        if name in _REGISTRY and _REGISTRY[name].estimate is not fn:
             raise ValueError(f"a method named {name!r} is already registered")
-        _REGISTRY[name] = (fn, description)
+        _REGISTRY[name] = Method(name, fn, settings, description)
         return fn
 
     return decorator
@@ -45,27 +79,58 @@ def _load_builtins() -> None:
 def available_methods() -> dict[str, str]:
     """``{name: description}`` of every registered method."""
     _load_builtins()
-    return {name: desc for name, (_, desc) in sorted(_REGISTRY.items())}
+    return {name: m.description for name, m in sorted(_REGISTRY.items())}
 
 
-def get_method(name: str) -> Callable[..., FitResult]:
+def get_method(name: str) -> Method:
+    """The registered :class:`Method` called ``name``.
+
+    Raises:
+        InputError: no method has that name (the message lists them).
+    """
     _load_builtins()
     if name not in _REGISTRY:
-        raise ValueError(f"unknown method {name!r}; available: {', '.join(sorted(_REGISTRY))}")
-    return _REGISTRY[name][0]
+        raise InputError(f"unknown method {name!r}; available: {', '.join(sorted(_REGISTRY))}")
+    return _REGISTRY[name]
 
 
-def fit(observation: Observation, template: Template | None = None, *, method: str = "hybrid", **options) -> FitResult:
+def method_settings(method: str, settings: Settings | Mapping | None = None, overrides: Iterable[str] | Mapping = ()) -> Settings:
+    """The settings object of ``method``: ``settings`` itself (an instance of the method's settings
+    class), built from a mapping (:meth:`~sft.settings.Settings.from_dict`), or the defaults; then
+    ``overrides`` applied (``["refine.iterations=300"]``).
+
+    Raises:
+        InputError: settings of another class, an unknown key, or a bad value.
+    """
+    cls = get_method(method).settings
+    if settings is None:
+        resolved = cls()
+    elif isinstance(settings, cls):
+        resolved = settings
+    elif isinstance(settings, Mapping):
+        resolved = cls.from_dict(settings)
+    else:
+        raise InputError(f"settings for {method!r} must be a {cls.__name__} or a mapping, got {type(settings).__name__}")
+    return resolved.override(overrides) if overrides else resolved
+
+
+def fit(observation: Observation, template: Template | None = None, *, method: str = "hybrid",
+        settings: Settings | Mapping | None = None) -> FitResult:
     """Estimate the cloth's vertices from one observation.
 
     Args:
         observation: the view to explain.
         template: the cloth's template; the default 4 x 6 grid when omitted.
         method: a name from :func:`available_methods`.
-        **options: passed to the method.
+        settings: the method's settings object (``sft.get_method(method).settings``), or a mapping
+            of its fields (nested settings as mappings); its defaults when None.
 
     Returns:
-        :class:`FitResult`; ``info['seconds']`` holds the wall time.
+        :class:`~sft.result.FitResult`; ``info['seconds']`` holds the wall time and ``settings`` the
+        settings used, as JSON.
+
+    Raises:
+        InputError: an unknown method, settings that do not fit it, or unusable input.
 
     Example:
         >>> import sft
@@ -79,10 +144,12 @@ def fit(observation: Observation, template: Template | None = None, *, method: s
     template = Template.grid() if template is None else template
     if not isinstance(template, Template):
         raise TypeError(f"template must be an sft.Template, got {type(template).__name__}")
-    estimate = get_method(method)
+    entry = get_method(method)
+    resolved = method_settings(method, settings)
     start = time.perf_counter()
-    result = estimate(observation, template, **options)
+    result = entry.estimate(observation, template, resolved)
     result.info.setdefault("seconds", time.perf_counter() - start)
+    result.settings = resolved.to_dict()
     if result.vertices.shape != template.verts.shape:
         raise RuntimeError(
             f"method {method!r} returned vertices of shape {tuple(result.vertices.shape)}, expected {tuple(template.verts.shape)}"

@@ -9,65 +9,97 @@ one that ends lowest.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
+from sft.errors import InputError
 from sft.observation import Observation
+from sft.refine.losses import term_names
+from sft.refine.refine import RefineSettings, refine
+from sft.settings import Settings, check_int, check_positive
 from sft.template import Template
 
-__all__ = ["best_start"]
+__all__ = ["StartSearch", "best_start", "start_score"]
 
 
-def best_start(obs: Observation, template: Template, starts: Sequence[torch.Tensor], *, keep: int = 6,
-               iterations: int = 60, texture_weight: float = 1.0, half_resolution: bool = False,
-               **refine_options) -> tuple[int, list[float], dict[int, float]]:
-    """Index of the start (each (V, 3)) whose short refinement reaches the lowest score.
+@dataclass(frozen=True)
+class StartSearch(Settings):
+    """Settings of :func:`best_start`.
 
-    The score is the refinement loss with the RGB term weighted at least ``texture_weight``: starts
-    that differ in which way round the texture lies (same surface, same depth) differ in little
-    else. Every start is scored on its own shape (one render); the first start (the default one)
-    and the ``keep - 1`` lowest of the others are refined for ``iterations`` steps (no early stop,
-    so all end on the same schedule), and the lowest final score wins. On the 30 of the first 50
-    `folds` test samples where `hybrid` tries its other starts, weighting RGB at 1 rather than the
-    refinement's 0.2 and refining 6 rather than 4 starts lowered the mean error of the chosen short
-    run from 0.45 to 0.36 (``docs/model.md``). ``half_resolution``: score and refine every start on
-    the half-resolution images (``refine``'s coarse level): on the first 50 `folds` samples 15.3 s
-    per `hybrid` fit against about 17 s, the same choices but one (a sample no start was near).
+    Attributes:
+        keep: starts refined: the first (the default one) and the ``keep - 1`` others that score
+            lowest on their own shape.
+        iterations: steps of each short refinement (no early stop, so all end on the same schedule).
+        texture_weight: the score weights the RGB term at least this much: starts that differ in
+            which way round the texture lies (same surface, same depth) differ in little else.
+        left_out: terms left out of the score. The flow term ties each start to what its own
+            render finds, so a wrong start whose flow finds little to agree on would score low on it.
+        half_resolution: score and refine every start on the half-resolution images (the
+            refinement's coarse level): faster, and coarser.
+    """
+
+    keep: int = 6
+    iterations: int = 60
+    texture_weight: float = 1.0
+    left_out: tuple[str, ...] = ("flow",)
+    half_resolution: bool = False
+
+    def _check(self) -> None:
+        check_int("search.keep", self.keep, minimum=1)
+        check_int("search.iterations", self.iterations, minimum=1)
+        check_positive("search.texture_weight", self.texture_weight, allow_zero=True)
+        unknown = [t for t in self.left_out if t not in term_names()]
+        if unknown:
+            raise InputError(f"search.left_out: unknown term(s) {unknown}; terms: {', '.join(term_names())}")
+        if not isinstance(self.half_resolution, bool):
+            raise InputError(f"search.half_resolution must be true or false, got {self.half_resolution!r}")
+
+
+def start_score(step: dict, refine_settings: RefineSettings, search: StartSearch) -> float:
+    """The score of one history entry of :func:`refine`: its total without the ``left_out`` terms,
+    with the RGB term raised to at least ``texture_weight``."""
+    weights = refine_settings.loss_weights.to_dict()
+    total = step["total"]
+    for name in search.left_out:
+        total = total - weights[name] * step[name]
+    return total + max(0.0, search.texture_weight - weights["rgb"]) * step["rgb"]
+
+
+def best_start(obs: Observation, template: Template, starts: Sequence[torch.Tensor], *,
+               refine_settings: RefineSettings = RefineSettings(), search: StartSearch = StartSearch(),
+               matches=None) -> tuple[int, list[float], dict[int, float]]:
+    """Index of the start (each (V, 3)) whose short refinement reaches the lowest score
+    (:func:`start_score`).
+
+    Every start is scored on its own shape (one render); the first start (the default one) and the
+    ``search.keep - 1`` lowest of the others are refined for ``search.iterations`` steps with
+    ``refine_settings`` (without early stop and without the fade of the ``'fade'`` terms), and the
+    lowest final score wins.
 
     Returns:
         ``(index, initial_scores, short_scores)``: the winner, every start's initial score, and the
         final score of each start refined (by index).
-    """
-    from sft.refine.refine import refine, resolve_weights
 
+    Raises:
+        InputError: no start.
+    """
     if len(starts) == 0:
-        raise ValueError("best_start needs at least one start, got none")
-    if keep < 1 or iterations < 1:
-        raise ValueError(f"keep and iterations must be >= 1, got keep={keep}, iterations={iterations}")
+        raise InputError("best_start needs at least one start, got none")
     if len(starts) == 1:
         return 0, [], {}
-    # No fade of the wide-reach terms in the short runs (`wide_until`): the score below takes the
-    # flow term's full weight back out of the total.
-    options = {k: v for k, v in refine_options.items()
-               if k not in ("iterations", "patience", "progress", "coarse_fraction", "wide_until")}
-    if half_resolution:
-        options["coarse_fraction"] = 1.0  # every step on the half-resolution images
-    weights = resolve_weights(options.get("weights", "default"))
-    extra = max(0.0, texture_weight - weights.rgb)
-
-    def score(step: dict) -> float:
-        # The flow term is left out: it ties each start to what its own render finds, so a wrong
-        # start whose flow finds little to agree on would score low on it.
-        return step["total"] - weights.flow * step["flow"] + extra * step["rgb"]
-
-    # The first step's score comes before any update, so the flow term it leaves out need not be
-    # computed (a render and two optical flows per start).
-    first = {**options, "flow_every": 0}
-    initial = [score(refine(obs, template, s, iterations=1, **first).history[0]) for s in starts]
-    chosen = [0] + [int(k) for k in np.argsort(initial[1:], kind="stable")[: keep - 1] + 1]
+    short_settings = refine_settings.replace(iterations=search.iterations, patience=10**9, wide_until=1.0,
+                                             coarse_fraction=1.0 if search.half_resolution else 0.0)
+    # The first step's score comes before any update, so the terms it leaves out need not be
+    # computed when they are the flow term (a render and two optical flows per start).
+    first_settings = short_settings.replace(iterations=1, patience=30,
+                                            flow_every=0 if "flow" in search.left_out else short_settings.flow_every)
+    initial = [start_score(refine(obs, template, s, first_settings, matches=matches).history[0], short_settings, search)
+               for s in starts]
+    chosen = [0] + [int(k) for k in np.argsort(initial[1:], kind="stable")[: search.keep - 1] + 1]
     short = {}
     for k in chosen:
-        result = refine(obs, template, starts[k], iterations=iterations, patience=10**9, **options)
-        short[k] = score(result.history[-1])
+        result = refine(obs, template, starts[k], short_settings, matches=matches)
+        short[k] = start_score(result.history[-1], short_settings, search)
     return min(short, key=short.get), initial, short

@@ -1,6 +1,7 @@
 """Shape refinement by differentiable rendering (the `optimize` method; `hybrid` builds on it)."""
 
-from sft.refine.losses import DEFAULT_WEIGHTS, WIDE_WEIGHTS, PAPER_WEIGHTS, LossWeights, refinement_losses
-from sft.refine.refine import RefineResult, refine
+from sft.refine.losses import DEFAULT_WEIGHTS, PAPER_WEIGHTS, TERMS, WIDE_WEIGHTS, LossTerm, LossWeights, refinement_losses
+from sft.refine.refine import RefineResult, RefineSettings, refine
 
-__all__ = ["DEFAULT_WEIGHTS", "WIDE_WEIGHTS", "PAPER_WEIGHTS", "LossWeights", "RefineResult", "refine", "refinement_losses"]
+__all__ = ["DEFAULT_WEIGHTS", "WIDE_WEIGHTS", "PAPER_WEIGHTS", "TERMS", "LossTerm", "LossWeights", "RefineResult",
+           "RefineSettings", "refine", "refinement_losses"]

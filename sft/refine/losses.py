@@ -25,17 +25,25 @@ With the estimate rendered by :func:`sft.render.splat.splat` and ``s`` the templ
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
+from functools import cached_property
+from typing import Callable
 
 import torch
 
 from sft.geometry import chamfer_distance, edge_lengths, laplacian_smoothing
+from sft.settings import Settings, check_choice, check_positive
 
-__all__ = ["LossWeights", "PAPER_WEIGHTS", "DEFAULT_WEIGHTS", "WIDE_WEIGHTS", "refinement_losses"]
+__all__ = ["LossWeights", "PAPER_WEIGHTS", "DEFAULT_WEIGHTS", "WIDE_WEIGHTS", "LossTerm", "TermInputs", "TERMS",
+           "SCHEDULES", "evaluate_terms", "refinement_losses", "term_names"]
+
+SCHEDULES = ("constant", "anneal", "fade")
 
 
 @dataclass(frozen=True)
-class LossWeights:
+class LossWeights(Settings):
+    """The weight of each refinement term (one field per entry of :data:`TERMS`); 0 turns it off."""
+
     rgb: float = 0.2
     depth: float = 1.0
     normals: float = 0.1
@@ -48,8 +56,9 @@ class LossWeights:
     rgb_coarse: float = 0.0
     flow: float = 0.0
 
-    def to_dict(self) -> dict:
-        return asdict(self)
+    def _check(self) -> None:
+        for name, value in self.to_dict().items():
+            check_positive(f"weights.{name}", value, allow_zero=True)
 
 
 PAPER_WEIGHTS = LossWeights()  # the report's (rgb 0.2, depth 1, normals 0.1, chamfer 1, smooth 0.01)
@@ -57,8 +66,163 @@ PAPER_WEIGHTS = LossWeights()  # the report's (rgb 0.2, depth 1, normals 0.1, ch
 DEFAULT_WEIGHTS = LossWeights(rgb=0.2, depth=1.0, normals=0.1, silhouette=1.0, chamfer=1.0, smooth=0.01, edge=10.0, table=10.0,
                               landmarks=10.0)
 # The default plus the two wide-reach terms: window-averaged colours and optical-flow correspondences
-# (the flow term acts only when `refine` is told how often to recompute them, `flow_every`); `hybrid`'s.
+# (the flow term acts only when the refinement is told how often to recompute them, `flow_every`).
 WIDE_WEIGHTS = replace(DEFAULT_WEIGHTS, rgb_coarse=10.0, flow=300.0)
+
+
+@dataclass
+class TermInputs:
+    """What every term sees at one step of the refinement.
+
+    Attributes:
+        verts: (1, V, 3) the estimate.
+        rendered: its :class:`~sft.render.splat.SplatOutput`.
+        images: the observation's ``rgb`` (1, 3, H, W), ``depth`` (1, 1, H, W), ``normals``
+            (1, 3, H, W) and ``mask`` (1, 1, H, W) bool.
+        observed_points: (1, P, 3) back-projected observed depth, or None (no depth).
+        surface_points: (1, Q, 3) points on the estimate's surface, or None.
+        faces, edges, rest_lengths: the template's topology and rest edge lengths.
+        scale: the template's shorter side.
+        landmarks: ``(corners, bary, points)``: (M, 3) vertex ids of each matched face, (M, 3) its
+            barycentric coordinates, (1, M, 3) the observed world points; None: no landmark term.
+        landmark_sigma: the landmarks' Geman-McClure scale now, in shorter sides.
+        coarse_sigma: the ``rgb_coarse`` term's Gaussian window, in pixels.
+        flow: ``(corners, bary, points)`` of the optical-flow correspondences, or None.
+        flow_sigma: the flow term's Geman-McClure scale, in shorter sides.
+    """
+
+    verts: torch.Tensor
+    rendered: object
+    images: dict
+    observed_points: torch.Tensor | None
+    surface_points: torch.Tensor | None
+    faces: torch.Tensor
+    edges: torch.Tensor
+    rest_lengths: torch.Tensor
+    scale: float
+    landmarks: tuple | None = None
+    landmark_sigma: float = 0.05
+    coarse_sigma: float = 4.0
+    flow: tuple | None = None
+    flow_sigma: float = 0.1
+
+    @cached_property
+    def compared(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(weight (1, 1, H, W), count)``: the pixels where the observation has valid depth inside
+        its mask and the estimate is drawn, and how many there are (at least 1)."""
+        valid = (self.images["mask"] & (self.images["depth"] > 0)).to(self.verts.dtype)
+        seen = self.rendered.silhouette.detach() > 0.5
+        both = valid * seen.to(self.verts.dtype)
+        return both, both.sum().clamp(min=1.0)
+
+
+@dataclass(frozen=True)
+class LossTerm:
+    """One refinement term.
+
+    Attributes:
+        name: its key in :class:`LossWeights` and in the refinement's history.
+        fn: ``fn(inputs: TermInputs) -> scalar tensor``, unweighted.
+        schedule: ``'constant'``; ``'anneal'``: its robust scale falls over the first part of the
+            run (the landmarks); ``'fade'``: its weight falls linearly to 0 at the refinement's
+            ``wide_until`` (a wide basin first, the other terms' fit at the end).
+        lazy: not computed while its weight is 0 (it then reads 0 in the history); the other terms
+            are always computed, so the history shows them.
+    """
+
+    name: str
+    fn: Callable[[TermInputs], torch.Tensor]
+    schedule: str = "constant"
+    lazy: bool = False
+
+    def __post_init__(self) -> None:
+        check_choice(f"schedule of term {self.name!r}", self.schedule, SCHEDULES)
+
+
+def _masked_mean(diff2: torch.Tensor, inputs: TermInputs) -> torch.Tensor:
+    both, count = inputs.compared
+    return (diff2 * both).sum() / count
+
+
+def _rgb(x: TermInputs) -> torch.Tensor:
+    return _masked_mean(((x.rendered.rgb - x.images["rgb"]) ** 2).sum(1, keepdim=True), x)
+
+
+def _depth(x: TermInputs) -> torch.Tensor:
+    return _masked_mean(((x.rendered.depth - x.images["depth"]) / x.scale) ** 2, x)
+
+
+def _normals(x: TermInputs) -> torch.Tensor:
+    return _masked_mean(((x.rendered.normals - x.images["normals"]) ** 2).sum(1, keepdim=True), x)
+
+
+def _silhouette(x: TermInputs) -> torch.Tensor:
+    return ((x.rendered.silhouette - x.images["mask"].to(x.verts.dtype)) ** 2).mean()
+
+
+def _smooth(x: TermInputs) -> torch.Tensor:
+    return laplacian_smoothing(x.verts, x.faces, method="uniform", edges=x.edges).mean() / x.scale
+
+
+def _edge(x: TermInputs) -> torch.Tensor:
+    return ((edge_lengths(x.verts, x.edges) / x.rest_lengths - 1.0) ** 2).mean()
+
+
+def _table(x: TermInputs) -> torch.Tensor:
+    return (torch.relu(-x.verts[..., 2] / x.scale) ** 2).mean()
+
+
+def _rgb_coarse(x: TermInputs) -> torch.Tensor:
+    both, count = x.compared
+    return _coarse_rgb(x.rendered.rgb, x.images["rgb"], both, x.coarse_sigma) / count
+
+
+def _chamfer(x: TermInputs) -> torch.Tensor:
+    if x.observed_points is None or x.surface_points is None or x.observed_points.shape[1] == 0:
+        return x.verts.new_zeros(())
+    return chamfer_distance(x.observed_points / x.scale, x.surface_points / x.scale).distance.mean()
+
+
+def _landmarks(x: TermInputs) -> torch.Tensor:
+    return _landmark_cost(x.verts, x.landmarks, x.landmark_sigma, x.scale)
+
+
+def _flow(x: TermInputs) -> torch.Tensor:
+    return _landmark_cost(x.verts, x.flow, x.flow_sigma, x.scale)
+
+
+# Every term, in the order the refinement computes and sums them. Adding a term: its function
+# here, its entry in TERMS, its weight in LossWeights, and a test.
+TERMS: tuple[LossTerm, ...] = (
+    LossTerm("rgb", _rgb),
+    LossTerm("depth", _depth),
+    LossTerm("normals", _normals),
+    LossTerm("silhouette", _silhouette),
+    LossTerm("smooth", _smooth),
+    LossTerm("edge", _edge),
+    LossTerm("table", _table),
+    LossTerm("rgb_coarse", _rgb_coarse, schedule="fade", lazy=True),
+    LossTerm("chamfer", _chamfer),
+    LossTerm("landmarks", _landmarks, schedule="anneal", lazy=True),
+    LossTerm("flow", _flow, schedule="fade", lazy=True),
+)
+
+
+def term_names() -> tuple[str, ...]:
+    """The names of :data:`TERMS`, in order."""
+    return tuple(t.name for t in TERMS)
+
+
+def evaluate_terms(inputs: TermInputs, factors: dict[str, float]) -> dict[str, torch.Tensor]:
+    """Each term's unweighted value; a lazy term whose ``factors[name]`` (weight x schedule) is 0
+    reads 0 without being computed."""
+    out = {}
+    for term in TERMS:
+        if term.lazy and factors.get(term.name, 0.0) <= 0.0:
+            out[term.name] = inputs.verts.new_zeros(())
+        else:
+            out[term.name] = term.fn(inputs)
+    return out
 
 
 def refinement_losses(
@@ -78,49 +242,12 @@ def refinement_losses(
     flow: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
     flow_sigma: float = 0.1,
 ) -> dict[str, torch.Tensor]:
-    """Every term, unweighted, each a scalar.
-
-    Args:
-        verts: (1, V, 3) the estimate.
-        rendered: its :class:`~sft.render.splat.SplatOutput`.
-        obs_images: ``rgb`` (1, 3, H, W), ``depth`` (1, 1, H, W), ``normals`` (1, 3, H, W),
-            ``mask`` (1, 1, H, W) bool.
-        observed_points: (1, P, 3) back-projected observed depth, or None (no depth).
-        surface_points: (1, Q, 3) points on the estimate's surface.
-        faces, edges, rest_lengths: the template's topology and rest edge lengths.
-        scale: the template's shorter side.
-        landmarks: ``(corners, bary, points)``: (M, 3) vertex ids of each matched face, (M, 3) its
-            barycentric coordinates, (M, 3) the observed world points; None or M = 0: the term is 0.
-        landmark_sigma: the Geman-McClure scale, in shorter sides.
-        coarse_sigma: the ``rgb_coarse`` term's Gaussian window, in pixels; None: the term is 0
-            (and not computed: about 5 ms an iteration at 128 x 128).
-        flow: ``(corners, bary, points)`` of the optical-flow correspondences
-            (:func:`sft.refine.flow.flow_matches`), scored like the landmarks at ``flow_sigma``.
-    """
-    mask = obs_images["mask"]
-    valid = (mask & (obs_images["depth"] > 0)).to(verts.dtype)
-    seen = rendered.silhouette.detach() > 0.5  # compare only where the estimate is drawn
-    both = valid * seen.to(verts.dtype)
-    n_both = both.sum().clamp(min=1.0)
-    out = {
-        "rgb": (((rendered.rgb - obs_images["rgb"]) ** 2).sum(1, keepdim=True) * both).sum() / n_both,
-        "depth": ((((rendered.depth - obs_images["depth"]) / scale) ** 2) * both).sum() / n_both,
-        "normals": (((rendered.normals - obs_images["normals"]) ** 2).sum(1, keepdim=True) * both).sum() / n_both,
-        "silhouette": ((rendered.silhouette - mask.to(verts.dtype)) ** 2).mean(),
-        "smooth": laplacian_smoothing(verts, faces, method="uniform", edges=edges).mean() / scale,
-        "edge": ((edge_lengths(verts, edges) / rest_lengths - 1.0) ** 2).mean(),
-        "table": (torch.relu(-verts[..., 2] / scale) ** 2).mean(),
-    }
-    out["rgb_coarse"] = (_coarse_rgb(rendered.rgb, obs_images["rgb"], both, coarse_sigma) / n_both
-                         if coarse_sigma is not None else verts.new_zeros(()))
-    if observed_points is not None and surface_points is not None and observed_points.shape[1] > 0:
-        res = chamfer_distance(observed_points / scale, surface_points / scale)
-        out["chamfer"] = res.distance.mean()
-    else:
-        out["chamfer"] = verts.new_zeros(())
-    out["landmarks"] = _landmark_cost(verts, landmarks, landmark_sigma, scale)
-    out["flow"] = _landmark_cost(verts, flow, flow_sigma, scale)
-    return out
+    """Every term of :data:`TERMS`, unweighted, each a scalar (the arguments are the fields of
+    :class:`TermInputs`). ``coarse_sigma=None`` leaves the ``rgb_coarse`` term out (it reads 0);
+    ``landmarks`` or ``flow`` None (or with M = 0) make their terms 0."""
+    inputs = TermInputs(verts, rendered, obs_images, observed_points, surface_points, faces, edges, rest_lengths, scale,
+                        landmarks, landmark_sigma, 4.0 if coarse_sigma is None else coarse_sigma, flow, flow_sigma)
+    return evaluate_terms(inputs, {"rgb_coarse": 0.0 if coarse_sigma is None else 1.0, "landmarks": 1.0, "flow": 1.0})
 
 
 def _landmark_cost(verts, landmarks, sigma: float, scale: float) -> torch.Tensor:

@@ -1,9 +1,9 @@
 """Shape refinement by differentiable rendering: Adam over the vertices (report section 3.2).
 
-``refine(obs, template, init_vertices)`` starts from any initial shape (the template placed by
-rigid ICP for the ``optimize`` method, DeformNet's prediction for ``hybrid``), renders it with the
-splat renderer and minimises the weighted losses of :mod:`sft.refine.losses`, with early stopping
-on a loss plateau and an iteration cap.
+``refine(obs, template, init_vertices, settings)`` starts from any initial shape (the template
+placed by rigid ICP for the ``optimize`` method, DeformNet's prediction for ``hybrid``), renders it
+with the splat renderer and minimises the weighted sum of the terms of :mod:`sft.refine.losses`,
+with early stopping on a loss plateau and an iteration cap.
 """
 
 from __future__ import annotations
@@ -12,15 +12,100 @@ from dataclasses import dataclass, field
 
 import torch
 
+from sft.errors import InputError
 from sft.observation import Observation
-from sft.refine.losses import DEFAULT_WEIGHTS, WIDE_WEIGHTS, PAPER_WEIGHTS, LossWeights, refinement_losses
+from sft.refine.losses import DEFAULT_WEIGHTS, PAPER_WEIGHTS, TERMS, WIDE_WEIGHTS, LossWeights, TermInputs, evaluate_terms
 from sft.render.splat import SplatSettings, face_samples, splat
+from sft.settings import Settings, check_int, check_positive, check_range
 from sft.template import Template
 
-__all__ = ["RefineResult", "refine", "resolve_weights"]
+__all__ = ["RefineResult", "RefineSettings", "WEIGHT_PRESETS", "refine", "resolve_weights"]
 
-_WIDE = ("rgb_coarse", "flow")  # terms with a wide reach and a coarse end, faded out by `wide_until`
-_PRESETS = {"default": DEFAULT_WEIGHTS, "paper": PAPER_WEIGHTS, "wide": WIDE_WEIGHTS}
+WEIGHT_PRESETS = {"default": DEFAULT_WEIGHTS, "paper": PAPER_WEIGHTS, "wide": WIDE_WEIGHTS}
+_SCHEDULE = {t.name: t.schedule for t in TERMS}
+
+
+def resolve_weights(weights: LossWeights | str) -> LossWeights:
+    """``weights`` itself, or the preset it names ({'default', 'paper', 'wide'}).
+
+    Raises:
+        InputError: an unknown preset name.
+    """
+    if isinstance(weights, str):
+        if weights not in WEIGHT_PRESETS:
+            raise InputError(f"weights must be a LossWeights or one of {sorted(WEIGHT_PRESETS)}, got {weights!r}")
+        return WEIGHT_PRESETS[weights]
+    if not isinstance(weights, LossWeights):
+        raise InputError(f"weights must be a LossWeights or one of {sorted(WEIGHT_PRESETS)}, got {weights!r}")
+    return weights
+
+
+@dataclass(frozen=True)
+class RefineSettings(Settings):
+    """Settings of :func:`refine`.
+
+    Attributes:
+        weights: a :class:`~sft.refine.losses.LossWeights` or a preset name {'default', 'paper', 'wide'}.
+        iterations: cap on Adam steps.
+        lr: Adam step (None: 0.005 of the template's shorter side), cosine-decayed to a tenth.
+        patience, min_improvement: stop when the best loss has not improved by ``min_improvement``
+            (relative) for ``patience`` iterations, counted once the objective stops changing (the
+            landmark scale has fallen and the faded terms are gone): before that a rise is the
+            objective's, not the fit's.
+        splat: the splat renderer's settings.
+        max_points: observed points kept for the Chamfer term (a fixed, seeded subset): the
+            nearest-neighbour search dominates an iteration's cost otherwise.
+        coarse_fraction: share of the iterations run at half the image resolution first (0: none).
+        landmark_sigma: the landmark term's robust scale (in shorter sides) at the first iteration
+            and from ``landmark_anneal`` of the cap on, lowered geometrically in between (graduated
+            non-convexity: far-off starts feel every match, the end trusts only those that agree).
+        landmark_anneal: the share of the cap over which the landmark scale falls, in (0, 1].
+        rgb_sigma: window (Gaussian sigma, pixels) of the ``rgb_coarse`` term's colour averages.
+        flow_every: recompute the ``flow`` term's correspondences (:func:`sft.refine.flow.flow_matches`,
+            from the current estimate's render) every this many iterations; 0: no flow term.
+        flow_sigma: the flow term's Geman-McClure scale, in shorter sides.
+        wide_until: the weights of the terms with a ``'fade'`` schedule (``rgb_coarse``, ``flow``)
+            fall linearly to 0 at this share of the cap (1: never): they widen the basin, and the
+            end is the other terms' fit.
+    """
+
+    weights: str | LossWeights = "default"
+    iterations: int = 300
+    lr: float | None = None
+    patience: int = 30
+    min_improvement: float = 1e-4
+    splat: SplatSettings = SplatSettings()
+    max_points: int = 1500
+    coarse_fraction: float = 0.0
+    landmark_sigma: tuple[float, float] = (0.25, 0.025)
+    landmark_anneal: float = 0.3
+    rgb_sigma: float = 4.0
+    flow_every: int = 0
+    flow_sigma: float = 0.1
+    wide_until: float = 1.0
+
+    def _check(self) -> None:
+        resolve_weights(self.weights)
+        check_int("refine.iterations", self.iterations, minimum=1)
+        if self.lr is not None:
+            check_positive("refine.lr", self.lr)
+        check_int("refine.patience", self.patience, minimum=1)
+        check_positive("refine.min_improvement", self.min_improvement, allow_zero=True)
+        check_int("refine.max_points", self.max_points, minimum=1)
+        check_range("refine.coarse_fraction", self.coarse_fraction, 0.0, 1.0)
+        sigma = self.landmark_sigma
+        if not (isinstance(sigma, (tuple, list)) and len(sigma) == 2
+                and all(isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in sigma)):
+            raise InputError(f"refine.landmark_sigma must be two positive scales (first, last), got {sigma!r}")
+        check_range("refine.landmark_anneal", self.landmark_anneal, 0.0, 1.0, lo_open=True)
+        check_positive("refine.rgb_sigma", self.rgb_sigma)
+        check_int("refine.flow_every", self.flow_every, minimum=0)
+        check_positive("refine.flow_sigma", self.flow_sigma)
+        check_range("refine.wide_until", self.wide_until, 0.0, 1.0, lo_open=True)
+
+    @property
+    def loss_weights(self) -> LossWeights:
+        return resolve_weights(self.weights)
 
 
 @dataclass
@@ -36,159 +121,151 @@ class RefineResult:
     used_depth: bool = True
 
 
-def resolve_weights(weights: LossWeights | str) -> LossWeights:
-    """``weights`` itself, or the preset it names ({'default', 'paper', 'wide'})."""
-    if isinstance(weights, str):
-        if weights not in _PRESETS:
-            raise ValueError(f"weights must be a LossWeights or one of {sorted(_PRESETS)}, got {weights!r}")
-        return _PRESETS[weights]
-    return weights
+@dataclass
+class _Problem:
+    """What stays fixed over one refinement: images per resolution level, observed points,
+    landmarks, the weights in force and the step from which the objective no longer changes."""
+
+    levels: dict
+    observed: torch.Tensor | None
+    landmarks: tuple | None
+    weights: dict
+    has_depth: bool
+    switch: int
+    anneal_steps: float
+    fixed_from: int
+
+
+def _check_inputs(obs: Observation, template: Template, init_vertices) -> torch.Tensor:
+    init = torch.as_tensor(init_vertices, dtype=torch.float32)
+    if init.shape != template.verts.shape:
+        raise InputError(f"init_vertices must have shape {tuple(template.verts.shape)}, got {tuple(init.shape)}")
+    if not obs.mask.any():
+        raise InputError("the observation's mask is empty: there is nothing to refine against")
+    return init
+
+
+def _prepare(obs: Observation, template: Template, settings: RefineSettings, matches) -> _Problem:
+    from sft.pointcloud import observed_points
+
+    s = settings
+    levels = {1: (obs.camera, _images(obs, 1))}
+    if s.coarse_fraction > 0 and min(obs.height, obs.width) >= 32:
+        levels[2] = (_scaled_camera(obs.camera, 2), _images(obs, 2))
+    pts = observed_points(obs, normals=False).points
+    has_depth = len(pts) > 0
+    w = s.loss_weights.to_dict()
+    if not has_depth:  # no depth: RGB and silhouette terms only, and say so in the history
+        w.update(depth=0.0, chamfer=0.0, normals=0.0, silhouette=max(w["silhouette"], 1.0))
+    if len(pts) > s.max_points:
+        keep = torch.randperm(len(pts), generator=torch.Generator().manual_seed(0))[: s.max_points]
+        pts = pts[keep]
+    landmarks = _as_landmarks(matches, template) if matches is not None and w["landmarks"] > 0 else None
+    anneal_steps = max(1.0, s.landmark_anneal * (s.iterations - 1))
+    switch = int(s.coarse_fraction * s.iterations)
+    sigma0, sigma1 = s.landmark_sigma
+    # The step from which the objective is fixed: losses before it are not compared.
+    fading = s.wide_until < 1.0 and any(
+        _SCHEDULE[k] == "fade" and w[k] > 0 and (k != "flow" or s.flow_every > 0) for k in w)
+    fixed_from = max(switch if 2 in levels else 0,
+                     int(anneal_steps) if landmarks is not None and sigma0 != sigma1 else 0,
+                     int(s.wide_until * s.iterations) if fading else 0)
+    return _Problem(levels, pts[None] if has_depth else None, landmarks, w, has_depth, switch, anneal_steps, fixed_from)
+
+
+class _Plateau:
+    """Keeps the best iterate once the objective is fixed, and says when to stop."""
+
+    def __init__(self, init: torch.Tensor, fixed_from: int, patience: int, min_improvement: float):
+        self.best, self.best_verts, self.since = float("inf"), init.clone(), 0
+        self.fixed_from, self.patience, self.min_improvement = fixed_from, patience, min_improvement
+
+    def update(self, it: int, value: float, verts: torch.Tensor) -> bool:
+        if it < self.fixed_from:
+            # No plateau stop (nor a best to keep) while the objective changes or before the fine level.
+            self.best, self.best_verts, self.since = float("inf"), verts.detach()[0].clone(), 0
+        elif value < self.best * (1.0 - self.min_improvement):
+            self.best, self.best_verts, self.since = value, verts.detach()[0].clone(), 0
+        else:
+            self.since += 1
+        return self.since >= self.patience
 
 
 def refine(
     obs: Observation,
     template: Template,
     init_vertices: torch.Tensor,
+    settings: RefineSettings | None = None,
     *,
-    weights: LossWeights | str = "default",
-    iterations: int = 300,
-    lr: float | None = None,
-    patience: int = 30,
-    min_improvement: float = 1e-4,
-    settings: SplatSettings = SplatSettings(),
-    max_points: int = 1500,
-    coarse_fraction: float = 0.0,
     matches=None,
-    landmark_sigma: tuple[float, float] = (0.25, 0.025),
-    landmark_anneal: float = 0.3,
-    rgb_sigma: float = 4.0,
-    flow_every: int = 0,
-    flow_sigma: float = 0.1,
-    wide_until: float = 1.0,
     progress: bool = False,
 ) -> RefineResult:
     """Refine ``init_vertices`` (V, 3) to explain ``obs``.
 
     Args:
-        weights: a :class:`LossWeights` or a preset name {'default', 'paper', 'wide'}.
-        iterations: cap on Adam steps.
-        lr: Adam step (default 0.005 of the template's shorter side).
-        patience, min_improvement: stop when the best loss has not improved by ``min_improvement``
-            (relative) for ``patience`` iterations, counted once the objective stops changing (the
-            landmark scale has fallen and the wide-reach terms have faded out): before that a
-            rise is the objective's, not the fit's. Counted from the first step, 4 of the first
-            200 `paper` samples stopped after 31 steps at 0.033 (0.010 when run to the cap).
-        coarse_fraction: share of the iterations run at half the image resolution first (0: none).
-            Off by default: on the first 4 ``paper`` test samples, 0.3 raised the error from
-            0.013-0.19 to 0.047-0.27 (fewer fine steps, and the coarse images blur the texture).
-        max_points: observed points kept for the Chamfer term (a fixed, seeded subset): the
-            nearest-neighbour search dominates an iteration's cost otherwise.
-        matches: texture matches (:class:`sft.geometry.correspondences.Matches`) for the ``landmarks`` term; those
-            without depth are left out. None: no landmark term.
-        landmark_sigma: the term's robust scale (in shorter sides) at the first iteration and from
-            ``landmark_anneal`` of the cap on, lowered geometrically in between (graduated
-            non-convexity: far-off starts feel every match, the end trusts only those that agree).
-            While it falls the loss falls with it, so the plateau stop waits for its end: 0.3 rather
-            than 1 let 3 of 8 `paper` samples stop early (180-255 steps) at the same errors.
-        rgb_sigma: window (Gaussian sigma, pixels) of the ``rgb_coarse`` term's colour averages.
-        flow_every: recompute the ``flow`` term's correspondences (:func:`sft.refine.flow.flow_matches`,
-            from the current estimate's render) every this many iterations; 0: no flow term.
-        flow_sigma: the flow term's Geman-McClure scale, in shorter sides.
-        wide_until: the ``rgb_coarse`` and ``flow`` terms' weights fall linearly to 0 at this share
-            of the cap (1: never): they widen the basin, and the end is the other terms' fit.
+        settings: :class:`RefineSettings` (its defaults when None).
+        matches: texture matches (:class:`sft.geometry.correspondences.Matches`) for the
+            ``landmarks`` term; those without depth are left out. None: no landmark term.
+        progress: show a progress bar.
+
+    Raises:
+        InputError: ``init_vertices`` of another shape than the template's, or an empty mask.
     """
     from tqdm import tqdm
 
-    from sft.pointcloud import observed_points
     from sft.refine.flow import flow_matches
 
-    weights = resolve_weights(weights)
-    init = torch.as_tensor(init_vertices, dtype=torch.float32)
-    if init.shape != template.verts.shape:
-        raise ValueError(f"init_vertices must have shape {tuple(template.verts.shape)}, got {tuple(init.shape)}")
-    if not obs.mask.any():
-        raise ValueError("the observation's mask is empty: there is nothing to refine against")
-    if not (len(landmark_sigma) == 2 and all(x > 0 for x in landmark_sigma)):
-        raise ValueError(f"landmark_sigma must be two positive scales (first, last), got {landmark_sigma!r}")
-    if not 0.0 < landmark_anneal <= 1.0:
-        raise ValueError(f"landmark_anneal must lie in (0, 1], got {landmark_anneal!r}")
-    if not (isinstance(flow_every, int) and flow_every >= 0):
-        raise ValueError(f"flow_every must be an integer >= 0 (0: no flow term), got {flow_every!r}")
-    if not 0.0 < wide_until <= 1.0:
-        raise ValueError(f"wide_until must lie in (0, 1], got {wide_until!r}")
-    if flow_sigma <= 0 or rgb_sigma <= 0:
-        raise ValueError(f"flow_sigma and rgb_sigma must be positive, got {flow_sigma!r}, {rgb_sigma!r}")
+    s = RefineSettings() if settings is None else settings
+    if not isinstance(s, RefineSettings):
+        raise InputError(f"settings must be a RefineSettings, got {type(s).__name__}")
+    init = _check_inputs(obs, template, init_vertices)
+    problem = _prepare(obs, template, s, matches)
+    w = problem.weights
     scale = template.shorter_side
-    lr = 0.005 * scale if lr is None else lr
-    levels = {1: (obs.camera, _images(obs, 1))}
-    if coarse_fraction > 0 and min(obs.height, obs.width) >= 32:
-        levels[2] = (_scaled_camera(obs.camera, 2), _images(obs, 2))
-    pts = observed_points(obs, normals=False).points
-    has_depth = len(pts) > 0
-    w = weights.to_dict()
-    if not has_depth:  # no depth: RGB and silhouette terms only, and say so in the history
-        w.update(depth=0.0, chamfer=0.0, normals=0.0, silhouette=max(w["silhouette"], 1.0))
-    if len(pts) > max_points:
-        keep = torch.randperm(len(pts), generator=torch.Generator().manual_seed(0))[:max_points]
-        pts = pts[keep]
-    observed = pts[None] if has_depth else None
-    landmarks = _as_landmarks(matches, template) if matches is not None and w["landmarks"] > 0 else None
-    flow = None
-    sigma0, sigma1 = landmark_sigma
-    anneal_steps = max(1.0, landmark_anneal * (iterations - 1))
+    lr = 0.005 * scale if s.lr is None else s.lr
+    sigma0, sigma1 = s.landmark_sigma
     bary = face_samples(1)  # one surface point per face (its centroid) for the Chamfer term
     texture = template.texture_tensor()
     edges, rest = template.edges, template.rest_edge_lengths
     verts = init.clone()[None].requires_grad_()
     opt = torch.optim.Adam([verts], lr=lr)
     # Cosine decay to a tenth of the step: large moves first, then settle into the details.
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, iterations), eta_min=0.1 * lr)
-    best, best_verts, since = float("inf"), init.clone(), 0
-    history = []
-    switch = int(coarse_fraction * iterations)
-    # The step from which the objective is fixed: losses before it are not compared.
-    wide_active = wide_until < 1.0 and (w["rgb_coarse"] > 0 or (w["flow"] > 0 and flow_every > 0))
-    fixed_from = max(switch if 2 in levels else 0, int(anneal_steps) if landmarks is not None and sigma0 != sigma1 else 0,
-                     int(wide_until * iterations) if wide_active else 0)
-    bar = tqdm(range(iterations), disable=not progress, unit="it")
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, s.iterations), eta_min=0.1 * lr)
+    plateau = _Plateau(init, problem.fixed_from, s.patience, s.min_improvement)
+    history, flow, stop = [], None, False
+    bar = tqdm(range(s.iterations), disable=not progress, unit="it")
     it = 0
     for it in bar:
         opt.zero_grad()
         # Coarse to fine: the first iterations at half resolution (wider basins, cheaper steps).
-        coarse = 2 in levels and it < switch
-        camera, images = levels[2] if coarse else levels[1]
-        # The wide-reach terms guide the first part only; the end is the default objective's fit
-        # (and once faded out they are not computed).
-        fade = max(0.0, 1.0 - it / max(1.0, wide_until * iterations)) if wide_until < 1.0 else 1.0
+        camera, images = problem.levels[2] if 2 in problem.levels and it < problem.switch else problem.levels[1]
+        # The faded terms guide the first part only; the end is the other terms' fit (and once
+        # faded out they are not computed).
+        fade = max(0.0, 1.0 - it / max(1.0, s.wide_until * s.iterations)) if s.wide_until < 1.0 else 1.0
         if fade == 0.0:
             flow = None
-        elif flow_every > 0 and w["flow"] > 0 and it % flow_every == 0:
+        elif s.flow_every > 0 and w["flow"] > 0 and it % s.flow_every == 0:
             flow = _as_landmarks(flow_matches(obs, template, verts.detach()[0]), template)
-        rendered = splat(verts, template.faces, camera, uvs=template.uvs, texture=texture, settings=settings)
+        rendered = splat(verts, template.faces, camera, uvs=template.uvs, texture=texture, settings=s.splat)
         surface = torch.einsum("sk,bfkc->bfsc", bary, verts[:, template.faces]).reshape(1, -1, 3)
-        terms = refinement_losses(verts, rendered, images, observed, surface, faces=template.faces, edges=edges,
-                                  rest_lengths=rest, scale=scale, landmarks=landmarks,
-                                  landmark_sigma=sigma0 * (sigma1 / sigma0) ** min(1.0, it / anneal_steps),
-                                  coarse_sigma=rgb_sigma if w["rgb_coarse"] > 0 and fade > 0 else None, flow=flow,
-                                  flow_sigma=flow_sigma)
-        total = sum(w[k] * (fade if k in _WIDE else 1.0) * v for k, v in terms.items())
+        inputs = TermInputs(verts, rendered, images, problem.observed, surface, template.faces, edges, rest, scale,
+                            landmarks=problem.landmarks,
+                            landmark_sigma=sigma0 * (sigma1 / sigma0) ** min(1.0, it / problem.anneal_steps),
+                            coarse_sigma=s.rgb_sigma, flow=flow, flow_sigma=s.flow_sigma)
+        factor = {k: fade if _SCHEDULE[k] == "fade" else 1.0 for k in w}
+        terms = evaluate_terms(inputs, {k: w[k] * factor[k] for k in w})
+        total = sum(w[k] * factor[k] * v for k, v in terms.items())
         total.backward()
         opt.step()
         sched.step()
         value = float(total.detach())
         history.append({"total": value, **{k: float(v.detach()) for k, v in terms.items()}})
-        if it < fixed_from:
-            # No plateau stop (nor a best to keep) while the objective changes or before the fine level.
-            best, best_verts, since = float("inf"), verts.detach()[0].clone(), 0
-        elif value < best * (1.0 - min_improvement):
-            best, best_verts, since = value, verts.detach()[0].clone(), 0
-        else:
-            since += 1
-            if since >= patience:
-                break
+        stop = plateau.update(it, value, verts)
+        if stop:
+            break
         bar.set_postfix(loss=f"{value:.4g}")
-    return RefineResult(vertices=best_verts, history=history, iterations=it + 1, converged=since >= patience,
-                        used_depth=has_depth)
+    return RefineResult(vertices=plateau.best_verts, history=history, iterations=it + 1, converged=stop,
+                        used_depth=problem.has_depth)
 
 
 def _as_landmarks(matches, template: Template) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -30,13 +30,14 @@ from kornia.geometry.camera.perspective import project_points
 
 from sft.camera import Camera
 from sft.render.shading import DEFAULT_AMBIENT, DEFAULT_LIGHT, lambert
+from sft.settings import Settings, check_int, check_positive, check_range
 from sft.texture import sample_texture
 
 __all__ = ["SplatOutput", "SplatSettings", "splat", "face_samples"]
 
 
 @dataclass(frozen=True)
-class SplatSettings:
+class SplatSettings(Settings):
     """Attributes: ``subdivision`` n (n^2 samples per face), ``sigma`` (px), ``radius`` (px, the
     taper's zero; at most 1.5 for the 3 x 3 window), ``tau`` (soft-z depth scale, template units)."""
 
@@ -44,6 +45,12 @@ class SplatSettings:
     sigma: float = 0.6
     radius: float = 1.5
     tau: float = 0.1
+
+    def _check(self) -> None:
+        check_int("splat.subdivision", self.subdivision, minimum=1)
+        check_positive("splat.sigma", self.sigma)
+        check_range("splat.radius", self.radius, 0.0, 1.5, lo_open=True)
+        check_positive("splat.tau", self.tau)
 
 
 @dataclass(frozen=True)
@@ -105,8 +112,6 @@ def splat(
         raise ValueError(f"faces must have shape (F, 3), got {tuple(faces.shape)}")
     if (uvs is None) != (texture is None):
         raise ValueError("uvs and texture must be given together")
-    if settings.radius > 1.5:
-        raise ValueError(f"radius must be <= 1.5 px (the 3 x 3 window), got {settings.radius}")
     b = verts.shape[0]
     if len(camera) not in (1, b):
         raise ValueError(f"need 1 or {b} cameras, got {len(camera)}")

@@ -151,7 +151,7 @@ def analyse_scene(
     texture_threshold: float = 0.6,
     seed: int = 0,
 ) -> Scene:
-    """Table plane, cloth mask and world frame of one registered RGB-D frame.
+    """Table plane, cloth mask and world frame of one registered RGB-D frame (steps 1-5 of the module notes).
 
     Args:
         rgb: (H, W, 3) uint8. depth: (H, W) metres, 0 = invalid. camera: the colour camera.
@@ -167,7 +167,6 @@ def analyse_scene(
     Raises:
         InputError: no valid depth, no table plane, no cloth found, several cloths in view.
     """
-    h, w = depth.shape
     valid = depth > 0
     if valid.sum() < 100:
         raise InputError(f"depth has only {int(valid.sum())} valid pixels; nothing to analyse")
@@ -181,20 +180,44 @@ def analyse_scene(
     tex_hist = texture_histogram(template)
     info: dict = {"median_depth_m": z_med, "plane": plane.tolist(), "table_fraction": float(near_table.sum() / valid.sum())}
 
-    # --- clusters above the table
-    seeds = np.zeros((h, w), bool)
-    avoid = np.zeros((h, w), bool)
+    clusters = _clusters_above(rgb, pts, above, above & sub, heights, tex_hist, eps=cluster_eps * z_med)
+    seeds, avoid = _cloth_seeds(clusters, texture_threshold, valid.shape)
+    info["clusters"] = [{k: v for k, v in c.items() if k != "mask"} for c in clusters]
+    mask = _grow_seeds(rgb, valid, near_table, valid & (heights < -3 * plane_distance * z_med), seeds, avoid, tex_hist,
+                       seed=seed)
+    mask, info["pieces"] = _one_cloth(mask, valid)
+    table_to_camera, evals = _table_frame(pts[mask & valid], plane)
+    fx = float(camera.intrinsics[0, 0, 0])
+    cell = max(1, int(round(0.01 * fx)))  # grid cells of about 1% of the depth: above the noise
+    area = visible_area(pts, mask & valid, stride=cell, max_edge=0.05 * z_med / cell)
+    info.update({"mask_pixels": int(mask.sum()), "footprint_extent_m": (2 * np.sqrt(np.maximum(evals, 0)) * np.sqrt(3)).tolist(),
+                 "visible_area_m2": area})
+    if metres_per_unit is not None:
+        info["template_area_m2"] = _check_scale(area, template, metres_per_unit)
+    return Scene(plane=plane, world_to_camera=table_to_camera, mask=mask, heights=heights, visible_area=area, info=info)
+
+
+def _clusters_above(rgb: np.ndarray, pts: np.ndarray, above: np.ndarray, cand: np.ndarray, heights: np.ndarray,
+                    tex_hist: np.ndarray, *, eps: float) -> list[dict]:
+    """Step 2: the clusters of the points above the table.
+
+    DBSCAN (radius ``eps`` metres, 8 points) clusters the (H, W, 3) camera points ``pts`` at the
+    ``cand`` pixels (the grid-sampled ``above`` ones; fewer than 10: no clusters); every ``above``
+    pixel then takes the label of its nearest clustered point within ``eps``. Returns one dict per
+    cluster of at least ``max(30, 0.1 % of the image)`` pixels: ``mask`` (H, W) bool, ``pixels``,
+    ``texture_distance`` (:func:`texture_similarity` to ``tex_hist``) and ``max_height`` (metres).
+    """
+    h, w = above.shape
     clusters = []
-    cand = above & sub
     if cand.sum() >= 10:
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[cand]))
-        labels = np.asarray(pcd.cluster_dbscan(eps=cluster_eps * z_med, min_points=8))
+        labels = np.asarray(pcd.cluster_dbscan(eps=eps, min_points=8))
         if labels.max() >= 0:
             from scipy.spatial import cKDTree
 
             keep = labels >= 0
             tree = cKDTree(pts[cand][keep])
-            dist, idx = tree.query(pts[above], distance_upper_bound=cluster_eps * z_med)
+            dist, idx = tree.query(pts[above], distance_upper_bound=eps)
             full = np.full(int(above.sum()), -1)
             hit = np.isfinite(dist)
             full[hit] = labels[keep][idx[hit]]
@@ -207,21 +230,44 @@ def analyse_scene(
                     continue
                 clusters.append({"mask": m, "pixels": int(m.sum()), "texture_distance": texture_similarity(rgb, m, tex_hist),
                                  "max_height": float(heights[m].max())})
+    return clusters
+
+
+def _cloth_seeds(clusters: list[dict], texture_threshold: float, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Step 2: each cluster marked ``cloth`` (True or False, in place) by its texture distance;
+    returns the (H, W) bool pixels of the cloth clusters (seeds) and of the others (to avoid).
+
+    A cluster is cloth when its distance is at most ``min(0.9, max(texture_threshold, best + 0.15))``,
+    ``best`` the smallest distance of all: small pieces of cloth have noisy histograms, so those
+    close to the best match are accepted too, but never one whose colours share almost nothing
+    with the texture.
+    """
+    seeds = np.zeros(shape, bool)
+    avoid = np.zeros(shape, bool)
     if clusters:
         best = min(c["texture_distance"] for c in clusters)
         for c in clusters:
-            # Small pieces of cloth have noisy histograms: accept those close to the best match too,
-            # but never one whose colours share almost nothing with the texture.
             c["cloth"] = c["texture_distance"] <= min(0.9, max(texture_threshold, best + 0.15))
             (seeds if c["cloth"] else avoid)[c["mask"]] = True
-    info["clusters"] = [{k: v for k, v in c.items() if k != "mask"} for c in clusters]
+    return seeds, avoid
 
-    # --- grow the seeds with GrabCut (colour models of cloth and table), near the table only
+
+def _grow_seeds(rgb: np.ndarray, valid: np.ndarray, near_table: np.ndarray, below: np.ndarray, seeds: np.ndarray,
+                avoid: np.ndarray, tex_hist: np.ndarray, *, seed: int = 0) -> np.ndarray:
+    """Step 3: the (H, W) bool cloth mask, GrabCut (4 iterations, colour models of cloth and table)
+    grown from the ``seeds`` (sure cloth), ``avoid`` and ``below`` the table (sure background),
+    and the pixels ``near_table`` whose colours are at least twice as likely on the cloth
+    (:func:`colour_likelihood`; probably cloth), then opened by a 5 x 5 ellipse.
+
+    Raises:
+        InputError: no cloth pixel to start from, or no background pixel.
+    """
+    h, w = valid.shape
     gc = np.full((h, w), cv2.GC_PR_BGD, np.uint8)
-    gc[near_table & (colour_likelihood(rgb, tex_hist, valid) > np.log(2.0))] = cv2.GC_PR_FGD  # twice as likely on cloth
+    gc[near_table & (colour_likelihood(rgb, tex_hist, valid) > np.log(2.0))] = cv2.GC_PR_FGD
     gc[seeds] = cv2.GC_FGD
     gc[avoid] = cv2.GC_BGD
-    gc[valid & (heights < -3 * plane_distance * z_med)] = cv2.GC_BGD  # below the table: not on it
+    gc[below] = cv2.GC_BGD  # below the table: not on it
     if not (gc == cv2.GC_FGD).any() and not (gc == cv2.GC_PR_FGD).any():
         raise InputError("no cloth found: nothing stands above the table plane and no pixel has the template's colours")
     if (gc == cv2.GC_FGD).sum() + (gc == cv2.GC_PR_FGD).sum() > 0.9 * h * w:
@@ -233,16 +279,24 @@ def analyse_scene(
     cv2.grabCut(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), gc, None, bgd, fgd, 4, cv2.GC_INIT_WITH_MASK)
     mask = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
-    mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, kernel).astype(bool)
+    return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, kernel).astype(bool)
 
-    # --- one cloth: the largest piece, unless another of comparable size competes
+
+def _one_cloth(mask: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, list[int]]:
+    """Step 3: the largest 8-connected piece of the (H, W) bool ``mask``, and the pixel counts of
+    the five largest pieces.
+
+    Raises:
+        InputError: an empty mask; another piece of at least 0.3 times the largest's size (several
+            cloths); a piece covering the whole image; fewer than 50 of its pixels with depth.
+    """
     count, labels_cc, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
     if count <= 1:
         raise InputError("no cloth found: the segmentation came out empty")
     areas = stats[1:, cv2.CC_STAT_AREA]
     order = np.argsort(-areas)
     big = [int(i) + 1 for i in order if areas[i] >= 0.3 * areas[order[0]]]
-    info["pieces"] = [int(a) for a in areas[order[:5]]]
+    pieces = [int(a) for a in areas[order[:5]]]
     if len(big) > 1:
         raise InputError(f"several cloths in view: {len(big)} separate pieces of {', '.join(str(int(areas[i - 1])) for i in big)} "
                          "pixels; crop the images to one cloth")
@@ -251,9 +305,17 @@ def analyse_scene(
         raise InputError("the cloth mask covers the whole image")
     if (mask & valid).sum() < 50:
         raise InputError("no cloth found: the cloth mask holds fewer than 50 pixels with depth")
+    return mask, pieces
 
-    # --- the world frame: z up from the table, y along the footprint's longer axis
-    cloth_pts = pts[mask & valid]
+
+def _table_frame(cloth_pts: np.ndarray, plane: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Step 4: the (4, 4) table frame -> camera transform and the (2,) variances of the footprint
+    along its axes (ascending).
+
+    z is the plane's normal (towards the camera), the origin is the (N, 3) cloth points' centroid
+    dropped onto the plane, y the longer axis of their footprint on the plane (the larger
+    eigenvector of its covariance), x = y x z, its sign chosen so that x points along the camera's x.
+    """
     n = plane[:3]
     centroid = cloth_pts.mean(0)
     origin = centroid - (centroid @ n + plane[3]) * n
@@ -270,19 +332,21 @@ def analyse_scene(
         x_axis, y_axis = -x_axis, -y_axis
     table_to_camera = np.eye(4)
     table_to_camera[:3, 0], table_to_camera[:3, 1], table_to_camera[:3, 2], table_to_camera[:3, 3] = x_axis, y_axis, n, origin
-    fx = float(camera.intrinsics[0, 0, 0])
-    cell = max(1, int(round(0.01 * fx)))  # grid cells of about 1% of the depth: above the noise
-    area = visible_area(pts, mask & valid, stride=cell, max_edge=0.05 * z_med / cell)
-    info.update({"mask_pixels": int(mask.sum()), "footprint_extent_m": (2 * np.sqrt(np.maximum(evals, 0)) * np.sqrt(3)).tolist(),
-                 "visible_area_m2": area})
-    if metres_per_unit is not None:
-        t_area = template_area(template) * metres_per_unit**2
-        info["template_area_m2"] = t_area
-        if not 0.05 * t_area <= area <= 2.0 * t_area:
-            raise InputError(f"the cloth in view has {area:.4g} m^2 of visible surface but the template covers {t_area:.4g} m^2 "
-                             f"at {metres_per_unit:g} m per unit: give a template of the cloth's size (`sft template grid`), "
-                             "its scale (--scale), or --fit-scale")
-    return Scene(plane=plane, world_to_camera=table_to_camera, mask=mask, heights=heights, visible_area=area, info=info)
+    return table_to_camera, evals
+
+
+def _check_scale(area: float, template: Template, metres_per_unit: float) -> float:
+    """Step 5: the template's area in square metres at ``metres_per_unit``.
+
+    Raises:
+        InputError: the visible ``area`` (square metres) is below 0.05 or above 2 times it.
+    """
+    t_area = template_area(template) * metres_per_unit**2
+    if not 0.05 * t_area <= area <= 2.0 * t_area:
+        raise InputError(f"the cloth in view has {area:.4g} m^2 of visible surface but the template covers {t_area:.4g} m^2 "
+                         f"at {metres_per_unit:g} m per unit: give a template of the cloth's size (`sft template grid`), "
+                         "its scale (--scale), or --fit-scale")
+    return t_area
 
 
 def template_area(template: Template) -> float:

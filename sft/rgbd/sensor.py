@@ -13,21 +13,10 @@ The scene (template units, z up, the table top at z = 0):
 Everything is ray cast exactly (Open3D ``RaycastingScene``, one ray per pixel centre with camera-frame
 direction ``K^-1 [x, y, 1]^T``, so the hit distance is the z-depth, as in
 :mod:`sft.render.raycast`), then scaled to metres by ``metres_per_unit``; the camera's translation
-scales likewise and the intrinsics are unchanged. The sensor then degrades the exact z-depth ``z``
-(metres), each effect drawn from its own stream of one seed:
-
-1. flying pixels: a pixel whose 4-neighbour lies across a depth jump larger than
-   ``10 z / f`` (a surface steeper than about 84 degrees to the ray; ``f`` the mean focal length in
-   pixels) takes, with probability ``flying_pixels``, the depth ``z + u (z_n - z)``, ``u ~ U(0, 1)``,
-   ``z_n`` the neighbour across the largest jump;
-2. noise: ``z += N(0, (noise_at_1m z^2)^2)``, the quadratic growth of structured-light and stereo
-   sensors (depth from disparity: ``dz = z^2 / (f b) d(disparity)``);
-3. holes where ``|cos|`` of the angle between the surface normal and the viewing ray is below
-   ``grazing_cos``, and beyond ``max_range``;
-4. quantization: the stored value is ``round(z * depth_scale)`` (uint16, 0 = invalid);
-5. blob-shaped dropouts when ``missing > 0``: a white-noise image blurred by a Gaussian of about 2 %
-   of the image size, and the ``round(missing * n)`` valid pixels where it is lowest dropped, so the
-   holes are blobs and cover that fraction of the ``n`` valid pixels.
+scales likewise and the intrinsics are unchanged. The sensor then degrades the exact z-depth
+(:mod:`sft.rgbd.sensor_noise`: flying pixels at depth edges, noise growing as ``z^2``, holes at
+grazing angles and beyond the range, quantization, blob-shaped dropouts), each effect drawn from
+its own stream of one seed.
 
 Colour is Lambert shading (:func:`sft.render.shading.lambert`, as in the exact renderer) of the
 texture, the wood or the box colour, a dim grey where nothing is hit, plus Gaussian noise of
@@ -43,10 +32,9 @@ import math
 import numbers
 import os
 import warnings
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
@@ -56,6 +44,7 @@ from sft.errors import InputError
 from sft.io import atomic_write_image, atomic_write_json
 from sft.render.raycast import camera_rays, facing_normals, hit_uvs
 from sft.render.shading import DEFAULT_AMBIENT, DEFAULT_LIGHT, lambert
+from sft.rgbd.sensor_noise import SensorModel, degrade_depth
 from sft.template import Template
 from sft.texture import sample_texture
 
@@ -70,57 +59,7 @@ _DISTRACTOR_SIZE = (0.8, 0.8, 1.0)  # units
 _DISTRACTOR_RGB = (0.80, 0.16, 0.10)
 _BACKGROUND_RGB = (0.18, 0.18, 0.20)
 _WOOD_RGB = (0.62, 0.45, 0.28)
-_EDGE_JUMP_PX = 10.0  # depth jump, in units of z / f, that makes a depth edge
-_BLOB_SIGMA = 0.02  # of the larger image side
 _CANDIDATES = 256  # distractor positions tried
-
-
-@dataclass(frozen=True)
-class SensorModel:
-    """How the simulated sensor degrades the exact images (see the module docstring for the model).
-
-    Attributes:
-        depth_scale: depth PNG value per metre (1000: millimetres), > 0.
-        noise_at_1m: depth noise std in metres at 1 m, >= 0; the std grows as ``z^2``.
-        grazing_cos: holes where ``|cos|`` of the normal-to-ray angle is below this, in [0, 1).
-        flying_pixels: probability that a depth-edge pixel gets a mixed depth, in [0, 1].
-        missing: extra fraction of the valid pixels dropped in blobs, in [0, 1).
-        max_range: metres, > 0; farther pixels are 0. ``max_range * depth_scale`` must fit 16 bits.
-        rgb_noise: colour noise std in 8-bit levels, >= 0.
-    """
-
-    depth_scale: float = 1000.0
-    noise_at_1m: float = 0.002
-    grazing_cos: float = 0.15
-    flying_pixels: float = 0.5
-    missing: float = 0.0
-    max_range: float = 4.0
-    rgb_noise: float = 2.0
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Real):
-                raise TypeError(f"SensorModel.{f.name} must be a real number, got {type(value).__name__}")
-            if not math.isfinite(value):
-                raise ValueError(f"SensorModel.{f.name} must be finite, got {value}")
-        checks = (
-            ("depth_scale", self.depth_scale > 0, "> 0"),
-            ("noise_at_1m", self.noise_at_1m >= 0, ">= 0"),
-            ("grazing_cos", 0 <= self.grazing_cos < 1, "in [0, 1)"),
-            ("flying_pixels", 0 <= self.flying_pixels <= 1, "in [0, 1]"),
-            ("missing", 0 <= self.missing < 1, "in [0, 1)"),
-            ("max_range", self.max_range > 0, "> 0"),
-            ("rgb_noise", self.rgb_noise >= 0, ">= 0"),
-        )
-        for name, ok, expected in checks:
-            if not ok:
-                raise ValueError(f"SensorModel.{name} must be {expected}, got {getattr(self, name)}")
-        if self.max_range * self.depth_scale > 65535:
-            raise ValueError(
-                f"max_range * depth_scale must fit a 16-bit PNG (<= 65535), got "
-                f"{self.max_range} m x {self.depth_scale} = {self.max_range * self.depth_scale:g}"
-            )
 
 
 @dataclass(frozen=True)
@@ -195,6 +134,67 @@ def render_sensor_view(
     Returns:
         :class:`SensorView`, in metres.
     """
+    verts_np = _check_inputs(template, verts, camera, sensor, seed)
+    mpu = _positive(metres_per_unit, "metres_per_unit")
+    lo, hi = verts_np.min(0), verts_np.max(0)
+    centre = 0.5 * (lo[:2] + hi[:2])
+    if table_size is None:
+        side = _TABLE_FACTOR * float(max(hi[0] - lo[0], hi[1] - lo[1], template.shorter_side))
+        table_size = (side, side)
+    table_size = _sizes(table_size, 2, "table_size")
+    box_size = _sizes(_DISTRACTOR_SIZE if distractor_size is None else distractor_size, 3, "distractor_size")
+    if distractor_position is not None:
+        distractor_position = _finite(distractor_position, 2, "distractor_position")
+
+    seeds = np.random.SeedSequence(int(seed)).spawn(5)
+    rng_layout, rng_flying, rng_noise, rng_missing, rng_rgb = (np.random.default_rng(s) for s in seeds)
+    k = camera.intrinsics[0].double().numpy()
+    w2c = camera.world_to_camera[0].double().numpy()
+    h, w = camera.height, camera.width
+
+    # ---------------------------------------------------------------- the scene, in template units
+    box = None
+    if distractor:
+        z0 = -_TABLE_DEPTH if table else 0.0
+        if distractor_position is None:
+            distractor_position = _place_distractor(rng_layout, lo, hi, centre, table_size, box_size, z0, k, w2c, w, h)
+        box = _box_bounds(distractor_position, box_size, z0)
+    scene, ids = _scene(verts_np, template.faces, table=(centre, table_size) if table else None, box=box)
+
+    # ---------------------------------------------------------------- exact images
+    hits = _cast(scene, ids, camera, w2c)
+    rgb = _colour(template, hits, (h, w), rgb_noise=sensor.rgb_noise, rng=rng_rgb)
+
+    # ---------------------------------------------------------------- the sensor's depth
+    z = np.where(hits.hit, hits.t * mpu, 0.0).reshape(h, w)
+    depth = degrade_depth(z, hits.hit.reshape(h, w), hits.cos.reshape(h, w), focal=0.5 * (k[0, 0] + k[1, 1]),
+                          sensor=sensor, rng_flying=rng_flying, rng_noise=rng_noise, rng_missing=rng_missing)
+
+    w2c_m = w2c.copy()
+    w2c_m[:3, 3] *= mpu
+    labels = hits.labels.reshape(h, w)
+    return SensorView(
+        rgb=rgb,
+        depth=depth,
+        intrinsics=k.copy(),
+        world_to_camera=w2c_m,
+        cloth_mask=labels == LABELS["cloth"],
+        depth_scale=float(sensor.depth_scale),
+        labels=labels,
+        cloth_verts=verts_np * mpu,
+        metres_per_unit=mpu,
+        distractor_box=None if box is None else box * mpu,
+    )
+
+
+def _check_inputs(template, verts, camera, sensor, seed) -> np.ndarray:
+    """The (V, 3) float64 vertices, after checking every argument of :func:`render_sensor_view`
+    but the sizes.
+
+    Raises:
+        TypeError: an argument of the wrong type. ValueError: a batch of cameras, a negative or
+            non-integer seed, vertices of another shape than (V, 3) or not finite.
+    """
     if not isinstance(template, Template):
         raise TypeError(f"template must be an sft.Template, got {type(template).__name__}")
     if not isinstance(camera, Camera):
@@ -215,43 +215,51 @@ def render_sensor_view(
         raise ValueError(f"verts must have shape ({template.num_verts}, 3) like the template, got {verts_np.shape}")
     if not np.isfinite(verts_np).all():
         raise ValueError("verts must be finite")
-    mpu = _positive(metres_per_unit, "metres_per_unit")
-    lo, hi = verts_np.min(0), verts_np.max(0)
-    centre = 0.5 * (lo[:2] + hi[:2])
-    if table_size is None:
-        side = _TABLE_FACTOR * float(max(hi[0] - lo[0], hi[1] - lo[1], template.shorter_side))
-        table_size = (side, side)
-    table_size = _sizes(table_size, 2, "table_size")
-    box_size = _sizes(_DISTRACTOR_SIZE if distractor_size is None else distractor_size, 3, "distractor_size")
-    if distractor_position is not None:
-        distractor_position = _finite(distractor_position, 2, "distractor_position")
+    return verts_np
 
-    seeds = np.random.SeedSequence(int(seed)).spawn(5)
-    rng_layout, rng_flying, rng_noise, rng_missing, rng_rgb = (np.random.default_rng(s) for s in seeds)
-    k = camera.intrinsics[0].double().numpy()
-    w2c = camera.world_to_camera[0].double().numpy()
-    h, w = camera.height, camera.width
 
-    # ---------------------------------------------------------------- the scene, in template units
+def _scene(verts: np.ndarray, faces: torch.Tensor, *, table=None, box: np.ndarray | None = None):
+    """The Open3D ``RaycastingScene`` of the cloth (``verts`` (V, 3), ``faces`` (F, 3)), the table
+    (``table``: its (2,) centre and (2,) size, at ``z = -1e-3``) and the ``box`` (2, 3) min and max
+    corners; returns it with ``{geometry id: LABELS value}``."""
     scene = o3d.t.geometry.RaycastingScene()
-    faces = template.faces.cpu().numpy().astype(np.uint32)
-    ids = {scene.add_triangles(_o3d(verts_np, np.float32), _o3d(faces, np.uint32)): LABELS["cloth"]}
-    if table:
-        tv, tf = _rectangle(centre, table_size, -_TABLE_DEPTH)
+    ids = {scene.add_triangles(_o3d(verts, np.float32), _o3d(faces.cpu().numpy().astype(np.uint32), np.uint32)): LABELS["cloth"]}
+    if table is not None:
+        tv, tf = _rectangle(table[0], table[1], -_TABLE_DEPTH)
         ids[scene.add_triangles(_o3d(tv, np.float32), _o3d(tf, np.uint32))] = LABELS["table"]
-    box = None
-    if distractor:
-        z0 = -_TABLE_DEPTH if table else 0.0
-        if distractor_position is None:
-            distractor_position = _place_distractor(rng_layout, lo, hi, centre, table_size, box_size, z0, k, w2c, w, h)
-        box = np.stack([
-            [distractor_position[0] - box_size[0] / 2, distractor_position[1] - box_size[1] / 2, z0],
-            [distractor_position[0] + box_size[0] / 2, distractor_position[1] + box_size[1] / 2, z0 + box_size[2]],
-        ])
+    if box is not None:
         bv, bf = _box(box)
         ids[scene.add_triangles(_o3d(bv, np.float32), _o3d(bf, np.uint32))] = LABELS["distractor"]
+    return scene, ids
 
-    # ---------------------------------------------------------------- exact images
+
+@dataclass(frozen=True)
+class _Hits:
+    """What each pixel's ray (N = H W, row-major) hits first.
+
+    Attributes:
+        t: (N,) float64 hit distance along the ray, the z-depth in template units (inf: a miss).
+        hit: (N,) bool, ``t`` finite.
+        labels: (N,) uint8 :data:`LABELS` of the geometry hit.
+        primitive_ids: (N,) triangle index within that geometry. primitive_uvs: (N, 2) barycentrics.
+        normals: (N, 3) camera-frame normals turned towards the camera (0 for a miss).
+        cos: (N,) ``|cos|`` of the angle between the normal and the ray.
+        points: (N, 3) world hit points, template units (the camera centre for a miss).
+    """
+
+    t: np.ndarray
+    hit: np.ndarray
+    labels: np.ndarray
+    primitive_ids: np.ndarray
+    primitive_uvs: np.ndarray
+    normals: np.ndarray
+    cos: np.ndarray
+    points: np.ndarray
+
+
+def _cast(scene, ids: dict, camera: Camera, w2c: np.ndarray) -> _Hits:
+    """Cast one ray per pixel centre of ``camera`` (its (4, 4) ``w2c``) into ``scene``."""
+    h, w = camera.height, camera.width
     rays, d_cam, rot = camera_rays(camera, 0)
     eye = -(rot.T @ w2c[:3, 3])
     hit = scene.cast_rays(_o3d(rays, np.float32))
@@ -263,52 +271,32 @@ def render_sensor_view(
         labels[hit_any & (gid == geometry)] = label
     n_cam = facing_normals(hit, d_cam, rot)
     cos = np.abs(np.einsum("ij,ij->i", n_cam, d_cam)) / np.linalg.norm(d_cam, axis=1)
+    points = eye + np.where(hit_any, t, 0.0)[:, None] * (d_cam @ rot)
+    return _Hits(t=t, hit=hit_any, labels=labels, primitive_ids=hit["primitive_ids"].numpy(),
+                 primitive_uvs=hit["primitive_uvs"].numpy(), normals=n_cam, cos=cos, points=points)
 
+
+def _colour(template: Template, hits: _Hits, shape: tuple[int, int], *, rgb_noise: float, rng: np.random.Generator) -> np.ndarray:
+    """(H, W, 3) uint8 colour: the albedo (the texture at the cloth's hit UVs, the wood grain, the
+    box's red; a dim grey where nothing is hit) Lambert-shaded where a ray hits, plus Gaussian noise
+    of ``rgb_noise`` 8-bit levels drawn from ``rng``."""
+    h, w = shape
     albedo = np.broadcast_to(np.array(_BACKGROUND_RGB), (h * w, 3)).copy()
-    cloth = labels == LABELS["cloth"]
+    cloth = hits.labels == LABELS["cloth"]
     if cloth.any():
-        bary = hit["primitive_uvs"].numpy().astype(np.float64)[cloth]
-        tri = faces[hit["primitive_ids"].numpy()[cloth].astype(np.int64)].astype(np.int64)
+        bary = hits.primitive_uvs.astype(np.float64)[cloth]
+        faces = template.faces.cpu().numpy().astype(np.uint32)
+        tri = faces[hits.primitive_ids[cloth].astype(np.int64)].astype(np.int64)
         uv_hit = hit_uvs(bary, tri, template.uvs.double().numpy())
         albedo[cloth] = sample_texture(template.texture_tensor(), torch.from_numpy(uv_hit).float()[None])[0].double().numpy()
-    points = eye + np.where(hit_any, t, 0.0)[:, None] * (d_cam @ rot)  # world hit points, units
-    on_table = labels == LABELS["table"]
-    albedo[on_table] = _wood(points[on_table, 0], points[on_table, 1], template.shorter_side)
-    albedo[labels == LABELS["distractor"]] = _DISTRACTOR_RGB
-    shaded = lambert(torch.from_numpy(albedo), torch.from_numpy(n_cam), light=DEFAULT_LIGHT, ambient=DEFAULT_AMBIENT).numpy()
-    rgb = np.where(hit_any[:, None], shaded, albedo).reshape(h, w, 3) * 255.0
-    if sensor.rgb_noise > 0:
-        rgb = rgb + rng_rgb.normal(0.0, sensor.rgb_noise, rgb.shape)
-    rgb = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
-
-    # ---------------------------------------------------------------- the sensor's depth
-    z = np.where(hit_any, t * mpu, 0.0).reshape(h, w)
-    valid = hit_any.reshape(h, w)
-    if sensor.flying_pixels > 0:
-        z = _flying_pixels(z, valid, 0.5 * (k[0, 0] + k[1, 1]), sensor.flying_pixels, rng_flying)
-    if sensor.noise_at_1m > 0:
-        z = z + rng_noise.standard_normal(z.shape) * (sensor.noise_at_1m * z**2)
-    valid &= (cos.reshape(h, w) >= sensor.grazing_cos) & (z <= sensor.max_range) & (z > 0)
-    depth = np.where(valid, np.round(z * sensor.depth_scale), 0.0)
-    depth = np.clip(depth, 0, 65535).astype(np.uint16)
-    if sensor.missing > 0:
-        depth = _drop_blobs(depth, sensor.missing, rng_missing)
-
-    w2c_m = w2c.copy()
-    w2c_m[:3, 3] *= mpu
-    labels = labels.reshape(h, w)
-    return SensorView(
-        rgb=rgb,
-        depth=depth,
-        intrinsics=k.copy(),
-        world_to_camera=w2c_m,
-        cloth_mask=labels == LABELS["cloth"],
-        depth_scale=float(sensor.depth_scale),
-        labels=labels,
-        cloth_verts=verts_np * mpu,
-        metres_per_unit=mpu,
-        distractor_box=None if box is None else box * mpu,
-    )
+    on_table = hits.labels == LABELS["table"]
+    albedo[on_table] = _wood(hits.points[on_table, 0], hits.points[on_table, 1], template.shorter_side)
+    albedo[hits.labels == LABELS["distractor"]] = _DISTRACTOR_RGB
+    shaded = lambert(torch.from_numpy(albedo), torch.from_numpy(hits.normals), light=DEFAULT_LIGHT, ambient=DEFAULT_AMBIENT).numpy()
+    rgb = np.where(hits.hit[:, None], shaded, albedo).reshape(h, w, 3) * 255.0
+    if rgb_noise > 0:
+        rgb = rgb + rng.normal(0.0, rgb_noise, rgb.shape)
+    return np.clip(np.round(rgb), 0, 255).astype(np.uint8)
 
 
 def save_sensor_view(view: SensorView, folder: str | os.PathLike, *, overwrite: bool = False) -> Path:
@@ -390,6 +378,15 @@ def _rectangle(centre: np.ndarray, size: np.ndarray, z: float) -> tuple[np.ndarr
     return verts, np.array([[0, 1, 2], [0, 2, 3]])
 
 
+def _box_bounds(position: np.ndarray, size: np.ndarray, z0: float) -> np.ndarray:
+    """(2, 3) min and max corners of the box of ``size`` (3,) standing at ``z0`` on the footprint
+    centred at ``position`` (2,)."""
+    return np.stack([
+        [position[0] - size[0] / 2, position[1] - size[1] / 2, z0],
+        [position[0] + size[0] / 2, position[1] + size[1] / 2, z0 + size[2]],
+    ])
+
+
 def _box(bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The 8 corners and 12 outward triangles of the axis-aligned box ``bounds`` (2, 3)."""
     idx = np.array([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)])  # corner i: bit 0 x, bit 1 y, bit 2 z
@@ -455,37 +452,3 @@ def _wood(x: np.ndarray, y: np.ndarray, length: float) -> np.ndarray:
     grain = 0.5 + 0.5 * np.sin(2.0 * np.pi * phase)
     shade = 0.82 + 0.18 * grain**3
     return np.asarray(_WOOD_RGB)[None] * shade[:, None]
-
-
-def _flying_pixels(z: np.ndarray, valid: np.ndarray, focal: float, prob: float, rng) -> np.ndarray:
-    """Mix depths across depth edges (see the module docstring); ``z`` (H, W) metres."""
-    h, w = z.shape
-    best = np.zeros_like(z)  # signed jump to the neighbour across the largest edge
-    pad_z = np.pad(z, 1)
-    pad_v = np.pad(valid, 1)
-    for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-        zn = pad_z[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
-        vn = pad_v[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
-        jump = np.where(valid & vn, zn - z, 0.0)
-        edge = np.abs(jump) > _EDGE_JUMP_PX * z / focal
-        best = np.where(edge & (np.abs(jump) > np.abs(best)), jump, best)
-    edge = best != 0
-    draw = rng.random(z.shape)
-    mix = rng.random(z.shape)
-    chosen = edge & (draw < prob)
-    return np.where(chosen, z + mix * best, z)
-
-
-def _drop_blobs(depth: np.ndarray, fraction: float, rng) -> np.ndarray:
-    """Drop ``round(fraction * n)`` of the n valid pixels, where a smooth random field is lowest."""
-    valid = depth > 0
-    n_drop = round(fraction * int(valid.sum()))
-    if n_drop == 0:
-        return depth
-    sigma = max(1.0, _BLOB_SIGMA * max(depth.shape))
-    field = cv2.GaussianBlur(rng.standard_normal(depth.shape).astype(np.float32), (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
-    idx = np.flatnonzero(valid)
-    drop = idx[np.argsort(field.ravel()[idx], kind="stable")[:n_drop]]
-    out = depth.copy()
-    out.reshape(-1)[drop] = 0
-    return out

@@ -76,7 +76,7 @@ def test_monocular_mode_without_depth(template, camera, observe):
     # residuals outweigh the tautness more: 0.128 on this flat sheet, 0.068 with grey matches;
     # on 10 `paper` samples without depth 0.55 against 0.66 (stop 15).
     assert float((result.vertices - template.verts).norm(dim=-1).mean()) < 0.15
-    refused = sft.fit(obs, template, method="convex-sft", mode="rgbd")
+    refused = sft.fit(obs, template, method="convex-sft", settings={"mode": "rgbd"})
     assert not refused and "depth" in refused.message
 
 
@@ -89,7 +89,7 @@ def test_fails_on_a_plain_texture(camera, observe):
 
 def test_bad_mode(template, camera, observe):
     with pytest.raises(ValueError, match="mode must be one of"):
-        sft.fit(observe(template, template.verts, camera), template, method="convex-sft", mode="stereo")
+        sft.fit(observe(template, template.verts, camera), template, method="convex-sft", settings={"mode": "stereo"})
 
 
 def test_solver_failure_is_reported(template, camera, monkeypatch, observe):

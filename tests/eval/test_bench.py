@@ -7,6 +7,7 @@ import torch
 from click.testing import CliRunner
 
 import sft
+from sft.classical.settings import TemplateSettings
 from sft.data import generate_split
 from sft.errors import InputError
 from sft.result import FitResult
@@ -14,8 +15,8 @@ from sft.eval.bench import read_records, run_bench
 from sft_cli.main import cli
 
 
-@sft.register_method("_test_flaky")
-def _flaky(obs, template):
+@sft.register_method("_test_flaky", settings=TemplateSettings)
+def _flaky(obs, template, settings):
     if float(obs.depth.max()) > 0 and int(obs.mask.sum()) % 2 == 0:
         raise RuntimeError("boom on even masks")
     return FitResult(vertices=template.verts.clone(), method="_test_flaky")

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -12,9 +13,21 @@ import sft
 from sft.data import load_split
 from sft.errors import InputError
 from sft.learned.checkpoint import load_checkpoint, load_model, save_checkpoint
-from sft.learned.losses import DISPLACEMENT_ONLY
+from sft.learned.losses import DISPLACEMENT_ONLY, DeformLossWeights
 from sft.learned.model import DeformNet, DeformNetConfig
-from sft.training.train import train_deformnet
+from sft.training.train import (
+    TrainConfig,
+    _datasets,
+    _evaluate,
+    _hold_out,
+    _load_splits,
+    _loader,
+    _optimizer,
+    _predict,
+    _save_epoch,
+    _train_epoch,
+    train_deformnet,
+)
 
 
 def _rest_error(split):
@@ -22,8 +35,8 @@ def _rest_error(split):
 
 
 def test_learns_a_handful_of_samples(tiny_split, tmp_path):
-    result = train_deformnet(tiny_split, tmp_path, epochs=40, batch_size=6, lr=3e-3, weights=DISPLACEMENT_ONLY,
-                             val_fraction=0.0, val_data=tiny_split, progress=False)
+    config = TrainConfig(epochs=40, batch_size=6, lr=3e-3, weights=DISPLACEMENT_ONLY, val_fraction=0.0)
+    result = train_deformnet(tiny_split, tmp_path, config, val_data=tiny_split, progress=False)
     final = result["history"][-1]["val_vertex_error"]
     assert final < 0.6 * _rest_error(load_split(tiny_split))
     assert (tmp_path / "best.pt").is_file() and (tmp_path / "loss_curve.png").is_file()
@@ -32,18 +45,23 @@ def test_learns_a_handful_of_samples(tiny_split, tmp_path):
 
 @pytest.mark.slow
 def test_overfits_a_handful_of_samples(tiny_split, tmp_path):
-    # 300 steps on the same 6 pairs (about 0.06 after 150, 0.064 after 300 here: 17% of the rest error)
-    result = train_deformnet(tiny_split, tmp_path, epochs=300, batch_size=6, lr=1e-3, weights=DISPLACEMENT_ONLY,
-                             val_fraction=0.0, val_data=tiny_split, progress=False)
+    # 300 steps on the same 6 pairs, validated on the same 6
+    config = TrainConfig(epochs=300, batch_size=6, lr=1e-3, weights=DISPLACEMENT_ONLY, val_fraction=0.0)
+    result = train_deformnet(tiny_split, tmp_path, config, val_data=tiny_split, progress=False)
     assert result["best_val_vertex_error"] < 0.2 * _rest_error(load_split(tiny_split))
 
 
 def test_resume_continues_where_it_stopped(tiny_split, tmp_path):
-    train_deformnet(tiny_split, tmp_path, epochs=2, batch_size=4, progress=False)
+    train_deformnet(tiny_split, tmp_path, TrainConfig(epochs=2, batch_size=4), progress=False)
     state = load_checkpoint(tmp_path / "last.pt")
     assert state["epoch"] == 2
-    result = train_deformnet(tiny_split, tmp_path, epochs=3, batch_size=4, progress=False)
+    config = TrainConfig(epochs=3, batch_size=4)
+    result = train_deformnet(tiny_split, tmp_path, config, progress=False)
     assert [h["epoch"] for h in result["history"]] == [1, 2, 3]
+    # Each checkpoint carries the settings of the run that wrote it, and they load back.
+    assert TrainConfig.from_dict(load_checkpoint(tmp_path / "last.pt")["train_config"]) == config
+    with pytest.raises(InputError, match="a run with other settings"):
+        train_deformnet(tiny_split, tmp_path, TrainConfig(epochs=4, encoder="resnet18-half"), progress=False)
 
 
 def test_checkpoint_round_trip_and_template_check(tiny_split, tmp_path):
@@ -85,7 +103,7 @@ def test_image_size_mismatch(tiny_split, tmp_path):
 
 
 def test_methods_with_a_trained_checkpoint(tiny_split, tmp_path):
-    train_deformnet(tiny_split, tmp_path, epochs=2, batch_size=6, progress=False)
+    train_deformnet(tiny_split, tmp_path, TrainConfig(epochs=2, batch_size=6), progress=False)
     split = load_split(tiny_split)
     obs = split.observation(0)
     net = sft.fit(obs, split.template, method="deformnet", checkpoint=tmp_path / "best.pt")
@@ -136,10 +154,10 @@ def test_shipped_weights_load_for_the_default_template():
 
 
 def test_fine_tune_from_a_checkpoint(tiny_split, tmp_path):
-    train_deformnet(tiny_split, tmp_path / "a", epochs=3, batch_size=6, progress=False)
+    train_deformnet(tiny_split, tmp_path / "a", TrainConfig(epochs=3, batch_size=6), progress=False)
     state = load_checkpoint(tmp_path / "a" / "best.pt")
-    result = train_deformnet(tiny_split, tmp_path / "b", epochs=1, batch_size=6, lr=1e-9, init=tmp_path / "a" / "best.pt",
-                             progress=False)
+    result = train_deformnet(tiny_split, tmp_path / "b", TrainConfig(epochs=1, batch_size=6, lr=1e-9),
+                             init=tmp_path / "a" / "best.pt", progress=False)
     # with a vanishing step the fine-tuned model starts (and stays) where the first run ended
     assert abs(result["history"][0]["val_vertex_error"] - state["history"][-1]["val_vertex_error"]) < 0.05
     assert load_checkpoint(tmp_path / "b" / "last.pt")["config"]["extra"]["init"].endswith("best.pt")
@@ -153,19 +171,19 @@ def test_trains_on_several_splits(tiny_split, tmp_path):
                    progress=False)
     generate_split(tmp_path / "c", split="train", template=template, workers=1, seed=4, count=2, image_size=(24, 24),
                    progress=False)
-    result = train_deformnet([tiny_split, tmp_path / "b" / "train"], tmp_path / "run", epochs=1, batch_size=4,
-                             val_fraction=0.25, progress=False)
+    result = train_deformnet([tiny_split, tmp_path / "b" / "train"], tmp_path / "run",
+                             TrainConfig(epochs=1, batch_size=4, val_fraction=0.25), progress=False)
     extra = load_checkpoint(tmp_path / "run" / "last.pt")["config"]["extra"]
     # 25% of each split held out: 2 of 6 and 1 of 4
     assert extra["train_samples"] == 4 + 3 and len(extra["data"]) == 2
     assert (tmp_path / "run" / "placements-1.pt").is_file() and result["history"]
     with pytest.raises(InputError, match="image size"):
-        train_deformnet([tiny_split, tmp_path / "c" / "train"], tmp_path / "bad", epochs=1, progress=False)
+        train_deformnet([tiny_split, tmp_path / "c" / "train"], tmp_path / "bad", TrainConfig(epochs=1), progress=False)
     other = sft.Template.grid(1.0, 1.4, 5, 8, texture_px_per_unit=32)
     generate_split(tmp_path / "d", split="train", template=other, workers=1, seed=4, count=2, image_size=(32, 32),
                    progress=False)
     with pytest.raises(InputError, match="another template"):
-        train_deformnet([tiny_split, tmp_path / "d" / "train"], tmp_path / "bad2", epochs=1, progress=False)
+        train_deformnet([tiny_split, tmp_path / "d" / "train"], tmp_path / "bad2", TrainConfig(epochs=1), progress=False)
 
 
 def test_channels_last_holds_after_a_resume(tiny_split, tmp_path, monkeypatch):
@@ -179,10 +197,10 @@ def test_channels_last_holds_after_a_resume(tiny_split, tmp_path, monkeypatch):
         return real(self, *args, **kwargs)
 
     monkeypatch.setattr(DeformNet, "forward", spy)
-    train_deformnet(tiny_split, tmp_path, epochs=1, batch_size=4, channels_last=True, progress=False)
+    train_deformnet(tiny_split, tmp_path, TrainConfig(epochs=1, batch_size=4), channels_last=True, progress=False)
     assert seen and all(seen)
     seen.clear()
-    result = train_deformnet(tiny_split, tmp_path, epochs=2, batch_size=4, channels_last=True, progress=False)
+    result = train_deformnet(tiny_split, tmp_path, TrainConfig(epochs=2, batch_size=4), channels_last=True, progress=False)
     # the resumed run (epoch 2 only) trains the rebuilt model in channels_last as well
     assert [h["epoch"] for h in result["history"]] == [1, 2] and seen and all(seen)
 
@@ -235,3 +253,168 @@ def test_hybrid_classical_start(tiny_split, monkeypatch):
     assert with_arap.info["starts_tried"] == plain.info["starts_tried"] + 1
     network_only = sft.fit(obs, split.template, method="hybrid", iterations=3, starts="network", classical_start=True)
     assert len(seen) == 1 and "starts_tried" not in network_only.info  # only where the other starts are tried
+
+
+# --------------------------------------------------------------------------- TrainConfig
+def test_train_config_round_trip():
+    config = TrainConfig(epochs=3, encoder="resnet18-half", modalities=["depth", "normals"], batch_size=5, lr=2e-4,
+                         weights=DeformLossWeights(1.0, 0.5, 10.0, 0.0), use_fourier=False, val_fraction=0.2,
+                         max_samples=7, seed=4, relative_to="rest", bf16=True)
+    text = json.dumps(config.to_dict())
+    back = TrainConfig.from_dict(json.loads(text))
+    assert back == config and json.dumps(back.to_dict()) == text
+    assert back.modalities == ("depth", "normals") and back.weights == DeformLossWeights(1.0, 0.5, 10.0, 0.0)
+    assert TrainConfig.from_dict({}) == TrainConfig() and TrainConfig.from_dict({"epochs": 2}).epochs == 2
+
+
+def test_train_config_unknown_key():
+    with pytest.raises(InputError, match=r"unknown TrainConfig key\(s\) learning_rate, warmup; valid keys: epochs, encoder"):
+        TrainConfig.from_dict({"epochs": 2, "learning_rate": 1e-3, "warmup": 1})
+    with pytest.raises(InputError, match=r"unknown TrainConfig.weights key\(s\) chamfer; valid keys: displacement"):
+        TrainConfig.from_dict({"weights": {"displacement": 1.0, "chamfer": 2.0}})
+    with pytest.raises(InputError, match="expects a mapping of settings, got list"):
+        TrainConfig.from_dict([("epochs", 2)])
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"epochs": 0}, "epochs must be an integer >= 1, got 0"),
+    ({"epochs": 2.5}, "epochs must be an integer >= 1, got 2.5"),
+    ({"batch_size": -1}, "batch_size must be an integer >= 1, got -1"),
+    ({"seed": True}, "seed must be an integer >= 0, got True"),
+    ({"max_samples": 0}, "max_samples must be an integer >= 1, got 0"),
+    ({"lr": 0.0}, "lr must be a finite number > 0, got 0.0"),
+    ({"lr": float("nan")}, "lr must be a finite number, got nan"),
+    ({"lr": "1e-3"}, "lr must be a finite number, got '1e-3'"),
+    ({"val_fraction": 1.0}, r"val_fraction must be a number in \[0, 1\), got 1.0"),
+    ({"encoder": "vgg"}, "encoder must be one of .*'resnet18'.*, got 'vgg'"),
+    ({"relative_to": "world"}, "relative_to must be one of .*'rest'.*, got 'world'"),
+    ({"modalities": ("rgb", "ir")}, r"modalities must be a non-empty subset of \('rgb', 'depth', 'normals'\), got \('rgb', 'ir'\)"),
+    ({"modalities": ()}, "modalities must be a non-empty subset"),
+    ({"modalities": "rgb"}, "modalities must be a sequence of names"),
+    ({"weights": {"displacement": 1.0}}, "weights must be a DeformLossWeights, got dict"),
+    ({"weights": DeformLossWeights(1.0, -0.3, 1000.0, 0.0)}, "weights.normal must be a finite number >= 0, got -0.3"),
+    ({"bf16": "yes"}, "bf16 must be True or False, got 'yes'"),
+])
+def test_train_config_bad_values(change, message):
+    with pytest.raises(InputError, match="TrainConfig." + message):
+        TrainConfig(**change)
+
+
+def test_train_deformnet_wants_a_train_config(tmp_path):
+    with pytest.raises(TypeError, match="config must be a TrainConfig or None, got dict"):
+        train_deformnet(tmp_path, tmp_path, {"epochs": 1})
+
+
+# --------------------------------------------------------------------------- training phases
+def _sets(tiny_split, tmp_path, val_fraction=0.34):
+    """The tiny split's first four samples to train on and last two to validate on, placed at rest."""
+    splits = _load_splits([tiny_split])
+    train_parts, val_parts = _hold_out([tiny_split], splits, TrainConfig(val_fraction=val_fraction), separate_val=False)
+    train_set, val_set = _datasets(splits, train_parts, val_parts, None, splits[0].template, "rest", tmp_path, world=1,
+                                   rank=0, progress=False)
+    return splits[0].template, train_set, val_set
+
+
+def _model(template, seed=0):
+    torch.manual_seed(seed)
+    return DeformNet(DeformNetConfig(num_verts=template.num_verts, image_size=(32, 32), relative_to="rest"), template.uvs)
+
+
+def test_hold_out(tiny_split):
+    splits = _load_splits([tiny_split])
+    assert _hold_out([tiny_split], splits, TrainConfig(val_fraction=0.34), separate_val=False) == ([[0, 1, 2, 3]], [[4, 5]])
+    # at least one sample held out, of the first max_samples
+    assert _hold_out([tiny_split], splits, TrainConfig(max_samples=3), separate_val=False) == ([[0, 1]], [[2]])
+    assert _hold_out([tiny_split], splits, TrainConfig(), separate_val=True) == ([[0, 1, 2, 3, 4, 5]], [[]])
+    with pytest.raises(InputError, match="only 1 finished samples; at least 2 are needed"):
+        _hold_out([tiny_split], splits, TrainConfig(max_samples=1), separate_val=False)
+
+
+def test_datasets_and_loader(tiny_split, tmp_path):
+    template, train_set, val_set = _sets(tiny_split, tmp_path)
+    assert (len(train_set), len(val_set)) == (4, 2)
+    item = val_set[1]
+    assert int(item["index"]) == 5 and torch.equal(item["placed"], template.verts) and torch.equal(item["rot"], torch.eye(3))
+
+    def sizes(dataset, batch_size, shuffle):
+        loader = _loader(dataset, batch_size=batch_size, shuffle=shuffle, sampler=None,
+                         generator=torch.Generator().manual_seed(0), world=1, epoch=0)
+        return [len(b["verts"]) for b in loader]
+
+    assert sizes(train_set, 3, True) == [3]  # the last partial batch is dropped in training ...
+    assert sizes(train_set, 8, True) == [4]  # ... unless it is the only one
+    assert sizes(train_set, 3, False) == [3, 1]  # evaluation sees every sample
+
+
+def test_predict_turns_and_adds_the_displacement():
+    class Constant(torch.nn.Module):
+        def forward(self, rgb, depth, normals):
+            return torch.tensor([1.0, 2.0, 3.0]).expand(len(rgb), 4, 3)
+
+    quarter = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # 90 degrees about z
+    batch = {"rgb": torch.rand(2, 3, 8, 8), "depth": torch.rand(2, 1, 8, 8), "normals": torch.rand(2, 3, 8, 8),
+             "placed": torch.randn(2, 4, 3), "rot": torch.stack([torch.eye(3), quarter])}
+    expected = batch["placed"] + torch.tensor([[[1.0, 2.0, 3.0]], [[-2.0, 1.0, 3.0]]])
+    for channels_last in (False, True):
+        pred = _predict(Constant(), batch, torch.device("cpu"), channels_last=channels_last)
+        torch.testing.assert_close(pred, expected, rtol=0, atol=1e-6)
+
+
+def test_optimizer_cosine_schedule():
+    model = torch.nn.Linear(2, 2)
+    opt, sched = _optimizer(model, TrainConfig(epochs=4, lr=0.1))
+    lrs = [opt.param_groups[0]["lr"]]
+    for _ in range(5):
+        opt.step()  # no gradients: nothing moves; the schedule expects a step first
+        sched.step()
+        lrs.append(opt.param_groups[0]["lr"])
+    assert lrs == pytest.approx([0.1, 0.1 * (1 + 0.5**0.5) / 2, 0.05, 0.1 * (1 - 0.5**0.5) / 2, 0.0, 0.0], abs=1e-12)
+    assert opt.param_groups[0]["weight_decay"] == 1e-4
+
+
+def test_train_epoch_changes_the_weights(tiny_split, tmp_path):
+    template, train_set, _ = _sets(tiny_split, tmp_path)
+    model = _model(template)
+    opt, _ = _optimizer(model, TrainConfig(epochs=1))
+    before = [p.detach().clone() for p in model.parameters()]
+    loader = _loader(train_set, batch_size=2, shuffle=True, sampler=None, generator=torch.Generator().manual_seed(0),
+                     world=1, epoch=0)
+    seen = []
+    dev = torch.device("cpu")
+    losses, count = _train_epoch(model, loader, opt, lambda b: _predict(model, b, dev), template.faces, template.uvs,
+                                 template.verts, DISPLACEMENT_ONLY, report=seen.append)
+    assert count == 4 and model.training
+    assert set(losses) >= {"total", "displacement"} and all(math.isfinite(v) for v in losses.values())
+    assert losses["total"] > 0 and len(seen) == 2 and seen[-1] == pytest.approx(losses["total"])
+    assert any(not torch.equal(a, b) for a, b in zip(before, model.parameters()))
+
+
+def test_evaluate_against_a_direct_computation(tiny_split, tmp_path):
+    template, _, val_set = _sets(tiny_split, tmp_path)
+    model = _model(template, seed=1)
+    loader = _loader(val_set, batch_size=4, shuffle=False, sampler=None, generator=torch.Generator(), world=1, epoch=0)
+    got = _evaluate(model, loader, lambda b: _predict(model, b, torch.device("cpu")))
+    assert not model.training
+    errors = []
+    with torch.no_grad():
+        for k in range(len(val_set)):  # one sample at a time, placed at rest: verts + displacement
+            item = val_set[k]
+            disp = model(item["rgb"][None], item["depth"][None], item["normals"][None])[0]
+            errors.append(float((template.verts + disp - item["verts"]).norm(dim=-1).mean()))
+    assert got == pytest.approx(sum(errors) / len(errors), rel=1e-5)
+
+
+def test_save_epoch_writes_what_a_resume_needs(tiny_split, tmp_path):
+    template = load_split(tiny_split).template
+    model = _model(template)
+    config = TrainConfig(epochs=2, lr=1e-4)
+    opt, sched = _optimizer(model, config)
+    history = [{"epoch": 1, "train_total": 2.0, "val_vertex_error": 0.5}]
+    _save_epoch(tmp_path, model, template, history, opt, sched, config, best=True)
+    history.append({"epoch": 2, "train_total": 1.0, "val_vertex_error": 0.7})
+    _save_epoch(tmp_path, model, template, history, opt, sched, config, best=False)
+    best, last = load_checkpoint(tmp_path / "best.pt"), load_checkpoint(tmp_path / "last.pt")
+    assert best["epoch"] == 1 and last["epoch"] == 2 and "optimizer" in last and "optimizer" not in best
+    assert TrainConfig.from_dict(best["train_config"]) == config == TrainConfig.from_dict(last["train_config"])
+    assert json.loads((tmp_path / "history.json").read_text()) == history
+    assert (tmp_path / "loss_curve.png").is_file()

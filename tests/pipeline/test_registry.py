@@ -4,6 +4,8 @@ import pytest
 import torch
 
 import sft
+from sft.classical.settings import RigidIcpSettings, TemplateSettings
+from sft.pipeline.hybrid import HybridSettings
 from sft.result import FitResult
 
 
@@ -32,12 +34,23 @@ def test_exception(small_template):
     with pytest.raises(TypeError, match="observation must be an sft.Observation"):
         sft.fit("obs", small_template)
     with pytest.raises(ValueError, match="already registered"):
-        sft.register_method("template")(lambda obs, template: None)
+        sft.register_method("template", settings=TemplateSettings)(lambda obs, template, settings: None)
+    with pytest.raises(ValueError, match="settings must be a Settings subclass"):
+        sft.register_method("_test_no_settings", settings=dict)
+    with pytest.raises(sft.InputError, match="settings for 'template' must be a TemplateSettings or a mapping, got HybridSettings"):
+        sft.fit(obs, small_template, method="template", settings=HybridSettings())
+
+
+def test_fit_records_its_settings(small_template):
+    obs = sft.Observation.load(sft.example_path("towel"))
+    result = sft.fit(obs, small_template, method="rigid-icp", settings={"iterations": 5})
+    assert result.settings == RigidIcpSettings(iterations=5).to_dict()
+    assert RigidIcpSettings.from_dict(result.settings) == RigidIcpSettings(iterations=5)
 
 
 def test_bad_method_output(small_template):
-    @sft.register_method("_test_broken")
-    def broken(obs, template):
+    @sft.register_method("_test_broken", settings=TemplateSettings)
+    def broken(obs, template, settings):
         return FitResult(vertices=torch.zeros(2, 3), method="_test_broken")
 
     obs = sft.Observation.load(sft.example_path("towel"))

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import sft
-from sft.refine import DEFAULT_WEIGHTS, WIDE_WEIGHTS, refine, refinement_losses
+from sft.refine import DEFAULT_WEIGHTS, WIDE_WEIGHTS, RefineSettings, refine, refinement_losses
 from sft.refine.flow import flow_matches
 from sft.render import render_template
 from sft.render.splat import splat
@@ -61,7 +61,7 @@ def test_flow_term_undoes_a_slide(setup):
     weights = dataclasses.replace(DEFAULT_WEIGHTS, flow=300.0)
     errors = {}
     for name, every in (("without", 0), ("with", 25)):
-        result = refine(obs, t, start, iterations=100, weights=weights, flow_every=every)
+        result = refine(obs, t, start, RefineSettings(iterations=100, weights=weights, flow_every=every))
         errors[name] = float((result.vertices - truth).norm(dim=-1).mean())
     assert errors["with"] < 0.2 * before and errors["with"] < 0.6 * errors["without"], errors
 
@@ -75,23 +75,23 @@ def test_flow_input_errors(setup):
     with pytest.raises(ValueError, match="max_matches"):
         flow_matches(obs, t, truth, max_matches=0)
     with pytest.raises(ValueError, match="flow_every"):
-        refine(obs, t, truth, iterations=1, flow_every=-1)
+        refine(obs, t, truth, RefineSettings(iterations=1, flow_every=-1))
     with pytest.raises(ValueError, match="wide_until"):
-        refine(obs, t, truth, iterations=1, wide_until=0.0)
+        refine(obs, t, truth, RefineSettings(iterations=1, wide_until=0.0))
     with pytest.raises(ValueError, match="flow_sigma"):
-        refine(obs, t, truth, iterations=1, flow_sigma=0.0)
+        refine(obs, t, truth, RefineSettings(iterations=1, flow_sigma=0.0))
 
 
 def test_wide_terms_fade_out(setup):
     t, truth, obs = setup
     weights = WIDE_WEIGHTS.to_dict()
-    result = refine(obs, t, _slid(truth, 0.1), iterations=10, weights="wide", flow_every=5, wide_until=0.5, patience=100)
+    result = refine(obs, t, _slid(truth, 0.1), RefineSettings(iterations=10, weights="wide", flow_every=5, wide_until=0.5, patience=100))
     for it, step in enumerate(result.history):
         fade = max(0.0, 1.0 - it / 5.0)
         expected = sum(w * (fade if k in ("rgb_coarse", "flow") else 1.0) * step[k] for k, w in weights.items())
         assert step["total"] == pytest.approx(expected, rel=1e-5)
     assert result.history[0]["flow"] > 0 and result.history[0]["rgb_coarse"] > 0
-    plain = refine(obs, t, truth, iterations=2, weights="default", flow_every=5)
+    plain = refine(obs, t, truth, RefineSettings(iterations=2, weights="default", flow_every=5))
     assert plain.history[0]["flow"] == 0.0  # no flow weight, no flow correspondences
 
 

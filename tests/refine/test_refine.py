@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import sft
-from sft.refine import LossWeights, refine, refinement_losses
+from sft.refine import LossWeights, RefineSettings, refine, refinement_losses
 from sft.render import render_template
 from sft.render.splat import SplatSettings, splat
 
@@ -66,7 +66,7 @@ def test_recovers_a_small_bend(setup):
     t, truth, obs = setup
     start = t.verts + torch.tensor([0.0, 0.0, 0.25])  # flat, at the right height
     before = float((start - truth).norm(dim=-1).mean())
-    result = refine(obs, t, start, iterations=150)
+    result = refine(obs, t, start, RefineSettings(iterations=150))
     after = float((result.vertices - truth).norm(dim=-1).mean())
     assert after < 0.4 * before
     assert len(result.history) == result.iterations and result.history[-1]["total"] < result.history[0]["total"]
@@ -75,7 +75,7 @@ def test_recovers_a_small_bend(setup):
 def test_coarse_to_fine(setup):
     t, truth, obs = setup
     start = t.verts + torch.tensor([0.0, 0.0, 0.25])
-    result = refine(obs, t, start, iterations=60, coarse_fraction=0.5)
+    result = refine(obs, t, start, RefineSettings(iterations=60, coarse_fraction=0.5))
     assert result.iterations == 60 or result.converged
     assert float((result.vertices - truth).norm(dim=-1).mean()) < float((start - truth).norm(dim=-1).mean())
 
@@ -83,7 +83,7 @@ def test_coarse_to_fine(setup):
 def test_without_depth_uses_rgb_and_silhouette(setup):
     t, truth, obs = setup
     no_depth = sft.Observation(rgb=obs.rgb, depth=torch.zeros_like(obs.depth), normals=obs.normals, mask=obs.mask, camera=obs.camera)
-    result = refine(no_depth, t, t.verts + torch.tensor([0.0, 0.0, 0.25]), iterations=20)
+    result = refine(no_depth, t, t.verts + torch.tensor([0.0, 0.0, 0.25]), RefineSettings(iterations=20))
     assert not result.used_depth and result.history[-1]["chamfer"] == 0.0 and torch.isfinite(result.vertices).all()
 
 
@@ -95,7 +95,7 @@ def test_exception(setup):
     with pytest.raises(ValueError, match="mask is empty"):
         refine(empty, t, truth)
     with pytest.raises(ValueError, match="weights must be a LossWeights or one of"):
-        refine(obs, t, truth, weights="fancy")
+        refine(obs, t, truth, RefineSettings(weights="fancy"))
     assert isinstance(LossWeights().to_dict(), dict)
 
 
@@ -194,7 +194,7 @@ def test_landmarks_stop_the_sliding(setup):
     start[:, 2] = 0.25 * torch.cos(1.2 * start[:, 1]) + 0.25
     errors = {}
     for name, m in (("without", None), ("with", matches)):
-        result = refine(obs, t, start, iterations=150, matches=m)
+        result = refine(obs, t, start, RefineSettings(iterations=150), matches=m)
         errors[name] = float((result.vertices - truth).norm(dim=-1).mean())
     before = float((start - truth).norm(dim=-1).mean())
     assert errors["with"] < 0.1 * before and errors["with"] < 0.5 * errors["without"], errors
@@ -202,31 +202,33 @@ def test_landmarks_stop_the_sliding(setup):
 
 def test_best_start_picks_the_right_start(setup):
     from sft.classical.folds import symmetric_relabelings
-    from sft.pipeline.starts import best_start
+    from sft.pipeline.starts import StartSearch, best_start
 
     t, truth, obs = setup
     wrong = symmetric_relabelings(truth, t)  # the same surface, the texture turned round
     near = truth + torch.tensor([0.03, -0.02, 0.01])
     starts = wrong + [near]
-    k, initial, short = best_start(obs, t, starts, keep=4, iterations=10)
+    k, initial, short = best_start(obs, t, starts, search=StartSearch(keep=4, iterations=10))
     assert k == len(starts) - 1 and len(initial) == 4 and set(short) == {0, 1, 2, 3}
-    k_half, _, _ = best_start(obs, t, starts, keep=4, iterations=10, half_resolution=True)
+    k_half, _, _ = best_start(obs, t, starts, search=StartSearch(keep=4, iterations=10, half_resolution=True))
     assert k_half == len(starts) - 1  # the same choice on the half-resolution images
-    k, _, short = best_start(obs, t, starts, keep=1, iterations=5)
+    k, _, short = best_start(obs, t, starts, search=StartSearch(keep=1, iterations=5))
     assert k == 0 and list(short) == [0]  # the first start is always refined
     assert best_start(obs, t, [near])[0] == 0
-    with pytest.raises(ValueError, match="at least one"):
+    with pytest.raises(sft.InputError, match="at least one"):
         best_start(obs, t, [])
-    with pytest.raises(ValueError, match="keep"):
-        best_start(obs, t, starts, keep=0)
+    with pytest.raises(sft.InputError, match="search.keep must be an integer >= 1, got 0"):
+        StartSearch(keep=0)
+    with pytest.raises(sft.InputError, match=r"search.left_out: unknown term\(s\) \['fancy'\]"):
+        StartSearch(left_out=("fancy",))
 
 
 def test_landmark_options_are_checked(setup):
     t, truth, obs = setup
     with pytest.raises(ValueError, match="landmark_sigma"):
-        refine(obs, t, truth, iterations=1, landmark_sigma=(0.1, 0.0))
+        refine(obs, t, truth, RefineSettings(iterations=1, landmark_sigma=(0.1, 0.0)))
     with pytest.raises(ValueError, match="landmark_anneal"):
-        refine(obs, t, truth, iterations=1, landmark_anneal=0.0)
+        refine(obs, t, truth, RefineSettings(iterations=1, landmark_anneal=0.0))
 
 
 def test_no_plateau_stop_while_the_objective_changes(setup):
@@ -238,7 +240,7 @@ def test_no_plateau_stop_while_the_objective_changes(setup):
     start = truth + torch.tensor([0.05, -0.03, 0.02])
     matches = _exact_matches(t, truth, n=20)
     common = dict(iterations=40, patience=3, min_improvement=0.5)
-    assert refine(obs, t, start, **common).iterations == 4
-    assert refine(obs, t, start, matches=matches, **common).iterations == 11 + 4
-    faded = refine(obs, t, start, matches=matches, weights="wide", wide_until=25 / 40, **common)
+    assert refine(obs, t, start, RefineSettings(**common)).iterations == 4
+    assert refine(obs, t, start, RefineSettings(**common), matches=matches).iterations == 11 + 4
+    faded = refine(obs, t, start, RefineSettings(weights="wide", wide_until=25 / 40, **common), matches=matches)
     assert faded.iterations == 25 + 4 and faded.converged and len(faded.history) == 29

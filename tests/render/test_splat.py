@@ -101,7 +101,9 @@ def test_exception(top_camera):
         splat(t.verts, t.faces, top_camera)
     with pytest.raises(ValueError, match="uvs and texture must be given together"):
         splat(t.verts[None], t.faces, top_camera, uvs=t.uvs)
-    with pytest.raises(ValueError, match=r"radius must be <= 1.5"):
-        splat(t.verts[None], t.faces, top_camera, settings=SplatSettings(radius=2.0))
+    with pytest.raises(sft.InputError, match=r"splat.radius must lie in \(0.0, 1.5\], got 2.0"):
+        SplatSettings(radius=2.0)
+    with pytest.raises(sft.InputError, match=r"splat.subdivision must be an integer >= 1, got 0"):
+        SplatSettings(subdivision=0)
     with pytest.raises(ValueError, match="need 1 or 1 cameras, got 2"):
         splat(t.verts[None], t.faces, sft.Camera.stack([top_camera, top_camera]))

@@ -15,7 +15,18 @@ from sft.errors import InputError
 from sft.examples._make import rolled_towel
 from sft.rgbd.io import RGBD
 from sft.rgbd.prepare import crop_square, prepare_rgbd
-from sft.rgbd.scene import analyse_scene, fit_table_plane, visible_area
+from sft.rgbd.scene import (
+    _check_scale,
+    _cloth_seeds,
+    _clusters_above,
+    _grow_seeds,
+    _hs_histogram,
+    _one_cloth,
+    _table_frame,
+    analyse_scene,
+    fit_table_plane,
+    visible_area,
+)
 from sft.rgbd.sensor import render_sensor_view
 
 MPU = 0.1
@@ -160,3 +171,102 @@ def test_crop_square_contains_the_mask():
     mask[10:20, 30:70] = True
     x0, y0, side = crop_square(mask, margin=0.1)
     assert side == 48 and x0 <= 30 and x0 + side >= 70 and y0 <= 10 and y0 + side >= 20
+
+
+# --------------------------------------------------------------------------- the steps of analyse_scene
+def _square(shape, top, left, side):
+    m = np.zeros(shape, bool)
+    m[top : top + side, left : left + side] = True
+    return m
+
+
+def _solid(shape, colour):
+    return np.broadcast_to(np.array(colour, np.uint8), shape + (3,)).copy()
+
+
+def test_clusters_above():
+    """A table at 1 m (1 cm pixels) with two boxes above it, a red and a blue one, and a speck."""
+    shape = (60, 60)
+    y, x = np.mgrid[0:60, 0:60] * 0.01
+    pts = np.stack([x, y, np.ones(shape)], -1)
+    red, blue, speck = _square(shape, 5, 5, 16), _square(shape, 35, 35, 21), _square(shape, 5, 50, 4)
+    pts[red, 2], pts[blue, 2], pts[speck, 2] = 0.9, 0.8, 0.9
+    heights = np.where(red | speck, 0.1, np.where(blue, 0.2, 0.0))
+    rgb = _solid(shape, (120, 120, 110))
+    rgb[red], rgb[blue], rgb[speck] = (200, 20, 20), (20, 20, 200), (200, 20, 20)
+    above = red | blue | speck
+    clusters = _clusters_above(rgb, pts, above, above, heights, _hs_histogram(_solid((8, 8), (200, 20, 20))), eps=0.02)
+    clusters.sort(key=lambda c: c["pixels"])
+    assert [c["pixels"] for c in clusters] == [256, 441]  # the speck (16 pixels) is below the 30-pixel minimum
+    assert (clusters[0]["mask"] == red).all() and (clusters[1]["mask"] == blue).all()
+    assert [c["max_height"] for c in clusters] == pytest.approx([0.1, 0.2])
+    assert clusters[0]["texture_distance"] < 0.05 and clusters[1]["texture_distance"] > 0.95
+    assert _clusters_above(rgb, pts, speck, speck & _square(shape, 5, 50, 3), heights, None, eps=0.02) == []  # 9 points
+
+
+def test_cloth_seeds():
+    shape = (4, 4)
+    masks = [_square(shape, 0, 0, 1), _square(shape, 1, 1, 1), _square(shape, 2, 2, 1), _square(shape, 3, 3, 1)]
+    clusters = [{"mask": m, "texture_distance": d} for m, d in zip(masks, (0.3, 0.2, 0.5, 0.95))]
+    seeds, avoid = _cloth_seeds(clusters, 0.25, shape)
+    # cloth up to min(0.9, max(0.25, 0.2 + 0.15)) = 0.35
+    assert [c["cloth"] for c in clusters] == [True, True, False, False]
+    np.testing.assert_array_equal(seeds, masks[0] | masks[1])
+    np.testing.assert_array_equal(avoid, masks[2] | masks[3])
+    seeds, avoid = _cloth_seeds([], 0.6, shape)
+    assert not seeds.any() and not avoid.any()
+
+
+def test_grow_seeds():
+    """A red square on a grey table, flat (all near the table): GrabCut grows a seed to the square."""
+    shape = (60, 80)
+    square = _square(shape, 15, 25, 30)
+    rng = np.random.default_rng(0)
+    rgb = np.where(square[..., None], _solid(shape, (190, 30, 30)), _solid(shape, (110, 105, 100)))
+    rgb = np.clip(rgb + rng.normal(0, 4, rgb.shape), 0, 255).astype(np.uint8)
+    valid, none = np.ones(shape, bool), np.zeros(shape, bool)
+    tex_hist = _hs_histogram(_solid((8, 8), (190, 30, 30)))
+    mask = _grow_seeds(rgb, valid, valid, none, _square(shape, 28, 38, 4), none, tex_hist)
+    assert _iou(mask, square) > 0.95
+    grey = _hs_histogram(_solid((8, 8), (30, 200, 30)))  # colours found nowhere in the image
+    with pytest.raises(InputError, match="no cloth found: nothing stands above the table"):
+        _grow_seeds(rgb, valid, valid, none, none, none, grey)
+    with pytest.raises(InputError, match="would cover the whole image"):
+        _grow_seeds(rgb, valid, valid, none, ~_square(shape, 0, 0, 2), none, grey)
+
+
+def test_one_cloth():
+    shape = (40, 40)
+    big, speck = _square(shape, 5, 5, 20), _square(shape, 30, 30, 3)
+    valid = np.ones(shape, bool)
+    mask, pieces = _one_cloth(big | speck, valid)
+    np.testing.assert_array_equal(mask, big)
+    assert pieces == [400, 9]
+    with pytest.raises(InputError, match="several cloths in view: 2 separate pieces of 400, 144 pixels"):
+        _one_cloth(big | _square(shape, 27, 27, 12), valid)
+    with pytest.raises(InputError, match="segmentation came out empty"):
+        _one_cloth(np.zeros(shape, bool), valid)
+    with pytest.raises(InputError, match="covers the whole image"):
+        _one_cloth(valid, valid)
+    with pytest.raises(InputError, match="fewer than 50 pixels with depth"):
+        _one_cloth(big, ~big)
+
+
+def test_table_frame():
+    """A 0.2 x 0.6 m footprint (long along the camera's y) on a table 2 m in front of the camera."""
+    plane = np.array([0.0, 0.0, -1.0, 2.0])  # z = 2, the normal towards the camera at the origin
+    x, y = np.meshgrid(np.linspace(-0.1, 0.1, 41), np.linspace(-0.3, 0.3, 121))
+    pts = np.stack([x.ravel() + 0.05, y.ravel() + 0.1, np.full(x.size, 2.0)], 1)
+    pts[::7, 2] -= 0.05  # points above the table do not move the frame: they are dropped onto it
+    frame, evals = _table_frame(pts, plane)
+    np.testing.assert_allclose(frame[:3, 3], [0.05, 0.1, 2.0], atol=1e-9)
+    np.testing.assert_allclose(frame[:3, :3], [[1, 0, 0], [0, -1, 0], [0, 0, -1]], atol=1e-9)  # y along the long side
+    np.testing.assert_allclose(frame[3], [0, 0, 0, 1])
+    np.testing.assert_allclose(2 * np.sqrt(3 * evals), [0.2, 0.6], rtol=0.03)  # a uniform side: var = side^2 / 12
+
+
+def test_check_scale(template):
+    assert _check_scale(0.2, template, MPU) == pytest.approx(24.0 * MPU**2)  # 4 x 6 units at 0.1 m
+    for area in (0.01, 0.5):
+        with pytest.raises(InputError, match=f"{area:.4g} m\\^2 of visible surface but the template covers 0.24 m\\^2"):
+            _check_scale(area, template, MPU)

@@ -1,0 +1,63 @@
+"""The ``--set KEY=VALUE`` and ``--settings FILE`` options that `sft fit` and `sft bench` share."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+__all__ = ["settings_options", "method_settings_from_cli", "bench_settings_from_cli"]
+
+
+def settings_options(fn):
+    """Add ``--set`` (repeatable) and ``--settings`` to a command."""
+    fn = click.option("--settings", "settings_file", default=None, type=click.Path(path_type=Path),
+                      help="JSON file of settings (a result.json's \"settings\" works as it is).")(fn)
+    fn = click.option("--set", "assignments", multiple=True, metavar="KEY=VALUE",
+                      help="Change one setting, e.g. --set refine.iterations=300 (repeatable; values as JSON).")(fn)
+    return fn
+
+
+def _read(path: Path | None) -> dict | None:
+    from sft.errors import InputError
+    from sft.io import read_json
+
+    if path is None:
+        return None
+    data = read_json(path)
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: expected a JSON object of settings, got {type(data).__name__}")
+    return data
+
+
+def method_settings_from_cli(method: str, settings_file: Path | None, assignments: tuple[str, ...]):
+    """The method's settings object from ``--settings`` then ``--set`` (checked before any work)."""
+    from sft.pipeline.registry import method_settings
+
+    data = _read(settings_file)
+    if data is not None and "settings" in data and "method" in data:  # a result.json
+        data = data["settings"]
+    return method_settings(method, data, assignments)
+
+
+def bench_settings_from_cli(methods: list[str], settings_file: Path | None, assignments: tuple[str, ...]) -> dict:
+    """``{method: settings}``. The file maps method names to their settings; ``--set KEY=VALUE``
+    applies to every method, ``--set METHOD:KEY=VALUE`` to one."""
+    from sft.errors import InputError
+    from sft.pipeline.registry import method_settings
+
+    data = _read(settings_file) or {}
+    unknown = sorted(set(data) - set(methods))
+    if unknown:
+        raise InputError(f"{settings_file}: settings for method(s) {unknown} not in --methods {','.join(methods)}")
+    per_method: dict[str, list[str]] = {m: [] for m in methods}
+    for text in assignments:
+        target, sep, rest = text.partition(":")
+        if sep and "=" not in target:
+            if target not in per_method:
+                raise InputError(f"--set {text}: method {target!r} is not in --methods {','.join(methods)}")
+            per_method[target].append(rest)
+        else:
+            for m in methods:
+                per_method[m].append(text)
+    return {m: method_settings(m, data.get(m), per_method[m]) for m in methods}
