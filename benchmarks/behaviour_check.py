@@ -98,6 +98,15 @@ def run(args: argparse.Namespace) -> None:
     print(f"wrote {out / 'digest.json'}")
 
 
+def _same(a: dict, b: dict | None) -> bool:
+    """The same estimate to the bit, or the same failure (same message)."""
+    if b is None:
+        return False
+    if a.get("sha256") or b.get("sha256"):
+        return a.get("sha256") == b.get("sha256")
+    return a.get("success") == b.get("success") and a.get("error") == b.get("error")
+
+
 def compare(args: argparse.Namespace) -> None:
     a, b = (json.loads(Path(p).read_text()) for p in (args.before, args.after))
     report = {"before": {"code": a["code"], "git_revision": a["git_revision"]},
@@ -110,17 +119,17 @@ def compare(args: argparse.Namespace) -> None:
             other = run_b["results"].get(method, {})
             if args.common_only:  # compare the samples both runs hold (a shorter check run)
                 samples = {i: s for i, s in samples.items() if i in other}
-            identical = sum(other.get(i, {}).get("sha256") == s.get("sha256") and s.get("sha256") for i, s in samples.items())
+            identical = sum(_same(s, other.get(i)) for i, s in samples.items())
             errors_a = [s.get("mean_vertex_error") for s in samples.values()]
             errors_b = [other.get(i, {}).get("mean_vertex_error") for i in samples]
             ok = [(x, y) for x, y in zip(errors_a, errors_b) if x is not None and y is not None]
             per_method[method] = {
-                "samples": len(samples), "identical_estimates": int(identical),
+                "samples": len(samples), "identical": int(identical),
                 "mean_error_before": float(np.mean([x for x, _ in ok])) if ok else None,
                 "mean_error_after": float(np.mean([y for _, y in ok])) if ok else None,
                 "max_abs_error_difference": float(max(abs(x - y) for x, y in ok)) if ok else None,
             }
-            same_all &= identical == len(samples) and len(other) == len(samples)
+            same_all &= identical == len(samples) and all(i in other for i in samples)
         report["runs"][name] = {"command": run_a["command"], "methods": per_method}
     report["identical"] = bool(same_all)
     text = json.dumps(report, indent=1)

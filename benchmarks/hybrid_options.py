@@ -1,13 +1,14 @@
 """`hybrid` with and without options, on the same test samples: mean vertex error and time.
 
-``sft bench`` runs each method with its defaults; this script runs ``estimate_hybrid`` with keyword
-options (``--option weights=wide --option flow_every=40``) beside the defaults on the first
+``sft bench`` runs each method with one set of settings; this script runs ``estimate_hybrid`` with
+changed settings (``--set refine.weights=wide --set refine.flow_every=40``, as ``sft fit --set``)
+beside the defaults on the first
 ``--limit`` samples of a protocol, each sample in a worker process of one thread, and writes
 per-sample errors, the start each run took and a summary. Resumes: samples already in the JSON
 are not run again.
 
     OMP_NUM_THREADS=1 python benchmarks/hybrid_options.py --protocol folds --limit 50 --workers 2 \\
-        --option weights=wide --option flow_every=40 --json benchmarks/results/hybrid_folds50_wide.json
+        --set refine.weights=wide --set refine.flow_every=40 --json benchmarks/results/hybrid_folds50_wide.json
 """
 
 from __future__ import annotations
@@ -25,38 +26,18 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 
 
-def _value(text: str):
-    """'40' -> 40, '0.5' -> 0.5, 'true'/'false' -> bool, anything else stays a string."""
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    return {"true": True, "false": False}.get(text.lower(), text)
-
-
-def parse_options(pairs: list[str]) -> dict:
-    out = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise SystemExit(f"--option takes KEY=VALUE, got {pair!r}")
-        out[key] = _value(value)
-    return out
-
-
 def _run(job: tuple[str, int, dict]) -> dict:
     import torch
 
     torch.set_num_threads(1)
     from sft.data import load_split
-    from sft.pipeline.hybrid import estimate_hybrid
+    from sft.pipeline.hybrid import HybridSettings, estimate_hybrid
 
     root, index, options = job
     split = load_split(root, allow_incomplete=True)
     obs, truth = split.observation(index), split.verts(index)
     t0 = time.perf_counter()
-    result = estimate_hybrid(obs, split.template, **options)
+    result = estimate_hybrid(obs, split.template, HybridSettings().override(options))
     seconds = time.perf_counter() - t0
     error = float((result.vertices - truth).norm(dim=-1).mean())
     return {"index": index, "mean_vertex_error": error, "seconds": seconds, "start": result.info.get("start"),
@@ -76,7 +57,8 @@ def main() -> None:
     parser.add_argument("--data", default=None, help="where the protocol's data are kept (made if missing)")
     parser.add_argument("--limit", type=int, default=50)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--option", action="append", default=[], help="KEY=VALUE for estimate_hybrid (repeatable)")
+    parser.add_argument("--set", "--option", dest="option", action="append", default=[],
+                        help="KEY=VALUE: a setting of HybridSettings, as `sft fit --set` (repeatable)")
     parser.add_argument("--no-baseline", action="store_true", help="skip the run with the defaults")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
@@ -85,7 +67,11 @@ def main() -> None:
     from sft.versions import library_versions
     from sft.io import atomic_write_json
 
-    options = parse_options(args.option)
+    from sft.pipeline.hybrid import HybridSettings
+    from sft.settings import parse_assignments
+
+    options = parse_assignments(args.option)
+    HybridSettings().override(options)  # unknown keys and bad values fail before any fit
     root = str(protocol_data(get_protocol(args.protocol), args.data, limit=args.limit, progress=False))
     report = json.loads(args.json.read_text()) if args.json.is_file() else {}
     runs = report.get("runs", {})
@@ -94,7 +80,7 @@ def main() -> None:
         command="OMP_NUM_THREADS=1 python benchmarks/hybrid_options.py " + " ".join(
             [f"--protocol {args.protocol}", f"--limit {args.limit}", f"--workers {args.workers}"]
             + (["--no-baseline"] if args.no_baseline else [])
-            + [f"--option {o}" for o in args.option] + [f"--json {args.json}"]),
+            + [f"--set {o}" for o in args.option] + [f"--json {args.json}"]),
         protocol=args.protocol, machine={"cpus": os.cpu_count(), "platform": platform.platform(),
                                          "torch_threads_per_worker": 1, "workers": args.workers},
         versions=library_versions(), runs=runs)

@@ -48,7 +48,9 @@ class Settings:
 
     @classmethod
     def from_dict(cls: type[S], data: Mapping[str, Any] | None, *, _path: str = "") -> S:
-        """Build from :meth:`to_dict`'s output (or a part of it: missing keys keep their defaults).
+        """Build from :meth:`to_dict`'s output, or a part of it: missing keys keep ``cls``'s defaults,
+        nested ones included (``{"refine": {"iterations": 300}}`` for ``HybridSettings`` keeps
+        hybrid's other refinement settings).
 
         Raises:
             InputError: a key that is not a setting of ``cls`` (named with its dotted path, and the
@@ -63,7 +65,13 @@ class Settings:
             raise InputError(f"unknown setting(s) {', '.join(_path + k for k in unknown)} for {cls.__name__}; "
                              f"valid: {', '.join(_path + k for k in fields)}")
         hints = typing.get_type_hints(cls)
-        kwargs = {name: _coerce(hints.get(name), value, f"{_path}{name}") for name, value in data.items()}
+        kwargs = {}
+        for name, value in data.items():
+            default = _default(fields[name])
+            if isinstance(default, Settings) and isinstance(value, Mapping):
+                # a part of nested settings changes this class's default for them, not their class's
+                value = {**default.to_dict(), **value}
+            kwargs[name] = _coerce(hints.get(name), value, f"{_path}{name}")
         return cls(**kwargs)
 
     def to_json(self) -> str:
@@ -120,6 +128,14 @@ def parse_assignments(assignments: Iterable[str]) -> dict[str, Any]:
             value = raw
         out[key] = value
     return out
+
+
+def _default(f: dataclasses.Field):
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
 
 
 def _plain(value):

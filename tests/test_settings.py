@@ -65,3 +65,14 @@ def test_bad_values():
 def test_values_read_as_json_else_text():
     s = method_settings("hybrid", overrides=["iterations_after_starts=null", "classical_start=true", "refine.weights=paper"])
     assert s.iterations_after_starts is None and s.classical_start is True and s.refine.weights == "paper"
+
+
+def test_a_part_of_nested_settings_keeps_the_outer_defaults():
+    """{"refine": {"iterations": 300}} changes hybrid's refinement cap and keeps hybrid's other
+    refinement settings (the 'wide' weights, the flow term), not RefineSettings' own defaults."""
+    from sft.pipeline.hybrid import HybridSettings
+
+    s = method_settings("hybrid", {"refine": {"iterations": 300}})
+    assert s.refine == HybridSettings().refine.replace(iterations=300)
+    assert s.refine.weights == "wide" and s.refine.flow_every == 40
+    assert s == method_settings("hybrid", overrides=["refine.iterations=300"])

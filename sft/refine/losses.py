@@ -265,8 +265,7 @@ def _coarse_rgb(rendered: torch.Tensor, observed: torch.Tensor, weight: torch.Te
     pixels inside ``weight`` (normalised convolution), summed over the pixels in ``weight``: the
     cloth's slowly varying base colours say which part of it lies where over a wider reach than
     the texture's fine detail. Computed on 2 x 2 block means at half the window, the three images
-    in one separable filtering (at full resolution through ``gaussian_blur2d`` a 4-pixel window
-    cost 6 ms a step at 128 x 128; this way about 1.5 ms)."""
+    in one separable filtering (cheaper than a full-resolution Gaussian blur of each)."""
     import torch.nn.functional as F
     from kornia.filters import filter2d_separable, get_gaussian_kernel1d
 

@@ -10,5 +10,6 @@
 - :mod:`sft.rgbd.prepare`: all of the above, then a crop around the cloth at the working image size.
 - :mod:`sft.rgbd.focal`: the focal length checked against the template texture's metric distances.
 - :mod:`sft.rgbd.sensor`: a simulated depth sensor (noise, quantization, holes, flying pixels, a
-  table and a distractor in view) for examples, tests and the robustness benchmark.
+  table and a distractor in view) for examples, tests and the robustness benchmark; its scene is
+  built in :mod:`sft.rgbd.sensor_scene`, its depth degraded in :mod:`sft.rgbd.sensor_noise`.
 """

@@ -49,9 +49,9 @@ class RGBD:
     def __post_init__(self) -> None:
         h, w = self.camera.height, self.camera.width
         if self.rgb.shape != (h, w, 3) or self.rgb.dtype != np.uint8:
-            raise ValueError(f"rgb must be a ({h}, {w}, 3) uint8 image, got {self.rgb.shape} {self.rgb.dtype}")
+            raise InputError(f"rgb must be a ({h}, {w}, 3) uint8 image, got {self.rgb.shape} {self.rgb.dtype}")
         if self.depth.shape != (h, w):
-            raise ValueError(f"depth must have shape ({h}, {w}) to match the colour camera, got {self.depth.shape}")
+            raise InputError(f"depth must have shape ({h}, {w}) to match the colour camera, got {self.depth.shape}")
 
 
 def _read(path: Path, flags: int) -> np.ndarray:

@@ -107,9 +107,9 @@ def prepare_rgbd(
         InputError: see :func:`sft.rgbd.scene.analyse_scene`.
     """
     if not fit_scale and not (metres_per_unit and metres_per_unit > 0):
-        raise ValueError(f"metres_per_unit must be positive (or fit_scale=True), got {metres_per_unit}")
+        raise InputError(f"metres_per_unit must be positive (or fit_scale=True), got {metres_per_unit}")
     if working_size is not None and int(working_size) < 16:
-        raise ValueError(f"working_size must be at least 16 pixels, got {working_size}")
+        raise InputError(f"working_size must be at least 16 pixels, got {working_size}")
     depth = clean_depth(frame.depth) if clean else frame.depth
     registration = None
     if align:

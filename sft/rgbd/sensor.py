@@ -1,14 +1,8 @@
 """A simulated RGB-D sensor: realistic colour + 16-bit depth of a cloth on a table, with a distractor.
 
-The scene (template units, z up, the table top at z = 0):
-
-- the cloth: the template's faces at ``verts``, double-sided, textured through its UVs;
-- a table: one rectangle at ``z = -1e-3`` units (so a cloth lying flat is in front of it), centred
-  under the cloth, by default 4 times the cloth's larger extent on each side, with a procedural
-  wood grain;
-- a distractor: an axis-aligned box standing on the table (0.8 x 0.8 x 1.0 units by default), of
-  a saturated red, beside the cloth: outside the cloth's bounding box, inside the camera's view and,
-  where the view allows, not in front of the cloth in the image.
+The scene (:mod:`sft.rgbd.sensor_scene`, template units, z up, the table top at z = 0): the cloth
+at ``verts``, double-sided and textured; a table with a wood grain under it; a red box standing
+beside the cloth, inside the camera's view.
 
 Everything is ray cast exactly (Open3D ``RaycastingScene``, one ray per pixel centre with camera-frame
 direction ``K^-1 [x, y, 1]^T``, so the hit distance is the z-depth, as in
@@ -31,7 +25,6 @@ from __future__ import annotations
 import math
 import numbers
 import os
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -45,21 +38,23 @@ from sft.io import atomic_write_image, atomic_write_json
 from sft.render.raycast import camera_rays, facing_normals, hit_uvs
 from sft.render.shading import DEFAULT_AMBIENT, DEFAULT_LIGHT, lambert
 from sft.rgbd.sensor_noise import SensorModel, degrade_depth
+from sft.rgbd.sensor_scene import (
+    DISTRACTOR_RGB,
+    DISTRACTOR_SIZE,
+    LABELS,
+    TABLE_DEPTH,
+    TABLE_FACTOR,
+    box_bounds,
+    place_distractor,
+    raycasting_scene,
+    wood,
+)
 from sft.template import Template
 from sft.texture import sample_texture
 
 __all__ = ["LABELS", "SensorModel", "SensorView", "render_sensor_view", "save_sensor_view"]
 
-#: Values of :attr:`SensorView.labels`: what each pixel's ray hits first.
-LABELS = {"none": 0, "cloth": 1, "table": 2, "distractor": 3}
-
-_TABLE_DEPTH = 1e-3  # units below z = 0
-_TABLE_FACTOR = 4.0  # default table side / the cloth's larger extent
-_DISTRACTOR_SIZE = (0.8, 0.8, 1.0)  # units
-_DISTRACTOR_RGB = (0.80, 0.16, 0.10)
 _BACKGROUND_RGB = (0.18, 0.18, 0.20)
-_WOOD_RGB = (0.62, 0.45, 0.28)
-_CANDIDATES = 256  # distractor positions tried
 
 
 @dataclass(frozen=True)
@@ -139,10 +134,10 @@ def render_sensor_view(
     lo, hi = verts_np.min(0), verts_np.max(0)
     centre = 0.5 * (lo[:2] + hi[:2])
     if table_size is None:
-        side = _TABLE_FACTOR * float(max(hi[0] - lo[0], hi[1] - lo[1], template.shorter_side))
+        side = TABLE_FACTOR * float(max(hi[0] - lo[0], hi[1] - lo[1], template.shorter_side))
         table_size = (side, side)
     table_size = _sizes(table_size, 2, "table_size")
-    box_size = _sizes(_DISTRACTOR_SIZE if distractor_size is None else distractor_size, 3, "distractor_size")
+    box_size = _sizes(DISTRACTOR_SIZE if distractor_size is None else distractor_size, 3, "distractor_size")
     if distractor_position is not None:
         distractor_position = _finite(distractor_position, 2, "distractor_position")
 
@@ -155,11 +150,11 @@ def render_sensor_view(
     # ---------------------------------------------------------------- the scene, in template units
     box = None
     if distractor:
-        z0 = -_TABLE_DEPTH if table else 0.0
+        z0 = -TABLE_DEPTH if table else 0.0
         if distractor_position is None:
-            distractor_position = _place_distractor(rng_layout, lo, hi, centre, table_size, box_size, z0, k, w2c, w, h)
-        box = _box_bounds(distractor_position, box_size, z0)
-    scene, ids = _scene(verts_np, template.faces, table=(centre, table_size) if table else None, box=box)
+            distractor_position = place_distractor(rng_layout, lo, hi, centre, table_size, box_size, z0, k, w2c, w, h)
+        box = box_bounds(distractor_position, box_size, z0)
+    scene, ids = raycasting_scene(verts_np, template.faces.cpu().numpy(), table=(centre, table_size) if table else None, box=box)
 
     # ---------------------------------------------------------------- exact images
     hits = _cast(scene, ids, camera, w2c)
@@ -218,21 +213,6 @@ def _check_inputs(template, verts, camera, sensor, seed) -> np.ndarray:
     return verts_np
 
 
-def _scene(verts: np.ndarray, faces: torch.Tensor, *, table=None, box: np.ndarray | None = None):
-    """The Open3D ``RaycastingScene`` of the cloth (``verts`` (V, 3), ``faces`` (F, 3)), the table
-    (``table``: its (2,) centre and (2,) size, at ``z = -1e-3``) and the ``box`` (2, 3) min and max
-    corners; returns it with ``{geometry id: LABELS value}``."""
-    scene = o3d.t.geometry.RaycastingScene()
-    ids = {scene.add_triangles(_o3d(verts, np.float32), _o3d(faces.cpu().numpy().astype(np.uint32), np.uint32)): LABELS["cloth"]}
-    if table is not None:
-        tv, tf = _rectangle(table[0], table[1], -_TABLE_DEPTH)
-        ids[scene.add_triangles(_o3d(tv, np.float32), _o3d(tf, np.uint32))] = LABELS["table"]
-    if box is not None:
-        bv, bf = _box(box)
-        ids[scene.add_triangles(_o3d(bv, np.float32), _o3d(bf, np.uint32))] = LABELS["distractor"]
-    return scene, ids
-
-
 @dataclass(frozen=True)
 class _Hits:
     """What each pixel's ray (N = H W, row-major) hits first.
@@ -262,7 +242,7 @@ def _cast(scene, ids: dict, camera: Camera, w2c: np.ndarray) -> _Hits:
     h, w = camera.height, camera.width
     rays, d_cam, rot = camera_rays(camera, 0)
     eye = -(rot.T @ w2c[:3, 3])
-    hit = scene.cast_rays(_o3d(rays, np.float32))
+    hit = scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays, dtype=np.float32)))
     t = hit["t_hit"].numpy().astype(np.float64)
     hit_any = np.isfinite(t)
     gid = hit["geometry_ids"].numpy().astype(np.int64)
@@ -290,8 +270,8 @@ def _colour(template: Template, hits: _Hits, shape: tuple[int, int], *, rgb_nois
         uv_hit = hit_uvs(bary, tri, template.uvs.double().numpy())
         albedo[cloth] = sample_texture(template.texture_tensor(), torch.from_numpy(uv_hit).float()[None])[0].double().numpy()
     on_table = hits.labels == LABELS["table"]
-    albedo[on_table] = _wood(hits.points[on_table, 0], hits.points[on_table, 1], template.shorter_side)
-    albedo[hits.labels == LABELS["distractor"]] = _DISTRACTOR_RGB
+    albedo[on_table] = wood(hits.points[on_table, 0], hits.points[on_table, 1], template.shorter_side)
+    albedo[hits.labels == LABELS["distractor"]] = DISTRACTOR_RGB
     shaded = lambert(torch.from_numpy(albedo), torch.from_numpy(hits.normals), light=DEFAULT_LIGHT, ambient=DEFAULT_AMBIENT).numpy()
     rgb = np.where(hits.hit[:, None], shaded, albedo).reshape(h, w, 3) * 255.0
     if rgb_noise > 0:
@@ -341,10 +321,6 @@ def save_sensor_view(view: SensorView, folder: str | os.PathLike, *, overwrite: 
 
 
 # --------------------------------------------------------------------------- helpers
-def _o3d(array: np.ndarray, dtype) -> o3d.core.Tensor:
-    return o3d.core.Tensor(np.ascontiguousarray(array, dtype=dtype))
-
-
 def _positive(value, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
@@ -372,83 +348,3 @@ def _sizes(values, n: int, name: str) -> np.ndarray:
     return out
 
 
-def _rectangle(centre: np.ndarray, size: np.ndarray, z: float) -> tuple[np.ndarray, np.ndarray]:
-    (cx, cy), (sx, sy) = centre, size / 2
-    verts = np.array([[cx - sx, cy - sy, z], [cx + sx, cy - sy, z], [cx + sx, cy + sy, z], [cx - sx, cy + sy, z]])
-    return verts, np.array([[0, 1, 2], [0, 2, 3]])
-
-
-def _box_bounds(position: np.ndarray, size: np.ndarray, z0: float) -> np.ndarray:
-    """(2, 3) min and max corners of the box of ``size`` (3,) standing at ``z0`` on the footprint
-    centred at ``position`` (2,)."""
-    return np.stack([
-        [position[0] - size[0] / 2, position[1] - size[1] / 2, z0],
-        [position[0] + size[0] / 2, position[1] + size[1] / 2, z0 + size[2]],
-    ])
-
-
-def _box(bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The 8 corners and 12 outward triangles of the axis-aligned box ``bounds`` (2, 3)."""
-    idx = np.array([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)])  # corner i: bit 0 x, bit 1 y, bit 2 z
-    verts = bounds[idx, [0, 1, 2]]
-    quads = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]
-    faces = [tri for a, b, c, d in quads for tri in ((a, b, c), (a, c, d))]
-    return verts, np.array(faces)
-
-
-def _project(points: np.ndarray, k: np.ndarray, w2c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Points (..., 3) in the world -> pixels (..., 2) and camera-frame depth (...)."""
-    cam = points @ w2c[:3, :3].T + w2c[:3, 3]
-    z = cam[..., 2]
-    safe = np.where(np.abs(z) < 1e-12, 1e-12, z)
-    px = np.stack([k[0, 0] * cam[..., 0] / safe + k[0, 2], k[1, 1] * cam[..., 1] / safe + k[1, 2]], axis=-1)
-    return px, z
-
-
-def _place_distractor(rng, lo, hi, centre, table_size, box_size, z0, k, w2c, w, h) -> np.ndarray:
-    """A seeded footprint centre for the box: on the table, clear of the cloth's bounding box by a
-    gap, its whole projection in the image and, preferably, not overlapping the cloth's in the image
-    (so it never hides the cloth). Candidates are tried in the order drawn; the first that satisfies
-    the most conditions wins."""
-    half = box_size[:2] / 2
-    gap = 0.25 * float(box_size[:2].min())
-    reach = float(max(hi[0] - lo[0], hi[1] - lo[1]))
-    low = np.maximum(lo[:2] - reach, centre - table_size / 2 + half)
-    high = np.maximum(np.minimum(hi[:2] + reach, centre + table_size / 2 - half), low)
-    cand = rng.uniform(low, high, size=(_CANDIDATES, 2))
-    clear = ((cand + half + gap < lo[:2]) | (cand - half - gap > hi[:2])).any(axis=1)
-    # The 8 corners of every candidate box, projected.
-    signs = np.array([[sx, sy] for sx in (-1, 1) for sy in (-1, 1)], np.float64)
-    foot = cand[:, None, :] + signs[None] * half
-    corners = np.concatenate([
-        np.concatenate([foot, np.full(foot.shape[:2] + (1,), z0)], axis=-1),
-        np.concatenate([foot, np.full(foot.shape[:2] + (1,), z0 + box_size[2])], axis=-1),
-    ], axis=1)
-    px, z = _project(corners, k, w2c)
-    in_view = (z > 0).all(1) & (px[..., 0] >= -0.5).all(1) & (px[..., 0] <= w - 0.5).all(1)
-    in_view &= (px[..., 1] >= -0.5).all(1) & (px[..., 1] <= h - 0.5).all(1)
-    cloth_corners = np.array([[x, y, zz] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for zz in (lo[2], hi[2])])
-    cpx, cz = _project(cloth_corners, k, w2c)
-    if (cz > 0).all():
-        cmin, cmax = cpx.min(0) - 1.0, cpx.max(0) + 1.0
-        apart = (px.max(1) < cmin).any(1) | (px.min(1) > cmax).any(1)
-    else:  # the cloth's box straddles the camera plane: cannot tell, so do not prefer
-        apart = np.ones(len(cand), bool)
-    for ok in (clear & in_view & apart, clear & in_view):
-        if ok.any():
-            return cand[int(np.argmax(ok))]
-    warnings.warn(
-        "no position beside the cloth puts the whole distractor in the camera's view; placing it "
-        "clear of the cloth anyway (pass distractor_position or distractor=False)",
-        stacklevel=3,
-    )
-    return cand[int(np.argmax(clear))] if clear.any() else cand[0]
-
-
-def _wood(x: np.ndarray, y: np.ndarray, length: float) -> np.ndarray:
-    """A procedural wood grain (N, 3): bands along x, wavy in y; ``length`` sets the scale."""
-    s = 4.0 / max(length, 1e-9)
-    phase = 1.5 * s * y + 1.5 * np.sin(0.9 * s * x) + 0.6 * np.sin(2.3 * s * x + 1.0)
-    grain = 0.5 + 0.5 * np.sin(2.0 * np.pi * phase)
-    shade = 0.82 + 0.18 * grain**3
-    return np.asarray(_WOOD_RGB)[None] * shade[:, None]

@@ -10,7 +10,8 @@
 from sft.sim.checks import edge_stretch, flipped_fraction, self_intersections
 from sft.sim.presets import PRESETS, Preset, get_preset
 from sft.sim.sample import SimResult, simulate_sample
-from sft.sim.scene import REFERENCE_SIDE, ClothScene, SimSettings
+from sft.sim.scene import ClothScene
+from sft.sim.settings import REFERENCE_SIDE, SimSettings
 from sft.sim.trajectories import Trajectory, bezier, minimum_jerk, random_steps
 
 __all__ = [

@@ -20,6 +20,8 @@ Every length is for the report's cloth (shorter side 4) and is multiplied by
 
 from __future__ import annotations
 
+from sft.errors import InputError
+
 import dataclasses
 from dataclasses import dataclass, field
 
@@ -130,4 +132,4 @@ def get_preset(preset: str | Preset) -> Preset:
     try:
         return PRESETS[preset]
     except KeyError:
-        raise ValueError(f"unknown preset {preset!r}; available presets: {', '.join(sorted(PRESETS))}") from None
+        raise InputError(f"unknown preset {preset!r}; available presets: {', '.join(sorted(PRESETS))}") from None

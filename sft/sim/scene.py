@@ -22,239 +22,47 @@ at run time. :meth:`ClothScene.grasp` points each equality at one patch vertex, 
 that vertex's offset from the gripper and zeroes the offset in the vertex's frame (the compile-time
 offset would pull the vertex towards a stale point), and :meth:`ClothScene.move_grasp` moves the
 mocap body, which carries the patch along. Pinching a patch rather than a single vertex keeps the
-cloth from folding to a point at the gripper, where the triangles around a lone pulled vertex were
-seen to cross.
+cloth from folding to a point at the gripper, where the triangles around a lone pulled vertex tend
+to cross.
 
-What was measured to choose the defaults (21 x 31 grid, one thread) is in the docstring of
-:class:`SimSettings`.
+The settings (:class:`~sft.sim.settings.SimSettings`, imported here too) live in
+:mod:`sft.sim.settings`, with the reasons for their defaults.
 """
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
-
 import mujoco
 import numpy as np
 
+from sft.errors import InputError
+from sft.sim.settings import REFERENCE_SIDE, SimSettings
+
 __all__ = ["REFERENCE_SIDE", "SimSettings", "ClothScene"]
-
-#: The shorter side of the cloth the settings are tuned for (the report's 4 x 6 cloth).
-REFERENCE_SIDE = 4.0
-
-_SOLVERS = {"CG", "Newton"}
-_CONES = {"pyramidal", "elliptic"}
-_SELFCOLLIDE = {"none", "narrow", "bvh", "sap", "auto"}
-
-
-@dataclass(frozen=True)
-class SimSettings:
-    """Every knob of the cloth simulation, for a cloth whose shorter side is 4 (see the module notes).
-
-    The integrator is always MuJoCo's ``discrete`` one: ``implicit`` and ``implicitfast`` fail with
-    flex elasticity, and explicit Euler would need steps about 20x shorter for this membrane
-    stiffness (an estimate from its highest frequency, not a measurement).
-
-    Attributes
-    ----------
-    timestep : float
-        Simulation step in seconds while the gripper moves (and the shortest settling step).
-    radius : float
-        Flex radius: the collision half-thickness of the cloth.
-    young, poisson, thickness : float
-        Saint Venant-Kirchhoff shell: Young's modulus, Poisson's ratio and shell thickness. Bending
-        stiffness grows with ``thickness**3``; a thick cloth slides as a plate and does not fold.
-    mass : float
-        Total cloth mass, shared equally by the vertices. Scaling ``mass`` and ``young`` together
-        changes nothing (contacts and gravity act on accelerations).
-    elastic_damping : float
-        Rayleigh damping of the elasticity (seconds): damps deformation, not rigid motion.
-    drag : float
-        Velocity damping rate in 1/s while grasping, ``v *= exp(-drag * dt)`` each step (still air).
-    settle_drag : float
-        The same once the gripper has opened: damps what is left of the motion, so the cloth comes
-        to rest sooner.
-    friction : float
-        Sliding friction of the cloth on the table and on itself.
-    cone : {'elliptic', 'pyramidal'}
-        Friction cone.
-    impratio : float
-        Ratio of frictional to normal constraint impedance (elliptic cones only).
-    gravity : float
-        Magnitude of gravity, pointing down -z.
-    solver : {'CG', 'Newton'}
-        Constraint solver (PGS is not supported with flexes under the discrete integrator).
-    iterations, ls_iterations : int
-        Solver and line-search iteration caps.
-    tolerance, ls_tolerance : float
-        Solver and line-search early-termination tolerances.
-    selfcollide : {'auto', 'sap', 'bvh', 'narrow', 'none'}
-        Midphase of the cloth's self-collision; 'none' lets the cloth pass through itself.
-    contact_solref : (float, float)
-        Contact ``(timeconst, dampratio)``.
-    contact_solimp : (float, float, float, float, float)
-        Contact impedance ``(dmin, dmax, width, midpoint, power)``.
-    grasp_solref : (float, float)
-        ``(timeconst, dampratio)`` of the gripper's connect constraints: a compliant pinch.
-    grasp_radius : float
-        The gripper holds every vertex within this rest distance of the grasped one.
-    grasp_press : float
-        The gripper's target never goes more than this below the grasped vertex (a compliant
-        gripper that stops when the cloth below resists).
-    height_noise : float
-        Flat starts get uniform [0, height_noise] seeded height noise so they can buckle.
-    settle_speed : float
-        Settled when the ``settle_quantile`` of the vertex speeds is below this (length per second)
-        for ``settle_window`` consecutive steps.
-    settle_quantile : float
-        1 uses the fastest vertex; 0.99 ignores the 1% fastest (a few vertices at a crease can
-        jitter at a few tenths of a unit per second long after the rest has stopped).
-    settle_window : int
-        See ``settle_speed``.
-    max_settle_steps : int
-        Cap on the settling steps after the last release.
-    settle_timestep : float
-        Longest step while settling. Settling steps adapt, ``dt = courant * radius / max speed``
-        clipped to ``[timestep, settle_timestep]``: no vertex moves more than ``courant`` radii a
-        step, so a falling layer does not tunnel through another, while a cloth that has nearly come
-        to rest takes long steps.
-    courant : float
-        See ``settle_timestep``.
-
-    Notes
-    -----
-    Why these values (measured while tuning, on the 21 x 31 cloth, one thread, CPU time):
-
-    - Cost. A step costs about 5 ms (stretch and bending elasticity 3.4 ms, collisions 0.4-0.8
-      ms) plus 0.065 ms per CG iteration. In contact-rich steps CG runs to its cap whatever the
-      stiffness, mass, cone, solimp or tolerances; Newton converges in 3-6 iterations but costs
-      21-31 ms a step; PGS is refused with flexes. So the budget goes to few steps, not to cheap ones.
-    - CG iterations. With 20 the cloth kept sliding for units after release, with 50-60 every
-      wrinkle relaxed flat: friction needs the converged solve (``iterations`` 100).
-    - Friction. MuJoCo's soft friction creeps: with friction 0.5 (pyramidal) wrinkles and low folds
-      relaxed flat within 0.4 s of release, whatever the solver (Newton creeps alike). Elliptic
-      cones with ``impratio`` 10 or 100 cut the creep 8x or 20x at no cost; with friction 1.0 the
-      report's lifts then fold about a third of the cloths, as expected. Friction 1.5-2 with
-      pyramidal cones also held wrinkles but pushed vertices through the table.
-    - Time step. The discrete integrator is stable even at 0.064 s, but contacts soften with the
-      step (their time constant is kept above two steps): 0.032 s throughout lost folds, adaptive
-      settling steps up to 0.032 s cut settling by a third, up to 0.064 s let piles sink 4 cm into
-      the table. Splitting fast moving steps into substeps doubled the cost without fewer
-      self-intersections.
-    - Grasp. A stiff (0.02 s) single-vertex grasp let the triangles around the pulled vertex cross
-      in about a third of the moves; 0.1 s lost the grip under friction 1.0. A 0.05 s grasp of a
-      five-vertex patch does neither. A gripper pressing a carried pile down squeezed vertices 0.12
-      through the table; ``grasp_press`` stops it.
-    - Radius. With 0.02, sharp creases crossed in 2 of 32 ``paper`` samples; 0.03 gave none in 24.
-    - Settling. Criteria stricter than 0.1 units/s on the 98% quantile cost 40% more steps and
-      bought little: a few vertices at a crease jitter long after the rest has stopped, and a
-      'settled' cloth still creeps slowly (much less with ``impratio``).
-    - Tried and dropped: velocity or position "stiction" of slow table vertices (did not keep
-      wrinkles), passive flex contacts (13 ms a step), Euler with edge constraints (9-12 ms a step,
-      2.5% stretch), ``selfcollide`` 'bvh' (no faster than 'sap', which 'auto' picks in 2D).
-    """
-
-    timestep: float = 0.016
-    radius: float = 0.03
-    young: float = 1e7
-    poisson: float = 0.2
-    thickness: float = 1e-3
-    mass: float = 1.0
-    elastic_damping: float = 0.0
-    drag: float = 0.0
-    settle_drag: float = 2.0
-    friction: float = 1.0
-    cone: str = "elliptic"
-    impratio: float = 100.0
-    gravity: float = 9.81
-    solver: str = "CG"
-    iterations: int = 100
-    ls_iterations: int = 50
-    tolerance: float = 1e-8
-    ls_tolerance: float = 0.01
-    selfcollide: str = "auto"
-    contact_solref: tuple[float, float] = (0.02, 1.0)
-    contact_solimp: tuple[float, float, float, float, float] = (0.9, 0.95, 0.001, 0.5, 2.0)
-    grasp_solref: tuple[float, float] = (0.05, 1.0)
-    grasp_radius: float = 0.21
-    grasp_press: float = 0.1
-    height_noise: float = 0.002
-    settle_speed: float = 0.1
-    settle_quantile: float = 0.98
-    settle_window: int = 5
-    max_settle_steps: int = 400
-    settle_timestep: float = 0.032
-    courant: float = 1.0
-
-    def __post_init__(self) -> None:
-        positive = (
-            "timestep", "radius", "young", "thickness", "mass", "impratio", "gravity", "tolerance",
-            "ls_tolerance", "settle_speed", "settle_timestep", "courant",
-        )  # fmt: skip
-        for name in positive:
-            _check_number(self, name, lambda v: v > 0, "a positive number")
-        for name in ("elastic_damping", "drag", "settle_drag", "friction", "height_noise", "grasp_radius", "grasp_press"):
-            _check_number(self, name, lambda v: v >= 0, "a non-negative number")
-        _check_number(self, "poisson", lambda v: 0 <= v < 0.5, "a number in [0, 0.5)")
-        _check_number(self, "settle_quantile", lambda v: 0 < v <= 1, "a number in (0, 1]")
-        for name in ("iterations", "ls_iterations", "settle_window", "max_settle_steps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"SimSettings.{name} must be an integer >= 1, got {value!r}")
-        if self.settle_timestep < self.timestep:
-            raise ValueError(f"SimSettings.settle_timestep ({self.settle_timestep}) must be >= timestep ({self.timestep})")
-        for name, choices in (("solver", _SOLVERS), ("cone", _CONES), ("selfcollide", _SELFCOLLIDE)):
-            if getattr(self, name) not in choices:
-                raise ValueError(f"SimSettings.{name} must be one of {sorted(choices)}, got {getattr(self, name)!r}")
-        for name, size in (("contact_solref", 2), ("grasp_solref", 2), ("contact_solimp", 5)):
-            value = getattr(self, name)
-            try:
-                ok = len(value) == size and all(np.isfinite(float(v)) and float(v) > 0 for v in value)
-            except (TypeError, ValueError):
-                ok = False
-            if not ok:
-                raise ValueError(f"SimSettings.{name} must be {size} positive numbers, got {value!r}")
-
-    def replace(self, **changes) -> SimSettings:
-        """A copy with some fields changed (``dataclasses.replace``)."""
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict:
-        """The settings as a JSON-serialisable dict."""
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
-
-
-def _check_number(settings: SimSettings, name: str, ok, what: str) -> None:
-    value = getattr(settings, name)
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise TypeError(f"SimSettings.{name} must be {what}, got {type(value).__name__}")
-    if not (np.isfinite(value) and ok(value)):
-        raise ValueError(f"SimSettings.{name} must be {what}, got {value!r}")
 
 
 def _grid_layout(template) -> tuple[int, int, float, float, float, float]:
     """``(nx, ny, dx, dy, cx, cy)`` of a template whose rest shape is a flat, axis-aligned grid on z = 0."""
     grid_shape = getattr(template, "grid_shape", None)
     if grid_shape is None:
-        raise ValueError(
+        raise InputError(
             "the template is not a vertex grid (template.grid_shape is None); the cloth simulator needs a grid "
             "template such as sft.Template.grid(...) so that flex vertices map one-to-one onto template vertices"
         )
     ny, nx = grid_shape
     verts = template.verts.detach().cpu().double().numpy()
     if verts.shape != (nx * ny, 3):
-        raise ValueError(f"template.grid_shape {grid_shape} does not match its {verts.shape[0]} vertices")
+        raise InputError(f"template.grid_shape {grid_shape} does not match its {verts.shape[0]} vertices")
     grid = verts.reshape(ny, nx, 3)
     dx = (grid[0, -1, 0] - grid[0, 0, 0]) / (nx - 1)
     dy = (grid[-1, 0, 1] - grid[0, 0, 1]) / (ny - 1)
     if not (dx > 0 and dy > 0):
-        raise ValueError("the template grid must have x growing with the column and y with the row (like Template.grid)")
+        raise InputError("the template grid must have x growing with the column and y with the row (like Template.grid)")
     cx = 0.5 * (grid[0, 0, 0] + grid[0, -1, 0])
     cy = 0.5 * (grid[0, 0, 1] + grid[-1, 0, 1])
     i, j = np.meshgrid(np.arange(nx), np.arange(ny))
     expected = np.stack([cx + (i - 0.5 * (nx - 1)) * dx, cy + (j - 0.5 * (ny - 1)) * dy, np.zeros(i.shape)], -1)
     if np.abs(grid - expected).max() > 1e-4 * min(dx, dy):
-        raise ValueError(
+        raise InputError(
             "the template's rest shape is not a flat, regular, axis-aligned grid on z = 0; the cloth simulator "
             "starts from such a grid (as sft.Template.grid makes)"
         )

@@ -165,7 +165,8 @@ class TrainConfig:
                 raise InputError(f"TrainConfig.{name} must be True or False, got {getattr(self, name)!r}")
         for name, choices in (("encoder", ENCODERS), ("relative_to", _RELATIVE_TO)):
             if getattr(self, name) not in choices:
-                raise InputError(f"TrainConfig.{name} must be one of {set(choices)}, got {getattr(self, name)!r}")
+                spelled = "{" + ", ".join(repr(c) for c in choices) + "}"
+                raise InputError(f"TrainConfig.{name} must be one of {spelled}, got {getattr(self, name)!r}")
         modalities = self.modalities
         if isinstance(modalities, str) or not isinstance(modalities, (tuple, list)):
             raise InputError(f"TrainConfig.modalities must be a sequence of names from {MODALITIES}, got {modalities!r}")

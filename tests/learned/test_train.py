@@ -98,7 +98,7 @@ def test_image_size_mismatch(tiny_split, tmp_path):
     net = DeformNet(DeformNetConfig(num_verts=template.num_verts, image_size=(64, 64)), template.uvs)
     path = save_checkpoint(tmp_path / "m.pt", net, template)
     obs = load_split(tiny_split).observation(0)
-    result = sft.fit(obs, template, method="deformnet", checkpoint=path)
+    result = sft.fit(obs, template, method="deformnet", settings={"checkpoint": str(path)})
     assert not result and "(32, 32)" in result.message and "(64, 64)" in result.message
 
 
@@ -106,11 +106,12 @@ def test_methods_with_a_trained_checkpoint(tiny_split, tmp_path):
     train_deformnet(tiny_split, tmp_path, TrainConfig(epochs=2, batch_size=6), progress=False)
     split = load_split(tiny_split)
     obs = split.observation(0)
-    net = sft.fit(obs, split.template, method="deformnet", checkpoint=tmp_path / "best.pt")
+    net = sft.fit(obs, split.template, method="deformnet", settings={"checkpoint": str(tmp_path / "best.pt")})
     assert net and net.vertices.shape == split.template.verts.shape
-    hybrid = sft.fit(obs, split.template, method="hybrid", checkpoint=tmp_path / "best.pt", iterations=20)
+    hybrid = sft.fit(obs, split.template, method="hybrid",
+                     settings={"network": {"checkpoint": str(tmp_path / "best.pt")}, "refine": {"iterations": 20}})
     assert hybrid and hybrid.info["iterations"] <= (30 if "starts_tried" in hybrid.info else 20)
-    missing = sft.fit(obs, split.template, method="deformnet", checkpoint=tmp_path / "nothing.pt")
+    missing = sft.fit(obs, split.template, method="deformnet", settings={"checkpoint": str(tmp_path / "nothing.pt")})
     assert not missing and "no DeformNet weights" in missing.message
 
 
@@ -138,12 +139,6 @@ def test_exported_half_precision_weights(tiny_split, tmp_path):
     assert half.stat().st_size < 0.6 * full.stat().st_size
     x = (torch.rand(1, 3, 32, 32), torch.rand(1, 1, 32, 32), torch.rand(1, 3, 32, 32))
     torch.testing.assert_close(load_model(half, template)(*x), net.eval()(*x), rtol=1e-2, atol=1e-3)
-
-
-def test_hybrid_falls_back_without_a_network_for_the_template(tiny_split):
-    split = load_split(tiny_split)
-    result = sft.fit(split.observation(0), split.template, method="hybrid", iterations=10)  # shipped weights: 4 x 6 only
-    assert result and "DeformNet unavailable" in result.message and "another template" in result.message
 
 
 def test_shipped_weights_load_for_the_default_template():
@@ -205,56 +200,6 @@ def test_channels_last_holds_after_a_resume(tiny_split, tmp_path, monkeypatch):
     assert [h["epoch"] for h in result["history"]] == [1, 2] and seen and all(seen)
 
 
-def test_hybrid_start_options(tiny_split):
-    split = load_split(tiny_split)
-    obs = split.observation(0)
-    every = sft.fit(obs, split.template, method="hybrid", iterations=5, starts="all")
-    assert every and every.info["starts_tried"] >= 4  # the fallback start, 3 relabelings, flat bases
-    # No network for this template: the default start is the rigid fallback's, and it is always refined.
-    assert every.info["start"] in every.info["short_scores"] and "rigid-icp" in every.info["short_scores"]
-    only = sft.fit(obs, split.template, method="hybrid", iterations=5, starts="network")
-    assert only and only.info["start"] == "rigid-icp" and "starts_tried" not in only.info
-    bare = sft.fit(obs, split.template, method="hybrid", iterations=5, landmarks=False)
-    assert bare and "matches" not in bare.info
-    with pytest.raises(ValueError, match="starts must be one of"):
-        sft.fit(obs, split.template, method="hybrid", starts="every")
-    # a longer final refinement where the other starts were tried, only there: 1.5 x the cap by default
-    default = sft.fit(obs, split.template, method="hybrid", iterations=6, starts="all", patience=100)
-    assert default.info["iterations"] == 9
-    longer = sft.fit(obs, split.template, method="hybrid", iterations=5, starts="all", iterations_after_starts=8,
-                     patience=100)
-    assert longer.info["iterations"] == 8
-    same = sft.fit(obs, split.template, method="hybrid", iterations=5, starts="network", iterations_after_starts=8,
-                   patience=100)
-    assert same.info["iterations"] == 5
-    for bad in (0, 2.5):
-        with pytest.raises(ValueError, match="iterations_after_starts must be an integer >= 1 or None"):
-            sft.fit(obs, split.template, method="hybrid", iterations_after_starts=bad)
-
-
-def test_hybrid_classical_start(tiny_split, monkeypatch):
-    """``classical_start`` adds the ``arap-icp`` estimate, made from hybrid's own matches, to the starts."""
-    import sft.pipeline.hybrid as arap
-
-    split = load_split(tiny_split)
-    obs = split.observation(0)
-    seen = []
-    real = arap.estimate_arap_icp
-
-    def spy(obs, template, **kwargs):
-        seen.append(kwargs.get("matches"))
-        return real(obs, template, **kwargs)
-
-    monkeypatch.setattr(arap, "estimate_arap_icp", spy)
-    plain = sft.fit(obs, split.template, method="hybrid", iterations=3, starts="all")
-    assert not seen
-    with_arap = sft.fit(obs, split.template, method="hybrid", iterations=3, starts="all", classical_start=True)
-    assert len(seen) == 1 and seen[0] is not None and int(seen[0].has_depth.sum()) == with_arap.info["matches"]
-    assert with_arap.info["starts_tried"] == plain.info["starts_tried"] + 1
-    network_only = sft.fit(obs, split.template, method="hybrid", iterations=3, starts="network", classical_start=True)
-    assert len(seen) == 1 and "starts_tried" not in network_only.info  # only where the other starts are tried
-
-
 # --------------------------------------------------------------------------- TrainConfig
 def test_train_config_round_trip():
     config = TrainConfig(epochs=3, encoder="resnet18-half", modalities=["depth", "normals"], batch_size=5, lr=2e-4,
@@ -286,8 +231,8 @@ def test_train_config_unknown_key():
     ({"lr": float("nan")}, "lr must be a finite number, got nan"),
     ({"lr": "1e-3"}, "lr must be a finite number, got '1e-3'"),
     ({"val_fraction": 1.0}, r"val_fraction must be a number in \[0, 1\), got 1.0"),
-    ({"encoder": "vgg"}, "encoder must be one of .*'resnet18'.*, got 'vgg'"),
-    ({"relative_to": "world"}, "relative_to must be one of .*'rest'.*, got 'world'"),
+    ({"encoder": "vgg"}, r"encoder must be one of \{'small', 'resnet18', 'resnet18-half'\}, got 'vgg'"),
+    ({"relative_to": "world"}, r"relative_to must be one of \{'placement', 'rest'\}, got 'world'"),
     ({"modalities": ("rgb", "ir")}, r"modalities must be a non-empty subset of \('rgb', 'depth', 'normals'\), got \('rgb', 'ir'\)"),
     ({"modalities": ()}, "modalities must be a non-empty subset"),
     ({"modalities": "rgb"}, "modalities must be a sequence of names"),

@@ -31,8 +31,11 @@ def _terms(t, obs, verts):
 
 
 def test_losses_smallest_at_the_truth(setup):
+    from sft.refine.losses import term_names
+
     t, truth, obs = setup
     at_truth = _terms(t, obs, truth)
+    assert tuple(at_truth) == term_names()
     moved = _terms(t, obs, truth + torch.tensor([0.05, 0.0, 0.08]))
     for name in ("depth", "silhouette", "chamfer", "rgb"):
         assert float(at_truth[name]) < float(moved[name]), name
@@ -244,3 +247,71 @@ def test_no_plateau_stop_while_the_objective_changes(setup):
     assert refine(obs, t, start, RefineSettings(**common), matches=matches).iterations == 11 + 4
     faded = refine(obs, t, start, RefineSettings(weights="wide", wide_until=25 / 40, **common), matches=matches)
     assert faded.iterations == 25 + 4 and faded.converged and len(faded.history) == 29
+
+
+def test_terms_are_the_weights_fields():
+    """Every term has a weight and every weight a term; refinement_losses reports them in TERMS' order."""
+    import dataclasses
+
+    from sft.refine.losses import TERMS, term_names
+
+    assert len(term_names()) == len(set(term_names()))
+    assert set(term_names()) == {f.name for f in dataclasses.fields(LossWeights)}
+    assert {t.schedule for t in TERMS} <= {"constant", "anneal", "fade"}
+    with pytest.raises(sft.InputError, match="schedule of term 'x' must be one of"):
+        sft.refine.LossTerm("x", lambda inputs: None, schedule="sometimes")
+
+
+def test_lazy_terms_are_not_computed_at_weight_zero(monkeypatch, setup):
+    """A lazy term whose weight x schedule is 0 reads 0 and is never called; at a positive weight it is."""
+    import sft.refine.losses as losses
+
+    t, truth, obs = setup
+    calls = []
+    probe = losses.LossTerm("probe", lambda inputs: calls.append(1) or inputs.verts.sum() * 0 + 7.0, lazy=True)
+    monkeypatch.setattr(losses, "TERMS", losses.TERMS + (probe,))
+    rendered = splat(truth[None], t.faces, obs.camera, uvs=t.uvs, texture=t.texture_tensor())
+    images = {"rgb": obs.rgb[None], "depth": obs.depth[None], "normals": obs.normals[None], "mask": obs.mask[None]}
+    inputs = losses.TermInputs(truth[None], rendered, images, None, None, t.faces, t.edges, t.rest_edge_lengths, t.shorter_side)
+    off = losses.evaluate_terms(inputs, {"probe": 0.0})
+    assert float(off["probe"]) == 0.0 and not calls
+    on = losses.evaluate_terms(inputs, {"probe": 2.0})
+    assert float(on["probe"]) == 7.0 and calls == [1]
+
+
+def test_plateau_stops_patience_steps_after_the_fixed_objective():
+    from sft.refine.refine import _Plateau
+
+    init = torch.zeros(4, 3)
+    plateau = _Plateau(init, fixed_from=3, patience=2, min_improvement=0.1)
+    values = [5.0, 4.0, 3.0, 2.0, 1.95, 1.9, 1.85]  # fixed from step 3; then no 10% improvement
+    stops = [plateau.update(it, v, torch.full((1, 4, 3), float(it))) for it, v in enumerate(values)]
+    assert stops == [False, False, False, False, False, True, True]
+    assert plateau.best == 2.0 and torch.equal(plateau.best_verts, torch.full((4, 3), 3.0))
+
+
+def test_objective_fixed_from(setup):
+    """The plateau count starts after the landmark scale's fall and the faded terms' end."""
+    from sft.refine.refine import _prepare
+
+    t, truth, obs = setup
+    matches = _exact_matches(t, truth, n=20)
+    assert _prepare(obs, t, RefineSettings(iterations=40), None).fixed_from == 0
+    assert _prepare(obs, t, RefineSettings(iterations=40), matches).fixed_from == int(0.3 * 39)
+    wide = RefineSettings(iterations=40, weights="wide", wide_until=0.75, flow_every=0)
+    assert _prepare(obs, t, wide, matches).fixed_from == 30  # rgb_coarse fades, even without flow
+    same_sigma = RefineSettings(iterations=40, landmark_sigma=(0.1, 0.1))
+    assert _prepare(obs, t, same_sigma, matches).fixed_from == 0
+    assert _prepare(obs, t, RefineSettings(iterations=40, coarse_fraction=0.5), None).fixed_from == 20
+
+
+def test_start_score_formula():
+    from sft.pipeline.starts import StartSearch, start_score
+
+    step = {"total": 10.0, "rgb": 2.0, "flow": 0.01, "depth": 1.0}
+    wide = RefineSettings(weights="wide")
+    w = wide.loss_weights
+    assert start_score(step, wide, StartSearch()) == pytest.approx(10.0 - w.flow * 0.01 + (1.0 - w.rgb) * 2.0)
+    assert start_score(step, wide, StartSearch(left_out=(), texture_weight=0.0)) == 10.0
+    assert start_score(step, wide, StartSearch(left_out=("flow", "depth"), texture_weight=0.0)) == pytest.approx(
+        10.0 - w.flow * 0.01 - w.depth * 1.0)

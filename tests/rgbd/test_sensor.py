@@ -13,12 +13,29 @@ import sft
 from sft.render.cameras import sample_camera
 from sft.errors import InputError
 from sft.render import render_template
+from sft.render.shading import DEFAULT_AMBIENT, DEFAULT_LIGHT, lambert
 from sft.rgbd.sensor import (
+    _BACKGROUND_RGB,
     LABELS,
     SensorModel,
     SensorView,
+    _cast,
+    _check_inputs,
+    _colour,
     render_sensor_view,
     save_sensor_view,
+)
+from sft.rgbd.sensor_noise import degrade_depth, drop_blobs, flying_pixels
+from sft.rgbd.sensor_scene import (
+    DISTRACTOR_RGB,
+    TABLE_DEPTH,
+    box_bounds,
+    box_mesh,
+    place_distractor,
+    project,
+    raycasting_scene,
+    rectangle,
+    wood,
 )
 
 MPU = 0.1
@@ -213,3 +230,177 @@ class TestSensorView:
             SensorModel(depth_scale=10000.0, max_range=10.0)
         with pytest.raises(TypeError, match="SensorModel.grazing_cos must be a real number, got str"):
             SensorModel(grazing_cos="0.1")
+
+
+# --------------------------------------------------------------------------- the steps of render_sensor_view
+def test_check_inputs(template, verts, camera):
+    out = _check_inputs(template, verts, camera, OFF, 0)
+    assert out.dtype == np.float64 and out.shape == (117, 3)
+    np.testing.assert_array_equal(out, verts.double().numpy())
+    np.testing.assert_array_equal(_check_inputs(template, verts.numpy(), camera, OFF, 3), out)
+    with pytest.raises(ValueError, match="seed must be a non-negative integer, got -1"):
+        _check_inputs(template, verts, camera, OFF, -1)
+    with pytest.raises(TypeError, match="sensor must be a SensorModel, got dict"):
+        _check_inputs(template, verts, camera, {}, 0)
+    with pytest.raises(ValueError, match="verts must be finite"):
+        _check_inputs(template, verts * float("nan"), camera, OFF, 0)
+
+
+def _box_scene(template, table=True):
+    """The flat towel, a 40 x 40 table and a unit box at x = 3 (clear of the towel), seen from 10 units up."""
+    box = box_bounds(np.array([3.0, 0.0]), np.array([1.0, 1.0, 1.0]), -TABLE_DEPTH)
+    scene, ids = raycasting_scene(template.verts.double().numpy(), template.faces.numpy(),
+                                  table=(np.zeros(2), np.array([40.0, 40.0])) if table else None, box=box)
+    cam = _top_camera(10.0)
+    return _cast(scene, ids, cam, cam.world_to_camera[0].double().numpy()), box
+
+
+def test_raycasting_scene_and_cast(template):
+    hits, box = _box_scene(template)
+    assert hits.hit.all() and hits.t.shape == (120 * 160,) and hits.points.shape == (120 * 160, 3)
+    cloth, table, distractor = (hits.labels == LABELS[k] for k in ("cloth", "table", "distractor"))
+    assert cloth.sum() > 1000 and table.sum() > 1000 and distractor.sum() > 50
+    # The hit distance is the z-depth: 10 units down to the towel, 1e-3 more to the table.
+    np.testing.assert_allclose(hits.t[cloth], 10.0, rtol=1e-5)
+    np.testing.assert_allclose(hits.t[table], 10.0 + TABLE_DEPTH, rtol=1e-5)
+    np.testing.assert_allclose(hits.points[cloth | table, 2], np.where(cloth, 0.0, -TABLE_DEPTH)[cloth | table], atol=1e-4)
+    inside = (hits.points[distractor] >= box[0] - 1e-4) & (hits.points[distractor] <= box[1] + 1e-4)
+    assert inside.all() and np.isclose(hits.points[distractor, 2], box[1, 2], atol=1e-4).sum() > 50  # its top
+    # Normals turned towards the camera, which looks down its +z: straight up is -z in its frame.
+    np.testing.assert_allclose(hits.normals[cloth], np.tile([0.0, 0.0, -1.0], (int(cloth.sum()), 1)), atol=1e-6)
+    assert (hits.cos[cloth] > 0.9).all() and (hits.cos[cloth] <= 1.0 + 1e-12).all()
+
+
+def test_colour(template):
+    hits, _ = _box_scene(template, table=False)
+    rgb = _colour(template, hits, (120, 160), rgb_noise=0.0, rng=np.random.default_rng(0))
+    assert rgb.dtype == np.uint8 and rgb.shape == (120, 160, 3)
+    miss = ~hits.hit.reshape(120, 160)
+    assert miss.sum() > 1000
+    assert (rgb[miss] == np.round(np.array(_BACKGROUND_RGB) * 255)).all()  # not shaded
+    box = (hits.labels == LABELS["distractor"])
+    shaded = lambert(torch.tensor(DISTRACTOR_RGB, dtype=torch.float64).expand(int(box.sum()), 3),
+                     torch.from_numpy(hits.normals[box]), light=DEFAULT_LIGHT, ambient=DEFAULT_AMBIENT).numpy()
+    np.testing.assert_array_equal(rgb.reshape(-1, 3)[box], np.round(shaded * 255))
+    noisy = _colour(template, hits, (120, 160), rgb_noise=3.0, rng=np.random.default_rng(0))
+    assert abs((noisy.astype(float) - rgb)[miss].std() - 3.0) < 0.3
+    np.testing.assert_array_equal(noisy, _colour(template, hits, (120, 160), rgb_noise=3.0, rng=np.random.default_rng(0)))
+
+
+def _streams():
+    return {"rng_flying": np.random.default_rng(0), "rng_noise": np.random.default_rng(1), "rng_missing": np.random.default_rng(2)}
+
+
+def test_degrade_depth():
+    """A plane at 1 m beside one at 2 m (left and right halves)."""
+    z = np.where(np.arange(50) < 25, 1.0, 2.0)[None].repeat(40, 0)
+    valid, cos = np.ones(z.shape, bool), np.ones(z.shape)
+    exact = degrade_depth(z, valid, cos, focal=100.0, sensor=OFF, **_streams())
+    assert exact.dtype == np.uint16
+    np.testing.assert_array_equal(exact, np.round(z * 1000))
+    np.testing.assert_array_equal(degrade_depth(z + 4e-4, valid, cos, focal=100.0, sensor=OFF, **_streams()), exact)
+    # holes: grazing rays, beyond the range, no hit
+    cos[:10] = 0.1
+    valid[:, 0] = False
+    holed = degrade_depth(z, valid, cos, focal=100.0, sensor=SensorModel(noise_at_1m=0.0, grazing_cos=0.15, flying_pixels=0.0,
+                                                                          max_range=1.5), **_streams())
+    expected = exact.copy()
+    expected[:10], expected[:, 0], expected[:, 25:] = 0, 0, 0
+    np.testing.assert_array_equal(holed, expected)
+    # noise: a std of noise_at_1m z^2, 4 mm at 1 m and 16 mm at 2 m
+    noisy = degrade_depth(z, np.ones(z.shape, bool), np.ones(z.shape), focal=1e6,
+                          sensor=SensorModel(noise_at_1m=0.004, flying_pixels=0.0, rgb_noise=0.0), **_streams())
+    diff = noisy.astype(float) - exact
+    assert diff[:, :25].std() == pytest.approx(4.0, rel=0.1) and diff[:, 25:].std() == pytest.approx(16.0, rel=0.1)
+
+
+def test_flying_pixels():
+    z = np.where(np.arange(20) < 10, 1.0, 2.0)[None].repeat(20, 0)
+    valid = np.ones(z.shape, bool)
+    out = flying_pixels(z, valid, 100.0, 1.0, np.random.default_rng(0))
+    changed = out != z
+    # The edge (a jump of 1 m, above 10 z / f = 0.1 m) is between columns 9 and 10: only they mix.
+    assert changed[:, 9:11].all() and not changed[:, :9].any() and not changed[:, 11:].any()
+    assert ((out[changed] > 1.0) & (out[changed] < 2.0)).all()
+    np.testing.assert_array_equal(flying_pixels(z, valid, 100.0, 0.0, np.random.default_rng(0)), z)
+    valid[:, 10:] = False  # no valid neighbour across: no edge
+    np.testing.assert_array_equal(flying_pixels(z, valid, 100.0, 1.0, np.random.default_rng(0)), z)
+
+
+def test_drop_blobs():
+    depth = np.full((64, 64), 1000, np.uint16)
+    depth[:8] = 0
+    out = drop_blobs(depth, 0.25, np.random.default_rng(0))
+    dropped = (out == 0) & (depth > 0)
+    assert dropped.sum() == round(0.25 * 56 * 64) and (out[out > 0] == 1000).all() and (depth[8:] == 1000).all()
+    gone = np.pad(out == 0, 1, constant_values=True)
+    inner = gone[:-2, 1:-1] & gone[2:, 1:-1] & gone[1:-1, :-2] & gone[1:-1, 2:]
+    assert inner[dropped].mean() > 0.2  # blobs: as salt, about 0.25^4 of them would be
+    assert drop_blobs(depth, 1e-6, np.random.default_rng(0)) is depth  # nothing to drop
+
+
+def test_rectangle_and_box_mesh():
+    verts, faces = rectangle(np.array([1.0, 2.0]), np.array([4.0, 2.0]), -0.5)
+    np.testing.assert_allclose(verts.min(0), [-1.0, 1.0, -0.5])
+    np.testing.assert_allclose(verts.max(0), [3.0, 3.0, -0.5])
+    tri = verts[faces]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    np.testing.assert_allclose(normals / np.linalg.norm(normals, axis=1, keepdims=True), [[0, 0, 1]] * 2)
+    assert 0.5 * np.linalg.norm(normals, axis=1).sum() == pytest.approx(8.0)
+    bounds = box_bounds(np.array([3.0, -1.0]), np.array([1.0, 2.0, 3.0]), 0.5)
+    np.testing.assert_allclose(bounds, [[2.5, -2.0, 0.5], [3.5, 0.0, 3.5]])
+    verts, faces = box_mesh(bounds)
+    assert verts.shape == (8, 3) and faces.shape == (12, 3)
+    tri = verts[faces]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    assert (np.einsum("ij,ij->i", normals, tri.mean(1) - bounds.mean(0)) > 0).all()  # outward
+    volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6  # divergence theorem
+    assert volume == pytest.approx(1.0 * 2.0 * 3.0)
+
+
+def test_place_distractor(verts, camera):
+    v = verts.double().numpy()
+    lo, hi = v.min(0), v.max(0)
+    centre, table, size = 0.5 * (lo[:2] + hi[:2]), np.array([24.0, 24.0]), np.array([0.8, 0.8, 1.0])
+    k, w2c = camera.intrinsics[0].double().numpy(), camera.world_to_camera[0].double().numpy()
+    c = place_distractor(np.random.default_rng(0), lo, hi, centre, table, size, 0.0, k, w2c, 160, 120)
+    half, gap = size[:2] / 2, 0.2
+    assert ((c + half + gap < lo[:2]) | (c - half - gap > hi[:2])).any()  # clear of the towel
+    px, z = project(box_mesh(box_bounds(c, size, 0.0))[0], k, w2c)
+    assert (z > 0).all() and (px >= -0.5).all() and (px[:, 0] <= 159.5).all() and (px[:, 1] <= 119.5).all()
+    np.testing.assert_array_equal(c, place_distractor(np.random.default_rng(0), lo, hi, centre, table, size, 0.0, k, w2c,
+                                                      160, 120))
+    near = _top_camera(1.0)  # sees 1 x 0.7 units of the towel: no room for the box beside it
+    with pytest.warns(UserWarning, match="no position beside the cloth"):
+        place_distractor(np.random.default_rng(0), lo, hi, centre, table, size, 0.0, near.intrinsics[0].double().numpy(),
+                         near.world_to_camera[0].double().numpy(), 160, 120)
+
+
+def test_project():
+    k = np.array([[100.0, 0.0, 80.0], [0.0, 100.0, 60.0], [0.0, 0.0, 1.0]])
+    w2c = np.eye(4)
+    w2c[2, 3] = 5.0  # the world origin 5 in front of the camera
+    px, z = project(np.array([[0.0, 0.0, 0.0], [1.0, -0.5, 5.0]]), k, w2c)
+    np.testing.assert_allclose(z, [5.0, 10.0])
+    np.testing.assert_allclose(px, [[80.0, 60.0], [90.0, 55.0]])
+
+
+def test_wood():
+    x, y = np.zeros(200), np.linspace(0.0, 4.0, 200)
+    rgb = wood(x, y, 4.0)
+    assert rgb.shape == (200, 3)
+    base = np.array([0.62, 0.45, 0.28])
+    ratio = rgb / base
+    np.testing.assert_allclose(ratio, ratio[:, :1].repeat(3, 1))  # one brown, shaded
+    assert ratio.min() >= 0.82 - 1e-12 and ratio.max() <= 1.0 + 1e-12 and ratio.std() > 0.03  # grain bands along y
+
+
+def test_importable_where_they_were():
+    """The sensor model and the scene's labels live in their own modules; sft.rgbd.sensor still gives them."""
+    import sft.rgbd.sensor
+    import sft.rgbd.sensor_noise
+    import sft.rgbd.sensor_scene
+
+    assert sft.rgbd.sensor.SensorModel is sft.rgbd.sensor_noise.SensorModel
+    assert sft.rgbd.sensor.LABELS is sft.rgbd.sensor_scene.LABELS
+    assert set(sft.rgbd.sensor.__all__) == {"LABELS", "SensorModel", "SensorView", "render_sensor_view", "save_sensor_view"}

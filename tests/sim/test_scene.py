@@ -140,3 +140,13 @@ class TestSettings:
             SimSettings(friction="high")
         with pytest.raises(TypeError, match="settings must be a SimSettings"):
             ClothScene(tiny_template, {"radius": 0.1})
+
+    def test_importable_where_they_were(self):
+        """The settings live in sft.sim.settings; sft.sim and sft.sim.scene still give the same objects."""
+        import sft.sim
+        import sft.sim.scene
+        import sft.sim.settings
+
+        for name in ("SimSettings", "REFERENCE_SIDE"):
+            assert getattr(sft.sim, name) is getattr(sft.sim.scene, name) is getattr(sft.sim.settings, name)
+        assert sft.sim.ClothScene is ClothScene and set(sft.sim.scene.__all__) == {"REFERENCE_SIDE", "SimSettings", "ClothScene"}

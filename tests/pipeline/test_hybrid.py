@@ -1,0 +1,70 @@
+"""The ``hybrid`` pipeline: its start, the other starts and the final refinement's cap."""
+
+from __future__ import annotations
+
+import pytest
+
+import sft
+from sft.data import load_split
+
+
+def hybrid(obs, template, *assignments):
+    """``sft.fit`` with ``method='hybrid'`` and ``--set``-style changes of its settings."""
+    settings = sft.get_method("hybrid").settings().override(list(assignments))
+    return sft.fit(obs, template, method="hybrid", settings=settings)
+
+
+def test_hybrid_falls_back_without_a_network_for_the_template(tiny_split):
+    split = load_split(tiny_split)
+    result = hybrid(split.observation(0), split.template, "refine.iterations=10")  # shipped weights: 4 x 6 only
+    assert result and "DeformNet unavailable" in result.message and "another template" in result.message
+
+
+def test_hybrid_start_options(tiny_split):
+    split = load_split(tiny_split)
+    obs = split.observation(0)
+    every = hybrid(obs, split.template, "refine.iterations=5", "starts=all")
+    assert every and every.info["starts_tried"] >= 4  # the fallback start, 3 relabelings, flat bases
+    # No network for this template: the default start is the rigid fallback's, and it is always refined.
+    assert every.info["start"] in every.info["short_scores"] and "rigid-icp" in every.info["short_scores"]
+    only = hybrid(obs, split.template, "refine.iterations=5", "starts=network")
+    assert only and only.info["start"] == "rigid-icp" and "starts_tried" not in only.info
+    bare = hybrid(obs, split.template, "refine.iterations=5", "landmarks=false")
+    assert bare and "matches" not in bare.info
+    with pytest.raises(sft.InputError, match="starts must be one of"):
+        hybrid(obs, split.template, "starts=every")
+    # a longer final refinement where the other starts were tried, only there: 1.5 x the cap by default
+    default = hybrid(obs, split.template, "refine.iterations=6", "starts=all", "refine.patience=100")
+    assert default.info["iterations"] == 9
+    longer = hybrid(obs, split.template, "refine.iterations=5", "starts=all", "iterations_after_starts=8",
+                    "refine.patience=100")
+    assert longer.info["iterations"] == 8
+    same = hybrid(obs, split.template, "refine.iterations=5", "starts=network", "iterations_after_starts=8",
+                  "refine.patience=100")
+    assert same.info["iterations"] == 5
+    for bad in (0, 2.5):
+        with pytest.raises(sft.InputError, match="iterations_after_starts must be an integer >= 1 or null"):
+            hybrid(obs, split.template, f"iterations_after_starts={bad}")
+
+
+def test_hybrid_classical_start(tiny_split, monkeypatch):
+    """``classical_start`` adds the ``arap-icp`` estimate, made from hybrid's own matches, to the starts."""
+    import sft.pipeline.hybrid as pipeline_hybrid
+
+    split = load_split(tiny_split)
+    obs = split.observation(0)
+    seen = []
+    real = pipeline_hybrid.estimate_arap_icp
+
+    def spy(obs, template, settings=None, **kwargs):
+        seen.append(kwargs.get("matches"))
+        return real(obs, template, settings, **kwargs)
+
+    monkeypatch.setattr(pipeline_hybrid, "estimate_arap_icp", spy)
+    plain = hybrid(obs, split.template, "refine.iterations=3", "starts=all")
+    assert not seen
+    with_arap = hybrid(obs, split.template, "refine.iterations=3", "starts=all", "classical_start=true")
+    assert len(seen) == 1 and seen[0] is not None and int(seen[0].has_depth.sum()) == with_arap.info["matches"]
+    assert with_arap.info["starts_tried"] == plain.info["starts_tried"] + 1
+    network_only = hybrid(obs, split.template, "refine.iterations=3", "starts=network", "classical_start=true")
+    assert len(seen) == 1 and "starts_tried" not in network_only.info  # only where the other starts are tried
