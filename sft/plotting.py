@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from sft.io import atomic_write_bytes
+from sft.observation import Observation
 
 __all__ = ["new_figure", "save_png", "comparison_figure", "loss_curve"]
 

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
-from dataclasses import dataclass, field
 
 import cv2
 import numpy as np

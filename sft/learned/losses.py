@@ -17,12 +17,15 @@ from dataclasses import dataclass
 import torch
 
 from sft.geometry import face_normals, metric_tensor, rq_curvature
+from sft.settings import Settings
 
 __all__ = ["DeformLossWeights", "PAPER_DEFORM_WEIGHTS", "DEFAULT_DEFORM_WEIGHTS", "DISPLACEMENT_ONLY", "ISOMETRY_1", "deformnet_losses"]
 
 
 @dataclass(frozen=True)
-class DeformLossWeights:
+class DeformLossWeights(Settings):
+    """The weights of DeformNet's loss terms (report eq. 1-4)."""
+
     displacement: float = 1.0
     normal: float = 0.3
     curvature: float = 1000.0

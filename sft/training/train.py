@@ -22,8 +22,8 @@ import math
 import numbers
 import os
 import time
-from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, fields
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +34,7 @@ from sft.io import atomic_write_json
 from sft.learned.checkpoint import load_checkpoint, save_checkpoint, template_signature
 from sft.learned.losses import PAPER_DEFORM_WEIGHTS, DeformLossWeights, deformnet_losses
 from sft.learned.model import ENCODERS, MODALITIES, DeformNet, DeformNetConfig
+from sft.settings import Settings
 
 __all__ = ["TrainConfig", "train_deformnet", "depth_stats"]
 
@@ -108,7 +109,7 @@ _WEIGHT_DECAY = 1e-4
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(Settings):
     """The settings of a DeformNet training run: everything that decides the trained weights.
 
     Where the data and the outputs are, where the run executes (device, memory layout) and whether
@@ -147,7 +148,7 @@ class TrainConfig:
     relative_to: str = "placement"
     bf16: bool = False
 
-    def __post_init__(self) -> None:
+    def _check(self) -> None:
         for name, low in (("epochs", 1), ("batch_size", 1), ("seed", 0)):
             object.__setattr__(self, name, _integer(getattr(self, name), name, low))
         if self.max_samples is not None:
@@ -179,36 +180,6 @@ class TrainConfig:
         for name, value in asdict(self.weights).items():
             if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value) and value >= 0):
                 raise InputError(f"TrainConfig.weights.{name} must be a finite number >= 0, got {value!r}")
-
-    def to_dict(self) -> dict:
-        """The settings as plain JSON types (``modalities`` a list, ``weights`` a dict)."""
-        d = {f.name: getattr(self, f.name) for f in fields(self)}
-        d["modalities"] = list(self.modalities)
-        d["weights"] = asdict(self.weights)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Mapping) -> TrainConfig:
-        """The settings from :meth:`to_dict`'s output; missing keys keep their defaults.
-
-        Raises:
-            InputError: ``d`` is not a mapping, holds a key that is no setting (or no loss weight),
-                or a value that :class:`TrainConfig` refuses.
-        """
-        if not isinstance(d, Mapping):
-            raise InputError(f"TrainConfig.from_dict expects a mapping of settings, got {type(d).__name__}")
-        valid = [f.name for f in fields(cls)]
-        unknown = sorted(str(k) for k in d if k not in valid)
-        if unknown:
-            raise InputError(f"unknown TrainConfig key(s) {', '.join(unknown)}; valid keys: {', '.join(valid)}")
-        kwargs = dict(d)
-        if isinstance(kwargs.get("weights"), Mapping):
-            names = [f.name for f in fields(DeformLossWeights)]
-            unknown = sorted(str(k) for k in kwargs["weights"] if k not in names)
-            if unknown:
-                raise InputError(f"unknown TrainConfig.weights key(s) {', '.join(unknown)}; valid keys: {', '.join(names)}")
-            kwargs["weights"] = DeformLossWeights(**kwargs["weights"])
-        return cls(**kwargs)
 
 
 def _integer(value, name: str, low: int) -> int:

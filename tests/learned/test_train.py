@@ -213,11 +213,11 @@ def test_train_config_round_trip():
 
 
 def test_train_config_unknown_key():
-    with pytest.raises(InputError, match=r"unknown TrainConfig key\(s\) learning_rate, warmup; valid keys: epochs, encoder"):
+    with pytest.raises(InputError, match=r"unknown setting\(s\) learning_rate, warmup for TrainConfig; valid: epochs, encoder"):
         TrainConfig.from_dict({"epochs": 2, "learning_rate": 1e-3, "warmup": 1})
-    with pytest.raises(InputError, match=r"unknown TrainConfig.weights key\(s\) chamfer; valid keys: displacement"):
+    with pytest.raises(InputError, match=r"unknown setting\(s\) weights.chamfer for DeformLossWeights; valid: weights.displacement"):
         TrainConfig.from_dict({"weights": {"displacement": 1.0, "chamfer": 2.0}})
-    with pytest.raises(InputError, match="expects a mapping of settings, got list"):
+    with pytest.raises(InputError, match="TrainConfig: expected an object of settings, got list"):
         TrainConfig.from_dict([("epochs", 2)])
 
 
