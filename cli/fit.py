@@ -1,4 +1,4 @@
-"""`sft fit`: estimate the cloth's shape from one observation folder, or from a camera's files."""
+"""`sft fit`: estimate the cloth's shape from observation folders, or from a camera's files."""
 
 from __future__ import annotations
 
@@ -14,27 +14,9 @@ __all__ = ["fit_command"]
 _PATH = click.Path(path_type=Path)
 
 
-def _raw_files(folder: Path) -> tuple[Path, Path, Path] | None:
-    """(rgb, depth, intrinsics) when ``folder`` holds a camera's files rather than an observation
-    (no camera pose: Open3D ``intrinsics.json``, or a ``camera.json`` without ``world_to_camera``)."""
-    cam = folder / "camera.json"
-    if cam.is_file():
-        try:
-            if "world_to_camera" in json.loads(cam.read_text()):
-                return None
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            return None  # Observation.load reports it
-    elif (folder / "intrinsics.json").is_file():
-        cam = folder / "intrinsics.json"
-    else:
-        return None
-    depth = folder / "depth.png" if (folder / "depth.png").is_file() else folder / "depth.npy"
-    return folder / "rgb.png", depth, cam
-
-
 @click.command("fit")
-@click.argument("obs_dir", required=False, type=_PATH)
-@click.option("--example", default=None, help="Fit a bundled example instead of OBS_DIR ('towel', or 'towel-sensor': raw camera files).")
+@click.argument("obs_dirs", nargs=-1, type=_PATH, metavar="[OBS_DIR]...")
+@click.option("--example", default=None, help="Fit a bundled example instead of OBS_DIR (see --list-examples).")
 @click.option("--rgb", default=None, type=_PATH, help="Colour image of a camera (with --depth and --intrinsics).")
 @click.option("--depth", default=None, type=_PATH, help="Depth image: 16-bit PNG (value = metres x --depth-scale) or float .npy in metres.")
 @click.option("--intrinsics", default=None, type=_PATH, help="Colour camera intrinsics: camera.json or Open3D PinholeCameraIntrinsic JSON.")
@@ -49,18 +31,25 @@ def _raw_files(folder: Path) -> tuple[Path, Path, Path] | None:
 @click.option("--template", "template_path", default=None, type=_PATH, help="Template mesh (OBJ/PLY with UVs); default: the 4 x 6 grid.")
 @click.option("--method", default="hybrid", show_default=True, help="Method name (see `sft fit --list-methods`).")
 @click.option("--out", default=Path("sft-fit"), show_default=True, type=_PATH, help="Output folder.")
-@click.option("--overwrite", is_flag=True, help="Replace results already in OUT.")
+@click.option("--overwrite", is_flag=True, help="Replace results already in OUT (in a batch: fit every frame again).")
+@click.option("--workers", default=1, show_default=True, type=int, help="Batch fits: processes, one torch thread each.")
 @click.option("--list-methods", is_flag=True, help="List the available methods and exit.")
+@click.option("--list-examples", is_flag=True, help="List the bundled examples and exit.")
 @click.option("--show-settings", is_flag=True, help="Print the method's settings (after --settings and --set) as JSON and exit.")
 @settings_options
-def fit_command(obs_dir, example, rgb, depth, intrinsics, depth_scale, depth_intrinsics, depth_to_color, metres_per_unit,
-                fit_scale, no_clean, no_align, no_focal_check, template_path, method, out, overwrite, list_methods,
-                show_settings, assignments, settings_file) -> None:
+def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_intrinsics, depth_to_color, metres_per_unit,
+                fit_scale, no_clean, no_align, no_focal_check, template_path, method, out, overwrite, workers, list_methods,
+                list_examples, show_settings, assignments, settings_file) -> None:
     """Fit the template to an observation and write mesh.obj, result.json and comparison.png.
 
     OBS_DIR is an observation folder (rgb.png, depth.png, camera.json with the pose, mask.png), or a
     camera's raw files (rgb.png, depth.png and intrinsics.json, or a camera.json without a pose):
     those are cleaned and segmented first (table plane, cloth mask, world frame from the table).
+
+    Several OBS_DIRs, or one folder of them, are a batch: each frame is fitted into OUT/<its name>/
+    (frames already fitted are skipped unless --overwrite), a frame that fails is recorded with its
+    reason while the others go on, and OUT/summary.csv and OUT/summary.json list them all. The exit
+    code is 1 when any frame failed.
 
     \b
     Examples:
@@ -70,13 +59,21 @@ def fit_command(obs_dir, example, rgb, depth, intrinsics, depth_scale, depth_int
       sft fit obs/ --set refine.iterations=300 --set starts=all --out fit-out
       sft fit obs/ --settings fit-out/result.json --out fit-again
       sft fit --method hybrid --show-settings
+      sft fit frames/* --out fits --workers 2
     """
     import sft
+    from sft.pipeline.batch import fit_batch, fit_inputs, raw_camera_files
     from sft.pipeline.folder import fit_folder, fit_rgbd
 
     if list_methods:
         for name, desc in sft.available_methods().items():
             click.echo(f"{name:12s} {desc}")
+        return
+    if list_examples:
+        from sft.examples import EXAMPLES
+
+        for name, desc in EXAMPLES.items():
+            click.echo(f"{name:13s} {desc}")
         return
     settings = method_settings_from_cli(method, settings_file, assignments)
     if show_settings:
@@ -84,15 +81,21 @@ def fit_command(obs_dir, example, rgb, depth, intrinsics, depth_scale, depth_int
         return
     files = [rgb, depth, intrinsics]
     if any(f is not None for f in files):
-        if obs_dir is not None or example is not None:
+        if obs_dirs or example is not None:
             raise click.UsageError("give OBS_DIR, --example or --rgb/--depth/--intrinsics, not several")
         if any(f is None for f in files):
             raise click.UsageError("--rgb, --depth and --intrinsics go together")
-    elif (obs_dir is None) == (example is None):
+    elif bool(obs_dirs) == (example is not None):
         raise click.UsageError("give OBS_DIR, --example NAME, or --rgb/--depth/--intrinsics")
     else:
-        folder = sft.example_path(example) if example else obs_dir
-        raw = _raw_files(Path(folder))
+        if obs_dirs and not (len(obs_dirs) == 1 and fit_inputs(obs_dirs) == [Path(obs_dirs[0])]):
+            camera = dict(depth_scale=depth_scale, depth_intrinsics=depth_intrinsics, depth_to_color=depth_to_color,
+                          metres_per_unit=metres_per_unit, fit_scale=fit_scale, clean=not no_clean, align=not no_align,
+                          calibrate_focal=not no_focal_check)
+            _batch(fit_batch, obs_dirs, out, template_path, method, settings, workers, overwrite, camera)
+            return
+        folder = sft.example_path(example) if example else obs_dirs[0]
+        raw = raw_camera_files(Path(folder))
         if raw is not None:
             files = list(raw)
     if all(f is not None for f in files):
@@ -107,3 +110,17 @@ def fit_command(obs_dir, example, rgb, depth, intrinsics, depth_scale, depth_int
     if json.loads((Path(out) / "result.json").read_text()).get("success") is False:
         raise click.ClickException(summary)
     click.echo(summary)
+
+
+def _batch(fit_batch, obs_dirs, out, template_path, method, settings, workers, overwrite, camera) -> None:
+    summary = fit_batch(obs_dirs, out, template=template_path, method=method, settings=settings, workers=workers,
+                        overwrite=overwrite, camera_options=camera)
+    frames = summary["frames"]
+    counts = ", ".join(f"{n} {status}" for status, n in sorted(summary["counts"].items()))
+    for row in frames:
+        if not row.get("success"):
+            click.echo(f"{row['frame']}: {row['status']}: {row.get('message')}", err=True)
+    line = f"{len(frames)} frames ({counts}; {summary['fitted_this_run']} fitted now); wrote {Path(out) / 'summary.csv'}"
+    if summary["failed"]:
+        raise click.ClickException(line)
+    click.echo(line)

@@ -15,6 +15,7 @@ from sft_cli.generate import generate_command
 from sft_cli.render import render_command
 from sft_cli.template import template_group
 from sft_cli.train import train_command
+from sft_cli.view import view_command
 
 __all__ = ["cli"]
 
@@ -72,6 +73,7 @@ cli.add_command(generate_command)
 cli.add_command(render_command)
 cli.add_command(template_group)
 cli.add_command(train_command)
+cli.add_command(view_command)
 
 if __name__ == "__main__":  # pragma: no cover
     cli()

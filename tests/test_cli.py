@@ -54,7 +54,7 @@ def test_render_then_fit(tmp_path, mesh_and_camera):
 
 
 def test_fit_example(tmp_path):
-    res = CliRunner().invoke(cli, ["fit", "--example", "towel", "--out", str(tmp_path / "out")])
+    res = CliRunner().invoke(cli, ["fit", "--example", "towel-fold", "--out", str(tmp_path / "out")])
     assert res.exit_code == 0, res.output
     assert "mean vertex error" in res.output
 
@@ -67,7 +67,7 @@ def test_list_methods():
 @pytest.mark.parametrize("args, message", [
     (["fit", "NOPE"], "NOPE: no such observation folder"),
     (["fit"], "give OBS_DIR, --example NAME, or --rgb/--depth/--intrinsics"),
-    (["fit", "--example", "towel", "--method", "magic"], "unknown method 'magic'"),
+    (["fit", "--example", "towel-fold", "--method", "magic"], "unknown method 'magic'"),
     (["render", "missing.obj", "--camera", "c.json", "--out", "o"], "missing.obj: no such mesh file"),
 ])
 def test_exception(tmp_path, monkeypatch, args, message):
@@ -93,7 +93,7 @@ def test_bad_depth_png(tmp_path):
     import cv2
     import numpy as np
 
-    obs = shutil.copytree(sft.example_path("towel"), tmp_path / "obs")
+    obs = shutil.copytree(sft.example_path("towel-fold"), tmp_path / "obs")
     cv2.imwrite(str(obs / "depth.png"), np.zeros((128, 128), np.uint8))
     res = CliRunner().invoke(cli, ["fit", str(obs), "--out", str(tmp_path / "fit")])
     assert res.exit_code == 2 and "depth.png: expected a 16-bit image" in res.output
@@ -139,30 +139,56 @@ def test_internal_error_exit_code(tmp_path, monkeypatch):
         raise KeyError("oops")
 
     monkeypatch.setattr(folder, "fit", bug)
-    res = CliRunner().invoke(cli, ["fit", "--example", "towel", "--method", "template", "--out", str(tmp_path / "o")])
+    res = CliRunner().invoke(cli, ["fit", "--example", "towel-fold", "--method", "template", "--out", str(tmp_path / "o")])
     assert res.exit_code == 1, res.output
     assert "Internal error in `sft fit`: KeyError: 'oops'" in res.output and "--debug" in res.output
-    res = CliRunner().invoke(cli, ["--debug", "fit", "--example", "towel", "--method", "template", "--out", str(tmp_path / "p")])
+    res = CliRunner().invoke(cli, ["--debug", "fit", "--example", "towel-fold", "--method", "template", "--out", str(tmp_path / "p")])
     assert isinstance(res.exception, KeyError)
 
 
 def test_set_and_settings_options(tmp_path):
     runner = CliRunner()
-    res = runner.invoke(cli, ["fit", "--example", "towel", "--method", "rigid-icp", "--set", "iterations=7",
+    res = runner.invoke(cli, ["fit", "--example", "towel-fold", "--method", "rigid-icp", "--set", "iterations=7",
                               "--out", str(tmp_path / "a")])
     assert res.exit_code == 0, res.output
     record = json.loads((tmp_path / "a" / "result.json").read_text())
     assert record["settings"] == {"max_distance": None, "iterations": 7, "surface_points": 4000}
     # a result.json reproduces its fit
-    res = runner.invoke(cli, ["fit", "--example", "towel", "--method", "rigid-icp", "--settings",
+    res = runner.invoke(cli, ["fit", "--example", "towel-fold", "--method", "rigid-icp", "--settings",
                               str(tmp_path / "a" / "result.json"), "--out", str(tmp_path / "b")])
     assert res.exit_code == 0, res.output
     assert json.loads((tmp_path / "b" / "result.json").read_text())["settings"] == record["settings"]
     res = runner.invoke(cli, ["fit", "--method", "hybrid", "--show-settings", "--set", "refine.iterations=9"])
     assert res.exit_code == 0 and json.loads(res.output)["refine"]["iterations"] == 9
     # an unknown key: exit 2, one line, nothing written
-    res = runner.invoke(cli, ["fit", "--example", "towel", "--set", "refine.iteratons=5", "--out", str(tmp_path / "c")])
+    res = runner.invoke(cli, ["fit", "--example", "towel-fold", "--set", "refine.iteratons=5", "--out", str(tmp_path / "c")])
     assert res.exit_code == 2 and "unknown setting 'refine.iteratons'" in res.output and not (tmp_path / "c").exists()
     res = runner.invoke(cli, ["bench", "--data", str(tmp_path), "--methods", "template", "--set", "hybrid:starts=all",
                               "--out", str(tmp_path / "d")])
     assert res.exit_code == 2 and "method 'hybrid' is not in --methods template" in res.output
+
+
+def test_list_examples_and_every_example_loads():
+    from sft.examples import EXAMPLES
+
+    res = CliRunner().invoke(cli, ["fit", "--list-examples"])
+    assert res.exit_code == 0 and [line.split()[0] for line in res.output.splitlines()] == list(EXAMPLES)
+    assert set(EXAMPLES) >= {"towel", "towel-fold", "towel-plain", "towel-sensor"}
+    for name in ("towel", "towel-fold", "towel-plain"):
+        obs = sft.Observation.load(sft.example_path(name))
+        truth = sft.Template.load(sft.example_path(name) / "gt_mesh.obj")
+        assert obs.mask.any() and truth.verts.shape == (651, 3)
+    assert (sft.example_path("towel-sensor") / "intrinsics.json").is_file()
+    with pytest.raises(sft.InputError, match="unknown example 'nope'; available: towel, towel-fold"):
+        sft.example_path("nope")
+
+
+@pytest.mark.slow
+def test_the_first_example_is_typical(tmp_path):
+    """The README's first command fits a typical sample: `hybrid` within 0.03 (the `paper` median is
+    about 0.013), marked good; the hard fold stays hard for the flat placement."""
+    res = CliRunner().invoke(cli, ["fit", "--example", "towel", "--out", str(tmp_path / "typical")])
+    assert res.exit_code == 0, res.output
+    record = json.loads((tmp_path / "typical" / "result.json").read_text())
+    assert record["mean_vertex_error"] < 0.03 and record["quality"]["quality"] == "good"
+    assert (tmp_path / "typical" / "view.html").is_file() and (tmp_path / "typical" / "mesh.png").is_file()

@@ -317,7 +317,7 @@ def valid(tmp_path_factory) -> dict:
     """Valid example files of every format, as bytes (and a split folder to copy)."""
     root = tmp_path_factory.mktemp("fuzz-valid")
     out = _Examples()
-    obs = sft.Observation.load(sft.example_path("towel"))
+    obs = sft.Observation.load(sft.example_path("towel-fold"))
     out["obs_png"] = _files(obs.save(root / "obs_png"))
     out["obs_npy"] = _files(obs.save(root / "obs_npy", depth_format="npy"))
     out["obs_size"] = (obs.height, obs.width)

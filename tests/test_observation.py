@@ -137,7 +137,7 @@ class TestBadFolder:
 
 
 def test_example_loads():
-    obs = sft.Observation.load(sft.example_path("towel"))
+    obs = sft.Observation.load(sft.example_path("towel-fold"))
     assert obs.rgb.shape == (3, 128, 128) and obs.mask.any()
-    gt = sft.Template.load(sft.example_path("towel") / "gt_mesh.obj")
+    gt = sft.Template.load(sft.example_path("towel-fold") / "gt_mesh.obj")
     assert gt.verts.shape == (651, 3)

@@ -111,7 +111,7 @@ class _Evaluator:
         return self._cache[1]
 
     def __call__(self, job: tuple[str, int]) -> tuple[dict, np.ndarray | None]:
-        import sft
+        from sft.pipeline import registry
         from sft.eval.metrics import evaluate
 
         method, index = job
@@ -119,7 +119,7 @@ class _Evaluator:
         record = {"method": method, "index": index}
         start = time.perf_counter()
         try:
-            result = sft.fit(obs, self.split.template, method=method, settings=self.settings.get(method))
+            result = registry.fit(obs, self.split.template, method=method, settings=self.settings.get(method))
         except Exception as exc:  # a method that raises on one sample must not stop the benchmark
             record.update(success=False, error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc(limit=3))
             record["seconds"] = time.perf_counter() - start
@@ -186,13 +186,13 @@ def run_bench(
     """
     from tqdm import tqdm
 
-    import sft
+    from sft.pipeline.registry import available_methods
     from sft.data import load_split
 
     from sft.errors import InputError
     from sft.pipeline.registry import method_settings
 
-    available = sft.available_methods()
+    available = available_methods()
     unknown = [m for m in methods if m not in available]
     if unknown or not methods:
         raise InputError(f"unknown method(s) {unknown}; available: {', '.join(available)}")
@@ -221,7 +221,7 @@ def run_bench(
             raise InputError(f"{out}: holds results of {', '.join(changed)} with other settings; choose another --out")
         wanted = {**before.get("settings", {}), **wanted}
     run_info["settings"] = wanted
-    atomic_write_json(info_path, run_info)
+    atomic_write_json(info_path, {**run_info, "schema_version": 1})
 
     _drop_torn_line(jsonl)
     done = {(r["method"], r["index"]) for r in read_records(jsonl)}
@@ -259,6 +259,7 @@ def run_bench(
     from sft.versions import library_versions
 
     summary["versions"] = library_versions()
+    summary["schema_version"] = 1  # of sft/schemas/bench-results.schema.json
     atomic_write_json(out / "results.json", _clean(summary))
     _write_csv(out / "results.csv", summary, methods)
     from sft.eval.figures import write_figures

@@ -51,13 +51,15 @@ def fit_folder(
     result = fit(obs, tmpl, method=method, settings=settings)
     record = {"observation": str(Path(folder).resolve())}
     gt_path = Path(folder) / "gt_mesh.obj"
+    truth = None
     if gt_path.is_file():
         gt = Template.load(gt_path)
         if gt.verts.shape == result.vertices.shape:
-            err = (result.vertices.detach().cpu() - gt.verts).norm(dim=-1)
+            truth = gt.verts
+            err = (result.vertices.detach().cpu() - truth).norm(dim=-1)
             record["mean_vertex_error"] = float(err.mean())
             record["mean_vertex_error_fraction"] = float(err.mean()) / tmpl.shorter_side
-    return write_results(out, obs, tmpl, result, method=method, record=record)
+    return write_results(out, obs, tmpl, result, method=method, record=record, truth=truth)
 
 
 def fit_rgbd(
@@ -150,10 +152,14 @@ def _refuse_overwrite(out: Path, overwrite: bool) -> None:
 
 
 def write_results(out: str | os.PathLike, obs: Observation, tmpl: Template, result, *, method: str,
-                  record: dict | None = None, mesh_scale: float = 1.0) -> str:
-    """Write ``mesh.obj`` (vertices x ``mesh_scale``), ``result.json``, ``comparison.png`` and the
-    loss curve of one fit; returns the summary line. ``result.json``'s ``settings`` are the
-    method's settings as JSON (``sft fit --settings result.json`` reproduces the fit)."""
+                  record: dict | None = None, mesh_scale: float = 1.0, truth=None) -> str:
+    """Write ``mesh.obj`` (vertices x ``mesh_scale``), ``comparison.png``, the loss curve, the 3D
+    view (``view.html`` and ``mesh.png``, :func:`sft.pipeline.view.write_view`, coloured by the
+    error against ``truth`` (V, 3) when given) and, last, ``result.json`` of one fit; returns the
+    summary line. ``result.json``'s ``settings`` are the
+    method's settings as JSON (``sft fit --settings result.json`` reproduces the fit), its ``quality``
+    :func:`sft.pipeline.quality.fit_quality` of the final mesh (None for a failed fit), named in the
+    summary line."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tmpl.save(out / "mesh.obj", verts=result.vertices.detach().cpu() * mesh_scale)
@@ -166,16 +172,26 @@ def write_results(out: str | os.PathLike, obs: Observation, tmpl: Template, resu
         "template": tmpl.name,
         "num_verts": tmpl.num_verts,
         "versions": library_versions(),
+        "schema_version": 1,  # of sft/schemas/result.schema.json
         **(record or {}),
     }
+    from sft.pipeline.quality import fit_quality
+
+    record["quality"] = fit_quality(obs, tmpl, result.vertices) if result.success else None
     from sft.render.raycast import render_template
 
     rendered = render_template(tmpl, obs.camera, result.vertices.detach().cpu())
     comparison_figure(obs, rendered, out / "comparison.png", title=f"{method}: {result.message}")
     if result.info.get("history"):
         loss_curve(result.info["history"], out / "loss_curve.png", title=method)
-    atomic_write_json(out / "result.json", record)
+    from sft.pipeline.view import write_view
+
+    write_view(out, obs, tmpl, result, truth=truth, title=f"{method}: {result.message}")
+    atomic_write_json(out / "result.json", record)  # last: a folder with result.json holds a whole fit
     summary = f"{method}: {'ok' if result.success else 'FAILED'} ({result.message})"
+    quality = record["quality"]
+    if quality is not None:
+        summary += ", quality good" if quality["quality"] == "good" else f", quality POOR ({'; '.join(quality['reasons'])})"
     if "mean_vertex_error" in record:
         summary += f", mean vertex error {record['mean_vertex_error']:.4f} ({100 * record['mean_vertex_error_fraction']:.2f}% of the shorter side)"
     return summary + f"; wrote {out}"

@@ -56,8 +56,10 @@ def test_end_to_end_and_resume(tiny_data, tmp_path, monkeypatch):
     lines = (out / "samples.jsonl").read_text().splitlines()
     (out / "samples.jsonl").write_text("\n".join(lines[:-1]) + "\n" + lines[-1][: len(lines[-1]) // 2])
     calls = []
-    real_fit = sft.fit
-    monkeypatch.setattr(sft, "fit", lambda *a, **k: (calls.append(k["method"]), real_fit(*a, **k))[1])
+    import sft.pipeline.registry as registry
+
+    real_fit = registry.fit
+    monkeypatch.setattr(registry, "fit", lambda *a, **k: (calls.append(k["method"]), real_fit(*a, **k))[1])
     run_bench(tiny_data, methods=methods, out=out, limit=3, progress=False)
     assert len(calls) == 1
     assert len([r for r in read_records(out / "samples.jsonl")]) == 9

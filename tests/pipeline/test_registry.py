@@ -11,7 +11,7 @@ from sft.result import FitResult
 
 def test_registry_and_fit(small_template):
     assert "template" in sft.available_methods()
-    obs = sft.Observation.load(sft.example_path("towel"))
+    obs = sft.Observation.load(sft.example_path("towel-fold"))
     result = sft.fit(obs, small_template, method="template")
     # a rigid placement on the table: rest edge lengths kept, every vertex at z = 0
     from sft.geometry import edge_lengths
@@ -28,7 +28,7 @@ def test_failed_result_is_falsy():
 
 
 def test_exception(small_template):
-    obs = sft.Observation.load(sft.example_path("towel"))
+    obs = sft.Observation.load(sft.example_path("towel-fold"))
     with pytest.raises(ValueError, match="unknown method 'nope'; available: .*template"):
         sft.fit(obs, small_template, method="nope")
     with pytest.raises(TypeError, match="observation must be an sft.Observation"):
@@ -42,7 +42,7 @@ def test_exception(small_template):
 
 
 def test_fit_records_its_settings(small_template):
-    obs = sft.Observation.load(sft.example_path("towel"))
+    obs = sft.Observation.load(sft.example_path("towel-fold"))
     result = sft.fit(obs, small_template, method="rigid-icp", settings={"iterations": 5})
     assert result.settings == RigidIcpSettings(iterations=5).to_dict()
     assert RigidIcpSettings.from_dict(result.settings) == RigidIcpSettings(iterations=5)
@@ -53,6 +53,6 @@ def test_bad_method_output(small_template):
     def broken(obs, template, settings):
         return FitResult(vertices=torch.zeros(2, 3), method="_test_broken")
 
-    obs = sft.Observation.load(sft.example_path("towel"))
+    obs = sft.Observation.load(sft.example_path("towel-fold"))
     with pytest.raises(RuntimeError, match=r"returned vertices of shape \(2, 3\), expected \(35, 3\)"):
         sft.fit(obs, small_template, method="_test_broken")

@@ -108,14 +108,14 @@ def test_fit_optimize_on_the_example(tmp_path):
 
     from sft_cli.main import cli
 
-    res = CliRunner().invoke(cli, ["fit", "--example", "towel", "--method", "optimize", "--out", str(tmp_path / "f")])
+    res = CliRunner().invoke(cli, ["fit", "--example", "towel-fold", "--method", "optimize", "--out", str(tmp_path / "f")])
     assert res.exit_code == 0, res.output
     assert (tmp_path / "f" / "loss_curve.png").stat().st_size > 1000
     import json
 
     record = json.loads((tmp_path / "f" / "result.json").read_text())
-    icp = sft.fit(sft.Observation.load(sft.example_path("towel")), method="rigid-icp")
-    truth = sft.Template.load(sft.example_path("towel") / "gt_mesh.obj").verts
+    icp = sft.fit(sft.Observation.load(sft.example_path("towel-fold")), method="rigid-icp")
+    truth = sft.Template.load(sft.example_path("towel-fold") / "gt_mesh.obj").verts
     assert record["mean_vertex_error"] < float((icp.vertices - truth).norm(dim=-1).mean())
 
 
