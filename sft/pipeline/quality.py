@@ -38,9 +38,9 @@ __all__ = ["QualitySettings", "fit_quality"]
 class QualitySettings(Settings):
     """Thresholds below which a fit is ``"poor"``.
 
-    The defaults pass the true mesh of the bundled example (``sft.example_path("towel")``, a folded
-    towel) and ``sft fit --example towel`` with a wide margin, and fail the flat template laid on it
-    (method ``template``), whose silhouette misses the folded part.
+    The defaults pass the true mesh of the bundled fold (``sft.example_path("towel-fold")``) and
+    ``hybrid``'s fit of it, and fail the flat template laid on it (method ``template``), whose
+    silhouette misses the folded part.
 
     Attributes:
         min_silhouette_iou: the smallest IoU of the rendered and the observed masks, in (0, 1]:

@@ -158,7 +158,7 @@ def _scene_eye(obs: Observation, verts: torch.Tensor | None) -> dict:
         d = _camera_centre(obs.camera) - (lo + hi) / 2
         if not np.linalg.norm(d) > 0:
             d = np.array([1.25, 1.25, 1.25])
-    d = 2.4 * d / np.linalg.norm(d)
+    d = 3.2 * d / np.linalg.norm(d)  # far enough that the whole cloth is in view
     return dict(x=round(float(d[0]), 3), y=round(float(d[1]), 3), z=round(float(d[2]), 3))
 
 
