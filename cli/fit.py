@@ -62,7 +62,7 @@ def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_in
       sft fit frames/* --out fits --workers 2
     """
     import sft
-    from sft.pipeline.batch import fit_batch, fit_inputs, raw_camera_files
+    from sft.pipeline.batch import fit_inputs, raw_camera_files
     from sft.pipeline.folder import fit_folder, fit_rgbd
 
     if list_methods:
@@ -92,7 +92,7 @@ def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_in
             camera = dict(depth_scale=depth_scale, depth_intrinsics=depth_intrinsics, depth_to_color=depth_to_color,
                           metres_per_unit=metres_per_unit, fit_scale=fit_scale, clean=not no_clean, align=not no_align,
                           calibrate_focal=not no_focal_check)
-            _batch(fit_batch, obs_dirs, out, template_path, method, settings, workers, overwrite, camera)
+            _batch(obs_dirs, out, template_path, method, settings, workers, overwrite, camera)
             return
         folder = sft.example_path(example) if example else obs_dirs[0]
         raw = raw_camera_files(Path(folder))
@@ -112,7 +112,9 @@ def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_in
     click.echo(summary)
 
 
-def _batch(fit_batch, obs_dirs, out, template_path, method, settings, workers, overwrite, camera) -> None:
+def _batch(obs_dirs, out, template_path, method, settings, workers, overwrite, camera) -> None:
+    from sft.pipeline.batch import fit_batch
+
     summary = fit_batch(obs_dirs, out, template=template_path, method=method, settings=settings, workers=workers,
                         overwrite=overwrite, camera_options=camera)
     frames = summary["frames"]

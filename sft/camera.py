@@ -159,6 +159,21 @@ class Camera:
             height=self.height,
         )
 
+    def scaled(self, scale: float, *, width: int, height: int) -> Camera:
+        """The same cameras for images resampled by ``scale`` to ``width`` x ``height``: the focal
+        lengths times ``scale`` and the principal point moved so that pixel centres stay at integer
+        coordinates, ``c' = (c + 1/2) scale - 1/2``; the pose is kept. Computed in the cameras' dtype.
+
+        Raises:
+            InputError: a scale that is not positive, or a size under one pixel.
+        """
+        if not (isinstance(scale, (int, float)) and scale > 0) or width < 1 or height < 1:
+            raise InputError(f"scale must be positive and the size at least 1 x 1, got {scale!r}, {width} x {height}")
+        k = self.intrinsics.clone()
+        k[:, :2, :2] *= scale
+        k[:, :2, 2] = (k[:, :2, 2] + 0.5) * scale - 0.5
+        return Camera(k, self.world_to_camera, width=width, height=height)
+
     @property
     def device(self) -> torch.device:
         return self.intrinsics.device

@@ -21,13 +21,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import types
 import typing
 from collections.abc import Iterable, Mapping
 from typing import Any, TypeVar
 
 from sft.errors import InputError
 
-__all__ = ["Settings", "check_choice", "check_positive", "check_range", "check_int", "parse_assignments"]
+__all__ = ["Settings", "check_bool", "check_choice", "check_positive", "check_range", "check_int", "parse_assignments"]
 
 S = TypeVar("S", bound="Settings")
 
@@ -43,7 +45,7 @@ class Settings:
 
     # ----------------------------------------------------------------------------- JSON
     def to_dict(self) -> dict:
-        """Plain JSON types: nested settings as dicts, tuples as lists."""
+        """Plain JSON types: nested settings as dicts, tuples as lists, paths as strings."""
         return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
     @classmethod
@@ -139,6 +141,8 @@ def _default(f: dataclasses.Field):
 
 
 def _plain(value):
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
     if isinstance(value, Settings):
         return value.to_dict()
     if isinstance(value, (tuple, list)):
@@ -160,10 +164,11 @@ def _settings_type(hint) -> type[Settings] | None:
 
 
 def _is_tuple(hint) -> bool:
+    """Whether a type hint is a tuple (``tuple[...]``, or one inside ``X | None``)."""
     origin = typing.get_origin(hint)
     if origin is tuple or hint is tuple:
         return True
-    return any(_is_tuple(a) for a in typing.get_args(hint)) if origin is typing.Union or str(origin) == "<class 'types.UnionType'>" else False
+    return origin in (typing.Union, types.UnionType) and any(_is_tuple(a) for a in typing.get_args(hint))
 
 
 def _coerce(hint, value, path: str):
@@ -177,6 +182,11 @@ def _coerce(hint, value, path: str):
 
 
 # --------------------------------------------------------------------------------- checks
+def check_bool(name: str, value) -> None:
+    if not isinstance(value, bool):
+        raise InputError(f"{name} must be true or false, got {value!r}")
+
+
 def check_choice(name: str, value, choices) -> None:
     if value not in choices:
         raise InputError(f"{name} must be one of {sorted(choices)}, got {value!r}")

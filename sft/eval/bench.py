@@ -249,7 +249,7 @@ def run_bench(
     records = [r for r in read_records(jsonl) if r["index"] < count and r["method"] in methods]
     summary = summarize(records, methods)
     for m in methods:
-        summary["methods"][m]["settings"] = settings[m].to_dict()
+        summary["methods"][m]["settings"] = wanted[m]
     summary.update(
         data=run_info["data"], data_meta=run_info["data_meta"], protocol=protocol, samples=count,
         wall_seconds_this_run=time.perf_counter() - start, workers=workers,

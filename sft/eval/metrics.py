@@ -14,7 +14,8 @@ import math
 import numpy as np
 import torch
 
-from sft.geometry import chamfer_distance, edge_lengths, face_normals
+from sft.geometry import chamfer_distance, face_normals
+from sft.geometry import edge_stretch as geometry_edge_stretch
 from sft.geometry.surface import sample_surface, visible_vertices
 from sft.observation import Observation
 from sft.template import Template
@@ -67,8 +68,7 @@ def normal_angle_error(estimate: torch.Tensor, truth: torch.Tensor, faces: torch
 
 def edge_stretch(verts: torch.Tensor, template: Template) -> tuple[float, float]:
     """(mean |L / L0 - 1|, max |L / L0 - 1|) of the edges against the template's rest lengths."""
-    ratio = edge_lengths(verts[None].double(), template.edges)[0] / template.rest_edge_lengths.double() - 1.0
-    return float(ratio.abs().mean()), float(ratio.abs().max())
+    return geometry_edge_stretch(verts, template.edges, template.rest_edge_lengths)
 
 
 def image_agreement(estimate: torch.Tensor, template: Template, obs: Observation) -> dict[str, float]:

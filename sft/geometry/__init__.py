@@ -10,7 +10,7 @@ from __future__ import annotations
 from .chamfer import ChamferResult, chamfer_distance
 from .curvature import RQCurvature, rq_curvature
 from .laplacian import cotangent_laplacian, laplacian_smoothing, neighbor_distance, uniform_laplacian
-from .mesh import edge_lengths, mesh_edges, vertex_neighbors
+from .mesh import edge_lengths, edge_stretch, mesh_edges, vertex_neighbors
 from .metric import metric_tensor
 from .normals import face_areas, face_normals, vertex_normals
 
@@ -18,6 +18,7 @@ __all__ = [
     "mesh_edges",
     "vertex_neighbors",
     "edge_lengths",
+    "edge_stretch",
     "face_normals",
     "face_areas",
     "vertex_normals",

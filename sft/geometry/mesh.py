@@ -10,7 +10,7 @@ import torch
 
 from ._checks import check_edges, check_faces, check_num_verts, check_points, safe_norm
 
-__all__ = ["mesh_edges", "vertex_neighbors", "edge_lengths"]
+__all__ = ["mesh_edges", "vertex_neighbors", "edge_lengths", "edge_stretch"]
 
 
 def mesh_edges(faces: torch.Tensor) -> torch.Tensor:
@@ -107,3 +107,19 @@ def edge_lengths(verts: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
     verts = check_points(verts, "verts")
     edges = check_edges(edges, verts.shape[1]).to(verts.device)
     return safe_norm(verts[:, edges[:, 1]] - verts[:, edges[:, 0]])
+
+
+def edge_stretch(verts: torch.Tensor, edges: torch.Tensor, rest_lengths: torch.Tensor) -> tuple[float, float]:
+    """``(mean, max)`` of ``|L / L0 - 1|`` over the edges of one mesh, in float64.
+
+    Parameters
+    ----------
+    verts : torch.Tensor
+        Float tensor of shape (V, 3).
+    edges : torch.Tensor
+        Integer tensor of shape (E, 2).
+    rest_lengths : torch.Tensor
+        Tensor of shape (E,), the rest lengths ``L0``.
+    """
+    ratio = edge_lengths(verts[None].double(), edges)[0] / rest_lengths.double() - 1.0
+    return float(ratio.abs().mean()), float(ratio.abs().max())

@@ -62,9 +62,6 @@ class DeformNetSettings(Settings):
         if self.checkpoint is not None and not isinstance(self.checkpoint, (str, os.PathLike)):
             raise InputError(f"network.checkpoint must be a file path or null, got {self.checkpoint!r}")
 
-    def to_dict(self) -> dict:
-        return {"checkpoint": None if self.checkpoint is None else os.fspath(self.checkpoint)}
-
 
 def estimate_deformnet(obs: Observation, template: Template, settings: DeformNetSettings | None = None) -> FitResult:
     """DeformNet's prediction (the shipped weights unless ``settings.checkpoint`` names others).

@@ -21,7 +21,7 @@ from sft.observation import Observation
 from sft.pipeline.starts import StartSearch, best_start
 from sft.refine.refine import RefineSettings, refine
 from sft.result import FitResult
-from sft.settings import Settings, check_choice, check_range
+from sft.settings import Settings, check_bool, check_choice, check_range
 from sft.template import Template
 
 __all__ = ["HybridSettings", "STARTS", "estimate_hybrid"]
@@ -65,9 +65,8 @@ class HybridSettings(Settings):
     def _check(self) -> None:
         check_choice("starts", self.starts, STARTS)
         check_range("agreement", self.agreement, 0.0, 1.0)
-        for name in ("landmarks", "classical_start"):
-            if not isinstance(getattr(self, name), bool):
-                raise InputError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        check_bool("landmarks", self.landmarks)
+        check_bool("classical_start", self.classical_start)
         n = self.iterations_after_starts
         if n is not None and not (isinstance(n, int) and not isinstance(n, bool) and n >= 1):
             raise InputError(f"iterations_after_starts must be an integer >= 1 or null, got {n!r}")

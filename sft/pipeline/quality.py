@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import torch
 
 from sft.errors import InputError
-from sft.geometry import edge_lengths
+from sft.geometry import edge_stretch
 from sft.observation import Observation
 from sft.settings import Settings, check_positive, check_range
 from sft.template import Template
@@ -90,13 +90,13 @@ def fit_quality(obs: Observation, template: Template, vertices: torch.Tensor,
     both = obs_mask & est_mask & (obs_depth > 0) & (rendered.depth[0, 0] > 0)
     residual = (rendered.depth[0, 0] - obs_depth).abs()[both].double()
 
-    stretch = (edge_lengths(verts[None].double(), template.edges)[0] / template.rest_edge_lengths.double() - 1.0).abs()
+    stretch_mean, stretch_max = edge_stretch(verts, template.edges, template.rest_edge_lengths)
     out = {
         "silhouette_iou": float(iou),
         "depth_residual_median": float(residual.median()) if residual.numel() else None,
         "depth_residual_mean": float(residual.mean()) if residual.numel() else None,
-        "stretch_mean": float(stretch.mean()),
-        "stretch_max": float(stretch.max()),
+        "stretch_mean": stretch_mean,
+        "stretch_max": stretch_max,
     }
     reasons = []
     if not iou >= settings.min_silhouette_iou:

@@ -18,7 +18,7 @@ from sft.errors import InputError
 from sft.observation import Observation
 from sft.refine.losses import term_names
 from sft.refine.refine import RefineSettings, refine
-from sft.settings import Settings, check_int, check_positive
+from sft.settings import Settings, check_bool, check_int, check_positive
 from sft.template import Template
 
 __all__ = ["StartSearch", "best_start", "start_score"]
@@ -53,8 +53,7 @@ class StartSearch(Settings):
         unknown = [t for t in self.left_out if t not in term_names()]
         if unknown:
             raise InputError(f"search.left_out: unknown term(s) {unknown}; terms: {', '.join(term_names())}")
-        if not isinstance(self.half_resolution, bool):
-            raise InputError(f"search.half_resolution must be true or false, got {self.half_resolution!r}")
+        check_bool("search.half_resolution", self.half_resolution)
 
 
 def start_score(step: dict, refine_settings: RefineSettings, search: StartSearch) -> float:
@@ -93,7 +92,7 @@ def best_start(obs: Observation, template: Template, starts: Sequence[torch.Tens
                                              coarse_fraction=1.0 if search.half_resolution else 0.0)
     # The first step's score comes before any update, so the terms it leaves out need not be
     # computed when they are the flow term (a render and two optical flows per start).
-    first_settings = short_settings.replace(iterations=1, patience=30,
+    first_settings = short_settings.replace(iterations=1,
                                             flow_every=0 if "flow" in search.left_out else short_settings.flow_every)
     initial = [start_score(refine(obs, template, s, first_settings, matches=matches).history[0], short_settings, search)
                for s in starts]

@@ -88,8 +88,8 @@ def _points(obs: Observation) -> np.ndarray:
 
 
 def _camera_centre(camera: Camera) -> np.ndarray:
-    w2c = camera.world_to_camera[0].double().cpu().numpy()
-    return -(w2c[:3, :3].T @ w2c[:3, 3])
+    """(3,) the first camera's centre in the world, float64."""
+    return camera[0].to(dtype=torch.float64).center[0].cpu().numpy()
 
 
 def view_figure(obs: Observation, template: Template, vertices, *, truth=None, title: str = ""):
@@ -170,15 +170,10 @@ def _visible(obs: Observation, template: Template, verts: torch.Tensor) -> torch
 
 def _scaled_camera(camera: Camera, size: int) -> Camera:
     """The first camera of ``camera`` with its image scaled so that its longer side is ``size``
-    (same pose and field of view; the pixel-centre convention kept: c' = (c + 1/2) s - 1/2)."""
+    (same pose and field of view; :meth:`Camera.scaled`, in float64)."""
     s = size / max(camera.width, camera.height)
-    k = camera.intrinsics[0].double().clone()
-    k[0, 0] *= s
-    k[1, 1] *= s
-    k[0, 2] = (k[0, 2] + 0.5) * s - 0.5
-    k[1, 2] = (k[1, 2] + 0.5) * s - 0.5
-    return Camera(k.float(), camera.world_to_camera[0], width=max(1, round(camera.width * s)),
-                  height=max(1, round(camera.height * s)))
+    return camera[0].to(dtype=torch.float64).scaled(s, width=max(1, round(camera.width * s)),
+                                                    height=max(1, round(camera.height * s))).to(dtype=torch.float32)
 
 
 def _view_cameras(obs: Observation, verts: torch.Tensor) -> list[tuple[str, Camera]]:

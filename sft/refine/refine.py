@@ -278,12 +278,7 @@ def _as_landmarks(matches, template: Template) -> tuple[torch.Tensor, torch.Tens
 
 def _scaled_camera(camera, factor: int):
     """The camera of images downsampled by ``factor`` (pixel centres stay at integers)."""
-    from sft.camera import Camera
-
-    k = camera.intrinsics.clone()
-    k[:, :2, :2] /= factor
-    k[:, :2, 2] = (k[:, :2, 2] + 0.5) / factor - 0.5
-    return Camera(k, camera.world_to_camera, width=camera.width // factor, height=camera.height // factor)
+    return camera.scaled(1.0 / factor, width=camera.width // factor, height=camera.height // factor)
 
 
 def _images(obs: Observation, factor: int) -> dict[str, torch.Tensor]:

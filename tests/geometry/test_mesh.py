@@ -120,3 +120,14 @@ class TestEdgeLengths:
             edge_lengths(torch.zeros(1, 5, 3), torch.tensor([[0, 1, 2]]))
         with pytest.raises(ValueError, match="edges indexes vertex 7"):
             edge_lengths(torch.zeros(1, 5, 3), torch.tensor([[0, 7]]))
+
+
+def test_edge_stretch_of_a_uniform_scaling():
+    from sft import Template
+    from sft.geometry import edge_stretch
+
+    t = Template.grid(2.0, 3.0, 5, 7)
+    mean, most = edge_stretch(t.verts * 1.1, t.edges, t.rest_edge_lengths)
+    assert mean == pytest.approx(0.1, abs=1e-6) and most == pytest.approx(0.1, abs=1e-6)
+    # the rest lengths are float32: the rest shape stretches by their rounding only
+    assert edge_stretch(t.verts, t.edges, t.rest_edge_lengths) == pytest.approx((0.0, 0.0), abs=1e-6)
