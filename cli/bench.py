@@ -17,7 +17,8 @@ __all__ = ["bench_command"]
 @click.option("--data", "data_root", default=None, type=click.Path(path_type=Path),
               help="Dataset root holding split folders (with --protocol: where its data is kept, made if missing).")
 @click.option("--split", default="test", show_default=True, help="Split folder under --data.")
-@click.option("--protocol", default=None, help="Named setting: paper | folds | plain (makes its data if missing).")
+@click.option("--protocol", default=None,
+              help="Named setting: paper | folds | plain | square | crumple | crumple-plain | aspect (makes its data if missing).")
 @click.option("--methods", default="template,rigid-icp", show_default=True, help="Comma-separated method names.")
 @click.option("--limit", default=None, type=int, help="Only the first N samples.")
 @click.option("--workers", default=1, show_default=True, type=int, help="Processes.")
@@ -55,9 +56,11 @@ def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdo
     summary = run_bench(folder, methods=names, out=out, limit=limit, workers=workers, settings=settings,
                         protocol=None if proto is None else proto.to_dict(), hausdorff=not no_hausdorff,
                         report=report, command="sft " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+    headline = summary.get("headline", "mean_vertex_error")
+    label = headline.replace("_", " ").replace("symmetric vertex error", "symmetric error")
     for name in names:
         s = summary["methods"][name]
-        err = s["metrics"].get("mean_vertex_error")
+        err = s["metrics"].get(headline)
         text = f"{err['mean']:.4f} +- {err['std']:.4f}" if err else "n/a"
-        click.echo(f"{name:12s} mean vertex error {text}  ({s['succeeded']}/{s['samples']} ok, {s['seconds_per_sample']:.3f} s/sample)")
+        click.echo(f"{name:12s} {label} {text}  ({s['succeeded']}/{s['samples']} ok, {s['seconds_per_sample']:.3f} s/sample)")
     click.echo(f"wrote {out / 'report.md'}")

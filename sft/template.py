@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from sft.errors import InputError
-from sft.texture import make_texture
+from sft.texture import make_texture, sample_texture
 
 __all__ = ["Template"]
 
@@ -198,15 +198,88 @@ class Template:
         """Texture as a (3, Ht, Wt) float tensor in [0, 1]."""
         return (self.texture.permute(2, 0, 1).to(device=device, dtype=dtype) / 255.0).contiguous()
 
+    @property
+    def is_plain(self) -> bool:
+        """Whether the texture is one colour (a plain, untextured cloth: nothing to match)."""
+        return bool((self.texture == self.texture[:1, :1]).all())
+
+    def symmetries(self) -> torch.Tensor:
+        """(S, V) int64 vertex relabellings under which the flat rest template looks the same.
+
+        Each row is a permutation ``p`` with ``verts[p] = c + A (verts - c)`` (vertex ``i`` goes to
+        the rest position of vertex ``p[i]``), ``c`` the centre of the sheet and ``A`` a rigid map of
+        the sheet's plane onto itself, and such that the texture does not tell the two labellings
+        apart. A shape ``X`` (V, 3) and ``X[p]`` are then the same cloth as a camera sees it, so an
+        error is only defined up to these relabellings (see
+        :func:`sft.eval.metrics.symmetric_vertex_errors`). Row 0 is the identity.
+
+        The candidates, with ``x`` along the grid's rows (the width) and ``y`` along its columns, and
+        the UV map ``uv_i -> uv_{p[i]}`` that each induces on :meth:`grid`'s layout; the rows kept come
+        in this order (so row 1 is not always the half turn):
+
+        ===  ==========================  ================  ==================
+        #    map                         ``(x, y) ->``     ``(u, v) ->``
+        ===  ==========================  ================  ==================
+        0    identity                    ``(x, y)``        ``(u, v)``
+        1    half turn                   ``(-x, -y)``      ``(1 - u, 1 - v)``
+        2    mirror across the y axis    ``(-x, y)``       ``(1 - u, v)``
+        3    mirror across the x axis    ``(x, -y)``       ``(u, 1 - v)``
+        4    quarter turn (ccw)          ``(-y, x)``       ``(1 - v, u)``
+        5    quarter turn (cw)           ``(y, -x)``       ``(v, 1 - u)``
+        6    diagonal mirror             ``(y, x)``        ``(v, u)``
+        7    anti-diagonal mirror        ``(-y, -x)``      ``(1 - v, 1 - u)``
+        ===  ==========================  ================  ==================
+
+        Rows 4-7 are tried only on a square grid (``nx == ny``). A candidate is kept when
+
+        - it maps the rest positions onto the rest positions (to 1e-4 of the shorter side): a
+          rectangle keeps 0-3, a square with equal spacing all 8;
+        - its UV map is affine and the texture, resampled under it, equals itself: both are sampled
+          at 64 x 64 points of the UV footprint after an area resize of the image to about 64 pixels
+          across it, and the mean absolute difference must be at most 2.5 grey levels of 255. A plain
+          texture keeps every candidate, :func:`sft.texture.make_texture`'s ``'textured'`` pattern
+          only the identity, a border along one side only the mirror that keeps that side in place.
+
+        Mirrors are included: a mirrored labelling of a flat sheet is the same surface seen from its
+        other side (its face normals reversed, as after turning the cloth over). On a cloth whose back
+        looks like its front under the texture's symmetry, as a plain one, it is as valid a labelling
+        of what the camera sees as a turn.
+
+        A template that is not a grid (``grid_shape`` None) or whose rest shape is not planar has only
+        the identity. The result is computed once per template and shared: do not modify it.
+        """
+        return self._symmetries
+
+    @functools.cached_property
+    def _symmetries(self) -> torch.Tensor:
+        identity = torch.arange(self.num_verts, dtype=torch.int64)[None]
+        if self.grid_shape is None:
+            return identity
+        side = self.shorter_side
+        if not side > 0:
+            return identity
+        local = _plane_coordinates(self.verts, self.grid_shape, tol=_SYMMETRY_TOL * side)
+        if local is None:
+            return identity
+        rows = [identity[0]]
+        for matrix, perm in _grid_candidates(*self.grid_shape)[1:]:
+            mapped = local @ torch.tensor(matrix, dtype=torch.float64).T
+            if float((local[perm] - mapped).abs().max()) > _SYMMETRY_TOL * side:
+                continue
+            if _texture_invariant(self.texture, self.uvs, perm):
+                rows.append(perm)
+        return torch.stack(rows)
+
     # ----------------------------------------------------------------- I/O
     @classmethod
     def load(cls, path: str | os.PathLike, *, texture: str | np.ndarray | None = None) -> Template:
         """Load a triangle mesh with UVs (OBJ or PLY) through pymeshlab.
 
         Per-corner (wedge) UVs that disagree at a vertex (a UV seam) are split into separate vertices,
-        since the template needs one UV per vertex. The texture named by the file (an OBJ's material or
-        a PLY's ``TextureFile`` comment) is read; without one, ``texture`` or the procedural default is
-        used.
+        since the template needs one UV per vertex. ``texture`` ({'textured', 'plain'} or an image), when
+        given, is used; otherwise the texture named by the file (an OBJ's material or a PLY's
+        ``TextureFile`` comment) is read, and a file that names none gives a plain (one-colour)
+        template: nothing is known of its look, so no texture pattern is made up for it.
 
         Raises:
             InputError: the file does not exist, is not a triangle mesh, or has no UVs.
@@ -248,7 +321,7 @@ class Template:
                     image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
                     break
             if image is None:
-                image = make_texture("textured")
+                image = make_texture("plain")
         verts_t = torch.from_numpy(np.ascontiguousarray(verts)).float()
         uvs_t = torch.from_numpy(np.ascontiguousarray(uvs)).float()
         if not (torch.isfinite(verts_t).all() and torch.isfinite(uvs_t).all()):
@@ -310,6 +383,77 @@ class Template:
             for produced in sorted(tmp.iterdir()):
                 os.replace(produced, path.parent / produced.name)
         return path
+
+
+_SYMMETRY_TOL = 1e-4  # of the shorter side: rest positions that a symmetry must map onto each other
+_TEXTURE_SAMPLES = 64  # points per side at which the texture is compared under a symmetry
+_TEXTURE_TOL = 2.5  # mean absolute difference, in grey levels of 255, that a texture symmetry allows
+
+
+def _grid_candidates(ny: int, nx: int) -> list[tuple[tuple[tuple[int, int], tuple[int, int]], torch.Tensor]]:
+    """The dihedral maps ``A`` (2 x 2, acting on ``(x, y)``) of :meth:`Template.symmetries`, each with
+    its permutation of the row-major grid (vertex ``j * nx + i`` at column ``i`` and row ``j``)."""
+    j, i = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
+    i, j = i.ravel(), j.ravel()
+    cands = [
+        (((1, 0), (0, 1)), i, j),
+        (((-1, 0), (0, -1)), nx - 1 - i, ny - 1 - j),
+        (((-1, 0), (0, 1)), nx - 1 - i, j),
+        (((1, 0), (0, -1)), i, ny - 1 - j),
+    ]
+    if nx == ny:
+        n = nx
+        cands += [
+            (((0, -1), (1, 0)), n - 1 - j, i),
+            (((0, 1), (-1, 0)), j, n - 1 - i),
+            (((0, 1), (1, 0)), j, i),
+            (((0, -1), (-1, 0)), n - 1 - j, n - 1 - i),
+        ]
+    return [(a, torch.from_numpy(jj * nx + ii).long()) for a, ii, jj in cands]
+
+
+def _plane_coordinates(verts: torch.Tensor, grid_shape: tuple[int, int], *, tol: float) -> torch.Tensor | None:
+    """(V, 2) float64 coordinates of a grid's vertices in its plane about their mean, ``x`` along
+    the grid's rows; None when the vertices are farther than ``tol`` from that plane."""
+    ny, nx = grid_shape
+    v = verts.double()
+    grid = v.reshape(ny, nx, 3)
+    centred = v - v.mean(0)
+    ex = (grid[:, -1] - grid[:, 0]).mean(0)
+    ey = (grid[-1] - grid[0]).mean(0)
+    normal = torch.linalg.cross(ex, ey)
+    if not (float(ex.norm()) > 0 and float(normal.norm()) > 1e-12 * float(ex.norm() * ey.norm())):
+        return None
+    ex, normal = ex / ex.norm(), normal / normal.norm()
+    if float((centred @ normal).abs().max()) > tol:
+        return None
+    ey = torch.linalg.cross(normal, ex)
+    return torch.stack([centred @ ex, centred @ ey], 1)
+
+
+def _texture_invariant(texture: torch.Tensor, uvs: torch.Tensor, perm: torch.Tensor) -> bool:
+    """Whether the texture equals itself under the affine UV map ``uv_i -> uv_{perm[i]}``."""
+    uv = uvs.double()
+    design = torch.cat([uv, torch.ones_like(uv[:, :1])], 1)
+    target = uv[perm]
+    affine = torch.linalg.lstsq(design, target).solution  # (3, 2)
+    if float((design @ affine - target).abs().max()) > 1e-4:
+        return False  # not an affine UV map: the texture cannot be resampled under it
+    if (texture == texture[:1, :1]).all():
+        return True
+    lo, hi = uv.min(0).values, uv.max(0).values
+    span = (hi - lo).clamp_min(1e-3)
+    h, w = texture.shape[:2]
+    size = (min(w, max(8, int(np.ceil(_TEXTURE_SAMPLES / float(span[0]))))),
+            min(h, max(8, int(np.ceil(_TEXTURE_SAMPLES / float(span[1]))))))
+    small = cv2.resize(texture.numpy().astype(np.float32), size, interpolation=cv2.INTER_AREA)
+    image = torch.from_numpy(small).double().permute(2, 0, 1)
+    steps = (torch.arange(_TEXTURE_SAMPLES, dtype=torch.float64) + 0.5) / _TEXTURE_SAMPLES
+    gv, gu = torch.meshgrid(steps, steps, indexing="ij")
+    q = lo + torch.stack([gu.ravel(), gv.ravel()], 1) * (hi - lo)
+    moved = torch.cat([q, torch.ones_like(q[:, :1])], 1) @ affine
+    here, there = sample_texture(image, q[None])[0], sample_texture(image, moved[None])[0]
+    return float((here - there).abs().mean()) <= _TEXTURE_TOL
 
 
 def _check_texture_array(texture: np.ndarray) -> np.ndarray:

@@ -17,20 +17,24 @@ import torch.nn.functional as F
 
 __all__ = ["TEXTURE_KINDS", "make_texture", "sample_texture", "rgb_to_uint8"]
 
-TEXTURE_KINDS = ("textured", "plain")
+TEXTURE_KINDS = ("textured", "plain", "patterned")
 
 _PLAIN_RGB = (170, 190, 215)  # a light blue-grey towel
 
 
-def make_texture(kind: str = "textured", *, width: int = 512, height: int = 768, seed: int = 0) -> np.ndarray:
+def make_texture(kind: str = "textured", *, width: int = 512, height: int = 768, seed: int = 0,
+                 colour: tuple[int, int, int] | None = None) -> np.ndarray:
     """Make a cloth texture image.
 
     Args:
-        kind: {'textured', 'plain'}. ``'textured'`` is a feature-rich, asymmetric pattern (so that
-            keypoint matching works and a mirrored or rotated copy is distinguishable); ``'plain'`` is one
-            colour, on which matching-based methods must fail gracefully.
+        kind: {'textured', 'plain', 'patterned'}. ``'textured'`` is a feature-rich, asymmetric
+            pattern (so that keypoint matching works and a mirrored or rotated copy is
+            distinguishable); ``'plain'`` is one colour, on which matching-based methods must fail
+            gracefully; ``'patterned'`` is what real towels have: one base colour with stripes,
+            checks, a border or corner patches (drawn from ``seed``), often symmetric.
         width, height: image size in pixels.
         seed: seed of the pattern; the same seed gives the same bytes.
+        colour: RGB of a ``'plain'`` texture (default: a light blue-grey); ignored otherwise.
 
     Returns:
         uint8 array of shape (height, width, 3), RGB.
@@ -40,7 +44,12 @@ def make_texture(kind: str = "textured", *, width: int = 512, height: int = 768,
     if width < 8 or height < 8:
         raise InputError(f"texture must be at least 8 x 8 pixels, got {width} x {height}")
     if kind == "plain":
-        return np.broadcast_to(np.array(_PLAIN_RGB, np.uint8), (height, width, 3)).copy()
+        rgb = _PLAIN_RGB if colour is None else tuple(int(c) for c in colour)
+        if len(rgb) != 3 or not all(0 <= c <= 255 for c in rgb):
+            raise InputError(f"colour must be three integers in [0, 255], got {colour!r}")
+        return np.broadcast_to(np.array(rgb, np.uint8), (height, width, 3)).copy()
+    if kind == "patterned":
+        return _patterned(width, height, seed)
 
     rng = np.random.default_rng(seed)
     # Smooth colour field as the base, so every region has its own hue (helps the ratio test).
@@ -65,6 +74,49 @@ def make_texture(kind: str = "textured", *, width: int = 512, height: int = 768,
             cv2.fillConvexPoly(img, tri, colour, lineType=cv2.LINE_AA)
     # Fine grain, like woven cloth; keeps SIFT busy at small scales too.
     img += rng.normal(0.0, 6.0, size=img.shape).astype(np.float32)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _patterned(width: int, height: int, seed: int) -> np.ndarray:
+    """A towel-like pattern: a base colour and one or two of stripes, checks, a border, corner patches."""
+    rng = np.random.default_rng(seed)
+    base = rng.integers(40, 230, 3)
+    img = np.broadcast_to(base.astype(np.float32), (height, width, 3)).copy()
+    scale = min(width, height)
+
+    def colour() -> tuple[int, ...]:
+        return tuple(int(c) for c in rng.integers(0, 256, 3))
+
+    kinds = rng.choice(["stripes", "checks", "border", "corners"], size=int(rng.integers(1, 3)), replace=False)
+    for kind in kinds:
+        if kind == "stripes":
+            period = int(rng.uniform(0.08, 0.3) * scale) + 2
+            band = max(1, int(rng.uniform(0.2, 0.6) * period))
+            c = colour()
+            horizontal = bool(rng.integers(0, 2))
+            for start in range(int(rng.integers(0, period)), height if horizontal else width, period):
+                if horizontal:
+                    img[start:start + band, :] = c
+                else:
+                    img[:, start:start + band] = c
+        elif kind == "checks":
+            cell = int(rng.uniform(0.06, 0.25) * scale) + 2
+            c = np.array(colour(), np.float32)
+            yy, xx = np.mgrid[0:height, 0:width]
+            img[((yy // cell) + (xx // cell)) % 2 == 1] = c
+        elif kind == "border":
+            inset = int(rng.uniform(0.0, 0.08) * scale)
+            thick = max(2, int(rng.uniform(0.02, 0.08) * scale))
+            cv2.rectangle(img, (inset, inset), (width - 1 - inset, height - 1 - inset), colour(), thickness=thick)
+        else:  # patches in some corners (one corner only: no symmetry left)
+            size = int(rng.uniform(0.1, 0.25) * scale) + 2
+            c = colour()
+            corners = [(0, 0), (width - size, 0), (0, height - size), (width - size, height - size)]
+            for k in rng.choice(4, size=int(rng.integers(1, 5)), replace=False):
+                x, y = corners[k]
+                img[y:y + size, x:x + size] = c
+    # A faint weave: real cloth is never one flat colour.
+    img += rng.normal(0.0, 2.0, size=img.shape).astype(np.float32)
     return np.clip(img, 0, 255).astype(np.uint8)
 
 

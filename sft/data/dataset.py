@@ -27,7 +27,8 @@ class SplitData:
         folder: the split folder.
         meta: its ``meta.json`` (of the first shard when sharded, with ``shards`` listing them all).
         arrays: ``{field: [memmap per part]}``; use :meth:`field` or :meth:`__getitem__`.
-        template: the template stored beside the data.
+        template: the template stored beside the data (of a family split: a 4 x 6 stand-in; each
+            sample's own cloth is :meth:`template_at`).
     """
 
     folder: Path
@@ -58,6 +59,29 @@ class SplitData:
         part, local = self._locate(index)
         return {name: arr[local] for name, arr in part.items()}
 
+    @property
+    def is_family(self) -> bool:
+        """Whether each sample has its own cloth (a split made with ``family``)."""
+        return "cloth" in self.parts[0]
+
+    def cloth(self, index: int):
+        """The :class:`sft.family.ClothSpec` of sample ``index`` (family splits only)."""
+        from sft.family import ClothSpec
+
+        if not self.is_family:
+            raise InputError(f"{self.folder}: not a family split; every sample uses split.template")
+        return ClothSpec.from_array(np.array(self[index]["cloth"]))
+
+    def template_at(self, index: int) -> Template:
+        """The template of sample ``index``: its own cloth in a family split, else :attr:`template`."""
+        return self.cloth(index).template() if self.is_family else self.template
+
+    def depth_scale(self, index: int) -> float:
+        """Depth counts per unit of sample ``index``."""
+        if "depth_scale" in self.parts[0]:
+            return float(self[index]["depth_scale"])
+        return float(self.meta["depth_scale"])
+
     def camera(self, index: int) -> Camera:
         s = self[index]
         h, w = self.meta["image_size"]
@@ -67,15 +91,19 @@ class SplitData:
         """Sample ``index`` as an :class:`~sft.Observation` (channels first, float)."""
         s = self[index]
         rgb = torch.from_numpy(np.array(s["rgb"])).permute(2, 0, 1).float() / 255.0
-        depth = torch.from_numpy(np.array(s["depth"]).astype(np.float32) / float(self.meta["depth_scale"]))[None]
         normals = _decode_normals(np.array(s["normals"]))
         mask = torch.from_numpy(np.array(s["mask"]))[None]
-        return Observation(rgb=rgb, depth=depth, normals=normals, mask=mask, camera=self.camera(index),
-                           depth_scale=float(self.meta["depth_scale"]))
+        scale = self.depth_scale(index)
+        depth = torch.from_numpy(np.array(s["depth"]).astype(np.float32) / scale)[None]
+        return Observation(rgb=rgb, depth=depth, normals=normals, mask=mask, camera=self.camera(index), depth_scale=scale)
 
     def verts(self, index: int) -> torch.Tensor:
-        """(V, 3) ground-truth vertices of sample ``index``."""
-        return torch.from_numpy(np.array(self[index]["verts"]))
+        """(V, 3) ground-truth vertices of sample ``index`` (its own V in a family split)."""
+        s = self[index]
+        verts = np.array(s["verts"])
+        if "num_verts" in s:
+            verts = verts[: int(s["num_verts"])]
+        return torch.from_numpy(verts)
 
 
 def _decode_normals(n8: np.ndarray) -> torch.Tensor:
@@ -149,21 +177,22 @@ class ClothDataset(torch.utils.data.Dataset):
 
     Each item: ``rgb`` (3, H, W) in [0, 1], ``depth`` (1, H, W), ``normals`` (3, H, W), ``mask``
     (1, H, W) bool, ``verts`` (V, 3), ``intrinsics`` (3, 3), ``world_to_camera`` (4, 4), ``index``.
+    A family split's items add ``cloth`` (6,) (the :class:`sft.family.ClothSpec` row) and
+    ``num_verts``; their ``verts`` stay zero-padded to the family's largest cloth so they batch.
     Arrays stay memory-mapped, so workers of a ``DataLoader`` share the page cache.
     """
 
     def __init__(self, folder: str | os.PathLike | SplitData):
         self.split = folder if isinstance(folder, SplitData) else load_split(folder)
-        self.depth_scale = float(self.split.meta["depth_scale"])
 
     def __len__(self) -> int:
         return len(self.split)
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         s = self.split[index]
-        return {
+        item = {
             "rgb": torch.from_numpy(np.array(s["rgb"])).permute(2, 0, 1).float() / 255.0,
-            "depth": torch.from_numpy(np.array(s["depth"]).astype(np.float32) / self.depth_scale)[None],
+            "depth": torch.from_numpy(np.array(s["depth"]).astype(np.float32) / self.split.depth_scale(index))[None],
             "normals": _decode_normals(np.array(s["normals"])),
             "mask": torch.from_numpy(np.array(s["mask"]))[None],
             "verts": torch.from_numpy(np.array(s["verts"])),
@@ -171,6 +200,10 @@ class ClothDataset(torch.utils.data.Dataset):
             "world_to_camera": torch.from_numpy(np.array(s["world_to_camera"])),
             "index": torch.tensor(index),
         }
+        if self.split.is_family:
+            item["cloth"] = torch.from_numpy(np.array(s["cloth"]))
+            item["num_verts"] = torch.tensor(int(s["num_verts"]))
+        return item
 
 
 def export_sample(folder: str | os.PathLike, index: int, out: str | os.PathLike, *, overwrite: bool = False) -> Path:
@@ -186,5 +219,5 @@ def export_sample(folder: str | os.PathLike, index: int, out: str | os.PathLike,
     if not split[index]["done"]:
         raise InputError(f"{folder}: sample {index} is not made yet")
     split.observation(index).save(out)
-    split.template.save(out / "gt_mesh.obj", verts=split.verts(index))
+    split.template_at(index).save(out / "gt_mesh.obj", verts=split.verts(index))
     return out

@@ -27,14 +27,14 @@ from sft.errors import InputError
 from sft.template import Template
 from sft.texture import TEXTURE_KINDS, rgb_to_uint8
 
-__all__ = ["SPLITS", "generate_split", "split_folder", "parse_shard", "quality_report"]
+__all__ = ["SPLITS", "generate_split", "split_folder", "parse_shard", "parse_preset_mix", "quality_report"]
 
 SPLITS = {"train": 0, "val": 1, "test": 2}
 FORMAT_VERSION = 1
 # Keys of meta.json that describe how the data was made: a re-run must match them to resume.
 _SETTING_KEYS = (
     "format_version", "split", "count", "preset", "texture", "seed", "image_size", "template",
-    "sim_settings", "camera_sampling", "depth_scale", "shard",
+    "sim_settings", "camera_sampling", "depth_scale", "shard", "family",
 )
 
 
@@ -63,6 +63,12 @@ def _shard_range(count: int, shard: tuple[int, int] | None) -> tuple[int, int]:
     return k * count // n, (k + 1) * count // n
 
 
+def _depth_scale(template: Template) -> float:
+    """Depth counts per template unit: 1/4000 of the shorter side per count (0.001 units for the
+    4-unit cloth, 65 shorter sides of range)."""
+    return 4000.0 / template.shorter_side
+
+
 # ------------------------------------------------------------------------- one sample
 def sample_seed_sequences(seed: int, split_id: int, index: int) -> tuple[np.random.SeedSequence, np.random.SeedSequence]:
     """The simulator's and the camera's random streams of sample ``index`` of split ``split_id``
@@ -72,21 +78,36 @@ def sample_seed_sequences(seed: int, split_id: int, index: int) -> tuple[np.rand
 
 
 class _SampleMaker:
-    """Everything a worker needs to make samples; builds its simulator scene once."""
+    """Everything a worker needs to make samples; builds its simulator scene once per cloth grid."""
 
-    def __init__(self, template: Template, *, preset: str, seed: int, split: str, image_size: tuple[int, int],
-                 sim_settings, camera_sampling: CameraSampling, depth_scale: float):
-        from sft.sim import ClothScene
+    def __init__(self, template: Template, *, preset: str | dict, seed: int, split: str, image_size: tuple[int, int],
+                 sim_settings, camera_sampling: CameraSampling, depth_scale: float, family: dict | None = None,
+                 max_verts: int | None = None):
+        from sft.family import ClothFamily
 
         self.template = template
-        self.preset = preset
+        self.presets = preset if isinstance(preset, dict) else None
+        self.preset = preset if isinstance(preset, str) else None
+        self.family = None if family is None else ClothFamily.from_dict(family)
+        self.max_verts = template.num_verts if max_verts is None else max_verts
         self.seed = seed
         self.split_id = SPLITS[split]
         self.height, self.width = image_size
         self.camera_sampling = camera_sampling
         self.depth_scale = depth_scale
-        self.scene = ClothScene(template, sim_settings)
+        self.sim_settings = sim_settings
+        self._scenes: dict = {}
         self.texture = template.texture_tensor()
+
+    def _scene(self, template: Template):
+        from sft.sim import ClothScene
+
+        key = (template.grid_shape, tuple(round(x, 9) for x in template.size))
+        if key not in self._scenes:
+            if len(self._scenes) >= 8:
+                self._scenes.pop(next(iter(self._scenes)))
+            self._scenes[key] = ClothScene(template, self.sim_settings)
+        return self._scenes[key]
 
     def __call__(self, index: int) -> tuple[int, dict[str, np.ndarray]]:
         import torch
@@ -96,26 +117,49 @@ class _SampleMaker:
 
         start = time.perf_counter()
         sim_seq, cam_seq = sample_seed_sequences(self.seed, self.split_id, index)
-        result = simulate_sample(self.template, np.random.default_rng(sim_seq), preset=self.preset, scene=self.scene)
+        template, texture, preset, extra = self.template, self.texture, self.preset, {}
+        if self.family is not None or self.presets is not None:
+            # A third stream, for what differs between samples of a mixed split: sim_seq and
+            # cam_seq stay the streams they are in a split of one cloth and one preset.
+            draw = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(self.split_id, index)).spawn(3)[2])
+            if self.family is not None:
+                spec = self.family.draw(draw)
+                template = spec.template()
+                texture = template.texture_tensor()
+                extra["cloth"] = spec.to_array()
+            if self.presets is not None:
+                names = sorted(self.presets)
+                k = int(draw.choice(len(names), p=np.array([self.presets[n] for n in names], float)))
+                preset = names[k]
+                extra["preset"] = np.int8(k)
+        result = simulate_sample(template, np.random.default_rng(sim_seq), preset=preset, scene=self._scene(template))
         camera = sample_camera(
-            np.random.default_rng(cam_seq), result.verts, shorter_side=self.template.shorter_side,
+            np.random.default_rng(cam_seq), result.verts, shorter_side=template.shorter_side,
             width=self.width, height=self.height, sampling=self.camera_sampling,
         )
-        images = raycast(torch.from_numpy(result.verts), self.template.faces, camera, uvs=self.template.uvs, texture=self.texture)
-        depth = images.depth[0, 0].double().numpy() * self.depth_scale
+        images = raycast(torch.from_numpy(result.verts), template.faces, camera, uvs=template.uvs, texture=texture)
+        # A family's cloths differ in size: each sample's depth counts 1/4000 of its own shorter side.
+        depth_scale = self.depth_scale if self.family is None else _depth_scale(template)
+        depth = images.depth[0, 0].double().numpy() * depth_scale
         if depth.max() > np.iinfo(np.uint16).max:
-            raise RuntimeError(f"sample {index}: depth overflows 16 bits at depth_scale {self.depth_scale}")
+            raise RuntimeError(f"sample {index}: depth overflows 16 bits at depth_scale {depth_scale}")
+        verts = np.zeros((self.max_verts, 3), np.float32)
+        verts[: template.num_verts] = result.verts
         sample = {
             "rgb": rgb_to_uint8(images.rgb[0]),
             "depth": np.round(depth).astype(np.uint16),
             "normals": np.round(images.normals[0].permute(1, 2, 0).numpy() * 127.0).astype(np.int8),
             "mask": images.mask[0, 0].numpy(),
-            "verts": result.verts.astype(np.float32),
+            "verts": verts,
             "intrinsics": camera.intrinsics[0].numpy().astype(np.float32),
             "world_to_camera": camera.world_to_camera[0].numpy().astype(np.float32),
             "steps": np.int32(result.steps),
             "settled": np.bool_(result.settled),
+            **extra,
         }
+        if self.family is not None:
+            sample["num_verts"] = np.int32(template.num_verts)
+            sample["depth_scale"] = np.float64(depth_scale)
         sample["seconds"] = np.float32(time.perf_counter() - start)
         return index, sample
 
@@ -161,6 +205,7 @@ def generate_split(
     overwrite: bool = False,
     progress: bool = True,
     limit: int | None = None,
+    family=None,
 ) -> dict:
     """Make (or resume) one split of a dataset under ``out/<split>``; returns its ``meta.json``.
 
@@ -168,8 +213,11 @@ def generate_split(
         out: dataset root; the split goes to ``out/<split>`` (``out/<split>/shard-K-of-N`` with a shard).
         split: {'train', 'val', 'test'}.
         count: samples in the whole split (a shard makes its contiguous part of them).
-        preset: simulator preset, a key of ``sft.sim.PRESETS`` ({'paper', 'folds'}).
-        texture: {'textured', 'plain'}: the cloth's texture in every sample.
+        preset: simulator preset, a key of ``sft.sim.PRESETS``, or a mix: ``{name: probability}``
+            or its text form ``'paper:0.4,folds:0.3,crumple:0.3'`` (each sample draws one; the
+            ``preset`` field stores its index in the sorted names).
+        texture: a kind of ``sft.texture.TEXTURE_KINDS``: the cloth's texture in every sample
+            (without ``family``).
         seed: the dataset seed.
         workers: processes (default: all cores); 1 runs in this process.
         shard: (K, N) to make only the K-th of N parts.
@@ -181,13 +229,16 @@ def generate_split(
         progress: show a progress bar.
         limit: make only the samples with index < ``limit`` for now (the split keeps its ``count``;
             a later run without ``limit`` makes the rest). Benchmarks on the first N samples use it.
+        family: a :class:`sft.family.ClothFamily` (or its dict): each sample draws its own cloth
+            (size, grid, texture), stored in the ``cloth``, ``num_verts`` and ``depth_scale``
+            fields; ``verts`` is padded with zeros to the family's largest cloth. ``template``
+            and ``texture`` are then unused.
     """
     from sft.sim import PRESETS, SimSettings
 
     if split not in SPLITS:
         raise InputError(f"split must be one of {list(SPLITS)}, got {split!r}")
-    if preset not in PRESETS:
-        raise InputError(f"preset must be one of {list(PRESETS)}, got {preset!r}")
+    preset = parse_preset_mix(preset, PRESETS)
     if texture not in TEXTURE_KINDS:
         raise InputError(f"texture must be one of {list(TEXTURE_KINDS)}, got {texture!r}")
     if int(count) != count or count <= 0:
@@ -201,6 +252,10 @@ def generate_split(
     if base.grid_shape is None:
         raise InputError(f"template {base.name!r} is not a regular grid; the cloth simulator needs one")
     template = base.with_texture(texture)
+    if family is not None:
+        from sft.family import ClothFamily
+
+        family = family if isinstance(family, ClothFamily) else ClothFamily.from_dict(family)
     sim_settings = SimSettings() if sim_settings is None else sim_settings
     camera_sampling = CameraSampling() if camera_sampling is None else camera_sampling
     # 1/4000 of the shorter side per count: 0.001 units for the 4-unit cloth, 65 units of range.
@@ -216,17 +271,25 @@ def generate_split(
         "sim_settings": asdict(sim_settings), "camera_sampling": camera_sampling.to_dict(), "depth_scale": depth_scale,
         "shard": None if shard is None else {"index": shard[0], "of": shard[1], "start": start, "stop": stop},
     }
+    if family is not None:
+        settings["family"] = family.to_dict()
+        settings["template"] = None
+        settings["texture"] = None
+        settings["depth_scale"] = None
     settings = json.loads(json.dumps(settings))  # as meta.json will hold it (tuples become lists)
-    spec = field_spec(height, width, template.num_verts)
+    max_verts = template.num_verts if family is None else family.max_verts
+    spec = field_spec(height, width, max_verts, family=family is not None, mixed=isinstance(preset, dict))
     store = _open_or_create(folder, settings, spec, start, stop, template, overwrite)
 
     todo = [i for i in store.missing() if limit is None or i < limit]
     maker_kwargs = dict(template=template, preset=preset, seed=int(seed), split=split, image_size=(height, width),
-                        sim_settings=sim_settings, camera_sampling=camera_sampling, depth_scale=depth_scale)
+                        sim_settings=sim_settings, camera_sampling=camera_sampling, depth_scale=depth_scale,
+                        family=None if family is None else family.to_dict(), max_verts=max_verts)
     workers = min(workers or os.cpu_count() or 1, max(1, len(todo)))
     wanted = store.count if limit is None else max(0, min(stop, limit) - start)
     _run(store, todo, maker_kwargs, workers, progress, f"{split} {folder.name if shard else ''}".strip(), wanted)
-    meta = {**store.read_meta(), "complete": not store.missing(), "quality": quality_report(store, template, sim_settings)}
+    quality = quality_report(store, template, sim_settings) if family is None else family_quality_report(store, sim_settings)
+    meta = {**store.read_meta(), "complete": not store.missing(), "quality": quality}
     store.write_meta(meta)
     return meta
 
@@ -282,6 +345,52 @@ def _run(store: SplitStore, todo: list[int], maker_kwargs: dict, workers: int, p
         bar.close()
         raise KeyboardInterrupt(f"interrupted with {done}/{store.count} samples on disk; run the same command again to resume") from None
     bar.close()
+
+
+def parse_preset_mix(preset, presets) -> str | dict[str, float]:
+    """A preset name, or a mix ``{name: probability}`` (also as text ``'paper:0.5,folds:0.5'``),
+    checked against ``presets``; a mix of one preset is that preset's name."""
+    if isinstance(preset, str) and ("," in preset or ":" in preset):
+        mix: dict = {}
+        for part in preset.split(","):
+            name, _, weight = part.partition(":")
+            try:
+                mix[name.strip()] = float(weight) if weight else 1.0
+            except ValueError:
+                raise InputError(f"a preset mix looks like paper:0.5,folds:0.5; got {preset!r}") from None
+        preset = mix
+    if isinstance(preset, dict):
+        unknown = [k for k in preset if k not in presets]
+        if unknown or not preset:
+            raise InputError(f"preset mix names unknown presets {unknown}; available: {sorted(presets)}")
+        weights = np.array(list(preset.values()), float)
+        if not (np.isfinite(weights).all() and (weights >= 0).all() and weights.sum() > 0):
+            raise InputError(f"preset mix weights must be non-negative with a positive sum, got {preset!r}")
+        mix = {k: float(v) / float(weights.sum()) for k, v in sorted(preset.items()) if v > 0}
+        return next(iter(mix)) if len(mix) == 1 else mix
+    if preset not in presets:
+        raise InputError(f"preset must be one of {sorted(presets)} or a mix like paper:0.5,folds:0.5, got {preset!r}")
+    return preset
+
+
+def family_quality_report(store: SplitStore, sim_settings) -> dict:
+    """Quality statistics of a family split: each sample against its own cloth."""
+    from sft.family import ClothSpec
+    from sft.sim import REFERENCE_SIDE
+
+    done = np.flatnonzero(store.arrays["done"] == 1)
+    records = []
+    for i in done:
+        spec = ClothSpec.from_array(store.arrays["cloth"][i])
+        t = spec.template()
+        radius = float(sim_settings.radius) * t.shorter_side / REFERENCE_SIDE
+        rec = sample_quality(store.arrays["verts"][i][: t.num_verts], t, fold_height=3.0 * radius)
+        records.append({k: (v / t.shorter_side if k in ("min_z", "mean_displacement") else v) for k, v in rec.items()})
+    radius = float(sim_settings.radius) / REFERENCE_SIDE
+    report = summarize_quality(records, radius=radius, seconds=np.asarray(store.arrays["seconds"][done]))
+    report["lengths"] = "shorter sides"
+    report["fraction_settled"] = float(np.asarray(store.arrays["settled"][done]).mean()) if len(done) else 0.0
+    return report
 
 
 def quality_report(store: SplitStore, template: Template, sim_settings) -> dict:

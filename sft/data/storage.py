@@ -14,6 +14,12 @@
     DIR/<split>/seconds.npy        float32 (N,)  wall time per sample (the only non-deterministic field)
     DIR/<split>/done.npy           uint8   (N,)  1 once every field of the sample is on disk
 
+A split of a cloth family (``sft generate --family``) also holds, per sample, ``cloth.npy`` float64
+(N, 6) (its :class:`sft.family.ClothSpec` as width, height, nx, ny, texture code, texture seed),
+``num_verts.npy`` int32 (N,) (``verts`` is zero-padded beyond it) and ``depth_scale.npy`` float64
+(N,); a split of mixed presets ``preset.npy`` int8 (N,) (index into the sorted preset names of
+``meta["preset"]``).
+
 A sharded run (``--shard K/N``) writes the same layout for its contiguous index range into
 ``DIR/<split>/shard-K-of-N/``; :func:`sft.data.load_split` stitches the shards together.
 
@@ -33,15 +39,26 @@ import numpy as np
 from sft.errors import InputError
 from sft.io import atomic_write_json
 
-__all__ = ["field_spec", "SplitStore", "DATA_FIELDS"]
+__all__ = ["field_spec", "SplitStore", "DATA_FIELDS", "OPTIONAL_FIELDS"]
 
 # Fields that hold data (compared for determinism); `seconds` and `done` are bookkeeping.
 DATA_FIELDS = ("rgb", "depth", "normals", "mask", "verts", "intrinsics", "world_to_camera", "steps", "settled")
+# Data fields of family and mixed-preset splits only.
+OPTIONAL_FIELDS = ("cloth", "num_verts", "depth_scale", "preset")
 
 
-def field_spec(height: int, width: int, num_verts: int) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
-    """Per-sample shape and dtype of every stored field."""
-    return {
+def field_spec(height: int, width: int, num_verts: int, *, family: bool = False,
+               mixed: bool = False) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Per-sample shape and dtype of every stored field: a family split (one cloth per sample)
+    adds ``cloth``, ``num_verts`` and ``depth_scale``, a split of mixed presets ``preset``."""
+    extra: dict = {}
+    if family:
+        extra["cloth"] = ((6,), np.dtype(np.float64))
+        extra["num_verts"] = ((), np.dtype(np.int32))
+        extra["depth_scale"] = ((), np.dtype(np.float64))
+    if mixed:
+        extra["preset"] = ((), np.dtype(np.int8))
+    return {**extra, **{
         "rgb": ((height, width, 3), np.dtype(np.uint8)),
         "depth": ((height, width), np.dtype(np.uint16)),
         "normals": ((height, width, 3), np.dtype(np.int8)),
@@ -53,7 +70,7 @@ def field_spec(height: int, width: int, num_verts: int) -> dict[str, tuple[tuple
         "settled": ((), np.dtype(bool)),
         "seconds": ((), np.dtype(np.float32)),
         "done": ((), np.dtype(np.uint8)),
-    }
+    }}
 
 
 @dataclass

@@ -7,7 +7,11 @@ Outputs in ``out``:
   cut short by a crash is ignored on reading (and redone).
 - ``estimates/<method>/<index>.npy``: the estimated vertices (for figures and later analysis).
 - ``results.json``: per method and metric the mean, std, median and 90th percentile over the
-  successful samples, failures, wall time per sample, plus library versions, git revision, threads.
+  successful samples, failures, wall time per sample, plus library versions, git revision, threads,
+  the template's number of ``symmetries`` and the ``headline`` metric: ``symmetric_vertex_error``
+  when the template has relabellings that its look cannot tell apart (a plain cloth: the
+  ``plain`` protocol), else ``mean_vertex_error`` (the two are then equal). Both errors are
+  always recorded.
 - ``results.csv`` and ``report.md`` (the table and the four figures).
 """
 
@@ -27,14 +31,21 @@ import torch
 
 from sft.io import atomic_save_npy, atomic_write_json, atomic_write_text
 
-__all__ = ["run_bench", "summarize", "read_records"]
+__all__ = ["run_bench", "summarize", "read_records", "headline_metric"]
 
 # Metrics shown in the table, in order (all are in `samples.jsonl`).
 TABLE_METRICS = (
-    "mean_vertex_error", "mean_vertex_error_fraction", "visible_vertex_error", "occluded_vertex_error",
-    "max_vertex_error", "chamfer", "hausdorff", "normal_angle_deg", "edge_stretch_mean", "depth_mae",
+    "mean_vertex_error", "mean_vertex_error_fraction", "symmetric_vertex_error", "symmetric_vertex_error_fraction",
+    "visible_vertex_error", "occluded_vertex_error", "max_vertex_error", "chamfer", "hausdorff", "normal_angle_deg", "edge_stretch_mean", "depth_mae",
     "mask_iou", "rgb_ssim",
 )
+
+
+def headline_metric(symmetries: int) -> str:
+    """The error a benchmark leads with on a template with ``symmetries`` relabellings
+    (:meth:`sft.template.Template.symmetries`): the symmetric one when there is more than the
+    identity, since the raw error then also counts a labelling that the images cannot show."""
+    return "symmetric_vertex_error" if symmetries > 1 else "mean_vertex_error"
 
 
 def _git_revision() -> str | None:
@@ -92,12 +103,13 @@ def _append_record(path: Path, record: dict) -> None:
 
 # ------------------------------------------------------------------------- one (method, sample)
 class _Evaluator:
-    def __init__(self, data: str, settings: dict, hausdorff: bool):
+    def __init__(self, data: str, settings: dict, hausdorff: bool, depth_only: bool = False):
         from sft.data import load_split
 
         self.split = load_split(data, allow_incomplete=True)
         self.settings = settings
         self.hausdorff = hausdorff
+        self.depth_only = depth_only
         self._cache: tuple[int, object] | None = None
 
     def _sample(self, index: int):
@@ -105,9 +117,12 @@ class _Evaluator:
             from sft.render.raycast import raycast
 
             obs = self.split.observation(index)
+            if self.depth_only:
+                obs = obs.without_rgb()
             truth = self.split.verts(index)
-            face_ids = raycast(truth, self.split.template.faces, obs.camera).face_ids
-            self._cache = (index, (obs, truth, face_ids))
+            template = self.split.template_at(index)
+            face_ids = raycast(truth, template.faces, obs.camera).face_ids
+            self._cache = (index, (obs, truth, face_ids, template))
         return self._cache[1]
 
     def __call__(self, job: tuple[str, int]) -> tuple[dict, np.ndarray | None]:
@@ -115,11 +130,11 @@ class _Evaluator:
         from sft.eval.metrics import evaluate
 
         method, index = job
-        obs, truth, face_ids = self._sample(index)
+        obs, truth, face_ids, template = self._sample(index)
         record = {"method": method, "index": index}
         start = time.perf_counter()
         try:
-            result = registry.fit(obs, self.split.template, method=method, settings=self.settings.get(method))
+            result = registry.fit(obs, template, method=method, settings=self.settings.get(method))
         except Exception as exc:  # a method that raises on one sample must not stop the benchmark
             record.update(success=False, error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc(limit=3))
             record["seconds"] = time.perf_counter() - start
@@ -133,17 +148,17 @@ class _Evaluator:
         if not torch.isfinite(verts).all():
             record.update(success=False, error="the estimate holds NaN or inf")
             return record, None
-        record.update(evaluate(verts, truth, self.split.template, obs=obs, face_ids=face_ids, hausdorff=self.hausdorff))
+        record.update(evaluate(verts, truth, template, obs=obs, face_ids=face_ids, hausdorff=self.hausdorff))
         return record, verts.numpy()
 
 
 _EVALUATOR: _Evaluator | None = None
 
 
-def _init(data: str, settings: dict, hausdorff: bool) -> None:
+def _init(data: str, settings: dict, hausdorff: bool, depth_only: bool) -> None:
     global _EVALUATOR
     torch.set_num_threads(1)
-    _EVALUATOR = _Evaluator(data, settings, hausdorff)
+    _EVALUATOR = _Evaluator(data, settings, hausdorff, depth_only)
 
 
 def _job(job):
@@ -199,6 +214,7 @@ def run_bench(
     if workers < 1:
         raise InputError(f"workers must be >= 1, got {workers}")
     settings = {m: method_settings(m, (settings or {}).get(m)) for m in methods}
+    depth_only = bool((protocol or {}).get("depth_only", False))
     split = load_split(data, allow_incomplete=True)
     count = len(split) if limit is None else min(int(limit), len(split))
     if count <= 0:
@@ -210,6 +226,8 @@ def run_bench(
     out.mkdir(parents=True, exist_ok=True)
     jsonl = out / "samples.jsonl"
     run_info = {"data": str(Path(data).resolve()), "data_meta": {k: split.meta.get(k) for k in ("split", "count", "preset", "texture", "seed")}}
+    if depth_only:
+        run_info["data_meta"]["depth_only"] = True
     info_path = out / "run.json"
     wanted = {m: s.to_dict() for m, s in settings.items()}
     if info_path.is_file():
@@ -236,12 +254,12 @@ def run_bench(
         bar.update()
 
     if workers == 1 or len(jobs) <= 1:
-        evaluator = _Evaluator(str(data), settings, hausdorff)
+        evaluator = _Evaluator(str(data), settings, hausdorff, depth_only)
         for job in jobs:
             store(*evaluator(job))
     else:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init, initargs=(str(data), settings, hausdorff)) as pool:
+        with ctx.Pool(workers, initializer=_init, initargs=(str(data), settings, hausdorff, depth_only)) as pool:
             for record, verts in pool.imap(_job, jobs, chunksize=1):
                 store(record, verts)
     bar.close()
@@ -250,7 +268,9 @@ def run_bench(
     summary = summarize(records, methods)
     for m in methods:
         summary["methods"][m]["settings"] = wanted[m]
+    symmetries = int(split.template_at(0).symmetries().shape[0])
     summary.update(
+        headline=headline_metric(symmetries), symmetries=symmetries,
         data=run_info["data"], data_meta=run_info["data_meta"], protocol=protocol, samples=count,
         wall_seconds_this_run=time.perf_counter() - start, workers=workers,
         threads={"torch": torch.get_num_threads(), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")},
@@ -312,7 +332,8 @@ def _write_csv(path: Path, summary: dict, methods: list[str]) -> None:
 
 
 def _write_report(path: Path, summary: dict, methods: list[str], figures: dict[str, str], command: str | None = None) -> None:
-    cols = ("mean_vertex_error", "mean_vertex_error_fraction", "visible_vertex_error", "occluded_vertex_error",
+    cols = ("mean_vertex_error", "mean_vertex_error_fraction", "symmetric_vertex_error", "visible_vertex_error",
+            "occluded_vertex_error",
             "chamfer", "hausdorff", "normal_angle_deg", "mask_iou", "rgb_ssim")
     meta = summary["data_meta"]
     lines = ["# Benchmark report", ""]
@@ -323,6 +344,10 @@ def _write_report(path: Path, summary: dict, methods: list[str], figures: dict[s
         f"seed {meta.get('seed')}); {summary['samples']} samples; git {summary.get('git_revision') or 'unknown'}; "
         f"threads {summary['threads']}.", "",
         "Mean over samples (std in brackets); errors in template units; `fraction` is of the template's shorter side.", "",
+        f"Headline error: `{summary.get('headline', 'mean_vertex_error')}`. The template has "
+        f"{summary.get('symmetries', 1)} symmetr{'y' if summary.get('symmetries', 1) == 1 else 'ies'} (relabellings "
+        "its look cannot tell apart, the identity included); `symmetric_vertex_error` is the error against the "
+        "best of them, `mean_vertex_error` against the true labelling.", "",
         "| method | " + " | ".join(cols) + " | s/sample | failed |",
         "|---" * (len(cols) + 3) + "|",
     ]

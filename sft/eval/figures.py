@@ -84,7 +84,7 @@ def write_figures(out: Path, split, records: list[dict], methods: list[str], *, 
                 if verts is None:
                     cells[1].text(0.5, 0.5, "failed", ha="center", va="center", transform=cells[1].transAxes)
                 else:
-                    r = render_template(split.template, obs.camera, verts)
+                    r = render_template(split.template_at(index), obs.camera, verts)
                     d = r.depth[0, 0].numpy()
                     n = r.normals[0].permute(1, 2, 0).numpy()
                     cells[0].imshow(r.rgb[0].permute(1, 2, 0).numpy())

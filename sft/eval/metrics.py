@@ -5,6 +5,11 @@ fraction of the template's shorter side, so that errors on cloths of different s
 
 Visibility: a vertex is *visible* when one of its faces shows in the exact render of the true mesh
 (its face-id image); the others are *occluded* (under a fold, or on the far side of a curl).
+
+Symmetry: on a template that looks the same under some relabellings of its vertices (a plain
+sheet's half turn and mirrors, :meth:`sft.template.Template.symmetries`), an image cannot tell the
+true labelling from a relabelled one, so :func:`evaluate` also gives the error up to those
+relabellings (``symmetric_vertex_error``) beside the raw one.
 """
 
 from __future__ import annotations
@@ -17,11 +22,12 @@ import torch
 from sft.geometry import chamfer_distance, face_normals
 from sft.geometry import edge_stretch as geometry_edge_stretch
 from sft.geometry.surface import sample_surface, visible_vertices
+from sft.errors import InputError
 from sft.observation import Observation
 from sft.template import Template
 
 __all__ = [
-    "vertex_errors", "surface_chamfer", "hausdorff_distance",
+    "vertex_errors", "symmetric_vertex_errors", "surface_chamfer", "hausdorff_distance",
     "normal_angle_error", "edge_stretch", "image_agreement", "evaluate",
 ]
 
@@ -31,6 +37,35 @@ def vertex_errors(estimate: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     if estimate.shape != truth.shape or estimate.shape[-1] != 3:
         raise ValueError(f"estimate and truth must share a shape (..., V, 3), got {tuple(estimate.shape)} and {tuple(truth.shape)}")
     return (estimate - truth).norm(dim=-1)
+
+
+def symmetric_vertex_errors(
+    estimate: torch.Tensor, truth: torch.Tensor, symmetries: torch.Tensor
+) -> tuple[torch.Tensor, int]:
+    """Per-vertex errors against the best relabelling of the truth.
+
+    ``s* = argmin_s mean_i ||estimate_i - truth_{p_s[i]}||`` over the rows ``p_s`` of
+    ``symmetries``, the first on ties (row 0, the identity, when the relabellings give equal errors).
+
+    Args:
+        estimate, truth: (V, 3) vertices.
+        symmetries: (S, V) int64 vertex relabellings, as :meth:`sft.template.Template.symmetries`.
+
+    Returns:
+        ``(errors, s*)``: the (V,) distances ``||estimate_i - truth_{p_s*[i]}||`` and the row chosen.
+    """
+    if estimate.ndim != 2 or estimate.shape[-1] != 3 or estimate.shape != truth.shape:
+        raise InputError(f"estimate and truth must share a shape (V, 3), got {tuple(estimate.shape)} and {tuple(truth.shape)}")
+    v = estimate.shape[0]
+    if (not isinstance(symmetries, torch.Tensor) or symmetries.ndim != 2 or symmetries.shape[0] < 1
+            or symmetries.shape[1] != v or symmetries.dtype != torch.int64):
+        got = (tuple(symmetries.shape), symmetries.dtype) if isinstance(symmetries, torch.Tensor) else type(symmetries).__name__
+        raise InputError(f"symmetries must be an (S, {v}) int64 tensor with S >= 1, got {got}")
+    if int(symmetries.min()) < 0 or int(symmetries.max()) >= v:
+        raise InputError(f"symmetries must index vertices in [0, {v}), got values in [{int(symmetries.min())}, {int(symmetries.max())}]")
+    errors = (estimate[None] - truth[symmetries.to(truth.device)]).norm(dim=-1)  # (S, V)
+    best = int(errors.mean(1).argmin())
+    return errors[best], best
 
 
 def surface_chamfer(estimate: torch.Tensor, truth: torch.Tensor, faces: torch.Tensor, *, points: int = 5000) -> float:
@@ -103,7 +138,7 @@ def evaluate(
     obs: Observation | None = None,
     face_ids: torch.Tensor | None = None,
     hausdorff: bool = True,
-) -> dict[str, float]:
+) -> dict[str, float | int]:
     """Every metric of one sample.
 
     Args:
@@ -113,6 +148,13 @@ def evaluate(
         face_ids: face-id image of the *true* mesh's exact render (for visibility); computed from
             ``obs.camera`` when omitted and ``obs`` is given.
         hausdorff: compute the (slower) Hausdorff distance.
+
+    Returns:
+        name -> value. ``mean_vertex_error`` is against the true labelling;
+        ``symmetric_vertex_error`` against the best of ``template.symmetries()`` (equal for a
+        template with only the identity, never larger) and ``symmetry_index`` that row; both
+        vertex errors also as ``*_fraction`` of the shorter side. The other metrics use the true
+        labelling.
     """
     if estimate.shape != template.verts.shape:
         raise ValueError(f"estimate must have shape {tuple(template.verts.shape)}, got {tuple(estimate.shape)}")
@@ -121,6 +163,8 @@ def evaluate(
     err = vertex_errors(estimate, truth)
     side = template.shorter_side
     out = {"mean_vertex_error": float(err.mean()), "max_vertex_error": float(err.max())}
+    sym_err, sym_index = symmetric_vertex_errors(estimate, truth, template.symmetries())
+    out["symmetric_vertex_error"] = float(sym_err.mean())
     if face_ids is None and obs is not None:
         from sft.render.raycast import raycast
 
@@ -132,6 +176,7 @@ def evaluate(
         out["occluded_fraction"] = float((~vis).double().mean())
     for key in [k for k in out if k.endswith("vertex_error")]:
         out[key.replace("vertex_error", "vertex_error_fraction")] = out[key] / side
+    out["symmetry_index"] = sym_index
     out["chamfer"] = surface_chamfer(estimate, truth, template.faces)
     if hausdorff:
         out["hausdorff"] = hausdorff_distance(estimate, truth, template.faces)

@@ -17,7 +17,15 @@ __all__ = ["Protocol", "PROTOCOLS", "get_protocol", "protocol_data"]
 
 @dataclass(frozen=True)
 class Protocol:
-    """Attributes: the ``sft generate`` settings of the benchmark split, and a description."""
+    """The ``sft generate`` settings of a benchmark split, and how the bench shows it to the methods.
+
+    Attributes:
+        cloth: a :class:`sft.family.ClothSpec` as a dict: the one cloth of every sample (None: the
+            4 x 6 cloth with ``texture``).
+        family: a :class:`sft.family.ClothFamily` as a dict: each sample draws its own cloth.
+        cameras: a key of :data:`sft.render.cameras.CAMERA_SAMPLINGS`.
+        depth_only: the methods see no colour (the observation's ``has_rgb`` is False).
+    """
 
     name: str
     description: str
@@ -27,9 +35,19 @@ class Protocol:
     seed: int = 0
     split: str = "test"
     image_size: int = 128
+    cloth: dict | None = None
+    family: dict | None = None
+    cameras: str = "report"
+    depth_only: bool = False
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The protocol as JSON types; the settings added after the first three protocols are left
+        out at their defaults, so those protocols' records stay as they were."""
+        d = asdict(self)
+        for key, default in (("cloth", None), ("family", None), ("cameras", "report"), ("depth_only", False)):
+            if d[key] == default:
+                del d[key]
+        return d
 
 
 PROTOCOLS = {
@@ -38,6 +56,14 @@ PROTOCOLS = {
         Protocol("paper", "the report's setting: 4 x 6 textured cloth, Bezier and random-step grasps, 1000 test samples", 1000),
         Protocol("folds", "harder states: larger lifts and multi-grasp sequences with flips and overlapping layers", 1000, preset="folds"),
         Protocol("plain", "the paper setting with a plain (textureless) cloth: where texture matching fails", 1000, texture="plain"),
+        Protocol("square", "a user's plain 0.3 x 0.3 towel (21 x 21 vertices), crumpled, seen from above in depth only", 1000,
+                 preset="crumple", cloth={"width": 0.3, "height": 0.3, "nx": 21, "ny": 21, "texture": "plain"},
+                 cameras="top-down", depth_only=True),
+        Protocol("crumple", "the 4 x 6 textured cloth dragged, folded by a corner or an edge, or dropped", 1000, preset="crumple"),
+        Protocol("crumple-plain", "the crumple states of the plain 4 x 6 cloth", 1000, preset="crumple", texture="plain"),
+        Protocol("aspect", "textured rectangles of aspect 1:1.3 and 1:2.2 (outside the training family), paper grasps", 1000,
+                 family={"aspects": [1.3, 2.2], "shorter_verts": [21], "shorter_side": [4.0, 4.0], "textures": ["textured"],
+                         "texture_weights": [1.0]}),
     )
 }
 
@@ -57,8 +83,13 @@ def protocol_data(protocol: Protocol, root: str | os.PathLike | None = None, *, 
     """
     from sft.data import generate_split
 
+    from sft.family import ClothSpec
+    from sft.render.cameras import CAMERA_SAMPLINGS
+
     root = Path(root or os.environ.get("SFT_DATA") or Path.home() / ".cache" / "sft") / f"bench-{protocol.name}"
+    template = None if protocol.cloth is None else ClothSpec.from_dict(protocol.cloth).template()
     generate_split(root, split=protocol.split, count=protocol.count, preset=protocol.preset, texture=protocol.texture,
                    seed=protocol.seed, image_size=(protocol.image_size, protocol.image_size), workers=workers,
-                   progress=progress, limit=limit)
+                   progress=progress, limit=limit, template=template, family=protocol.family,
+                   camera_sampling=CAMERA_SAMPLINGS[protocol.cameras])
     return root / protocol.split

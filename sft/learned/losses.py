@@ -8,6 +8,13 @@
   tensor of the UV -> 3D map against the template's, relative (unit-free).
 
 The report's weights (1, 0.3, 1000, 100) are the ``paper`` preset.
+
+Symmetric targets: on a template that looks the same under vertex relabellings ``p_s`` (the rows of
+:meth:`sft.template.Template.symmetries`, row 0 the identity), the images cannot tell ``truth`` from
+``truth[p_s]``. :func:`symmetric_vertex_loss` is then the displacement against the nearest of them,
+``mean_b min_s mean_i ||p'_bi - p_b,p_s(i)||^2``; the minimum is taken by its argmin (the first on
+ties), so the gradient is that of the displacement against the chosen relabelling.
+:func:`deformnet_losses` with ``symmetries`` uses the chosen relabelling for every term.
 """
 
 from __future__ import annotations
@@ -16,10 +23,12 @@ from dataclasses import dataclass
 
 import torch
 
+from sft.errors import InputError
 from sft.geometry import face_normals, metric_tensor, rq_curvature
 from sft.settings import Settings
 
-__all__ = ["DeformLossWeights", "PAPER_DEFORM_WEIGHTS", "DEFAULT_DEFORM_WEIGHTS", "DISPLACEMENT_ONLY", "ISOMETRY_1", "deformnet_losses"]
+__all__ = ["DeformLossWeights", "PAPER_DEFORM_WEIGHTS", "DEFAULT_DEFORM_WEIGHTS", "DISPLACEMENT_ONLY", "ISOMETRY_1", "deformnet_losses",
+           "symmetric_truth", "symmetric_vertex_loss"]
 
 
 @dataclass(frozen=True)
@@ -40,6 +49,51 @@ ISOMETRY_1 = DeformLossWeights(1.0, 0.3, 1000.0, 1.0)
 DISPLACEMENT_ONLY = DeformLossWeights(1.0, 0.0, 0.0, 0.0)
 
 
+def _check_pair(pred: torch.Tensor, truth: torch.Tensor) -> None:
+    if pred.shape != truth.shape or pred.ndim != 3 or pred.shape[-1] != 3:
+        raise ValueError(f"pred and truth must both be (B, V, 3), got {tuple(pred.shape)} and {tuple(truth.shape)}")
+
+
+def symmetric_truth(pred: torch.Tensor, truth: torch.Tensor, symmetries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each sample's truth relabelled by the symmetry nearest the prediction.
+
+    Args:
+        pred, truth: (B, V, 3) predicted and true vertices.
+        symmetries: (S, V) int64 vertex relabellings (:meth:`sft.template.Template.symmetries`).
+
+    Returns:
+        ``(target, index)``: (B, V, 3) ``truth[b, p_s*(b)]`` and (B,) int64 ``s*(b) = argmin_s
+        mean_i ||pred_bi - truth_b,p_s(i)||^2`` (the first on ties). The choice is not
+        differentiated; ``target`` is differentiable in ``truth``.
+    """
+    _check_pair(pred, truth)
+    v = pred.shape[1]
+    if (not isinstance(symmetries, torch.Tensor) or symmetries.ndim != 2 or symmetries.shape[0] < 1
+            or symmetries.shape[1] != v or symmetries.dtype != torch.int64):
+        got = (tuple(symmetries.shape), symmetries.dtype) if isinstance(symmetries, torch.Tensor) else type(symmetries).__name__
+        raise InputError(f"symmetries must be an (S, {v}) int64 tensor with S >= 1, got {got}")
+    if int(symmetries.min()) < 0 or int(symmetries.max()) >= v:
+        raise InputError(f"symmetries must index vertices in [0, {v}), got values in [{int(symmetries.min())}, {int(symmetries.max())}]")
+    symmetries = symmetries.to(truth.device)
+    with torch.no_grad():
+        candidates = truth[:, symmetries]  # (B, S, V, 3)
+        index = (pred.detach()[:, None] - candidates).pow(2).sum(-1).mean(-1).argmin(1)  # (B,)
+    return truth[torch.arange(truth.shape[0], device=truth.device)[:, None], symmetries[index]], index
+
+
+def symmetric_vertex_loss(pred: torch.Tensor, truth: torch.Tensor, symmetries: torch.Tensor) -> torch.Tensor:
+    """The displacement loss up to the template's symmetries:
+    ``mean_b min_s mean_i ||pred_bi - truth_b,p_s(i)||^2`` (a scalar).
+
+    Args:
+        pred, truth: (B, V, 3) predicted and true vertices.
+        symmetries: (S, V) int64 vertex relabellings, row 0 the identity; a single identity row
+            gives the displacement term of :func:`deformnet_losses`.
+    """
+    target, _ = symmetric_truth(pred, truth, symmetries)
+    return (pred - target).pow(2).sum(-1).mean()
+
+
 def deformnet_losses(
     pred: torch.Tensor,
     truth: torch.Tensor,
@@ -47,15 +101,22 @@ def deformnet_losses(
     uvs: torch.Tensor,
     rest: torch.Tensor,
     weights: DeformLossWeights = PAPER_DEFORM_WEIGHTS,
+    *,
+    symmetries: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Each term and their weighted ``total``.
 
     Args:
         pred, truth: (B, V, 3) predicted and true vertices.
         faces: (F, 3). uvs: (V, 2). rest: (V, 3) the template's rest vertices.
+        symmetries: (S, V) int64 vertex relabellings (``template.symmetries()``): each sample's
+            truth is first replaced by its relabelling nearest the prediction
+            (:func:`symmetric_truth`), so the displacement is :func:`symmetric_vertex_loss` and the
+            other terms compare against the same target. None (the default): the truth as given.
     """
-    if pred.shape != truth.shape or pred.ndim != 3 or pred.shape[-1] != 3:
-        raise ValueError(f"pred and truth must both be (B, V, 3), got {tuple(pred.shape)} and {tuple(truth.shape)}")
+    _check_pair(pred, truth)
+    if symmetries is not None:
+        truth, _ = symmetric_truth(pred, truth, symmetries)
     out = {"displacement": (pred - truth).pow(2).sum(-1).mean()}
     zero = pred.new_zeros(())
     if weights.normal:

@@ -1,0 +1,302 @@
+"""Training the family DeformNet (:mod:`sft.learned.general`) on splits made with ``sft generate --family``.
+
+Each sample's inputs (crop, global inputs, placement) are computed once and cached in
+``out/inputs-<k>.pt`` (atomic, so an interrupted run resumes without redoing them); an epoch then
+only runs the network. The loss is the minimum over the grid's relabellings
+(:func:`sft.family.grid_relabellings`) of the mean squared vertex error in shorter sides; some
+samples lose their colour (``rgb_dropout``), so one model serves depth-only cameras too.
+
+Outputs as :func:`sft.training.train.train_deformnet`'s: ``last.pt`` (resume), ``best.pt`` (lowest
+validation error), ``history.json`` and ``loss_curve.png``.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sft.errors import InputError
+from sft.family import ClothFamily, grid_relabellings, grid_rest
+from sft.io import atomic_write_bytes, atomic_write_json
+from sft.learned.general import FamilyDeformNet, FamilyNetConfig, crop_inputs, family_state, global_inputs, vertex_queries
+from sft.settings import Settings, check_int, check_positive, check_range
+
+__all__ = ["FamilyTrainConfig", "train_family", "symmetric_displacement_loss"]
+
+_MAX_SYMMETRIES = 8
+
+
+@dataclass(frozen=True)
+class FamilyTrainConfig(Settings):
+    """The settings of a family DeformNet run.
+
+    Attributes:
+        epochs: passes over the training samples (a resumed run continues up to this).
+        batch_size: samples per optimizer step.
+        lr: AdamW's initial learning rate; cosine decay to 0 at ``epochs``.
+        rgb_dropout: probability that a training sample's colour is withheld.
+        val_fraction: the last fraction of each split's finished samples held out for validation.
+        max_samples: use only the first N finished samples of each split (None: all).
+        seed: initialisation and shuffling.
+    """
+
+    epochs: int = 10
+    batch_size: int = 16
+    lr: float = 1e-3
+    rgb_dropout: float = 0.3
+    val_fraction: float = 0.05
+    max_samples: int | None = None
+    seed: int = 0
+
+    def _check(self) -> None:
+        check_int("epochs", self.epochs, minimum=1)
+        check_int("batch_size", self.batch_size, minimum=2)
+        check_positive("lr", self.lr)
+        check_range("rgb_dropout", self.rgb_dropout, 0.0, 1.0)
+        check_range("val_fraction", self.val_fraction, 0.0, 1.0, hi_open=True)
+        if self.max_samples is not None:
+            check_int("max_samples", self.max_samples, minimum=2)
+        check_int("seed", self.seed, minimum=0)
+
+
+def symmetric_displacement_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor
+                                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The minimum over relabellings of the mean squared error.
+
+    Args:
+        pred: (B, V, 3) predicted displacements.
+        target: (B, S, V, 3) the true displacements under each of S relabellings.
+        valid: (B, V) bool, the vertices that exist (padding False).
+
+    Returns:
+        ((B,) the per-sample minimum of the mean squared error over S, (B,) the index chosen).
+    """
+    w = valid.to(pred.dtype)[:, None, :]  # (B, 1, V)
+    sq = ((pred[:, None] - target) ** 2).sum(-1)  # (B, S, V)
+    mse = (sq * w).sum(-1) / w.sum(-1).clamp(min=1)
+    best, index = mse.min(dim=1)
+    return best, index
+
+
+class _Samples(torch.utils.data.Dataset):
+    """Cached inputs of one split's samples, padded to the family's largest cloth."""
+
+    def __init__(self, cache: dict, indices: list[int], max_verts: int, frequencies: int):
+        self.cache, self.indices, self.max_verts, self.frequencies = cache, indices, max_verts, frequencies
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, k: int) -> dict:
+        c = self.cache[self.indices[k]]
+        v = int(c["num_verts"])
+        pad = self.max_verts - v
+        s = float(c["shorter_side"])
+        rest = torch.from_numpy(c["rest"])
+        queries = vertex_queries(rest, s, self.frequencies)
+        perms = torch.from_numpy(c["perms"])  # (S, V)
+        perms = torch.cat([perms, perms[:1].expand(_MAX_SYMMETRIES - len(perms), -1)], 0)
+        # target displacement under each relabelling: R^T (truth[p] - placed) / s
+        truth, placed, rot = c["verts"], c["placed"], c["rot"]
+        target = ((truth[perms] - placed[None]) @ rot) / s  # (S, V, 3)
+        return {
+            "images": c["images"].float(),
+            "globals": c["globals"],
+            "queries": torch.nn.functional.pad(queries, (0, 0, 0, pad)),
+            "target": torch.nn.functional.pad(target, (0, 0, 0, pad)),
+            "valid": torch.arange(self.max_verts) < v,
+            "has_rgb": torch.tensor(bool(c["globals"][11] > 0.5)),
+        }
+
+
+def _cache_inputs(split, indices: list[int], config: FamilyNetConfig, path: Path, progress: bool) -> dict:
+    """``{index: inputs}`` for every sample of ``indices`` (computed once, kept in ``path``)."""
+    from tqdm import tqdm
+
+    from sft.learned.placement import placement
+
+    done: dict = {}
+    if path.exists():
+        done = torch.load(path, map_location="cpu", weights_only=True)
+        done = {int(k): v for k, v in done.items()}
+        for v in done.values():
+            for key in ("rest", "perms"):
+                v[key] = np.asarray(v[key])
+    todo = [i for i in indices if i not in done]
+    for n, i in enumerate(tqdm(todo, desc="inputs", disable=not progress or not todo, unit="sample")):
+        spec = split.cloth(i)
+        template = spec.template()
+        obs = split.observation(i)
+        placed, rot = placement(obs, template)
+        images, side = crop_inputs(obs, spec.shorter_side, size=config.image_size, margin=config.crop_margin)
+        done[i] = {
+            "images": images.half(), "globals": global_inputs(obs, rot, template, side, True),
+            "placed": placed.float(), "rot": rot.float(), "verts": split.verts(i).float(),
+            "rest": grid_rest(spec), "perms": grid_relabellings(spec.ny, spec.nx),
+            "num_verts": spec.num_verts, "shorter_side": spec.shorter_side,
+        }
+        if (n + 1) % 500 == 0 or n + 1 == len(todo):
+            _save_cache(done, path)
+    return done
+
+
+def _save_cache(done: dict, path: Path) -> None:
+    buf = io.BytesIO()
+    plain = {k: {**v, "rest": torch.from_numpy(v["rest"]), "perms": torch.from_numpy(v["perms"])} for k, v in done.items()}
+    torch.save(plain, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _collate_dropout(batch: list[dict], rng: torch.Generator, p: float) -> dict:
+    out = {k: torch.stack([b[k] for b in batch]) for k in batch[0]}
+    if p > 0:
+        drop = (torch.rand(len(batch), generator=rng) < p) & out["has_rgb"]
+        out["images"][drop, :3] = 0.0
+        out["globals"][drop, 11] = 0.0
+    return out
+
+
+def train_family(data: str | os.PathLike | Sequence[str | os.PathLike], out: str | os.PathLike,
+                 config: FamilyTrainConfig | None = None, *, net: FamilyNetConfig | None = None,
+                 progress: bool = True) -> dict:
+    """Train (or resume) the family DeformNet on family splits; returns the history and best error.
+
+    Args:
+        data: split folders made with ``sft generate --family`` (samples still being made are left out).
+        out: output folder; re-running with the same one resumes.
+        config: :class:`FamilyTrainConfig`.
+        net: the model's :class:`~sft.learned.general.FamilyNetConfig` for a new run.
+
+    Raises:
+        InputError: a split that is not a family split, or too few finished samples.
+    """
+    from tqdm import tqdm
+
+    from sft.data import load_split
+
+    config = FamilyTrainConfig() if config is None else config
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    datas = [data] if isinstance(data, (str, os.PathLike)) else list(data)
+    if not datas:
+        raise InputError("no training split given")
+    splits = [load_split(d, allow_incomplete=True) for d in datas]
+    for d, s in zip(datas, splits):
+        if not s.is_family:
+            raise InputError(f"{d}: not a family split (make one with `sft generate --family`)")
+    families = [ClothFamily.from_dict(s.meta["family"]) for s in splits]
+    max_verts = max(f.max_verts for f in families)
+    torch.manual_seed(config.seed)
+    last = out / "last.pt"
+    state = torch.load(last, map_location="cpu", weights_only=True) if last.exists() else None
+    if state is not None:
+        net = FamilyNetConfig(**state["config"])
+    elif net is None:
+        net = FamilyNetConfig()
+    if not net.family:
+        net.family = families[0].to_dict()
+    net.extra = {**net.extra, "data": [str(d) for d in datas]}
+    model = FamilyDeformNet(net)
+    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda e: 0.5 * (1 + math.cos(math.pi * min(e, config.epochs) / config.epochs)))
+    history: list[dict] = []
+    if state is not None:
+        model.load_state_dict(state["state_dict"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        history = list(state["history"])
+
+    train_sets, val_sets = [], []
+    for k, (d, s) in enumerate(zip(datas, splits)):
+        finished = np.flatnonzero(s.field("done") != 0).tolist()
+        if config.max_samples is not None:
+            finished = finished[: config.max_samples]
+        if len(finished) < 2:
+            raise InputError(f"{d}: only {len(finished)} finished samples; at least 2 are needed")
+        n_val = max(1, int(round(config.val_fraction * len(finished))))
+        cache = _cache_inputs(s, finished, net, out / f"inputs-{k}.pt", progress)
+        train_sets.append(_Samples(cache, finished[:-n_val], max_verts, net.fourier_frequencies))
+        val_sets.append(_Samples(cache, finished[-n_val:], max_verts, net.fourier_frequencies))
+    train_set = torch.utils.data.ConcatDataset(train_sets)
+    val_set = torch.utils.data.ConcatDataset(val_sets)
+    gen = torch.Generator().manual_seed(config.seed)
+    best = min((h["val_error"] for h in history), default=math.inf)
+
+    for epoch in range(len(history), config.epochs):
+        t0 = time.perf_counter()
+        model.train()
+        loader = torch.utils.data.DataLoader(train_set, batch_size=config.batch_size, shuffle=True, generator=gen,
+                                             drop_last=len(train_set) > config.batch_size,
+                                             collate_fn=lambda b: _collate_dropout(b, gen, config.rgb_dropout))
+        total, count = 0.0, 0
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress, unit="batch")
+        for b in bar:
+            pred = model(b["images"], b["globals"], b["queries"])
+            loss, _ = symmetric_displacement_loss(pred, b["target"], b["valid"])
+            opt.zero_grad(set_to_none=True)
+            loss.mean().backward()
+            opt.step()
+            total += float(loss.detach().sum())
+            count += len(loss)
+            bar.set_postfix(loss=f"{total / count:.4g}")
+        sched.step()
+        val = _validate(model, val_set)
+        record = {"epoch": epoch + 1, "train_loss": total / max(count, 1), **val, "seconds": time.perf_counter() - t0,
+                  "lr": opt.param_groups[0]["lr"]}
+        history.append(record)
+        improved = val["val_error"] < best
+        best = min(best, val["val_error"])
+        _save(out, model, opt, sched, history, config, improved)
+        if progress:
+            print(f"epoch {epoch + 1}: train {record['train_loss']:.4g}, val error {val['val_error']:.4f} "
+                  f"(without colour {val['val_error_no_rgb']:.4f}) shorter sides, {record['seconds']:.0f} s")
+    return {"history": history, "best_val_error": best, "out": str(out)}
+
+
+def _validate(model: FamilyDeformNet, val_set) -> dict:
+    """Mean symmetric vertex error in shorter sides, with and without colour."""
+    model.eval()
+    out = {}
+    with torch.no_grad():
+        for key, drop in (("val_error", 0.0), ("val_error_no_rgb", 1.0)):
+            errs = []
+            loader = torch.utils.data.DataLoader(val_set, batch_size=32, shuffle=False,
+                                                 collate_fn=lambda b, d=drop: _collate_dropout(b, torch.Generator(), d))
+            for b in loader:
+                pred = model(b["images"], b["globals"], b["queries"])
+                _, idx = symmetric_displacement_loss(pred, b["target"], b["valid"])
+                tgt = b["target"][torch.arange(len(idx)), idx]
+                w = b["valid"].float()
+                errs.append(((pred - tgt).norm(dim=-1) * w).sum(-1) / w.sum(-1))
+            out[key] = float(torch.cat(errs).mean())
+    return out
+
+
+def _save(out: Path, model, opt, sched, history, config: FamilyTrainConfig, best: bool) -> None:
+    state = family_state(model, history=history, train_config=config.to_dict())
+    if best:
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        atomic_write_bytes(out / "best.pt", buf.getvalue())
+    buf = io.BytesIO()
+    torch.save({**state, "optimizer": opt.state_dict(), "scheduler": sched.state_dict()}, buf)
+    atomic_write_bytes(out / "last.pt", buf.getvalue())
+    atomic_write_json(out / "history.json", history)
+    from sft.plotting import new_figure, save_png
+
+    fig, ax = new_figure(1, 1, figsize=(5, 3.2))
+    e = [h["epoch"] for h in history]
+    ax.plot(e, [h["val_error"] for h in history], "o-", label="validation")
+    ax.plot(e, [h["val_error_no_rgb"] for h in history], "s--", label="validation, no colour")
+    ax.set(xlabel="epoch", ylabel="symmetric vertex error (shorter sides)")
+    ax.legend()
+    fig.tight_layout()
+    save_png(fig, out / "loss_curve.png", dpi=100)
