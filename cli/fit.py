@@ -17,7 +17,8 @@ _PATH = click.Path(path_type=Path)
 @click.command("fit")
 @click.argument("obs_dirs", nargs=-1, type=_PATH, metavar="[OBS_DIR]...")
 @click.option("--example", default=None, help="Fit a bundled example instead of OBS_DIR (see --list-examples).")
-@click.option("--rgb", default=None, type=_PATH, help="Colour image of a camera (with --depth and --intrinsics).")
+@click.option("--rgb", default=None, type=_PATH, help="Colour image of a camera (with --depth and --intrinsics); "
+              "leave it out to fit depth alone, without colour terms.")
 @click.option("--depth", default=None, type=_PATH, help="Depth image: 16-bit PNG (value = metres x --depth-scale) or float .npy in metres.")
 @click.option("--intrinsics", default=None, type=_PATH, help="Colour camera intrinsics: camera.json or Open3D PinholeCameraIntrinsic JSON.")
 @click.option("--depth-scale", default=1000.0, show_default=True, help="Depth PNG units per metre (1000: millimetres).")
@@ -45,6 +46,8 @@ def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_in
     OBS_DIR is an observation folder (rgb.png, depth.png, camera.json with the pose, mask.png), or a
     camera's raw files (rgb.png, depth.png and intrinsics.json, or a camera.json without a pose):
     those are cleaned and segmented first (table plane, cloth mask, world frame from the table).
+    Without rgb.png (or --rgb) the fit is depth-only: every method but convex-sft runs without its
+    colour terms, and result.json says so.
 
     Several OBS_DIRs, or one folder of them, are a batch: each frame is fitted into OUT/<its name>/
     (frames already fitted are skipped unless --overwrite), a frame that fails is recorded with its
@@ -55,6 +58,7 @@ def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_in
     Examples:
       sft fit --example towel --out fit-out
       sft fit --rgb color.png --depth depth.png --intrinsics intrinsics.json --fit-scale --out fit-out
+      sft fit --depth depth.png --intrinsics intrinsics.json --fit-scale --method arap-icp --out fit-out
       sft fit obs/ --template towel.obj --method template --out fit-out
       sft fit obs/ --set refine.iterations=300 --set starts=all --out fit-out
       sft fit obs/ --settings fit-out/result.json --out fit-again
@@ -83,8 +87,8 @@ def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_in
     if any(f is not None for f in files):
         if obs_dirs or example is not None:
             raise click.UsageError("give OBS_DIR, --example or --rgb/--depth/--intrinsics, not several")
-        if any(f is None for f in files):
-            raise click.UsageError("--rgb, --depth and --intrinsics go together")
+        if depth is None or intrinsics is None:
+            raise click.UsageError("--depth and --intrinsics go together (with --rgb, or without it for a depth-only fit)")
     elif bool(obs_dirs) == (example is not None):
         raise click.UsageError("give OBS_DIR, --example NAME, or --rgb/--depth/--intrinsics")
     else:
@@ -98,7 +102,7 @@ def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_in
         raw = raw_camera_files(Path(folder))
         if raw is not None:
             files = list(raw)
-    if all(f is not None for f in files):
+    if files[1] is not None and files[2] is not None:  # a camera's files; the colour image may be missing
         summary = fit_rgbd(*files, out, template=template_path, method=method, overwrite=overwrite, depth_scale=depth_scale,
                            depth_intrinsics=depth_intrinsics, depth_to_color=depth_to_color, metres_per_unit=metres_per_unit,
                            fit_scale=fit_scale, clean=not no_clean, align=not no_align,

@@ -2,7 +2,7 @@
 
 Folder layout (see ``docs/formats.md``)::
 
-    rgb.png       8-bit RGB
+    rgb.png       optional, 8-bit RGB (without it the observation is depth-only: ``has_rgb`` False)
     depth.png     16-bit, value = z-depth x depth_scale, 0 = invalid    (or depth.npy, float32 z-depth)
     normals.png   optional, 8-bit, (n + 1) / 2 x 255, camera frame
     mask.png      optional, 8-bit, 255 = cloth
@@ -42,6 +42,9 @@ class Observation:
         mask: (1, H, W) bool, True on the cloth.
         camera: a :class:`~sft.Camera` of batch 1 and image size W x H.
         depth_scale: scale of ``depth.png`` (value = depth x depth_scale).
+        has_rgb: False for a depth-only view (no colour image): ``rgb`` is then all zeros, kept so
+            that every shape stays the same, and the methods run without their colour terms
+            (no texture matches, no colour or optical-flow terms in the refinement).
     """
 
     rgb: torch.Tensor
@@ -50,6 +53,7 @@ class Observation:
     mask: torch.Tensor
     camera: Camera
     depth_scale: float = DEFAULT_DEPTH_SCALE
+    has_rgb: bool = True
 
     def __post_init__(self) -> None:
         h, w = self.camera.height, self.camera.width
@@ -68,6 +72,11 @@ class Observation:
             raise InputError("depth must be >= 0 (0 marks invalid pixels)")
         if not self.depth_scale > 0:
             raise InputError(f"depth_scale must be positive, got {self.depth_scale}")
+        if not isinstance(self.has_rgb, bool):
+            raise TypeError(f"has_rgb must be a bool, got {type(self.has_rgb).__name__}")
+        if not self.has_rgb and bool((self.rgb != 0).any()):
+            raise InputError("has_rgb is False but rgb holds colour: a depth-only observation keeps rgb as zeros "
+                             "(use Observation.without_rgb())")
 
     @property
     def height(self) -> int:
@@ -85,7 +94,7 @@ class Observation:
     @classmethod
     def from_images(
         cls,
-        rgb: torch.Tensor,
+        rgb: torch.Tensor | None,
         depth: torch.Tensor,
         camera: Camera,
         *,
@@ -93,12 +102,23 @@ class Observation:
         mask: torch.Tensor | None = None,
         depth_scale: float = DEFAULT_DEPTH_SCALE,
     ) -> Observation:
-        """Build an observation, computing missing normals (from depth) and a missing mask (valid depth)."""
+        """Build an observation, computing missing normals (from depth) and a missing mask (valid
+        depth). ``rgb`` (3, H, W) or None: a depth-only observation (``has_rgb`` False)."""
+        if not isinstance(depth, torch.Tensor):
+            raise TypeError(f"depth must be a torch.Tensor, got {type(depth).__name__}")
         if mask is None:
             mask = depth > 0
         if normals is None:
             normals = normals_from_depth(depth[None], camera)[0]
-        return cls(rgb=rgb, depth=depth, normals=normals, mask=mask, camera=camera, depth_scale=depth_scale)
+        has_rgb = rgb is not None
+        if rgb is None:
+            rgb = depth.new_zeros((3, *depth.shape[-2:]), dtype=torch.float32)
+        return cls(rgb=rgb, depth=depth, normals=normals, mask=mask, camera=camera, depth_scale=depth_scale,
+                   has_rgb=has_rgb)
+
+    def without_rgb(self) -> Observation:
+        """The same view, depth-only: ``rgb`` zeroed and ``has_rgb`` False."""
+        return replace(self, rgb=torch.zeros_like(self.rgb), has_rgb=False)
 
     def to(self, device: torch.device | str) -> Observation:
         return replace(
@@ -113,7 +133,11 @@ class Observation:
     # ----------------------------------------------------------------- I/O
     @classmethod
     def load(cls, folder: str | os.PathLike) -> Observation:
-        """Read an observation folder; each problem raises :class:`~sft.errors.InputError` naming the file."""
+        """Read an observation folder; each problem raises :class:`~sft.errors.InputError` naming the file.
+
+        A folder without ``rgb.png`` is depth-only (``has_rgb`` False); its depth must then hold a
+        valid pixel (inside ``mask.png`` when there is one), since depth is all there is to fit.
+        """
         folder = Path(folder)
         if not folder.is_dir():
             raise InputError(f"{folder}: no such observation folder")
@@ -128,8 +152,10 @@ class Observation:
             raise InputError(f"{cam_path}: depth_scale must be positive and finite, got {depth_scale}")
         size = (camera.height, camera.width)
 
-        rgb = _read_image(folder / "rgb.png", channels=3)
-        _check_size(folder / "rgb.png", rgb, size)
+        rgb = None
+        if (folder / "rgb.png").exists():
+            rgb = _read_image(folder / "rgb.png", channels=3)
+            _check_size(folder / "rgb.png", rgb, size)
         if (folder / "depth.png").is_file():
             path = folder / "depth.png"
             raw = _read_image(path, channels=1, depth=np.uint16)
@@ -176,19 +202,30 @@ class Observation:
                 raise InputError(f"{folder / 'mask.png'}: the mask covers the whole image; mark only the cloth "
                                  "(or leave mask.png out to find the cloth from depth)")
 
-        rgb_t = torch.from_numpy(rgb).permute(2, 0, 1).float() / 255.0
+        if rgb is None:  # depth-only: the depth is all there is to fit
+            if not (depth > 0).any():
+                raise InputError(f"{path}: depth-only observation (no rgb.png) but the depth has no valid pixel "
+                                 "(every value is 0); give a depth image with the cloth in it, or rgb.png")
+            if mask is not None and not (torch.from_numpy(depth > 0) & mask[0]).any():
+                raise InputError(f"{path}: depth-only observation (no rgb.png) but no pixel inside mask.png has "
+                                 "valid depth; give depth where the cloth is, or rgb.png")
+        rgb_t = None if rgb is None else torch.from_numpy(rgb).permute(2, 0, 1).float() / 255.0
         depth_t = torch.from_numpy(depth)[None]
         return cls.from_images(rgb_t, depth_t, camera, normals=normals, mask=mask, depth_scale=depth_scale)
 
     def save(self, folder: str | os.PathLike, *, depth_format: str = "png") -> Path:
-        """Write the folder format; ``depth_format`` is {'png', 'npy'}. Each file is written atomically."""
+        """Write the folder format; ``depth_format`` is {'png', 'npy'}. Each file is written atomically.
+        A depth-only observation writes no ``rgb.png`` (and removes one left from before)."""
         if depth_format not in ("png", "npy"):
             raise InputError(f"depth_format must be 'png' or 'npy', got {depth_format!r}")
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         from sft.texture import rgb_to_uint8
 
-        atomic_write_image(folder / "rgb.png", rgb_to_uint8(self.rgb))
+        if self.has_rgb:
+            atomic_write_image(folder / "rgb.png", rgb_to_uint8(self.rgb))
+        elif (folder / "rgb.png").exists():  # a stale colour image would make the folder an RGB-D one
+            (folder / "rgb.png").unlink()
         depth = self.depth.detach().cpu()[0].double().numpy()
         if depth_format == "png":
             scaled = np.round(depth * self.depth_scale)

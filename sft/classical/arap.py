@@ -315,7 +315,8 @@ def estimate_arap_icp(obs: Observation, template: Template, settings: ArapSettin
     (:class:`~sft.classical.settings.ArapSettings`), from ``convex-sft`` or ``rigid-icp``.
 
     ``matches``: precomputed :func:`~sft.classical.matching.texture_matches` (computed when None).
-    Without depth the result fails and says so.
+    Without depth the result fails and says so. A depth-only observation (``obs.has_rgb`` False) has
+    no texture matches: no landmarks, and the start is ``rigid-icp`` (``convex-sft`` needs colour).
     """
     from sft.classical.convex import estimate_convex_sft
     from sft.classical.matching import texture_matches
@@ -330,13 +331,16 @@ def estimate_arap_icp(obs: Observation, template: Template, settings: ArapSettin
         return FitResult(vertices=template.verts.clone(), method="arap-icp", success=False,
                          message=f"too few observed points with valid depth ({len(points)}); ARAP-ICP needs depth")
     matches = texture_matches(obs, template) if matches is None else matches
-    init = estimate_convex_sft(obs, template, s.convex, matches=matches) if start == "convex-sft" else None
+    use_convex = start == "convex-sft" and obs.has_rgb  # convex-sft needs colour
+    init = estimate_convex_sft(obs, template, s.convex, matches=matches) if use_convex else None
     note = ""
     if init is None or not init:
         note = f" (convex-sft failed: {init.message})" if init is not None else ""
         init = estimate_rigid_icp(obs, template)
         if not init:
             return FitResult(vertices=template.verts.clone(), method="arap-icp", success=False, message=init.message)
+    if not obs.has_rgb:
+        note += f" (depth only: no texture matches, so no landmarks{' and no convex-sft start' if start == 'convex-sft' else ''})"
     x, history = arap_icp(obs, template, init.vertices, points, normals=normals, matches=matches, **s.icp_options())
     return FitResult(vertices=torch.from_numpy(x).float(), method="arap-icp",
                      message=f"{len(history)} ARAP-ICP iterations from {init.method}{note}",

@@ -31,6 +31,7 @@ import torch
 
 from sft.classical.matching import texture_matches
 from sft.classical.settings import ConvexSettings
+from sft.errors import InputError
 from sft.geometry.correspondences import Matches
 from sft.result import FitResult
 from sft.observation import Observation
@@ -193,7 +194,15 @@ def estimate_convex_sft(obs: Observation, template: Template, settings: ConvexSe
 
     ``matches``: precomputed :func:`~sft.classical.matching.texture_matches` (computed when None).
     Too few matches, or an infeasible solve, give a failed result that says why.
+
+    Raises:
+        InputError: a depth-only observation (``obs.has_rgb`` False): the method stands on texture
+            matches, which need the colour image.
     """
+    if not obs.has_rgb:
+        raise InputError("convex-sft needs colour: it fits texture matches found in the RGB image, and this "
+                         "observation is depth-only (no rgb.png / --rgb); use a depth method such as arap-icp, "
+                         "rigid-icp, optimize or hybrid")
     s = ConvexSettings() if settings is None else settings
     mode, min_matches, gate, dense_rounds = s.mode, s.min_matches, s.gate, s.dense_rounds
     w_reproj, w_depth, w_far, w_taut, w_anchor = s.w_reproj, s.w_depth, s.w_far, s.w_taut, s.w_anchor

@@ -211,7 +211,9 @@ def texture_matches(
             ``'gray'`` (SIFT on the grey image, 128).
 
     Returns:
-        :class:`Matches`; empty (with ``counts`` saying where they were lost) on a plain texture.
+        :class:`Matches`; empty (with ``counts`` saying where they were lost) on a plain texture,
+        and on a depth-only observation (``obs.has_rgb`` False: ``counts["colour"]`` is 0), where
+        there is no colour image to find the texture in.
     """
     if not isinstance(obs, Observation):
         raise TypeError(f"obs must be an sft.Observation, got {type(obs).__name__}")
@@ -219,6 +221,9 @@ def texture_matches(
         raise InputError(f"upscale must be >= 1, got {upscale}")
     if descriptor not in _DESCRIPTORS:
         raise InputError(f"descriptor must be one of {_DESCRIPTORS}, got {descriptor!r}")
+    if not obs.has_rgb:  # depth-only: no texture to see (SIFT on a black image finds nothing anyway)
+        return _empty({"colour": 0, "image_keypoints": 0, "texture_keypoints": 0, "ratio_test": 0, "on_surface": 0,
+                       "geometric": 0})
     sift = cv2.SIFT_create()
     rgb = rgb_to_uint8(obs.rgb)
     mask = obs.mask[0].cpu().numpy().astype(np.uint8) * 255

@@ -23,7 +23,7 @@ from sft.observation import Observation
 from sft.result import FitResult
 from sft.template import Template
 
-__all__ = ["footprint", "flat_placements", "rigid_icp_candidates", "estimate_template", "estimate_rigid_icp"]
+__all__ = ["footprint", "flat_placements", "render_score", "rigid_icp_candidates", "estimate_template", "estimate_rigid_icp"]
 
 
 def footprint(obs: Observation) -> np.ndarray:
@@ -94,11 +94,13 @@ def _rot_z(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _render_score(verts: torch.Tensor, template: Template, obs: Observation) -> float:
+def render_score(verts: torch.Tensor, template: Template, obs: Observation) -> float:
     """Lower is better: silhouette and depth disagreement plus the low-pass RGB difference.
 
     The RGB is blurred first (sigma 3 px) so that the texture's coarse colour field, not its fine
-    grain (noise after any misregistration), decides between symmetric candidates.
+    grain (noise after any misregistration), decides between symmetric candidates. A depth-only
+    observation has no RGB term: candidates that differ only in which way round the texture lies
+    then score alike (up to the render's sampling), and the choice among them is arbitrary.
     """
     import cv2
 
@@ -108,7 +110,9 @@ def _render_score(verts: torch.Tensor, template: Template, obs: Observation) -> 
     om, em = obs.mask[0].cpu(), r.mask[0, 0]
     iou = float((om & em).sum() / (om | em).sum().clamp(min=1))
     both = (om & em).numpy()
-    if both.any():
+    if not obs.has_rgb:
+        rgb = 0.0
+    elif both.any():
         blur = lambda img: cv2.GaussianBlur(img.permute(1, 2, 0).numpy(), (0, 0), 3.0)  # noqa: E731
         rgb = float(np.abs(blur(r.rgb[0]) - blur(obs.rgb.cpu())).mean(-1)[both].mean())
     else:
@@ -118,6 +122,11 @@ def _render_score(verts: torch.Tensor, template: Template, obs: Observation) -> 
     return (1.0 - iou) + rgb + depth
 
 
+def _no_colour(obs: Observation) -> str:
+    """The note a depth-only observation adds to a placement's message."""
+    return "" if obs.has_rgb else " (depth only: no colour to tell which way round the texture lies)"
+
+
 def estimate_template(obs: Observation, template: Template, settings: TemplateSettings | None = None) -> FitResult:
     """Place the flat template face up; of the two half-turns keep the one whose render matches best.
 
@@ -125,9 +134,9 @@ def estimate_template(obs: Observation, template: Template, settings: TemplateSe
     them wrongly about as often as rightly.)
     """
     candidates = flat_placements(obs, template)[:2]
-    scores = [_render_score(v, template, obs) for v in candidates]
+    scores = [render_score(v, template, obs) for v in candidates]
     best = int(np.argmin(scores))
-    return FitResult(vertices=candidates[best], method="template", message="flat template at the observed pose",
+    return FitResult(vertices=candidates[best], method="template", message="flat template at the observed pose" + _no_colour(obs),
                      info={"candidate": best, "scores": scores})
 
 
@@ -144,10 +153,10 @@ def estimate_rigid_icp(obs: Observation, template: Template, settings: RigidIcpS
                          message=f"too few observed points with valid depth ({len(observed)}); rigid ICP needs depth")
     results = rigid_icp_candidates(obs, template, observed.points, max_distance=s.max_distance, iterations=s.iterations,
                                    surface_points=s.surface_points)
-    scores = [_render_score(v, template, obs) for v, _, _ in results]
+    scores = [render_score(v, template, obs) for v, _, _ in results]
     best = int(np.argmin(scores))
     v, fitness, rmse = results[best]
-    return FitResult(vertices=v, method="rigid-icp", message=f"ICP fitness {fitness:.3f}, inlier rmse {rmse:.4f}",
+    return FitResult(vertices=v, method="rigid-icp", message=f"ICP fitness {fitness:.3f}, inlier rmse {rmse:.4f}" + _no_colour(obs),
                      info={"candidate": best, "fitness": fitness, "inlier_rmse": rmse, "scores": scores,
                            "observed_points": len(observed)})
 

@@ -16,7 +16,7 @@ import torch
 from sft.observation import Observation
 from sft.template import Template
 
-__all__ = ["placement"]
+__all__ = ["placement", "half_turn_placements"]
 
 
 def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -34,3 +34,13 @@ def placement(obs: Observation, template: Template) -> tuple[torch.Tensor, torch
     placed = estimate_template(obs, template).vertices.double().numpy()
     rot = _kabsch(template.verts.double().numpy(), placed)
     return torch.from_numpy(placed).float(), torch.from_numpy(rot).float()
+
+
+def half_turn_placements(obs: Observation, template: Template) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Both face-up placements at the observed footprint, a half turn apart (what :func:`placement`
+    chooses between by colour): ``[(placed (V, 3), rotation (3, 3))]``."""
+    from sft.classical.rigid import flat_placements
+
+    rest = template.verts.double().numpy()
+    return [(placed.float(), torch.from_numpy(_kabsch(rest, placed.double().numpy())).float())
+            for placed in flat_placements(obs, template)[:2]]

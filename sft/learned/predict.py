@@ -40,15 +40,31 @@ def _model_for(template: Template, checkpoint: str | os.PathLike | None):
 
 
 def predict(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None) -> torch.Tensor:
-    """(V, 3) vertices predicted by DeformNet from one observation."""
-    model = _model_for(template, checkpoint)
-    with torch.no_grad():
-        disp = model(obs.rgb[None].float(), obs.depth[None].float(), obs.normals[None].float())[0].float()
-    if model.config.relative_to == "placement":
-        from sft.learned.placement import placement
+    """(V, 3) vertices predicted by DeformNet from one observation.
 
-        placed, rot = placement(obs, template)
-        return placed + disp @ rot.T
+    A depth-only observation (``obs.has_rgb`` False) given to a model that takes RGB gets a flat
+    grey cloth (0.5 inside the mask, 0 outside) as its colour image; and since no colour tells the
+    two half-turns of the placement apart, the prediction is made from both and the one whose
+    render agrees best with the observed silhouette and depth is kept
+    (:func:`sft.classical.rigid.render_score`). CHANGELOG.md has the measured effect of both.
+    """
+    model = _model_for(template, checkpoint)
+    rgb = obs.rgb
+    if not obs.has_rgb and "rgb" in model.config.modalities:
+        rgb = 0.5 * obs.mask.to(torch.float32).expand(3, -1, -1)
+    with torch.no_grad():
+        disp = model(rgb[None].float(), obs.depth[None].float(), obs.normals[None].float())[0].float()
+    if model.config.relative_to == "placement":
+        if obs.has_rgb:
+            from sft.learned.placement import placement
+
+            placed, rot = placement(obs, template)
+            return placed + disp @ rot.T
+        from sft.classical.rigid import render_score
+        from sft.learned.placement import half_turn_placements
+
+        shapes = [placed + disp @ rot.T for placed, rot in half_turn_placements(obs, template)]
+        return min(shapes, key=lambda v: render_score(v, template, obs))
     return template.verts + disp
 
 
@@ -73,4 +89,5 @@ def estimate_deformnet(obs: Observation, template: Template, settings: DeformNet
         verts = predict(obs, template, checkpoint=checkpoint)
     except ValueError as exc:  # no weights, another template, another image size
         return FitResult(vertices=template.verts.clone(), method="deformnet", success=False, message=str(exc))
-    return FitResult(vertices=verts, method="deformnet", message="DeformNet prediction")
+    note = "" if obs.has_rgb else " (depth only: a grey cloth as its colour input, the placement's half turn chosen by depth)"
+    return FitResult(vertices=verts, method="deformnet", message="DeformNet prediction" + note)

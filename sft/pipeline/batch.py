@@ -28,10 +28,11 @@ SUMMARY_FIELDS = ("frame", "input", "out", "status", "method", "success", "quali
                   "message")
 
 
-def raw_camera_files(folder: str | os.PathLike) -> tuple[Path, Path, Path] | None:
+def raw_camera_files(folder: str | os.PathLike) -> tuple[Path | None, Path, Path] | None:
     """``(rgb, depth, intrinsics)`` when ``folder`` holds a camera's files rather than an observation
     (no camera pose: Open3D ``intrinsics.json``, or a ``camera.json`` without ``world_to_camera``);
-    None for an observation folder (or anything else, which :meth:`Observation.load` then reports)."""
+    ``rgb`` is None when the folder has no ``rgb.png`` (a depth-only frame). None for an observation
+    folder (or anything else, which :meth:`Observation.load` then reports)."""
     folder = Path(folder)
     cam = folder / "camera.json"
     if cam.is_file():
@@ -45,7 +46,7 @@ def raw_camera_files(folder: str | os.PathLike) -> tuple[Path, Path, Path] | Non
     else:
         return None
     depth = folder / "depth.png" if (folder / "depth.png").is_file() else folder / "depth.npy"
-    return folder / "rgb.png", depth, cam
+    return folder / "rgb.png" if (folder / "rgb.png").exists() else None, depth, cam
 
 
 def is_fit_input(folder: str | os.PathLike) -> bool:

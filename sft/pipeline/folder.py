@@ -1,8 +1,12 @@
 """Fit an observation folder and write the results (what `sft fit` does).
 
 Outputs in ``out``: ``mesh.obj`` (+ material and texture), ``result.json`` (method, settings,
-success, timings, versions, and the vertex error when the folder holds ``gt_mesh.obj``) and
-``comparison.png`` (observed against rendered RGB, depth and normals).
+success, timings, versions, the inputs used, and the vertex error when the folder holds
+``gt_mesh.obj``) and ``comparison.png`` (observed against rendered RGB, depth and normals).
+
+A depth-only input (an observation folder without ``rgb.png``, or a camera's depth without its
+colour image) is fitted without colour terms; ``result.json`` says so (``inputs_used.rgb`` false
+and ``colour_terms``), and a method that needs colour is refused before anything is written.
 """
 
 from __future__ import annotations
@@ -24,6 +28,12 @@ __all__ = ["fit_folder", "fit_rgbd", "write_results"]
 
 RESULT_FILES = ("mesh.obj", "result.json", "comparison.png")
 
+# result.json's ``colour_terms`` for a depth-only input.
+NO_COLOUR_NOTE = ("off: depth-only input (no colour image); no texture matches (so no landmarks, and no convex-sft "
+                  "start), the refinement's rgb, rgb_coarse and flow terms off, DeformNet given a grey cloth, and "
+                  "the placements' half turn chosen by silhouette and depth alone (which way round the texture lies "
+                  "is not observable: compare errors up to the cloth's symmetries, mean_vertex_error_symmetric)")
+
 
 def fit_folder(
     folder: str | os.PathLike,
@@ -41,29 +51,51 @@ def fit_folder(
         InputError: an unusable folder, template or settings, or ``out`` already holding results
             (without ``overwrite``); nothing is written then.
     """
-    from sft.pipeline.registry import method_settings
+    from sft.pipeline.registry import check_colour, method_settings
 
     out = Path(out)
     _refuse_overwrite(out, overwrite)
     settings = method_settings(method, settings)
     obs = Observation.load(folder)
+    check_colour(method, obs.has_rgb)
     tmpl = _template(template)
     result = fit(obs, tmpl, method=method, settings=settings)
-    record = {"observation": str(Path(folder).resolve())}
-    gt_path = Path(folder) / "gt_mesh.obj"
+    folder = Path(folder)
+    record = {"observation": str(folder.resolve()),
+              "inputs_used": _inputs_used(obs, normals="normals.png" if (folder / "normals.png").is_file() else "from depth",
+                                          mask="mask.png" if (folder / "mask.png").is_file() else "from valid depth")}
+    gt_path = folder / "gt_mesh.obj"
     truth = None
     if gt_path.is_file():
         gt = Template.load(gt_path)
         if gt.verts.shape == result.vertices.shape:
             truth = gt.verts
-            err = (result.vertices.detach().cpu() - truth).norm(dim=-1)
-            record["mean_vertex_error"] = float(err.mean())
-            record["mean_vertex_error_fraction"] = float(err.mean()) / tmpl.shorter_side
+            record.update(_vertex_errors(result.vertices.detach().cpu(), truth, tmpl))
     return write_results(out, obs, tmpl, result, method=method, record=record, truth=truth)
 
 
+def _inputs_used(obs: Observation, **sources: str) -> dict:
+    """result.json's ``inputs_used``: whether the fit had colour and valid depth, and ``sources``
+    (where the normals and the mask came from, when known)."""
+    return {"rgb": obs.has_rgb, "depth": bool(obs.valid.any()), **sources}
+
+
+def _vertex_errors(estimate: torch.Tensor, truth: torch.Tensor, tmpl: Template, *, unit: float = 1.0) -> dict:
+    """Mean vertex error of ``estimate`` against ``truth`` (both (V, 3), in the same frame), raw and
+    up to the flat template's symmetries (the minimum over its relabellings,
+    :func:`sft.classical.folds.symmetric_relabelings`), in template units (lengths / ``unit``) and as
+    fractions of the shorter side."""
+    from sft.classical.folds import symmetric_relabelings
+
+    raw = float((estimate - truth).norm(dim=-1).mean()) / unit
+    symmetric = min([raw] + [float((v - truth).norm(dim=-1).mean()) / unit for v in symmetric_relabelings(estimate, tmpl)])
+    side = tmpl.shorter_side
+    return {"mean_vertex_error": raw, "mean_vertex_error_fraction": raw / side,
+            "mean_vertex_error_symmetric": symmetric, "mean_vertex_error_symmetric_fraction": symmetric / side}
+
+
 def fit_rgbd(
-    rgb: str | os.PathLike,
+    rgb: str | os.PathLike | None,
     depth: str | os.PathLike,
     intrinsics: str | os.PathLike,
     out: str | os.PathLike,
@@ -89,17 +121,21 @@ def fit_rgbd(
     is in metres, in the table frame found; ``result.json`` holds that frame's ``world_to_camera``
     (metres) and ``metres_per_unit``.
 
+    ``rgb`` None: a depth-only frame, segmented from depth alone (what stands above the table
+    plane, :mod:`sft.rgbd.scene`) and fitted without colour terms.
+
     Args:
         metres_per_unit: the template's scale; default 1 (a metric template, e.g. from
             ``sft template grid``) unless ``fit_scale``.
     """
-    from sft.pipeline.registry import method_settings
+    from sft.pipeline.registry import check_colour, method_settings
     from sft.rgbd.io import read_rgbd
     from sft.rgbd.prepare import prepare_rgbd
 
     out = Path(out)
     _refuse_overwrite(out, overwrite)
     settings = method_settings(method, settings)
+    check_colour(method, rgb is not None)
     tmpl = _template(template)
     frame = read_rgbd(rgb, depth, intrinsics, depth_scale=depth_scale, depth_intrinsics=depth_intrinsics,
                       depth_to_color=depth_to_color)
@@ -112,11 +148,14 @@ def fit_rgbd(
     mpu = prepared.metres_per_unit
     w2c = obs.camera.world_to_camera[0].double().clone()
     w2c[:3, 3] *= mpu
-    record = {"inputs": {"rgb": str(Path(rgb).resolve()), "depth": str(Path(depth).resolve()),
+    segmented = "segmented from colour and depth" if obs.has_rgb else "segmented from depth (above the table plane)"
+    record = {"inputs": {"rgb": None if rgb is None else str(Path(rgb).resolve()), "depth": str(Path(depth).resolve()),
                          "intrinsics": str(Path(intrinsics).resolve()), "depth_scale": depth_scale},
+              "inputs_used": _inputs_used(obs, normals="from depth", mask=segmented),
               "metres_per_unit": mpu, "mesh_units": "metres", "world_to_camera_metres": w2c.tolist(),
               "preparation": prepared.info}
-    record.update(_sensor_truth_error(Path(rgb).parent / "truth.json", result.vertices.detach().cpu().double() * mpu, w2c, tmpl))
+    truth_path = Path(depth if rgb is None else rgb).parent / "truth.json"
+    record.update(_sensor_truth_error(truth_path, result.vertices.detach().cpu().double() * mpu, w2c, tmpl))
     return write_results(out, obs, tmpl, result, method=method, record=record, mesh_scale=mpu)
 
 
@@ -136,8 +175,7 @@ def _sensor_truth_error(path: Path, verts_m: torch.Tensor, world_to_camera_m: to
     est_cam = verts_m @ world_to_camera_m[:3, :3].T + world_to_camera_m[:3, 3]
     err = float((est_cam - gt_cam).norm(dim=-1).mean())
     mpu = float(truth["metres_per_unit"])
-    return {"mean_vertex_error_m": err, "mean_vertex_error": err / mpu,
-            "mean_vertex_error_fraction": err / mpu / tmpl.shorter_side, "true_metres_per_unit": mpu}
+    return {"mean_vertex_error_m": err, **_vertex_errors(est_cam, gt_cam, tmpl, unit=mpu), "true_metres_per_unit": mpu}
 
 
 def _template(template: str | os.PathLike | Template | None) -> Template:
@@ -159,7 +197,8 @@ def write_results(out: str | os.PathLike, obs: Observation, tmpl: Template, resu
     summary line. ``result.json``'s ``settings`` are the
     method's settings as JSON (``sft fit --settings result.json`` reproduces the fit), its ``quality``
     :func:`sft.pipeline.quality.fit_quality` of the final mesh (None for a failed fit), named in the
-    summary line."""
+    summary line, its ``inputs_used`` the images the fit had (from ``obs`` unless ``record`` says
+    more), and for a depth-only ``obs`` its ``colour_terms`` say that they were off."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tmpl.save(out / "mesh.obj", verts=result.vertices.detach().cpu() * mesh_scale)
@@ -173,8 +212,11 @@ def write_results(out: str | os.PathLike, obs: Observation, tmpl: Template, resu
         "num_verts": tmpl.num_verts,
         "versions": library_versions(),
         "schema_version": 1,  # of sft/schemas/result.schema.json
+        "inputs_used": _inputs_used(obs),
         **(record or {}),
     }
+    if not obs.has_rgb:
+        record["colour_terms"] = NO_COLOUR_NOTE
     from sft.pipeline.quality import fit_quality
 
     record["quality"] = fit_quality(obs, tmpl, result.vertices) if result.success else None
@@ -194,4 +236,8 @@ def write_results(out: str | os.PathLike, obs: Observation, tmpl: Template, resu
         summary += ", quality good" if quality["quality"] == "good" else f", quality POOR ({'; '.join(quality['reasons'])})"
     if "mean_vertex_error" in record:
         summary += f", mean vertex error {record['mean_vertex_error']:.4f} ({100 * record['mean_vertex_error_fraction']:.2f}% of the shorter side)"
+        if not obs.has_rgb and "mean_vertex_error_symmetric" in record:  # without colour only this one means much
+            summary += f", {record['mean_vertex_error_symmetric']:.4f} up to the cloth's symmetries"
+    if not obs.has_rgb:
+        summary += "; depth only: colour terms off"
     return summary + f"; wrote {out}"

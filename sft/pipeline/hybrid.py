@@ -96,7 +96,12 @@ def _other_starts(obs: Observation, template: Template, settings: HybridSettings
 def estimate_hybrid(obs: Observation, template: Template, settings: HybridSettings | None = None) -> FitResult:
     """DeformNet initialisation, then :func:`sft.refine.refine` (see :class:`HybridSettings`).
     Without a network for this template it starts from the rigid placement, as ``optimize`` does,
-    and says so in its message."""
+    and says so in its message.
+
+    A depth-only observation (``obs.has_rgb`` False) runs without colour: DeformNet predicts from
+    depth and normals (:func:`sft.learned.predict.predict` says how), there are no texture matches
+    (so no landmarks and, with ``starts='auto'``, no other starts), and the refinement's colour
+    terms are off; the message says so."""
     settings = HybridSettings() if settings is None else settings
     start, first, note = _network_start(obs, template, settings)
     init, info = start.vertices, {"start": first}
@@ -120,7 +125,9 @@ def estimate_hybrid(obs: Observation, template: Template, settings: HybridSettin
                 note = f"{note} (start {candidates[k][0]} of {len(candidates)}: only {agree} of {with_depth} texture matches agreed)"
     result = refine(obs, template, init, final, matches=matches)
     last = result.history[-1] if result.history else {}
+    colour = "" if obs.has_rgb else "; depth only: no colour terms, no texture matches"
     return FitResult(vertices=result.vertices, method="hybrid",
-                     message=f"{result.iterations} refinement iterations from {note}, final loss {last.get('total', float('nan')):.4g}",
+                     message=f"{result.iterations} refinement iterations from {note}, final loss "
+                             f"{last.get('total', float('nan')):.4g}{colour}",
                      info={"history": result.history, "iterations": result.iterations, "converged": result.converged,
                            "used_depth": result.used_depth, **info})

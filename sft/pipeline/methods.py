@@ -29,5 +29,7 @@ _BUILTINS = (
      "DeformNet prediction refined by differentiable rendering (the report's hybrid)"),
 )
 
+_NEEDS_COLOUR = ("convex-sft",)  # the others run on a depth-only observation, without their colour terms
+
 for _name, _estimate, _settings, _description in _BUILTINS:
-    register_method(_name, settings=_settings, description=_description)(_estimate)
+    register_method(_name, settings=_settings, description=_description, needs_colour=_name in _NEEDS_COLOUR)(_estimate)

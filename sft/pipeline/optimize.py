@@ -33,7 +33,8 @@ def estimate_optimize(obs: Observation, template: Template, settings: OptimizeSe
     return FitResult(
         vertices=result.vertices, method="optimize",
         message=f"{result.iterations} iterations from {start.method}, final loss {last.get('total', float('nan')):.4g}"
-        + ("" if result.used_depth else "; no valid depth: RGB and silhouette terms only"),
+        + ("" if result.used_depth else "; no valid depth: RGB and silhouette terms only")
+        + ("" if result.used_colour else "; depth only: no colour terms"),
         info={"iterations": result.iterations, "converged": result.converged, "start": start.method,
               "history": result.history},
     )

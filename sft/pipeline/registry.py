@@ -30,7 +30,7 @@ from sft.result import FitResult
 from sft.settings import Settings
 from sft.template import Template
 
-__all__ = ["Method", "register_method", "get_method", "available_methods", "method_settings", "fit"]
+__all__ = ["Method", "register_method", "get_method", "available_methods", "check_colour", "method_settings", "fit"]
 
 # The module whose import registers the built-in methods; imported on first use of the registry so
 # that `import sft` stays light.
@@ -40,20 +40,24 @@ _BUILTIN_MODULES = ("sft.pipeline.methods",)
 @dataclass(frozen=True)
 class Method:
     """A registered method: its ``name``, ``estimate(obs, template, settings) -> FitResult``, its
-    ``settings`` class (constructible with no arguments: the defaults) and a one-line ``description``."""
+    ``settings`` class (constructible with no arguments: the defaults), a one-line ``description``
+    and whether it ``needs_colour`` (it cannot run on a depth-only observation; the others run
+    without their colour terms there)."""
 
     name: str
     estimate: Callable[[Observation, Template, Settings], FitResult]
     settings: type[Settings]
     description: str = ""
+    needs_colour: bool = False
 
 
 _REGISTRY: dict[str, Method] = {}
 
 
-def register_method(name: str, *, settings: type[Settings], description: str = "") -> Callable:
+def register_method(name: str, *, settings: type[Settings], description: str = "", needs_colour: bool = False) -> Callable:
     """Decorator adding ``estimate(obs, template, settings) -> FitResult`` to the registry under
-    ``name``, with its settings class.
+    ``name``, with its settings class; ``needs_colour``: :func:`fit` refuses a depth-only
+    observation for it.
 
     Raises:
         ValueError: another function is already registered under ``name``, or ``settings`` is not a
@@ -65,7 +69,7 @@ def register_method(name: str, *, settings: type[Settings], description: str = "
     def decorator(fn: Callable[..., FitResult]) -> Callable[..., FitResult]:
         if name in _REGISTRY and _REGISTRY[name].estimate is not fn:
             raise ValueError(f"a method named {name!r} is already registered")
-        _REGISTRY[name] = Method(name, fn, settings, description)
+        _REGISTRY[name] = Method(name, fn, settings, description, needs_colour=bool(needs_colour))
         return fn
 
     return decorator
@@ -92,6 +96,19 @@ def get_method(name: str) -> Method:
     if name not in _REGISTRY:
         raise InputError(f"unknown method {name!r}; available: {', '.join(sorted(_REGISTRY))}")
     return _REGISTRY[name]
+
+
+def check_colour(method: str, has_rgb: bool) -> None:
+    """Refuse a method that needs colour for a depth-only input (``has_rgb`` False).
+
+    Raises:
+        InputError: ``method`` needs colour and there is none (the message names the methods that
+            run on depth alone), or an unknown method.
+    """
+    if not has_rgb and get_method(method).needs_colour:
+        others = ", ".join(n for n, m in sorted(_REGISTRY.items()) if not m.needs_colour)
+        raise InputError(f"method {method!r} needs colour (it fits texture matches found in the RGB image) and the "
+                         f"observation is depth-only (no rgb.png / --rgb); methods that run on depth alone: {others}")
 
 
 def method_settings(method: str, settings: Settings | Mapping | None = None, overrides: Iterable[str] | Mapping = ()) -> Settings:
@@ -130,7 +147,8 @@ def fit(observation: Observation, template: Template | None = None, *, method: s
         settings used, as JSON.
 
     Raises:
-        InputError: an unknown method, settings that do not fit it, or unusable input.
+        InputError: an unknown method, settings that do not fit it, unusable input, or a
+            depth-only observation (``has_rgb`` False) for a method that needs colour.
 
     Example:
         >>> import sft
@@ -146,6 +164,7 @@ def fit(observation: Observation, template: Template | None = None, *, method: s
         raise TypeError(f"template must be an sft.Template, got {type(template).__name__}")
     entry = get_method(method)
     resolved = method_settings(method, settings)
+    check_colour(method, observation.has_rgb)
     start = time.perf_counter()
     result = entry.estimate(observation, template, resolved)
     result.info.setdefault("seconds", time.perf_counter() - start)

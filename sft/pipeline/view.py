@@ -31,7 +31,7 @@ from sft.errors import InputError
 from sft.geometry.surface import visible_vertices
 from sft.io import atomic_write_text, read_json
 from sft.observation import Observation
-from sft.plotting import new_figure, save_png
+from sft.plotting import depth_image, new_figure, save_png
 from sft.pointcloud import observed_points
 from sft.render.raycast import raycast, render_template
 from sft.render.shading import lambert
@@ -225,8 +225,12 @@ def _still(path: Path, obs: Observation, template: Template, verts: torch.Tensor
     fig, axes = new_figure(1, 3, figsize=(12, 4.4))
     fig.subplots_adjust(left=0.01, right=0.91 if err is not None else 0.99, bottom=0.02, top=0.86, wspace=0.04)
     if verts is None:
-        axes[0].imshow(obs.rgb.permute(1, 2, 0).clamp(0, 1).cpu().numpy())
-        axes[0].set_title("observed")
+        if obs.has_rgb:
+            axes[0].imshow(obs.rgb.permute(1, 2, 0).clamp(0, 1).cpu().numpy())
+            axes[0].set_title("observed")
+        else:
+            axes[0].imshow(depth_image(obs.depth[0]))
+            axes[0].set_title("observed depth (no RGB)")
         for ax in axes[1:]:
             ax.text(0.5, 0.5, f"no estimate:\n{why}", ha="center", va="center", wrap=True, transform=ax.transAxes)
     else:

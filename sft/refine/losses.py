@@ -21,6 +21,10 @@ With the estimate rendered by :func:`sft.render.splat.splat` and ``s`` the templ
   a slope where the fine texture's term has flattened out (a slide of a few pixels or more).
 - flow (beyond the report): the landmarks' cost on dense correspondences from optical flow between
   the estimate's exact render and the observed image (:mod:`sft.refine.flow`).
+
+A depth-only observation has no colour: the terms of :data:`COLOUR_TERMS` are off there (the
+refinement sets their weights to 0 and does not compute them), and the landmarks, which come from
+texture matches, are empty.
 """
 
 from __future__ import annotations
@@ -35,9 +39,11 @@ from sft.geometry import chamfer_distance, edge_lengths, laplacian_smoothing
 from sft.settings import Settings, check_choice, check_positive
 
 __all__ = ["LossWeights", "PAPER_WEIGHTS", "DEFAULT_WEIGHTS", "WIDE_WEIGHTS", "LossTerm", "TermInputs", "TERMS",
-           "SCHEDULES", "evaluate_terms", "refinement_losses", "term_names"]
+           "SCHEDULES", "COLOUR_TERMS", "evaluate_terms", "refinement_losses", "term_names"]
 
 SCHEDULES = ("constant", "anneal", "fade")
+# The terms that compare colours (the observed RGB image): off for a depth-only observation.
+COLOUR_TERMS = ("rgb", "rgb_coarse", "flow")
 
 
 @dataclass(frozen=True)
@@ -213,12 +219,13 @@ def term_names() -> tuple[str, ...]:
     return tuple(t.name for t in TERMS)
 
 
-def evaluate_terms(inputs: TermInputs, factors: dict[str, float]) -> dict[str, torch.Tensor]:
-    """Each term's unweighted value; a lazy term whose ``factors[name]`` (weight x schedule) is 0
-    reads 0 without being computed."""
+def evaluate_terms(inputs: TermInputs, factors: dict[str, float], *, off: tuple[str, ...] = ()) -> dict[str, torch.Tensor]:
+    """Each term's unweighted value; a lazy term whose ``factors[name]`` (weight x schedule) is 0,
+    and every term named in ``off`` (the :data:`COLOUR_TERMS` of a depth-only observation), reads 0
+    without being computed."""
     out = {}
     for term in TERMS:
-        if term.lazy and factors.get(term.name, 0.0) <= 0.0:
+        if term.name in off or (term.lazy and factors.get(term.name, 0.0) <= 0.0):
             out[term.name] = inputs.verts.new_zeros(())
         else:
             out[term.name] = term.fn(inputs)

@@ -14,7 +14,8 @@ import torch
 
 from sft.errors import InputError
 from sft.observation import Observation
-from sft.refine.losses import DEFAULT_WEIGHTS, PAPER_WEIGHTS, TERMS, WIDE_WEIGHTS, LossWeights, TermInputs, evaluate_terms
+from sft.refine.losses import (COLOUR_TERMS, DEFAULT_WEIGHTS, PAPER_WEIGHTS, TERMS, WIDE_WEIGHTS, LossWeights, TermInputs,
+                               evaluate_terms)
 from sft.render.splat import SplatSettings, face_samples, splat
 from sft.settings import Settings, check_int, check_positive, check_range
 from sft.template import Template
@@ -111,14 +112,17 @@ class RefineSettings(Settings):
 @dataclass
 class RefineResult:
     """Attributes: ``vertices`` (V, 3), ``history`` (per iteration, total and each term),
-    ``iterations`` run, whether it ``converged`` (plateau) before the cap, and ``used_depth``
-    (False when the observation had no valid depth: RGB and silhouette terms only)."""
+    ``iterations`` run, whether it ``converged`` (plateau) before the cap, ``used_depth``
+    (False when the observation had no valid depth: RGB and silhouette terms only) and
+    ``used_colour`` (False for a depth-only observation: the :data:`~sft.refine.losses.COLOUR_TERMS`
+    and the landmarks were off)."""
 
     vertices: torch.Tensor
     history: list[dict] = field(default_factory=list)
     iterations: int = 0
     converged: bool = False
     used_depth: bool = True
+    used_colour: bool = True
 
 
 @dataclass
@@ -131,6 +135,7 @@ class _Problem:
     landmarks: tuple | None
     weights: dict
     has_depth: bool
+    off: tuple[str, ...]
     switch: int
     anneal_steps: float
     fixed_from: int
@@ -157,6 +162,11 @@ def _prepare(obs: Observation, template: Template, settings: RefineSettings, mat
     w = s.loss_weights.to_dict()
     if not has_depth:  # no depth: RGB and silhouette terms only, and say so in the history
         w.update(depth=0.0, chamfer=0.0, normals=0.0, silhouette=max(w["silhouette"], 1.0))
+    # No colour (a depth-only observation): the colour terms are off and not computed, and the
+    # landmarks (texture matches) are left out. Terms that are never computed read 0 in the history.
+    off = () if obs.has_rgb else COLOUR_TERMS
+    if off:
+        w.update({k: 0.0 for k in off}, landmarks=0.0)
     if len(pts) > s.max_points:
         keep = torch.randperm(len(pts), generator=torch.Generator().manual_seed(0))[: s.max_points]
         pts = pts[keep]
@@ -170,7 +180,7 @@ def _prepare(obs: Observation, template: Template, settings: RefineSettings, mat
     fixed_from = max(switch if 2 in levels else 0,
                      int(anneal_steps) if landmarks is not None and sigma0 != sigma1 else 0,
                      int(s.wide_until * s.iterations) if fading else 0)
-    return _Problem(levels, pts[None] if has_depth else None, landmarks, w, has_depth, switch, anneal_steps, fixed_from)
+    return _Problem(levels, pts[None] if has_depth else None, landmarks, w, has_depth, off, switch, anneal_steps, fixed_from)
 
 
 class _Plateau:
@@ -206,6 +216,8 @@ def refine(
         settings: :class:`RefineSettings` (its defaults when None).
         matches: texture matches (:class:`sft.geometry.correspondences.Matches`) for the
             ``landmarks`` term; those without depth are left out. None: no landmark term.
+            A depth-only observation (``obs.has_rgb`` False) runs without the colour terms
+            (:data:`~sft.refine.losses.COLOUR_TERMS`: weights 0, never computed) and the landmarks.
         progress: show a progress bar.
 
     Raises:
@@ -253,7 +265,7 @@ def refine(
                             landmark_sigma=sigma0 * (sigma1 / sigma0) ** min(1.0, it / problem.anneal_steps),
                             coarse_sigma=s.rgb_sigma, flow=flow, flow_sigma=s.flow_sigma)
         factor = {k: fade if _SCHEDULE[k] == "fade" else 1.0 for k in w}
-        terms = evaluate_terms(inputs, {k: w[k] * factor[k] for k in w})
+        terms = evaluate_terms(inputs, {k: w[k] * factor[k] for k in w}, off=problem.off)
         total = sum(w[k] * factor[k] * v for k, v in terms.items())
         total.backward()
         opt.step()
@@ -265,7 +277,7 @@ def refine(
             break
         bar.set_postfix(loss=f"{value:.4g}")
     return RefineResult(vertices=plateau.best_verts, history=history, iterations=it + 1, converged=stop,
-                        used_depth=problem.has_depth)
+                        used_depth=problem.has_depth, used_colour=obs.has_rgb)
 
 
 def _as_landmarks(matches, template: Template) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -32,26 +32,34 @@ PLAUSIBLE_DEPTH_M = (0.05, 20.0)
 
 @dataclass(frozen=True)
 class RGBD:
-    """One colour + depth frame, depth registered to the colour image.
+    """One colour + depth frame, depth registered to the colour image (or a depth-only frame).
 
     Attributes:
-        rgb: (H, W, 3) uint8.
+        rgb: (H, W, 3) uint8, or None for a depth-only frame (no colour image).
         depth: (H, W) float32 z-depth in metres, 0 where invalid.
-        camera: the colour camera (intrinsics; the identity as extrinsics: the pose is unknown).
+        camera: the colour camera (intrinsics; the identity as extrinsics: the pose is unknown);
+            the depth camera of a depth-only frame.
         depth_scale: what the depth file's values were divided by.
     """
 
-    rgb: np.ndarray
+    rgb: np.ndarray | None
     depth: np.ndarray
     camera: Camera
     depth_scale: float = 1000.0
 
     def __post_init__(self) -> None:
         h, w = self.camera.height, self.camera.width
-        if self.rgb.shape != (h, w, 3) or self.rgb.dtype != np.uint8:
-            raise InputError(f"rgb must be a ({h}, {w}, 3) uint8 image, got {self.rgb.shape} {self.rgb.dtype}")
+        if self.rgb is not None and (not isinstance(self.rgb, np.ndarray) or self.rgb.shape != (h, w, 3)
+                                     or self.rgb.dtype != np.uint8):
+            raise InputError(f"rgb must be a ({h}, {w}, 3) uint8 image or None (depth only), got "
+                             f"{getattr(self.rgb, 'shape', type(self.rgb).__name__)} {getattr(self.rgb, 'dtype', '')}")
         if self.depth.shape != (h, w):
             raise InputError(f"depth must have shape ({h}, {w}) to match the colour camera, got {self.depth.shape}")
+
+    @property
+    def has_rgb(self) -> bool:
+        """False for a depth-only frame."""
+        return self.rgb is not None
 
 
 def _read(path: Path, flags: int) -> np.ndarray:
@@ -137,7 +145,7 @@ def register_depth(depth: np.ndarray, depth_camera: Camera, color_camera: Camera
 
 
 def read_rgbd(
-    rgb: str | os.PathLike,
+    rgb: str | os.PathLike | None,
     depth: str | os.PathLike,
     intrinsics: str | os.PathLike,
     *,
@@ -149,7 +157,8 @@ def read_rgbd(
     """Read a colour image, a 16-bit (or float ``.npy``) depth image and the colour intrinsics.
 
     Args:
-        rgb: 8-bit colour image (PNG, JPEG, ...).
+        rgb: 8-bit colour image (PNG, JPEG, ...), or None for a depth-only frame (``intrinsics`` are
+            then those of the depth image, or of the camera it is registered to).
         depth: 16-bit PNG with value = metres x ``depth_scale`` (0 = invalid), or float32 ``.npy`` in
             metres (``depth_scale`` then ignored).
         intrinsics: the colour camera, our ``camera.json`` or Open3D's ``PinholeCameraIntrinsic`` JSON.
@@ -164,13 +173,16 @@ def read_rgbd(
     """
     if not depth_scale > 0:
         raise InputError(f"depth_scale must be positive, got {depth_scale}")
-    rgb_path, depth_path = Path(rgb), Path(depth)
+    depth_path = Path(depth)
     camera = _load_camera(Path(intrinsics))
-    colour = _read(rgb_path, cv2.IMREAD_COLOR)
-    colour = cv2.cvtColor(colour, cv2.COLOR_BGR2RGB)
-    if colour.shape[:2] != (camera.height, camera.width):
-        raise InputError(f"{rgb_path}: image is {colour.shape[1]} x {colour.shape[0]} but {intrinsics} says "
-                         f"{camera.width} x {camera.height}")
+    colour = None
+    if rgb is not None:
+        rgb_path = Path(rgb)
+        colour = _read(rgb_path, cv2.IMREAD_COLOR)
+        colour = cv2.cvtColor(colour, cv2.COLOR_BGR2RGB)
+        if colour.shape[:2] != (camera.height, camera.width):
+            raise InputError(f"{rgb_path}: image is {colour.shape[1]} x {colour.shape[0]} but {intrinsics} says "
+                             f"{camera.width} x {camera.height}")
     if depth_path.suffix.lower() == ".npy":
         if not depth_path.is_file():
             raise InputError(f"{depth_path}: no such file")
@@ -202,12 +214,16 @@ def read_rgbd(
                              f"{dcam.width} x {dcam.height}")
         d = register_depth(d, dcam, camera, read_extrinsics(depth_to_color))
         check_depth_range(d, scale, source=f"{depth_path} registered to colour", plausible=plausible)
+    elif colour is None:
+        if d.shape != (camera.height, camera.width):
+            raise InputError(f"{depth_path}: image is {d.shape[1]} x {d.shape[0]} but {intrinsics} says "
+                             f"{camera.width} x {camera.height}")
     elif d.shape != colour.shape[:2]:
         raise InputError(
             f"{depth_path}: depth is {d.shape[1]} x {d.shape[0]} but colour is {colour.shape[1]} x {colour.shape[0]}; "
             "give the depth camera's intrinsics and the depth-to-colour extrinsics to register them"
         )
-    return RGBD(rgb=np.ascontiguousarray(colour), depth=d, camera=camera, depth_scale=scale)
+    return RGBD(rgb=None if colour is None else np.ascontiguousarray(colour), depth=d, camera=camera, depth_scale=scale)
 
 
 def _load_camera(path: Path) -> Camera:
@@ -221,7 +237,9 @@ def _load_camera(path: Path) -> Camera:
     return Camera(camera.intrinsics, None, width=camera.width, height=camera.height)
 
 
-def to_tensors(frame: RGBD) -> tuple[torch.Tensor, torch.Tensor]:
-    """(3, H, W) float RGB in [0, 1] and (1, H, W) float depth of a frame."""
+def to_tensors(frame: RGBD) -> tuple[torch.Tensor | None, torch.Tensor]:
+    """(3, H, W) float RGB in [0, 1] (None for a depth-only frame) and (1, H, W) float depth of a frame."""
+    if frame.rgb is None:
+        return None, torch.from_numpy(frame.depth)[None]
     rgb = torch.from_numpy(frame.rgb).permute(2, 0, 1).float() / 255.0
     return rgb, torch.from_numpy(frame.depth)[None]

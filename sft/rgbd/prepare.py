@@ -5,6 +5,10 @@ to template units (the given or estimated scale), and a square crop around the c
 working size (128 x 128 by default: what the shipped DeformNet was trained at, and what keeps the
 differentiable refinement fast). The depth and colour outside the cloth are cleared, as in the
 synthetic training data; normals come from the depth with kornia inside an eroded mask.
+
+A depth-only frame (``frame.rgb`` None) gives a depth-only observation (``has_rgb`` False): the
+steps that need colour are skipped and ``info`` says so (the registration check, the focal check
+against the texture, and the colours of the segmentation: see :mod:`sft.rgbd.scene`).
 """
 
 from __future__ import annotations
@@ -112,7 +116,10 @@ def prepare_rgbd(
         raise InputError(f"working_size must be at least 16 pixels, got {working_size}")
     depth = clean_depth(frame.depth) if clean else frame.depth
     registration = None
-    if align:
+    colour = frame.rgb is not None
+    if align and not colour:
+        registration = {"skipped": "depth only: no colour image to check the registration against"}
+    elif align:
         depth, registration = align_depth_to_colour(frame.rgb, depth, frame.camera, template, seed=seed)
         if registration["evidence"] and clean:
             depth = fill_small_holes(depth)  # pixels the re-registration left empty
@@ -121,11 +128,11 @@ def prepare_rgbd(
         metres_per_unit = math.sqrt(scene.visible_area / template_area(template))
     mpu = float(metres_per_unit)
     mask = scene.mask
-    rgb = np.where(mask[..., None], frame.rgb, 0).astype(np.uint8)
+    rgb = np.where(mask[..., None], frame.rgb, 0).astype(np.uint8) if colour else np.zeros((*mask.shape, 3), np.uint8)
     d = np.where(mask, depth, 0.0).astype(np.float32) / mpu
     k = frame.camera.intrinsics[0].double().clone()
     info = {"metres_per_unit": mpu, "scale_fitted": bool(fit_scale), "cleaned": bool(clean), "registration": registration,
-            "scene": scene.info}
+            "scene": scene.info, "colour": colour}
     if working_size is not None:
         size = int(working_size)
         x0, y0, side = crop_square(mask)
@@ -161,9 +168,12 @@ def prepare_rgbd(
     if not mask_t.any():
         raise InputError("the cloth mask is empty after cropping")
     normals = normals_from_depth(depth_t[None], camera)[0]
-    obs = Observation(rgb=rgb_t, depth=depth_t, normals=normals, mask=mask_t, camera=camera)
-    # The focal length is checked against the texture's metric distances; that needs the scale.
-    if calibrate_focal and not fit_scale:
+    obs = Observation(rgb=rgb_t, depth=depth_t, normals=normals, mask=mask_t, camera=camera, has_rgb=colour)
+    # The focal length is checked against the texture's metric distances; that needs the scale
+    # and the colour image (the texture matches).
+    if calibrate_focal and not fit_scale and not colour:
+        info["focal"] = {"scale": None, "applied": False, "skipped": "depth only: no texture matches to measure it with"}
+    elif calibrate_focal and not fit_scale:
         focal = estimate_focal_scale(obs, template)
         focal["applied"] = focal["scale"] is not None and abs(focal["scale"] - 1.0) > min_focal_change
         info["focal"] = focal

@@ -13,6 +13,11 @@
 5. The scale: the visible surface area of the cloth (the depth triangulated inside the mask) against
    the template's area. It is a lower bound when the cloth folds over itself.
 
+A depth-only frame (no colour image) skips the colours of steps 2 and 3: the largest cluster
+above the table is the cloth, and the mask is that cluster alone (closed and opened by a 5 x 5
+ellipse). Where the cloth lies flat on the table, depth cannot tell it from the table, so those
+parts are missing from the mask (and from the scale); ``info["segmentation"]`` says so.
+
 All lengths are metres (the depth's unit); thresholds are relative to the median depth so that they
 hold from 0.3 m to a few metres.
 """
@@ -140,7 +145,7 @@ def visible_area(points: np.ndarray, mask: np.ndarray, *, stride: int = 1, max_e
 
 
 def analyse_scene(
-    rgb: np.ndarray,
+    rgb: np.ndarray | None,
     depth: np.ndarray,
     camera: Camera,
     template: Template,
@@ -154,7 +159,8 @@ def analyse_scene(
     """Table plane, cloth mask and world frame of one registered RGB-D frame (steps 1-5 of the module notes).
 
     Args:
-        rgb: (H, W, 3) uint8. depth: (H, W) metres, 0 = invalid. camera: the colour camera.
+        rgb: (H, W, 3) uint8, or None for a depth-only frame (see the module notes).
+            depth: (H, W) metres, 0 = invalid. camera: the colour camera.
         template: the cloth (its texture identifies the cloth among the objects on the table; its
             area, with ``metres_per_unit``, bounds the cloth's size).
         metres_per_unit: the template's scale when known; clusters far too small or too large for
@@ -165,7 +171,8 @@ def analyse_scene(
             cloth (used only when several clusters compete).
 
     Raises:
-        InputError: no valid depth, no table plane, no cloth found, several cloths in view.
+        InputError: no valid depth, no table plane, no cloth found, several cloths in view; for a
+            depth-only frame also nothing standing above the table.
     """
     valid = depth > 0
     if valid.sum() < 100:
@@ -181,10 +188,13 @@ def analyse_scene(
     info: dict = {"median_depth_m": z_med, "plane": plane.tolist(), "table_fraction": float(near_table.sum() / valid.sum())}
 
     clusters = _clusters_above(rgb, pts, above, above & sub, heights, tex_hist, eps=cluster_eps * z_med)
-    seeds, avoid = _cloth_seeds(clusters, texture_threshold, valid.shape)
+    if rgb is None:
+        mask, info["segmentation"] = _depth_only_mask(clusters, plane_distance * z_med)
+    else:
+        seeds, avoid = _cloth_seeds(clusters, texture_threshold, valid.shape)
+        mask = _grow_seeds(rgb, valid, near_table, valid & (heights < -3 * plane_distance * z_med), seeds, avoid, tex_hist,
+                           seed=seed)
     info["clusters"] = [{k: v for k, v in c.items() if k != "mask"} for c in clusters]
-    mask = _grow_seeds(rgb, valid, near_table, valid & (heights < -3 * plane_distance * z_med), seeds, avoid, tex_hist,
-                       seed=seed)
     mask, info["pieces"] = _one_cloth(mask, valid)
     table_to_camera, evals = _table_frame(pts[mask & valid], plane)
     fx = float(camera.intrinsics[0, 0, 0])
@@ -197,7 +207,7 @@ def analyse_scene(
     return Scene(plane=plane, world_to_camera=table_to_camera, mask=mask, heights=heights, visible_area=area, info=info)
 
 
-def _clusters_above(rgb: np.ndarray, pts: np.ndarray, above: np.ndarray, cand: np.ndarray, heights: np.ndarray,
+def _clusters_above(rgb: np.ndarray | None, pts: np.ndarray, above: np.ndarray, cand: np.ndarray, heights: np.ndarray,
                     tex_hist: np.ndarray, *, eps: float) -> list[dict]:
     """Step 2: the clusters of the points above the table.
 
@@ -205,7 +215,8 @@ def _clusters_above(rgb: np.ndarray, pts: np.ndarray, above: np.ndarray, cand: n
     ``cand`` pixels (the grid-sampled ``above`` ones; fewer than 10: no clusters); every ``above``
     pixel then takes the label of its nearest clustered point within ``eps``. Returns one dict per
     cluster of at least ``max(30, 0.1 % of the image)`` pixels: ``mask`` (H, W) bool, ``pixels``,
-    ``texture_distance`` (:func:`texture_similarity` to ``tex_hist``) and ``max_height`` (metres).
+    ``texture_distance`` (:func:`texture_similarity` to ``tex_hist``; None without ``rgb``) and
+    ``max_height`` (metres).
     """
     h, w = above.shape
     clusters = []
@@ -228,7 +239,8 @@ def _clusters_above(rgb: np.ndarray, pts: np.ndarray, above: np.ndarray, cand: n
                 m = label_image == lab
                 if m.sum() < min_pixels:
                     continue
-                clusters.append({"mask": m, "pixels": int(m.sum()), "texture_distance": texture_similarity(rgb, m, tex_hist),
+                distance = None if rgb is None else texture_similarity(rgb, m, tex_hist)
+                clusters.append({"mask": m, "pixels": int(m.sum()), "texture_distance": distance,
                                  "max_height": float(heights[m].max())})
     return clusters
 
@@ -250,6 +262,30 @@ def _cloth_seeds(clusters: list[dict], texture_threshold: float, shape: tuple[in
             c["cloth"] = c["texture_distance"] <= min(0.9, max(texture_threshold, best + 0.15))
             (seeds if c["cloth"] else avoid)[c["mask"]] = True
     return seeds, avoid
+
+
+def _depth_only_mask(clusters: list[dict], threshold_m: float) -> tuple[np.ndarray, str]:
+    """The (H, W) bool mask of a depth-only frame: the largest cluster above the table (each
+    cluster marked ``cloth`` in place), closed then opened by a 5 x 5 ellipse; and the note that
+    says how it was found.
+
+    Raises:
+        InputError: no cluster stands above the table.
+    """
+    if not clusters:
+        raise InputError(f"no cloth found from depth alone: nothing stands more than {1000 * threshold_m:.1f} mm above the "
+                         "table plane, and a cloth lying flat on the table cannot be told from it without colour "
+                         "(give the colour image too)")
+    best = max(range(len(clusters)), key=lambda k: clusters[k]["pixels"])
+    for k, c in enumerate(clusters):
+        c["cloth"] = k == best
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    mask = cv2.morphologyEx(clusters[best]["mask"].astype(np.uint8), cv2.MORPH_CLOSE, kernel)
+    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel).astype(bool)
+    note = (f"depth only (no colour image): the cloth is the largest of {len(clusters)} object(s) standing more than "
+            f"{1000 * threshold_m:.1f} mm above the table plane; parts of it lying flat on the table cannot be told from "
+            "the table by depth and are left out of the mask (and of a fitted scale)")
+    return mask, note
 
 
 def _grow_seeds(rgb: np.ndarray, valid: np.ndarray, near_table: np.ndarray, below: np.ndarray, seeds: np.ndarray,

@@ -87,34 +87,24 @@ def symmetric_displacement_loss(pred: torch.Tensor, target: torch.Tensor, valid:
 
 
 class _Samples(torch.utils.data.Dataset):
-    """Cached inputs of one split's samples, padded to the family's largest cloth."""
+    """Cached inputs of one split's samples (each at its own vertex count; :func:`_collate` pads)."""
 
-    def __init__(self, cache: dict, indices: list[int], max_verts: int, frequencies: int):
-        self.cache, self.indices, self.max_verts, self.frequencies = cache, indices, max_verts, frequencies
+    def __init__(self, cache: dict, indices: list[int], frequencies: int):
+        self.cache, self.indices, self.frequencies = cache, indices, frequencies
 
     def __len__(self) -> int:
         return len(self.indices)
 
     def __getitem__(self, k: int) -> dict:
         c = self.cache[self.indices[k]]
-        v = int(c["num_verts"])
-        pad = self.max_verts - v
         s = float(c["shorter_side"])
         rest = torch.from_numpy(c["rest"])
-        queries = vertex_queries(rest, s, self.frequencies)
         perms = torch.from_numpy(c["perms"])  # (S, V)
         perms = torch.cat([perms, perms[:1].expand(_MAX_SYMMETRIES - len(perms), -1)], 0)
-        # target displacement under each relabelling: R^T (truth[p] - placed) / s
-        truth, placed, rot = c["verts"], c["placed"], c["rot"]
-        target = ((truth[perms] - placed[None]) @ rot) / s  # (S, V, 3)
-        return {
-            "images": c["images"].float(),
-            "globals": c["globals"],
-            "queries": torch.nn.functional.pad(queries, (0, 0, 0, pad)),
-            "target": torch.nn.functional.pad(target, (0, 0, 0, pad)),
-            "valid": torch.arange(self.max_verts) < v,
-            "has_rgb": torch.tensor(bool(c["globals"][11] > 0.5)),
-        }
+        # the true displacement under each relabelling, in the placement's frame: R^T (truth[p] - placed) / s
+        target = ((c["verts"][perms] - c["placed"][None]) @ c["rot"]) / s  # (S, V, 3)
+        return {"images": c["images"].float(), "globals": c["globals"].clone(),
+                "queries": vertex_queries(rest, s, self.frequencies), "target": target}
 
 
 def _cache_inputs(split, indices: list[int], config: FamilyNetConfig, path: Path, progress: bool) -> dict:
@@ -155,10 +145,19 @@ def _save_cache(done: dict, path: Path) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def _collate_dropout(batch: list[dict], rng: torch.Generator, p: float) -> dict:
-    out = {k: torch.stack([b[k] for b in batch]) for k in batch[0]}
+def _collate(batch: list[dict], rng: torch.Generator, p: float) -> dict:
+    """Stack a batch, padding the vertices to the batch's largest cloth (``valid`` marks the real
+    ones), and withhold the colour of each sample that has it with probability ``p``."""
+    v = max(b["queries"].shape[0] for b in batch)
+    out = {
+        "images": torch.stack([b["images"] for b in batch]),
+        "globals": torch.stack([b["globals"] for b in batch]),
+        "queries": torch.stack([torch.nn.functional.pad(b["queries"], (0, 0, 0, v - len(b["queries"]))) for b in batch]),
+        "target": torch.stack([torch.nn.functional.pad(b["target"], (0, 0, 0, v - b["target"].shape[1])) for b in batch]),
+        "valid": torch.stack([torch.arange(v) < len(b["queries"]) for b in batch]),
+    }
     if p > 0:
-        drop = (torch.rand(len(batch), generator=rng) < p) & out["has_rgb"]
+        drop = (torch.rand(len(batch), generator=rng) < p) & (out["globals"][:, 11] > 0.5)
         out["images"][drop, :3] = 0.0
         out["globals"][drop, 11] = 0.0
     return out
@@ -193,7 +192,6 @@ def train_family(data: str | os.PathLike | Sequence[str | os.PathLike], out: str
         if not s.is_family:
             raise InputError(f"{d}: not a family split (make one with `sft generate --family`)")
     families = [ClothFamily.from_dict(s.meta["family"]) for s in splits]
-    max_verts = max(f.max_verts for f in families)
     torch.manual_seed(config.seed)
     last = out / "last.pt"
     state = torch.load(last, map_location="cpu", weights_only=True) if last.exists() else None
@@ -223,8 +221,8 @@ def train_family(data: str | os.PathLike | Sequence[str | os.PathLike], out: str
             raise InputError(f"{d}: only {len(finished)} finished samples; at least 2 are needed")
         n_val = max(1, int(round(config.val_fraction * len(finished))))
         cache = _cache_inputs(s, finished, net, out / f"inputs-{k}.pt", progress)
-        train_sets.append(_Samples(cache, finished[:-n_val], max_verts, net.fourier_frequencies))
-        val_sets.append(_Samples(cache, finished[-n_val:], max_verts, net.fourier_frequencies))
+        train_sets.append(_Samples(cache, finished[:-n_val], net.fourier_frequencies))
+        val_sets.append(_Samples(cache, finished[-n_val:], net.fourier_frequencies))
     train_set = torch.utils.data.ConcatDataset(train_sets)
     val_set = torch.utils.data.ConcatDataset(val_sets)
     gen = torch.Generator().manual_seed(config.seed)
@@ -235,7 +233,7 @@ def train_family(data: str | os.PathLike | Sequence[str | os.PathLike], out: str
         model.train()
         loader = torch.utils.data.DataLoader(train_set, batch_size=config.batch_size, shuffle=True, generator=gen,
                                              drop_last=len(train_set) > config.batch_size,
-                                             collate_fn=lambda b: _collate_dropout(b, gen, config.rgb_dropout))
+                                             collate_fn=lambda b: _collate(b, gen, config.rgb_dropout))
         total, count = 0.0, 0
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress, unit="batch")
         for b in bar:
@@ -257,21 +255,23 @@ def train_family(data: str | os.PathLike | Sequence[str | os.PathLike], out: str
         _save(out, model, opt, sched, history, config, improved)
         if progress:
             print(f"epoch {epoch + 1}: train {record['train_loss']:.4g}, val error {val['val_error']:.4f} "
-                  f"(without colour {val['val_error_no_rgb']:.4f}) shorter sides, {record['seconds']:.0f} s")
+                  f"(without colour {val['val_error_no_rgb']:.4f}; flat placement {val['val_placement_error']:.4f}) "
+                  f"shorter sides, {record['seconds']:.0f} s")
     return {"history": history, "best_val_error": best, "out": str(out)}
 
 
 def _validate(model: FamilyDeformNet, val_set) -> dict:
-    """Mean symmetric vertex error in shorter sides, with and without colour."""
+    """Mean symmetric vertex error in shorter sides, with and without colour, and that of the flat
+    placement the prediction starts from."""
     model.eval()
     out = {}
     with torch.no_grad():
-        for key, drop in (("val_error", 0.0), ("val_error_no_rgb", 1.0)):
+        for key, drop in (("val_error", 0.0), ("val_error_no_rgb", 1.0), ("val_placement_error", None)):
             errs = []
             loader = torch.utils.data.DataLoader(val_set, batch_size=32, shuffle=False,
-                                                 collate_fn=lambda b, d=drop: _collate_dropout(b, torch.Generator(), d))
+                                                 collate_fn=lambda b, d=drop: _collate(b, torch.Generator(), d or 0.0))
             for b in loader:
-                pred = model(b["images"], b["globals"], b["queries"])
+                pred = model(b["images"], b["globals"], b["queries"]) if drop is not None else torch.zeros_like(b["target"][:, 0])
                 _, idx = symmetric_displacement_loss(pred, b["target"], b["valid"])
                 tgt = b["target"][torch.arange(len(idx)), idx]
                 w = b["valid"].float()
@@ -296,6 +296,7 @@ def _save(out: Path, model, opt, sched, history, config: FamilyTrainConfig, best
     e = [h["epoch"] for h in history]
     ax.plot(e, [h["val_error"] for h in history], "o-", label="validation")
     ax.plot(e, [h["val_error_no_rgb"] for h in history], "s--", label="validation, no colour")
+    ax.plot(e, [h["val_placement_error"] for h in history], ":", color="grey", label="flat placement")
     ax.set(xlabel="epoch", ylabel="symmetric vertex error (shorter sides)")
     ax.legend()
     fig.tight_layout()
