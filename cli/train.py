@@ -34,9 +34,14 @@ def train_command(data, out, epochs, encoder, modalities, batch_size, lr, loss_p
                   device, bf16, channels_last, threads, seed, init) -> None:
     """Train DeformNet; re-running the same command resumes from OUT/last.pt.
 
+    Splits made with `sft generate --family` train the family model (one network for every grid
+    cloth; `--batch-size`, `--lr`, `--epochs`, `--val`, `--max-samples`, `--seed` and `--threads`
+    apply to it).
+
     \b
     Examples:
       sft train --data data/train --out runs/small --epochs 10
+      sft train --data family/train --val family/val --out runs/family --epochs 15 --batch-size 16
       sft train --data paper/train --data folds/train --out runs/mixed --init runs/small/best.pt
       torchrun --nproc_per_node 2 -m sft_cli.main train --data data/train --out runs/ddp
     """
@@ -45,6 +50,17 @@ def train_command(data, out, epochs, encoder, modalities, batch_size, lr, loss_p
     from sft.learned.losses import DEFAULT_DEFORM_WEIGHTS, DISPLACEMENT_ONLY, ISOMETRY_1, PAPER_DEFORM_WEIGHTS
     from sft.training.train import TrainConfig, train_deformnet
 
+    from sft.data import load_split
+
+    if load_split(data[0], allow_incomplete=True).is_family:
+        from sft.training.family import FamilyTrainConfig, train_family
+
+        if threads:
+            torch.set_num_threads(threads)
+        config = FamilyTrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, max_samples=max_samples, seed=seed)
+        result = train_family(list(data), out, config, val_data=val_data)
+        click.echo(f"best validation symmetric vertex error {result['best_val_error']:.4f} shorter sides; checkpoints in {out}")
+        return
     presets = {"default": DEFAULT_DEFORM_WEIGHTS, "paper": PAPER_DEFORM_WEIGHTS, "displacement": DISPLACEMENT_ONLY,
                "isometry1": ISOMETRY_1}
     if loss_preset not in presets:

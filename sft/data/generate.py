@@ -213,7 +213,7 @@ def generate_split(
         out: dataset root; the split goes to ``out/<split>`` (``out/<split>/shard-K-of-N`` with a shard).
         split: {'train', 'val', 'test'}.
         count: samples in the whole split (a shard makes its contiguous part of them).
-        preset: simulator preset, a key of ``sft.sim.PRESETS``, or a mix: ``{name: probability}``
+        preset: simulator preset, a key of ``sft.sim.PRESETS`` ({paper, folds, crumple}), or a mix: ``{name: probability}``
             or its text form ``'paper:0.4,folds:0.3,crumple:0.3'`` (each sample draws one; the
             ``preset`` field stores its index in the sorted names).
         texture: a kind of ``sft.texture.TEXTURE_KINDS``: the cloth's texture in every sample

@@ -15,9 +15,11 @@ from sft.observation import Observation
 from sft.settings import Settings
 from sft.template import Template
 
-__all__ = ["DEFAULT_CHECKPOINT", "DeformNetSettings", "predict", "estimate_deformnet"]
+__all__ = ["DEFAULT_CHECKPOINT", "DEFAULT_FAMILY_CHECKPOINT", "DeformNetSettings", "predict", "network_for", "estimate_deformnet"]
 
 DEFAULT_CHECKPOINT = Path(__file__).parent / "weights" / "deformnet.pt"
+#: The family model (:mod:`sft.learned.general`): any flat grid cloth the 4 x 6 model was not made for.
+DEFAULT_FAMILY_CHECKPOINT = Path(__file__).parent / "weights" / "deformnet-family.pt"
 
 
 # Loaded models, newest last, keyed by checkpoint file (path and mtime) and template signature.
@@ -39,6 +41,72 @@ def _model_for(template: Template, checkpoint: str | os.PathLike | None):
     return _MODELS[key]
 
 
+def _family_model_for(template: Template, path: Path):
+    from sft.learned.general import load_family_model
+
+    key = ("family", str(path), path.stat().st_mtime)
+    if key not in _MODELS:
+        if len(_MODELS) >= _MAX_MODELS:
+            _MODELS.pop(next(iter(_MODELS)))
+        _MODELS[key] = load_family_model(path)
+    model = _MODELS[key]
+    from sft.learned.general import check_grid_template, family_covers
+
+    check_grid_template(template)
+    why = family_covers(model.config.family, template)
+    if why:
+        raise InputError(f"{path}: made for another family of cloths: {why}")
+    return model
+
+
+def _is_family_checkpoint(path: Path) -> bool:
+    from sft.learned.general import FAMILY_FORMAT
+
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception:  # unreadable: the template loader says why
+        return False
+    return isinstance(state, dict) and state.get("format") == FAMILY_FORMAT
+
+
+def network_for(template: Template, checkpoint: str | os.PathLike | None = None) -> tuple[str, Path]:
+    """Which network predicts for ``template``: ``('template', path)`` for a model made for this
+    template (the shipped 4 x 6 one by default), ``('family', path)`` for the family model.
+
+    Without ``checkpoint``: the shipped template model when it was made for ``template``, else the
+    shipped family model for any flat grid.
+
+    Raises:
+        InputError: no network fits (a template that is not a flat grid, outside the family, or no
+            weights); the message says why for each network tried.
+    """
+    if checkpoint is not None:
+        path = Path(checkpoint)
+        if not path.is_file():
+            raise InputError(f"no DeformNet weights at {path}; train some with `sft train` and pass checkpoint=PATH")
+        if _is_family_checkpoint(path):
+            _family_model_for(template, path)
+            return "family", path
+        _model_for(template, path)
+        return "template", path
+    reasons = []
+    if DEFAULT_CHECKPOINT.is_file():
+        try:
+            _model_for(template, DEFAULT_CHECKPOINT)
+            return "template", DEFAULT_CHECKPOINT
+        except InputError as exc:
+            reasons.append(str(exc))
+    if DEFAULT_FAMILY_CHECKPOINT.is_file():
+        try:
+            _family_model_for(template, DEFAULT_FAMILY_CHECKPOINT)
+            return "family", DEFAULT_FAMILY_CHECKPOINT
+        except InputError as exc:
+            reasons.append(str(exc))
+    else:
+        reasons.append(f"no family model at {DEFAULT_FAMILY_CHECKPOINT}")
+    raise InputError("no DeformNet fits this template: " + "; ".join(reasons))
+
+
 def predict(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None) -> torch.Tensor:
     """(V, 3) vertices predicted by DeformNet from one observation.
 
@@ -48,7 +116,12 @@ def predict(obs: Observation, template: Template, *, checkpoint: str | os.PathLi
     render agrees best with the observed silhouette and depth is kept
     (:func:`sft.classical.rigid.render_score`). CHANGELOG.md has the measured effect of both.
     """
-    model = _model_for(template, checkpoint)
+    kind, path = network_for(template, checkpoint)
+    if kind == "family":
+        from sft.learned.general import predict_family
+
+        return predict_family(_family_model_for(template, path), obs, template)
+    model = _model_for(template, path)
     rgb = obs.rgb
     if not obs.has_rgb and "rgb" in model.config.modalities:
         rgb = 0.5 * obs.mask.to(torch.float32).expand(3, -1, -1)
@@ -86,8 +159,12 @@ def estimate_deformnet(obs: Observation, template: Template, settings: DeformNet
     that says why."""
     checkpoint = None if settings is None else settings.checkpoint
     try:
+        kind, _ = network_for(template, checkpoint)
         verts = predict(obs, template, checkpoint=checkpoint)
     except ValueError as exc:  # no weights, another template, another image size
         return FitResult(vertices=template.verts.clone(), method="deformnet", success=False, message=str(exc))
     note = "" if obs.has_rgb else " (depth only: a grey cloth as its colour input, the placement's half turn chosen by depth)"
-    return FitResult(vertices=verts, method="deformnet", message="DeformNet prediction" + note)
+    if kind == "family":
+        note = " of the family model (any grid cloth; one of the cloth's symmetric labellings)" + (
+            "" if obs.has_rgb else ", depth only")
+    return FitResult(vertices=verts, method="deformnet", message="DeformNet prediction" + note, info={"network": kind})

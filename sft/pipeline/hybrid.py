@@ -21,7 +21,7 @@ from sft.observation import Observation
 from sft.pipeline.starts import StartSearch, best_start
 from sft.refine.refine import RefineSettings, refine
 from sft.result import FitResult
-from sft.settings import Settings, check_bool, check_choice, check_range
+from sft.settings import Settings, check_bool, check_choice, check_int, check_range
 from sft.template import Template
 
 __all__ = ["HybridSettings", "STARTS", "estimate_hybrid"]
@@ -49,8 +49,14 @@ class HybridSettings(Settings):
         search: the start search's settings (:class:`~sft.pipeline.starts.StartSearch`).
         iterations_after_starts: the final refinement's cap when the other starts were tried
             (None: 1.5 x ``refine.iterations``); those are the fits far from the network's start.
-        classical_start: where the other starts are tried, also try the ``arap-icp`` estimate
-            (:func:`sft.classical.arap.estimate_arap_icp`, from the same texture matches).
+        classical_start: also try the ``arap-icp`` estimate (:func:`sft.classical.arap.estimate_arap_icp`,
+            from the same texture matches) as a start: ``True`` wherever the other starts are
+            tried; ``'auto'`` where the network's start is weak: no network made for this template
+            (the family model or the rigid placement starts) or fewer than ``min_matches`` texture
+            matches to check the start against (a plain cloth, depth only); there the network's
+            start and the ``arap-icp`` estimate compete in the start search even when ``starts``
+            would not try others; ``False``: never.
+        min_matches: see ``classical_start``.
     """
 
     network: DeformNetSettings = DeformNetSettings()
@@ -60,13 +66,16 @@ class HybridSettings(Settings):
     agreement: float = 0.6
     search: StartSearch = StartSearch()
     iterations_after_starts: int | None = None
-    classical_start: bool = False
+    classical_start: bool | str = "auto"
+    min_matches: int = 10
 
     def _check(self) -> None:
+        if self.classical_start not in (True, False, "auto"):
+            raise InputError(f"classical_start must be true, false or 'auto', got {self.classical_start!r}")
+        check_int("min_matches", self.min_matches, minimum=0)
         check_choice("starts", self.starts, STARTS)
         check_range("agreement", self.agreement, 0.0, 1.0)
         check_bool("landmarks", self.landmarks)
-        check_bool("classical_start", self.classical_start)
         n = self.iterations_after_starts
         if n is not None and not (isinstance(n, int) and not isinstance(n, bool) and n >= 1):
             raise InputError(f"iterations_after_starts must be an integer >= 1 or null, got {n!r}")
@@ -77,17 +86,20 @@ def _network_start(obs: Observation, template: Template, settings: HybridSetting
     placement (``optimize``'s start) when no network fits this template or image size."""
     start = estimate_deformnet(obs, template, settings.network)
     if start:
+        if start.info.get("network") == "family":
+            return start, "family-network", "the family DeformNet"
         return start, "network", "DeformNet"
     fallback = estimate_rigid_icp(obs, template)
     fallback = fallback if fallback else estimate_template(obs, template)
     return fallback, fallback.method, f"{fallback.method} (DeformNet unavailable: {start.message})"
 
 
-def _other_starts(obs: Observation, template: Template, settings: HybridSettings, first: str, init, matches) -> list:
-    """``[(name, (V, 3) vertices)]``: the default start, the fold candidates and (with
-    ``classical_start``) the ``arap-icp`` estimate."""
-    candidates = [(first, init)] + fold_candidates(obs, template, init, matches)
-    if settings.classical_start:
+def _other_starts(obs: Observation, template: Template, settings: HybridSettings, first: str, init, matches,
+                  *, folds: bool, classical: bool) -> list:
+    """``[(name, (V, 3) vertices)]``: the default start, the fold candidates (with ``folds``) and
+    (with ``classical``) the ``arap-icp`` estimate."""
+    candidates = [(first, init)] + (fold_candidates(obs, template, init, matches) if folds else [])
+    if classical:
         arap = estimate_arap_icp(obs, template, matches=matches)
         candidates += [("arap-icp", arap.vertices)] if arap else []
     return candidates
@@ -100,8 +112,9 @@ def estimate_hybrid(obs: Observation, template: Template, settings: HybridSettin
 
     A depth-only observation (``obs.has_rgb`` False) runs without colour: DeformNet predicts from
     depth and normals (:func:`sft.learned.predict.predict` says how), there are no texture matches
-    (so no landmarks and, with ``starts='auto'``, no other starts), and the refinement's colour
-    terms are off; the message says so."""
+    (so no landmarks and no fold starts; with ``classical_start='auto'`` the ``arap-icp`` estimate
+    competes with the network's start), and the refinement's colour terms are off; the message
+    says so."""
     settings = HybridSettings() if settings is None else settings
     start, first, note = _network_start(obs, template, settings)
     init, info = start.vertices, {"start": first}
@@ -112,8 +125,11 @@ def estimate_hybrid(obs: Observation, template: Template, settings: HybridSettin
         with_depth = int(matches.has_depth.sum())
         agree = landmark_inliers(init, matches, template, 0.05 * template.shorter_side)
         info.update(matches=with_depth, matches_agreeing=agree)
-        if settings.starts == "all" or (settings.starts == "auto" and agree < settings.agreement * with_depth):
-            candidates = _other_starts(obs, template, settings, first, init, matches)
+        folds = settings.starts == "all" or (settings.starts == "auto" and agree < settings.agreement * with_depth)
+        weak = first != "network" or with_depth < settings.min_matches
+        classical = settings.classical_start is True or (settings.classical_start == "auto" and weak)
+        if folds or (classical and settings.classical_start == "auto" and settings.starts != "network"):
+            candidates = _other_starts(obs, template, settings, first, init, matches, folds=folds, classical=classical)
             k, _, short = best_start(obs, template, [v for _, v in candidates], refine_settings=settings.refine,
                                      search=settings.search, matches=matches)
             init = candidates[k][1]
@@ -122,7 +138,10 @@ def estimate_hybrid(obs: Observation, template: Template, settings: HybridSettin
             info.update(start=candidates[k][0], starts_tried=len(candidates),
                         short_scores={candidates[a][0]: b for a, b in short.items()})
             if k:
-                note = f"{note} (start {candidates[k][0]} of {len(candidates)}: only {agree} of {with_depth} texture matches agreed)"
+                why = (f"only {agree} of {with_depth} texture matches agreed" if folds else
+                       f"the network's start was weak ({with_depth} texture matches)" if first == "network" else
+                       "no network made for this template")
+                note = f"{note} (start {candidates[k][0]} of {len(candidates)}: {why})"
     result = refine(obs, template, init, final, matches=matches)
     last = result.history[-1] if result.history else {}
     colour = "" if obs.has_rgb else "; depth only: no colour terms, no texture matches"

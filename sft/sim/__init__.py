@@ -12,7 +12,7 @@ from sft.sim.presets import PRESETS, Preset, get_preset
 from sft.sim.sample import SimResult, simulate_sample
 from sft.sim.scene import ClothScene
 from sft.sim.settings import REFERENCE_SIDE, SimSettings
-from sft.sim.trajectories import Trajectory, bezier, minimum_jerk, random_steps
+from sft.sim.trajectories import Trajectory, arc, bezier, drag, minimum_jerk, random_steps
 
 __all__ = [
     "REFERENCE_SIDE",
@@ -22,6 +22,8 @@ __all__ = [
     "bezier",
     "random_steps",
     "minimum_jerk",
+    "arc",
+    "drag",
     "Preset",
     "PRESETS",
     "get_preset",

@@ -15,7 +15,7 @@ import numpy as np
 from sft.sim.checks import self_intersections
 from sft.sim.presets import Preset, get_preset
 from sft.sim.scene import ClothScene, SimSettings
-from sft.sim.trajectories import Trajectory, bezier, random_steps
+from sft.sim.trajectories import Trajectory, arc, bezier, drag, random_steps
 
 __all__ = ["SimResult", "simulate_sample"]
 
@@ -41,11 +41,17 @@ class SimResult:
         CPU seconds the sample took (``time.process_time``), the check below included.
     preset : str
     intersecting : int
-        Pairs of triangles of the settled cloth that cross each other: 0 unless every attempt
-        crossed itself.
+        Pairs of triangles of the returned cloth that cross each other (0 unless every attempt
+        failed).
     attempts : int
         Draws it took (see ``attempts`` of :func:`simulate_sample`); ``steps`` and ``grasps`` are
         those of the last, ``seconds`` counts them all.
+    mode : str
+        The mode of a preset with modes (``crumple``: 'drag', 'fold' or 'drop'); '' for the others.
+        Such a sample has one entry in ``grasps``: a drag's has ``kind='drag'``, a fold's
+        ``kind='arc'`` and ``grasp`` ('corner' or 'edge'), a drop's ``kind='drop'``, the hanging
+        vertex, ``height`` (of the cloth's lowest point, template units), ``tilt`` and ``yaw``
+        (radians), ``move_steps`` (holding) and ``fall_steps``.
     """
 
     verts: np.ndarray
@@ -56,6 +62,7 @@ class SimResult:
     preset: str = ""
     intersecting: int = 0
     attempts: int = 1
+    mode: str = ""
 
 
 def _check_scene(scene: ClothScene, template, settings: SimSettings | None) -> None:
@@ -163,6 +170,142 @@ def _run(scene: ClothScene, recipe: Preset, rng: np.random.Generator) -> tuple[b
     return settled, grasps
 
 
+#: Shortest step of a dropped cloth's fall (seconds): see :meth:`ClothScene.fall`.
+_FALL_MIN_TIMESTEP = 0.002
+#: Cap on the steps of a fall.
+_FALL_MAX_STEPS = 1000
+
+
+def _corners(ny: int, nx: int) -> np.ndarray:
+    return np.array([0, nx - 1, (ny - 1) * nx, ny * nx - 1])
+
+
+def _pick(rng: np.random.Generator, scene: ClothScene, recipe: Preset) -> int:
+    """A vertex: a boundary one with probability ``recipe.boundary``, else any (the cloth is flat)."""
+    pool = _boundary(*scene.grid_shape) if rng.random() < recipe.boundary else np.arange(scene.num_verts)
+    return int(pool[rng.integers(pool.size)])
+
+
+def _turn(v: np.ndarray, angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle`` about the unit ``axis`` (Rodrigues)."""
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+
+
+def _hanging(flat: np.ndarray, vertex: int, yaw: float, tilt: float, tilt_axis: float) -> np.ndarray:
+    """(V, 3) ``flat`` (a flat cloth, template units) turned rigidly to hang from ``vertex``.
+
+    The planar direction ``u`` from the vertex to the cloth's centre is turned to point down (-z)
+    and the cloth's normal to the horizontal direction at angle ``yaw``; then the whole is tilted by
+    ``tilt`` about the horizontal axis at angle ``tilt_axis``. The vertex stays where it was.
+    """
+    u = flat[:, :2].mean(0) - flat[vertex, :2]
+    norm = np.linalg.norm(u)
+    u = u / norm if norm > 1e-9 else np.array([1.0, 0.0])
+    src = np.stack([[u[0], u[1], 0.0], [-u[1], u[0], 0.0], [0.0, 0.0, 1.0]], axis=1)  # u, z x u, z
+    normal = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    down = np.array([0.0, 0.0, -1.0])
+    dst = np.stack([down, np.cross(normal, down), normal], axis=1)
+    rot = _rotation(np.array([np.cos(tilt_axis), np.sin(tilt_axis), 0.0]), tilt) @ dst @ src.T
+    return flat[vertex] + (flat - flat[vertex]) @ rot.T
+
+
+def _fold_target(rng: np.random.Generator, scene: ClothScene, recipe: Preset, verts: np.ndarray) -> tuple[int, np.ndarray, str]:
+    """``(vertex, target xy, 'corner' | 'edge')`` of a fold of the flat cloth ``verts``."""
+    ny, nx = scene.grid_shape
+    corners = _corners(ny, nx)
+    if rng.random() < recipe.fold_corner or nx < 3 or ny < 3:
+        k = int(rng.integers(4))
+        vertex, across, where = int(corners[k]), verts[corners[3 - k], :2] - verts[corners[k], :2], "corner"
+    else:
+        edge = np.setdiff1d(_boundary(ny, nx), corners)
+        vertex = int(edge[rng.integers(edge.size)])
+        j, i = divmod(vertex, nx)
+        lo, hi = verts[:, :2].min(0), verts[:, :2].max(0)
+        if i == 0 or i == nx - 1:
+            across = np.array([hi[0] - lo[0], 0.0]) * (1.0 if i == 0 else -1.0)
+        else:
+            across = np.array([0.0, hi[1] - lo[1]]) * (1.0 if j == 0 else -1.0)
+        where = "edge"
+    reach = rng.uniform(*recipe.fold_reach)
+    angle = rng.uniform(-recipe.fold_spread, recipe.fold_spread)
+    return vertex, verts[vertex, :2] + reach * _turn(across, angle), where
+
+
+def _move(scene: ClothScene, recipe: Preset, vertex: int, traj: Trajectory) -> int:
+    """Grasp ``vertex``, follow ``traj``, hold, open; the steps it took."""
+    first = scene.mj_steps
+    scene.grasp(vertex)
+    for p in traj.waypoints[1:]:
+        scene.move_grasp(p)
+        scene.step()
+    scene.step(round(recipe.hold / scene.settings.timestep))
+    scene.release()
+    return scene.mj_steps - first
+
+
+def _run_modes(scene: ClothScene, recipe: Preset, rng: np.random.Generator) -> tuple[bool, list, str]:
+    """One attempt of a preset with ``modes``: reset, one drag, fold or drop, settle.
+
+    Returns ``(settled, grasps, mode)``.
+    """
+    s = scene.settings
+    scene.reset(rng)
+    modes = sorted(recipe.modes)
+    mode = modes[int(rng.choice(len(modes), p=[recipe.modes[k] for k in modes]))]
+    verts = scene.vertices()
+    common = {"speed": recipe.speed, "timestep": s.timestep}
+    if mode == "drag":
+        vertex = _pick(rng, scene, recipe)
+        away = verts[vertex, :2] - verts[:, :2].mean(0)
+        traj = drag(
+            rng, verts[vertex], scale=scene.scale, direction=away if np.linalg.norm(away) > 1e-9 else None,
+            spread=recipe.drag_spread, distance=recipe.drag_distance, lift=recipe.drag_lift, bend=recipe.drag_bend,
+            floor=_floor(scene, verts, vertex), **common,
+        )  # fmt: skip
+        info = {"vertex": vertex, **traj.info(), "move_steps": _move(scene, recipe, vertex, traj)}
+    elif mode == "fold":
+        vertex, target, where = _fold_target(rng, scene, recipe, verts)
+        distance = float(np.linalg.norm(target - verts[vertex, :2]))
+        lift = rng.uniform(*recipe.fold_lift) * distance
+        middle = rng.uniform(*recipe.middle)
+        traj = arc(
+            verts[vertex], [target[0], target[1], 0.0], lift=lift, middle=middle, floor=_floor(scene, verts, vertex),
+            speed=recipe.speed * scene.scale, timestep=s.timestep,
+        )  # fmt: skip
+        info = {"vertex": vertex, "grasp": where, **traj.info(), "move_steps": _move(scene, recipe, vertex, traj)}
+    else:
+        vertex = _pick(rng, scene, recipe)
+        height = rng.uniform(*recipe.drop_height) * scene.scale
+        yaw, tilt_axis = rng.uniform(0.0, 2.0 * np.pi, size=2)
+        tilt = rng.uniform(0.0, recipe.drop_tilt)
+        pose = _hanging(verts, vertex, yaw, tilt, tilt_axis)
+        pose[:, :2] += verts[:, :2].mean(0) - pose[:, :2].mean(0)
+        pose[:, 2] += height + s.radius * scene.scale - pose[:, 2].min()
+        scene.place(pose)
+        first = scene.mj_steps
+        scene.grasp(vertex)
+        scene.step(round(recipe.hold / s.timestep))
+        scene.release()
+        n_hold = scene.mj_steps - first
+        n_fall, _ = scene.fall(_FALL_MAX_STEPS, min_timestep=_FALL_MIN_TIMESTEP, drag=recipe.drop_drag)
+        info = {
+            "vertex": vertex, "kind": "drop", "height": float(height), "tilt": float(tilt), "yaw": float(yaw),
+            "move_steps": n_hold, "fall_steps": n_fall,
+        }  # fmt: skip
+    if mode == "drop":
+        # A pile: it can take a while to stop toppling, and it sinks into the table under long steps.
+        n_settle, settled = scene.settle(2 * s.max_settle_steps, max_timestep=s.timestep)
+    else:
+        n_settle, settled = scene.settle()
+    return settled, [{**info, "settle_steps": n_settle}], mode
+
+
 def simulate_sample(
     template,
     rng: np.random.Generator,
@@ -181,9 +324,14 @@ def simulate_sample(
     the cloth settles loosely (``preset.between_speed``), after the last one fully
     (``settings.settle_speed``).
 
+    A preset with ``modes`` (``crumple``) instead draws one mode per sample, a drag, a fold or a
+    drop (see :mod:`sft.sim.presets`), and settles; ``SimResult.mode`` says which.
+
     A settled cloth whose triangles cross each other (self-collision misses some sharp creases and
     fast flaps: about 3% of ``folds`` samples, none of 200 ``paper`` ones) is drawn again, from
-    the same ``rng``, up to ``attempts`` times in all; the result says how many it took.
+    the same ``rng``, up to ``attempts`` times in all; the result says how many it took. A preset
+    with modes also draws again a cloth that has not settled within its step cap, or that is
+    pressed into the table by more than the flex radius (the quality report's bound).
 
     Parameters
     ----------
@@ -191,7 +339,7 @@ def simulate_sample(
         A flat grid template (``grid_shape`` set), e.g. ``sft.Template.grid()``.
     rng : np.random.Generator
         Source of every random draw.
-    preset : {'paper', 'folds'} or Preset
+    preset : {'paper', 'folds', 'crumple'} or Preset
         The grasp recipe (see :mod:`sft.sim.presets`).
     settings : SimSettings, optional
         Simulation settings; default ``SimSettings()`` (or the scene's).
@@ -221,11 +369,19 @@ def simulate_sample(
         scene = ClothScene(template, settings)
     else:
         _check_scene(scene, template, settings)
+    mode = ""
     for attempt in range(1, int(attempts) + 1):
-        settled, grasps = _run(scene, recipe, rng)
+        if recipe.modes is None:
+            settled, grasps = _run(scene, recipe, rng)
+        else:
+            settled, grasps, mode = _run_modes(scene, recipe, rng)
         verts = scene.vertices().astype(np.float32)
         crossing = len(self_intersections(verts, scene.faces))
-        if crossing == 0:
+        # presets with modes also redraw a cloth still moving, or pressed into the table by more than its radius
+        failed = recipe.modes is not None and (
+            not settled or float(verts[:, 2].min()) < -scene.settings.radius * scene.scale
+        )
+        if crossing == 0 and not failed:
             break
     return SimResult(
         verts=verts,
@@ -236,4 +392,5 @@ def simulate_sample(
         preset=recipe.name,
         intersecting=int(crossing),
         attempts=attempt,
+        mode=mode,
     )

@@ -25,6 +25,10 @@ mocap body, which carries the patch along. Pinching a patch rather than a single
 cloth from folding to a point at the gripper, where the triangles around a lone pulled vertex tend
 to cross.
 
+Drops. :meth:`ClothScene.place` starts the cloth from any pose (a cloth held up in the air) and
+:meth:`ClothScene.fall` steps a falling cloth with steps bounded by the motion relative to the
+cloth and to the table, far fewer than the settling steps would take.
+
 The settings (:class:`~sft.sim.settings.SimSettings`, imported here too) live in
 :mod:`sft.sim.settings`, with the reasons for their defaults.
 """
@@ -219,6 +223,26 @@ class ClothScene:
         self.mj_steps = 0
         mujoco.mj_forward(m, d)
 
+    def place(self, verts) -> None:
+        """Put the cloth at ``verts`` (V, 3), template units and order, at rest; the gripper opens
+        (the drag is ``settings.drag`` until the next :meth:`release`).
+
+        A start other than the flat one (a cloth held up in the air for a drop). The vertices are
+        moved as they are: a pose far from an isometry of the rest shape starts strained.
+        """
+        verts = np.asarray(verts, dtype=np.float64)
+        if verts.shape != (self.num_verts, 3) or not np.all(np.isfinite(verts)):
+            raise ValueError(f"verts must be finite with shape ({self.num_verts}, 3), got {verts.shape}")
+        m, d = self.model, self.data
+        d.eq_active[self._eqs] = 0
+        self.grasped = None
+        self._patch = np.zeros(0, dtype=np.int64)
+        self._drag = self.settings.drag
+        d.qpos[self._qadr] = verts / self.scale - self._body_pos
+        d.qvel[:] = 0.0
+        d.mocap_pos[self._mocap] = (0.0, 0.0, -1.0)
+        mujoco.mj_forward(m, d)
+
     def vertices(self) -> np.ndarray:
         """(V, 3) float64 vertex positions, template order and template units."""
         return (self._body_pos + self.data.qpos[self._qadr]) * self.scale
@@ -306,7 +330,82 @@ class ClothScene:
         v = self.data.qvel[self._vadr]
         return np.einsum("ij,ij->i", v, v)
 
-    def settle(self, max_steps: int | None = None, *, speed: float | None = None) -> tuple[int, bool]:
+    def fall(self, max_steps: int, *, min_timestep: float, drag: float | None = None) -> tuple[int, bool]:
+        """Step a cloth falling through the air until it has landed, or a cap.
+
+        Settling steps bound each vertex's motion by ``courant`` radii, which a whole cloth in free
+        fall would spend hundreds of steps on. A falling cloth only needs its parts not to pass
+        through each other or through the table, so here a step is
+
+            dt = clip(min(dt_rel, dt_table), min_timestep, longest)
+            dt_rel = courant * r / max_i |v_i - mean(v)|
+            dt_table = min over descending i of max(courant * r, z_i - r) / -vz_i
+
+        (reference units): no vertex moves more than ``courant`` radii relative to the cloth's mean
+        motion, nor more than ``courant`` radii into the table. ``longest`` is ``settle_timestep``
+        in the air and ``timestep`` once the cloth has touched the table (contacts soften with
+        longer steps, and a landing pile sinks into the table). The fall goes on while the pile it
+        lands in collapses, and ends once the cloth has touched the table and the
+        ``settle_quantile`` of the vertex speeds would move under half of ``courant`` radii in a
+        ``timestep``, for ``settle_window`` steps in a row (from there :meth:`settle` takes over,
+        whose steps are never shorter than ``timestep``).
+
+        Parameters
+        ----------
+        max_steps : int
+            Cap on the steps.
+        min_timestep : float
+            Shortest step, seconds (at most ``settings.timestep``).
+        drag : float, optional
+            Velocity damping rate (1/s) while falling, the still air that a cloth falls through
+            (terminal speed ``gravity / drag``); default the current one (``settle_drag`` once
+            released). The drag afterwards is as before.
+
+        Returns
+        -------
+        steps : int
+            Steps taken.
+        landed : bool
+            False when the cap ran out first.
+        """
+        s = self.settings
+        if not (0.0 < float(min_timestep) <= s.timestep):
+            raise ValueError(f"min_timestep must lie in (0, settings.timestep={s.timestep}], got {min_timestep!r}")
+        if drag is not None and not (np.isfinite(drag) and drag >= 0):
+            raise ValueError(f"drag must be a non-negative number, got {drag!r}")
+        m, d = self.model, self.data
+        reach = s.courant * s.radius
+        slow_sq = (0.5 * reach / s.timestep) ** 2
+        k = min(self.num_verts - 1, max(0, int(np.ceil(s.settle_quantile * self.num_verts)) - 1))
+        touched, calm = False, 0
+        before = self._drag
+        if drag is not None:
+            self._drag = float(drag)
+        try:
+            for n in range(1, int(max_steps) + 1):
+                v = d.qvel[self._vadr]
+                dv = v - v.mean(0)
+                rel = float(np.sqrt(np.einsum("ij,ij->i", dv, dv).max()))
+                dt = reach / max(rel, 1e-12)
+                down = v[:, 2] < 0.0
+                if down.any():
+                    gap = self._body_pos[down, 2] + d.qpos[self._qadr[down, 2]] - s.radius
+                    dt = min(dt, float((np.maximum(reach, gap) / -v[down, 2]).min()))
+                m.opt.timestep = min(s.timestep if touched else s.settle_timestep, max(float(min_timestep), dt))
+                self._step()
+                z = self._body_pos[:, 2] + d.qpos[self._qadr[:, 2]]
+                touched = touched or bool(z.min() < s.radius + reach)
+                calm = calm + 1 if touched and np.partition(self._speed_sq(), k)[k] < slow_sq else 0
+                if calm >= s.settle_window:
+                    return n, True
+            return int(max_steps), False
+        finally:
+            m.opt.timestep = s.timestep
+            self._drag = before
+
+    def settle(
+        self, max_steps: int | None = None, *, speed: float | None = None, max_timestep: float | None = None
+    ) -> tuple[int, bool]:
         """Step until the cloth comes to rest (see ``SimSettings.settle_speed``), or a cap.
 
         Steps adapt to the fastest vertex (see ``SimSettings.settle_timestep``).
@@ -318,6 +417,9 @@ class ClothScene:
         speed : float, optional
             The speed threshold, template units per second (default ``settings.settle_speed``,
             scaled to the template).
+        max_timestep : float, optional
+            Longest step, seconds (default ``settings.settle_timestep``; at least ``timestep``): a
+            tall pile sinks into the table under longer steps.
 
         Returns
         -------
@@ -329,6 +431,9 @@ class ClothScene:
         s = self.settings
         cap = s.max_settle_steps if max_steps is None else int(max_steps)
         limit_sq = (s.settle_speed if speed is None else float(speed) / self.scale) ** 2
+        longest = s.settle_timestep if max_timestep is None else float(max_timestep)
+        if not longest >= s.timestep:
+            raise ValueError(f"max_timestep must be at least settings.timestep={s.timestep}, got {max_timestep!r}")
         k = min(self.num_verts - 1, max(0, int(np.ceil(s.settle_quantile * self.num_verts)) - 1))
         m = self.model
         calm = 0
@@ -336,7 +441,7 @@ class ClothScene:
         try:
             for n in range(1, cap + 1):
                 dt = s.courant * s.radius / max(fastest, 1e-12)
-                m.opt.timestep = min(s.settle_timestep, max(s.timestep, dt))
+                m.opt.timestep = min(longest, max(s.timestep, dt))
                 self._step()
                 sq = self._speed_sq()
                 fastest = float(np.sqrt(sq.max()))

@@ -1,11 +1,17 @@
 """Gripper trajectories: where the grasped vertex goes, one waypoint per simulation step.
 
-Two kinds, both from the report (section 4.1, figure 3):
+Two kinds from the report (section 4.1, figure 3):
 
 - :func:`random_steps`: a few random planar steps of the grasped vertex, each at a random height;
 - :func:`bezier`: a targeted move along a quadratic Bezier curve from the grasped vertex to a target
   at planar distance ``distance``, through a middle high point that lies between them in the plane
   and is lifted by ``lift``.
+
+Two more for the ``crumple`` preset (:mod:`sft.sim.presets`):
+
+- :func:`arc`: the same Bezier move to a given target (a fold lays a corner or an edge over the
+  cloth at a point chosen from the cloth's shape);
+- :func:`drag`: a low pull along the table on a planar curve, lifted by a little.
 
 Ranges are for the report's cloth (shorter side 4) and are multiplied by ``scale`` (pass
 ``template.shorter_side / 4``). Speeds are in the same scaled units per second, so the number of
@@ -26,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Trajectory", "minimum_jerk", "bezier", "random_steps"]
+__all__ = ["Trajectory", "minimum_jerk", "bezier", "random_steps", "arc", "drag"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,12 +43,12 @@ class Trajectory:
     ----------
     waypoints : np.ndarray
         (T, 3) float64 positions; ``waypoints[0]`` is the grasped vertex.
-    kind : {'bezier', 'random'}
+    kind : {'bezier', 'random', 'arc', 'drag'}
     distance : float
         Planar distance from the first to the last waypoint.
     lift : float
-        The drawn lift: the Bezier middle point's height above the higher end point, or the highest
-        random-step knot above the start.
+        The drawn lift: the Bezier middle point's height above the higher end point (``bezier``,
+        ``arc``), the highest random-step knot above the start, or the drag's height above the start.
     params : dict
         The other draws (JSON-serialisable).
     """
@@ -196,6 +202,11 @@ def bezier(
         p2[2] = max(p2[2], _floor_at(floor, p2[:2]))
     w = rng.uniform(w_lo, w_hi)
     h = rng.uniform(h_lo, h_hi) * scale
+    return _bezier_move(p0, p2, w, h, "bezier", speed=speed, timestep=timestep, min_duration=min_duration)
+
+
+def _bezier_move(p0, p2, w: float, h: float, kind: str, *, speed: float, timestep: float, min_duration: float) -> Trajectory:
+    """The Bezier move from ``p0`` to ``p2`` through the middle point at fraction ``w``, lifted by ``h``."""
     mid = p0 + w * (p2 - p0)
     mid[2] = max(p0[2], p2[2]) + h
     c = 2.0 * mid - 0.5 * (p0 + p2)
@@ -208,7 +219,7 @@ def bezier(
     waypoints[0], waypoints[-1] = p0, p2  # exact ends
     return Trajectory(
         waypoints=waypoints,
-        kind="bezier",
+        kind=kind,
         distance=float(np.linalg.norm(p2[:2] - p0[:2])),
         lift=float(h),
         params={"middle": float(w), "target": [float(v) for v in p2], "apex": [float(v) for v in mid]},
@@ -312,4 +323,167 @@ def random_steps(
         distance=float(np.linalg.norm(knots[-1, :2] - p0[:2])),
         lift=float((knots[:, 2] - p0[2]).max()),
         params={"n_steps": n_steps, "knots": knots.tolist()},
+    )
+
+
+def arc(
+    start,
+    target,
+    *,
+    lift: float,
+    middle: float = 0.5,
+    floor: Callable[[np.ndarray], float] | None = None,
+    speed: float = 2.0,
+    timestep: float = 0.016,
+    min_duration: float = 0.5,
+) -> Trajectory:
+    """The Bezier move of :func:`bezier` to a given ``target``: a fold lays the grasped vertex there.
+
+    Nothing is drawn: the middle point lies at fraction ``middle`` of the way from ``start`` to
+    ``target`` in the plane and ``lift`` above the higher end; the target is at the start's height,
+    or at ``floor`` there when that is higher.
+
+    Parameters
+    ----------
+    start, target : array_like
+        (3,) positions of the grasped vertex and of where it is laid (only the target's plane
+        coordinates are used).
+    lift : float
+        Height of the middle point above the higher end (template units).
+    middle : float
+        Fraction of the way, in [0, 1].
+    floor, speed, timestep, min_duration :
+        As in :func:`bezier` (``speed`` in template units per second: no ``scale`` here).
+
+    Returns
+    -------
+    Trajectory
+        ``kind='arc'``; ``params`` holds ``middle``, ``target`` and ``apex``.
+
+    Examples
+    --------
+    >>> traj = arc([0.0, 0.0, 0.03], [2.0, 0.0, 0.0], lift=1.0)
+    >>> traj.waypoints[-1].tolist(), round(float(traj.waypoints[:, 2].max()), 2)
+    ([2.0, 0.0, 0.03], 1.03)
+    """
+    p0 = _check_point(start)
+    p2 = _check_point(target, "target").copy()
+    p2[2] = p0[2]
+    if not (isinstance(lift, (int, float)) and np.isfinite(lift) and lift >= 0):
+        raise ValueError(f"lift must be a non-negative number, got {lift!r}")
+    if not (isinstance(middle, (int, float)) and 0.0 <= middle <= 1.0):
+        raise ValueError(f"middle must lie within [0, 1], got {middle!r}")
+    speed = _check_positive(speed, "speed")
+    timestep = _check_positive(timestep, "timestep")
+    if floor is not None:
+        p2[2] = max(p2[2], _floor_at(floor, p2[:2]))
+    return _bezier_move(p0, p2, float(middle), float(lift), "arc", speed=speed, timestep=timestep, min_duration=min_duration)
+
+
+def drag(
+    rng: np.random.Generator,
+    start,
+    *,
+    scale: float = 1.0,
+    direction=None,
+    spread: float = np.pi,
+    distance: tuple[float, float] = (1.0, 3.0),
+    lift: tuple[float, float] = (0.0, 0.2),
+    bend: tuple[float, float] = (0.0, 0.5),
+    floor: Callable[[np.ndarray], float] | None = None,
+    speed: float = 2.0,
+    timestep: float = 0.016,
+    min_duration: float = 0.5,
+    ramp: float = 0.15,
+) -> Trajectory:
+    """A low pull of the grasped vertex along the table, on a planar curve.
+
+    The heading is ``direction``'s angle turned by an angle drawn in ``[-spread, spread]``
+    (``direction=None``: uniform). The end point ``p2`` lies at planar distance ``d`` (drawn in
+    ``distance * scale``) along the heading; the path in the plane is the quadratic Bezier curve from
+    ``p0`` to ``p2`` whose control point is the midpoint pushed sideways by ``b d`` (``|b|`` drawn in
+    ``bend``, its sign uniform), so the pull turns and the cloth behind it bunches. The gripper rises
+    by ``h`` (drawn in ``lift * scale``) over the first ``ramp`` of the move's time and comes back to
+    the start's height (or ``floor`` at the end, when higher) over the last ``ramp``:
+    ``z(u) = z0 + h s(u / ramp) s((1 - u) / ramp)`` with ``s`` the minimum-jerk profile; the planar
+    motion follows the minimum-jerk profile of the whole move.
+
+    Parameters
+    ----------
+    rng : np.random.Generator
+    start : array_like
+        (3,) position of the grasped vertex.
+    scale : float
+        Multiplies ``distance``, ``lift`` and ``speed``.
+    direction : array_like, optional
+        (2,) planar direction to pull along (e.g. away from the cloth).
+    spread : float
+        Largest turn of the heading from ``direction``, radians in [0, pi].
+    distance, lift, bend : (float, float)
+        Ranges of the planar distance, of the height, and of the sideways push of the control point
+        as a fraction of the distance.
+    floor : callable, optional
+        ``floor(xy) -> z``, the lowest height at which the pull may end.
+    speed, timestep, min_duration :
+        As in :func:`bezier`.
+    ramp : float
+        Fraction of the move's time over which the gripper rises (and, at the end, comes down), in
+        (0, 0.5].
+
+    Returns
+    -------
+    Trajectory
+        ``kind='drag'``; ``lift`` is ``h``; ``params`` holds ``heading`` (radians), ``bend`` (signed
+        ``b``) and ``target``.
+
+    Examples
+    --------
+    >>> traj = drag(np.random.default_rng(0), [0.0, 0.0, 0.03], direction=[1.0, 0.0], spread=0.5)
+    >>> bool(1.0 <= traj.distance <= 3.0), bool(traj.waypoints[:, 2].max() <= 0.03 + traj.lift + 1e-12)
+    (True, True)
+    """
+    _check_rng(rng)
+    p0 = _check_point(start)
+    scale = _check_positive(scale, "scale")
+    d_lo, d_hi = _check_range(distance, "distance")
+    h_lo, h_hi = _check_range(lift, "lift")
+    b_lo, b_hi = _check_range(bend, "bend")
+    if not (0.0 <= spread <= np.pi):
+        raise ValueError(f"spread must lie in [0, pi], got {spread!r}")
+    if not (0.0 < ramp <= 0.5):
+        raise ValueError(f"ramp must lie in (0, 0.5], got {ramp!r}")
+    speed = _check_positive(speed, "speed") * scale
+    timestep = _check_positive(timestep, "timestep")
+    if direction is None:
+        heading = rng.uniform(0.0, 2.0 * np.pi)
+    else:
+        u = np.asarray(direction, dtype=np.float64)
+        if u.shape != (2,) or not np.all(np.isfinite(u)) or not np.any(u):
+            raise ValueError(f"direction must be a finite, non-zero (2,) vector, got {direction!r}")
+        heading = float(np.arctan2(u[1], u[0])) + rng.uniform(-spread, spread)
+    d = rng.uniform(d_lo, d_hi) * scale
+    b = rng.uniform(b_lo, b_hi) * (1.0 if rng.random() < 0.5 else -1.0)
+    h = rng.uniform(h_lo, h_hi) * scale
+
+    along = np.array([np.cos(heading), np.sin(heading)])
+    side = np.array([-along[1], along[0]])
+    a, p2 = p0[:2], p0[:2] + d * along
+    c = 0.5 * (a + p2) + b * d * side
+    z_end = p0[2] if floor is None else max(p0[2], _floor_at(floor, p2))
+
+    fine = _bezier_points(a, c, p2, np.linspace(0.0, 1.0, 65))
+    length = float(np.linalg.norm(np.diff(fine, axis=0), axis=1).sum())
+    n = _num_samples(length, speed=speed, timestep=timestep, min_duration=min_duration)
+    u = np.linspace(0.0, 1.0, n)
+    xy = _bezier_points(a, c, p2, minimum_jerk(u))
+    up, down = minimum_jerk(u / ramp), minimum_jerk((1.0 - u) / ramp)
+    z = p0[2] + (z_end - p0[2]) * (1.0 - down) + h * up * down
+    waypoints = np.concatenate([xy, z[:, None]], axis=1)
+    waypoints[0] = p0
+    return Trajectory(
+        waypoints=waypoints,
+        kind="drag",
+        distance=float(np.linalg.norm(p2 - a)),
+        lift=float(h),
+        params={"heading": float(heading), "bend": float(b), "target": [float(p2[0]), float(p2[1]), float(z_end)]},
     )

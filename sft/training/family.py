@@ -165,7 +165,7 @@ def _collate(batch: list[dict], rng: torch.Generator, p: float) -> dict:
 
 def train_family(data: str | os.PathLike | Sequence[str | os.PathLike], out: str | os.PathLike,
                  config: FamilyTrainConfig | None = None, *, net: FamilyNetConfig | None = None,
-                 progress: bool = True) -> dict:
+                 val_data: str | os.PathLike | None = None, progress: bool = True) -> dict:
     """Train (or resume) the family DeformNet on family splits; returns the history and best error.
 
     Args:
@@ -173,6 +173,9 @@ def train_family(data: str | os.PathLike | Sequence[str | os.PathLike], out: str
         out: output folder; re-running with the same one resumes.
         config: :class:`FamilyTrainConfig`.
         net: the model's :class:`~sft.learned.general.FamilyNetConfig` for a new run.
+        val_data: a family split to validate on (its finished samples); then nothing of ``data``
+            is held out, and a split still being made can grow between resumed runs without its
+            samples moving between training and validation.
 
     Raises:
         InputError: a split that is not a family split, or too few finished samples.
@@ -219,10 +222,20 @@ def train_family(data: str | os.PathLike | Sequence[str | os.PathLike], out: str
             finished = finished[: config.max_samples]
         if len(finished) < 2:
             raise InputError(f"{d}: only {len(finished)} finished samples; at least 2 are needed")
-        n_val = max(1, int(round(config.val_fraction * len(finished))))
+        n_val = 0 if val_data is not None else max(1, int(round(config.val_fraction * len(finished))))
         cache = _cache_inputs(s, finished, net, out / f"inputs-{k}.pt", progress)
-        train_sets.append(_Samples(cache, finished[:-n_val], net.fourier_frequencies))
-        val_sets.append(_Samples(cache, finished[-n_val:], net.fourier_frequencies))
+        train_sets.append(_Samples(cache, finished[: len(finished) - n_val], net.fourier_frequencies))
+        if n_val:
+            val_sets.append(_Samples(cache, finished[-n_val:], net.fourier_frequencies))
+    if val_data is not None:
+        v = load_split(val_data, allow_incomplete=True)
+        if not v.is_family:
+            raise InputError(f"{val_data}: not a family split (make one with `sft generate --family`)")
+        finished = np.flatnonzero(v.field("done") != 0).tolist()
+        if not finished:
+            raise InputError(f"{val_data}: no finished samples to validate on")
+        val_sets.append(_Samples(_cache_inputs(v, finished, net, out / "inputs-val.pt", progress), finished,
+                                 net.fourier_frequencies))
     train_set = torch.utils.data.ConcatDataset(train_sets)
     val_set = torch.utils.data.ConcatDataset(val_sets)
     gen = torch.Generator().manual_seed(config.seed)

@@ -158,6 +158,14 @@ def test_train_resume_and_predict(tmp_path):
     again = train_family(tmp_path / "data" / "train", tmp_path / "run", FamilyTrainConfig(epochs=3, batch_size=2, val_fraction=0.2),
                          progress=False)
     assert [h["epoch"] for h in again["history"]] == [1, 2, 3]
+    separate = train_family(tmp_path / "data" / "train", tmp_path / "run-val", FamilyTrainConfig(epochs=1, batch_size=2),
+                            net=SMALL_NET, val_data=tmp_path / "data" / "train", progress=False)
+    assert separate["history"][0]["val_placement_error"] > 0
+    with pytest.raises(InputError, match="not a family split"):
+        generate_split(tmp_path / "plain", split="val", count=1, image_size=(32, 32), progress=False, workers=1,
+                       template=sft.Template.grid(1.0, 1.0, 4, 4))
+        train_family(tmp_path / "data" / "train", tmp_path / "run-bad", net=SMALL_NET, val_data=tmp_path / "plain" / "val",
+                     progress=False)
     model = load_family_model(tmp_path / "run" / "best.pt")
     assert model.config.family == FAMILY.to_dict()
     t = sft.Template.grid(1.0, 1.6, 6, 9)  # a vertex count the family never had

@@ -61,10 +61,25 @@ def test_hybrid_classical_start(tiny_split, monkeypatch):
         return real(obs, template, settings, **kwargs)
 
     monkeypatch.setattr(pipeline_hybrid, "estimate_arap_icp", spy)
-    plain = hybrid(obs, split.template, "refine.iterations=3", "starts=all")
+    plain = hybrid(obs, split.template, "refine.iterations=3", "starts=all", "classical_start=false")
     assert not seen
     with_arap = hybrid(obs, split.template, "refine.iterations=3", "starts=all", "classical_start=true")
     assert len(seen) == 1 and seen[0] is not None and int(seen[0].has_depth.sum()) == with_arap.info["matches"]
     assert with_arap.info["starts_tried"] == plain.info["starts_tried"] + 1
     network_only = hybrid(obs, split.template, "refine.iterations=3", "starts=network", "classical_start=true")
     assert len(seen) == 1 and "starts_tried" not in network_only.info  # only where the other starts are tried
+
+
+def test_hybrid_weak_start_competes_with_arap_icp(tiny_split):
+    """No network is made for the tiny template: with ``classical_start='auto'`` (the default) the
+    rigid placement and the ``arap-icp`` estimate compete even where no other starts are tried, and
+    the search keeps the better by its short refinement's score."""
+    split = load_split(tiny_split)
+    obs = split.observation(0)
+    auto = hybrid(obs, split.template, "refine.iterations=3", "starts=auto")
+    assert auto.info["starts_tried"] == 2 and len(auto.info["short_scores"]) == 2
+    assert "arap-icp" in auto.info["short_scores"]
+    best = min(auto.info["short_scores"], key=auto.info["short_scores"].get)
+    assert auto.info["start"] == best
+    off = hybrid(obs, split.template, "refine.iterations=3", "starts=auto", "classical_start=false")
+    assert "starts_tried" not in off.info or "arap-icp" not in off.info.get("short_scores", {})

@@ -74,8 +74,8 @@ class TestSimulateSample:
 
     def test_exception(self, tiny_template):
         rng = np.random.default_rng(0)
-        with pytest.raises(ValueError, match="unknown preset 'crumple'; available presets: folds, paper"):
-            simulate_sample(tiny_template, rng, preset="crumple")
+        with pytest.raises(ValueError, match="unknown preset 'crumpled'; available presets: crumple, folds, paper"):
+            simulate_sample(tiny_template, rng, preset="crumpled")
         with pytest.raises(TypeError, match="numpy.random.Generator"):
             simulate_sample(tiny_template, 0)
         t = tiny_template
@@ -130,7 +130,7 @@ class TestSimulateSample:
 
 class TestPresets:
     def test_presets(self):
-        assert set(PRESETS) == {"paper", "folds"}
+        assert set(PRESETS) == {"paper", "folds", "crumple"}
         paper, folds = PRESETS["paper"], PRESETS["folds"]
         assert paper.distance == (1.0, 3.5) and paper.lift == (0.1, 0.3) and paper.grasps == (1, 1)
         assert folds.grasps == (1, 3) and folds.lift[0] > paper.lift[1]
