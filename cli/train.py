@@ -35,13 +35,14 @@ def train_command(data, out, epochs, encoder, modalities, batch_size, lr, loss_p
     """Train DeformNet; re-running the same command resumes from OUT/last.pt.
 
     Splits made with `sft generate --family` train the family model (one network for every grid
-    cloth; `--batch-size`, `--lr`, `--epochs`, `--val`, `--max-samples`, `--seed` and `--threads`
-    apply to it).
+    cloth; `--batch-size`, `--lr`, `--epochs`, `--val`, `--max-samples`, `--seed`, `--threads` and
+    `--init` apply to it); `--init` with a family checkpoint fine-tunes it on any grid cloth's split.
 
     \b
     Examples:
       sft train --data data/train --out runs/small --epochs 10
       sft train --data family/train --val family/val --out runs/family --epochs 15 --batch-size 16
+      sft train --data mytowel/train --init sft/learned/weights/deformnet-family.pt --out runs/mytowel
       sft train --data paper/train --data folds/train --out runs/mixed --init runs/small/best.pt
       torchrun --nproc_per_node 2 -m sft_cli.main train --data data/train --out runs/ddp
     """
@@ -52,13 +53,15 @@ def train_command(data, out, epochs, encoder, modalities, batch_size, lr, loss_p
 
     from sft.data import load_split
 
-    if load_split(data[0], allow_incomplete=True).is_family:
+    from sft.learned.predict import is_family_checkpoint
+
+    if load_split(data[0], allow_incomplete=True).is_family or (init is not None and is_family_checkpoint(Path(init))):
         from sft.training.family import FamilyTrainConfig, train_family
 
         if threads:
             torch.set_num_threads(threads)
         config = FamilyTrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, max_samples=max_samples, seed=seed)
-        result = train_family(list(data), out, config, val_data=val_data)
+        result = train_family(list(data), out, config, val_data=val_data, init=init)
         click.echo(f"best validation symmetric vertex error {result['best_val_error']:.4f} shorter sides; checkpoints in {out}")
         return
     presets = {"default": DEFAULT_DEFORM_WEIGHTS, "paper": PAPER_DEFORM_WEIGHTS, "displacement": DISPLACEMENT_ONLY,

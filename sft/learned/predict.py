@@ -15,7 +15,8 @@ from sft.observation import Observation
 from sft.settings import Settings
 from sft.template import Template
 
-__all__ = ["DEFAULT_CHECKPOINT", "DEFAULT_FAMILY_CHECKPOINT", "DeformNetSettings", "predict", "network_for", "estimate_deformnet"]
+__all__ = ["DEFAULT_CHECKPOINT", "DEFAULT_FAMILY_CHECKPOINT", "DeformNetSettings", "predict", "network_for", "is_family_checkpoint",
+           "estimate_deformnet"]
 
 DEFAULT_CHECKPOINT = Path(__file__).parent / "weights" / "deformnet.pt"
 #: The family model (:mod:`sft.learned.general`): any flat grid cloth the 4 x 6 model was not made for.
@@ -59,7 +60,8 @@ def _family_model_for(template: Template, path: Path):
     return model
 
 
-def _is_family_checkpoint(path: Path) -> bool:
+def is_family_checkpoint(path: Path) -> bool:
+    """Whether ``path`` holds a family DeformNet checkpoint (False for anything unreadable)."""
     from sft.learned.general import FAMILY_FORMAT
 
     try:
@@ -84,7 +86,7 @@ def network_for(template: Template, checkpoint: str | os.PathLike | None = None)
         path = Path(checkpoint)
         if not path.is_file():
             raise InputError(f"no DeformNet weights at {path}; train some with `sft train` and pass checkpoint=PATH")
-        if _is_family_checkpoint(path):
+        if is_family_checkpoint(path):
             _family_model_for(template, path)
             return "family", path
         _model_for(template, path)

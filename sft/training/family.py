@@ -26,7 +26,8 @@ import torch
 from sft.errors import InputError
 from sft.family import ClothFamily, grid_relabellings, grid_rest
 from sft.io import atomic_write_bytes, atomic_write_json
-from sft.learned.general import FamilyDeformNet, FamilyNetConfig, crop_inputs, family_state, global_inputs, vertex_queries
+from sft.learned.general import (FamilyDeformNet, FamilyNetConfig, check_grid_template, crop_inputs, family_state,
+                                 global_inputs, load_family_model, vertex_queries)
 from sft.settings import Settings, check_int, check_positive, check_range
 
 __all__ = ["FamilyTrainConfig", "train_family", "symmetric_displacement_loss"]
@@ -122,16 +123,21 @@ def _cache_inputs(split, indices: list[int], config: FamilyNetConfig, path: Path
                 v[key] = np.asarray(v[key])
     todo = [i for i in indices if i not in done]
     for n, i in enumerate(tqdm(todo, desc="inputs", disable=not progress or not todo, unit="sample")):
-        spec = split.cloth(i)
-        template = spec.template()
+        if split.is_family:  # a new texture per sample: only the grid's relabellings are known
+            spec = split.cloth(i)
+            template = spec.template()
+            rest, perms = grid_rest(spec), grid_relabellings(spec.ny, spec.nx)
+        else:  # one cloth (fine-tuning): the relabellings its texture does not break
+            template = split.template
+            check_grid_template(template)
+            rest, perms = template.verts.numpy().astype(np.float32), template.symmetries().numpy().astype(np.int64)
         obs = split.observation(i)
         placed, rot = placement(obs, template)
-        images, side = crop_inputs(obs, spec.shorter_side, size=config.image_size, margin=config.crop_margin)
+        images, side = crop_inputs(obs, template.shorter_side, size=config.image_size, margin=config.crop_margin)
         done[i] = {
             "images": images.half(), "globals": global_inputs(obs, rot, template, side, True),
             "placed": placed.float(), "rot": rot.float(), "verts": split.verts(i).float(),
-            "rest": grid_rest(spec), "perms": grid_relabellings(spec.ny, spec.nx),
-            "num_verts": spec.num_verts, "shorter_side": spec.shorter_side,
+            "rest": rest, "perms": perms, "num_verts": template.num_verts, "shorter_side": template.shorter_side,
         }
         if (n + 1) % 500 == 0 or n + 1 == len(todo):
             _save_cache(done, path)
@@ -165,17 +171,22 @@ def _collate(batch: list[dict], rng: torch.Generator, p: float) -> dict:
 
 def train_family(data: str | os.PathLike | Sequence[str | os.PathLike], out: str | os.PathLike,
                  config: FamilyTrainConfig | None = None, *, net: FamilyNetConfig | None = None,
-                 val_data: str | os.PathLike | None = None, progress: bool = True) -> dict:
+                 val_data: str | os.PathLike | None = None, init: str | os.PathLike | None = None,
+                 progress: bool = True) -> dict:
     """Train (or resume) the family DeformNet on family splits; returns the history and best error.
 
     Args:
-        data: split folders made with ``sft generate --family`` (samples still being made are left out).
+        data: split folders made with ``sft generate --family`` (samples still being made are left
+            out), or, to fine-tune for one cloth, splits of one grid template (``sft generate
+            --template T.obj``; its loss takes the relabellings its texture does not break).
         out: output folder; re-running with the same one resumes.
         config: :class:`FamilyTrainConfig`.
         net: the model's :class:`~sft.learned.general.FamilyNetConfig` for a new run.
         val_data: a family split to validate on (its finished samples); then nothing of ``data``
             is held out, and a split still being made can grow between resumed runs without its
             samples moving between training and validation.
+        init: a family checkpoint to start from (its model config and weights; a fresh optimizer).
+            Ignored when ``out`` holds a run to resume.
 
     Raises:
         InputError: a split that is not a family split, or too few finished samples.
@@ -193,22 +204,30 @@ def train_family(data: str | os.PathLike | Sequence[str | os.PathLike], out: str
     splits = [load_split(d, allow_incomplete=True) for d in datas]
     for d, s in zip(datas, splits):
         if not s.is_family:
-            raise InputError(f"{d}: not a family split (make one with `sft generate --family`)")
-    families = [ClothFamily.from_dict(s.meta["family"]) for s in splits]
+            check_grid_template(s.template)
+    families = [ClothFamily.from_dict(s.meta["family"]) for s in splits if s.is_family]
     torch.manual_seed(config.seed)
     last = out / "last.pt"
     state = torch.load(last, map_location="cpu", weights_only=True) if last.exists() else None
     if state is not None:
         net = FamilyNetConfig(**state["config"])
+    elif init is not None:
+        start = load_family_model(init)
+        net = start.config
+        net.extra = {**net.extra, "init": str(init)}
     elif net is None:
         net = FamilyNetConfig()
     if not net.family:
+        if not families:
+            raise InputError("a new family model needs a family split (`sft generate --family`), or --init a family checkpoint")
         net.family = families[0].to_dict()
     net.extra = {**net.extra, "data": [str(d) for d in datas]}
     model = FamilyDeformNet(net)
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda e: 0.5 * (1 + math.cos(math.pi * min(e, config.epochs) / config.epochs)))
     history: list[dict] = []
+    if state is None and init is not None:
+        model.load_state_dict(start.state_dict())
     if state is not None:
         model.load_state_dict(state["state_dict"])
         opt.load_state_dict(state["optimizer"])
@@ -230,7 +249,7 @@ def train_family(data: str | os.PathLike | Sequence[str | os.PathLike], out: str
     if val_data is not None:
         v = load_split(val_data, allow_incomplete=True)
         if not v.is_family:
-            raise InputError(f"{val_data}: not a family split (make one with `sft generate --family`)")
+            check_grid_template(v.template)
         finished = np.flatnonzero(v.field("done") != 0).tolist()
         if not finished:
             raise InputError(f"{val_data}: no finished samples to validate on")

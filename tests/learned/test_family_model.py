@@ -161,12 +161,44 @@ def test_train_resume_and_predict(tmp_path):
     separate = train_family(tmp_path / "data" / "train", tmp_path / "run-val", FamilyTrainConfig(epochs=1, batch_size=2),
                             net=SMALL_NET, val_data=tmp_path / "data" / "train", progress=False)
     assert separate["history"][0]["val_placement_error"] > 0
-    with pytest.raises(InputError, match="not a family split"):
-        generate_split(tmp_path / "plain", split="val", count=1, image_size=(32, 32), progress=False, workers=1,
-                       template=sft.Template.grid(1.0, 1.0, 4, 4))
-        train_family(tmp_path / "data" / "train", tmp_path / "run-bad", net=SMALL_NET, val_data=tmp_path / "plain" / "val",
-                     progress=False)
+    # fine-tuning for one cloth: a split of one template, from the family checkpoint
+    generate_split(tmp_path / "one", split="train", count=4, image_size=(32, 32), progress=False, workers=1,
+                   template=sft.Template.grid(1.0, 1.2, 5, 6), seed=1)
+    with pytest.raises(InputError, match="needs a family split"):
+        train_family(tmp_path / "one" / "train", tmp_path / "run-bad", progress=False)
+    tuned = train_family(tmp_path / "one" / "train", tmp_path / "run-tune", FamilyTrainConfig(epochs=1, batch_size=2),
+                         init=tmp_path / "run" / "best.pt", progress=False)
+    assert np.isfinite(tuned["best_val_error"])
+    assert load_family_model(tmp_path / "run-tune" / "last.pt").config.extra["init"].endswith("best.pt")
     model = load_family_model(tmp_path / "run" / "best.pt")
     assert model.config.family == FAMILY.to_dict()
     t = sft.Template.grid(1.0, 1.6, 6, 9)  # a vertex count the family never had
     assert predict_family(model, _observation(t), t).shape == (54, 3)
+
+
+class TestNetworkChoice:
+    def test_each_template_gets_its_network(self, tmp_path, monkeypatch):
+        import sft.learned.predict as predict_module
+
+        model = FamilyDeformNet(FamilyNetConfig(image_size=32, feature_dim=16, hidden_dim=16, decoder_layers=3,
+                                                fourier_frequencies=2, family=FAMILY.to_dict()))
+        torch.save(family_state(model), tmp_path / "family.pt")
+        assert predict_module.is_family_checkpoint(tmp_path / "family.pt")
+        assert not predict_module.is_family_checkpoint(predict_module.DEFAULT_CHECKPOINT)
+        monkeypatch.setattr(predict_module, "DEFAULT_FAMILY_CHECKPOINT", tmp_path / "family.pt")
+        assert predict_module.network_for(sft.Template.grid())[0] == "template"
+        square = sft.Template.grid(0.3, 0.3, 7, 7, texture="plain")
+        assert predict_module.network_for(square) == ("family", tmp_path / "family.pt")
+        result = predict_module.estimate_deformnet(_observation(square), square)
+        assert result.success and result.info["network"] == "family" and result.vertices.shape == (49, 3)
+        # another family: the message says what differs, for each network tried
+        long = sft.Template.grid(1.0, 5.0, 3, 11)
+        with pytest.raises(InputError, match="made for another template.*another family of cloths"):
+            predict_module.network_for(long)
+        failed = predict_module.estimate_deformnet(_observation(long), long)
+        assert not failed.success and "another family" in failed.message
+        # a checkpoint given explicitly decides by its format
+        assert predict_module.network_for(square, tmp_path / "family.pt")[0] == "family"
+        monkeypatch.setattr(predict_module, "DEFAULT_FAMILY_CHECKPOINT", tmp_path / "none.pt")
+        with pytest.raises(InputError, match="no family model"):
+            predict_module.network_for(square)
