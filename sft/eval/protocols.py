@@ -57,7 +57,7 @@ PROTOCOLS = {
         Protocol("folds", "harder states: larger lifts and multi-grasp sequences with flips and overlapping layers", 1000, preset="folds"),
         Protocol("plain", "the paper setting with a plain (textureless) cloth: where texture matching fails", 1000, texture="plain"),
         Protocol("square", "a user's plain 0.3 x 0.3 towel (21 x 21 vertices), crumpled, seen from above in depth only", 1000,
-                 preset="crumple", cloth={"width": 0.3, "height": 0.3, "nx": 21, "ny": 21, "texture": "plain"},
+                 preset="crumple", texture="plain", cloth={"width": 0.3, "height": 0.3, "nx": 21, "ny": 21, "texture": "plain"},
                  cameras="top-down", depth_only=True),
         Protocol("crumple", "the 4 x 6 textured cloth dragged, folded by a corner or an edge, or dropped", 1000, preset="crumple"),
         Protocol("crumple-plain", "the crumple states of the plain 4 x 6 cloth", 1000, preset="crumple", texture="plain"),
@@ -88,7 +88,8 @@ def protocol_data(protocol: Protocol, root: str | os.PathLike | None = None, *, 
 
     root = Path(root or os.environ.get("SFT_DATA") or Path.home() / ".cache" / "sft") / f"bench-{protocol.name}"
     template = None if protocol.cloth is None else ClothSpec.from_dict(protocol.cloth).template()
-    generate_split(root, split=protocol.split, count=protocol.count, preset=protocol.preset, texture=protocol.texture,
+    texture = protocol.texture if protocol.cloth is None else ClothSpec.from_dict(protocol.cloth).texture
+    generate_split(root, split=protocol.split, count=protocol.count, preset=protocol.preset, texture=texture,
                    seed=protocol.seed, image_size=(protocol.image_size, protocol.image_size), workers=workers,
                    progress=progress, limit=limit, template=template, family=protocol.family,
                    camera_sampling=CAMERA_SAMPLINGS[protocol.cameras])

@@ -87,4 +87,4 @@ def test_cli(tiny_data, tmp_path):
     res = CliRunner().invoke(cli, ["bench", "--data", str(tiny_data.parent), "--methods", "nope", "--out", str(tmp_path / "d")])
     assert res.exit_code == 2 and "available:" in res.output
     res = CliRunner().invoke(cli, ["bench", "--protocol", "nope", "--out", str(tmp_path / "e")])
-    assert res.exit_code == 2 and "unknown protocol 'nope'; available: paper, folds, plain" in res.output
+    assert res.exit_code == 2 and "unknown protocol 'nope'; available: paper, folds, plain, square, crumple, crumple-plain, aspect" in res.output
