@@ -24,7 +24,7 @@ import torch
 from sft.errors import InputError
 from sft.texture import make_texture, sample_texture
 
-__all__ = ["Template"]
+__all__ = ["Template", "check_symmetries"]
 
 _MESH_SUFFIXES = (".obj", ".ply")
 
@@ -557,3 +557,15 @@ def _infer_grid(verts: torch.Tensor, uvs: torch.Tensor) -> tuple[int, int] | Non
     expected = torch.stack(torch.meshgrid(v, u, indexing="ij")[::-1], -1).reshape(-1, 2)
     found = torch.round(uvs.double() * 1e5)
     return (ny, nx) if torch.equal(found, expected) else None
+
+
+def check_symmetries(symmetries, num_verts: int) -> None:
+    """Raise :class:`InputError` unless ``symmetries`` is an (S, V) int64 tensor of vertex indices
+    with S >= 1 and V = ``num_verts`` (as :meth:`Template.symmetries` gives)."""
+    v = num_verts
+    if (not isinstance(symmetries, torch.Tensor) or symmetries.ndim != 2 or symmetries.shape[0] < 1
+            or symmetries.shape[1] != v or symmetries.dtype != torch.int64):
+        got = (tuple(symmetries.shape), symmetries.dtype) if isinstance(symmetries, torch.Tensor) else type(symmetries).__name__
+        raise InputError(f"symmetries must be an (S, {v}) int64 tensor with S >= 1, got {got}")
+    if int(symmetries.min()) < 0 or int(symmetries.max()) >= v:
+        raise InputError(f"symmetries must index vertices in [0, {v}), got values in [{int(symmetries.min())}, {int(symmetries.max())}]")

@@ -24,7 +24,7 @@ from sft.geometry import edge_stretch as geometry_edge_stretch
 from sft.geometry.surface import sample_surface, visible_vertices
 from sft.errors import InputError
 from sft.observation import Observation
-from sft.template import Template
+from sft.template import Template, check_symmetries
 
 __all__ = [
     "vertex_errors", "symmetric_vertex_errors", "surface_chamfer", "hausdorff_distance",
@@ -56,13 +56,7 @@ def symmetric_vertex_errors(
     """
     if estimate.ndim != 2 or estimate.shape[-1] != 3 or estimate.shape != truth.shape:
         raise InputError(f"estimate and truth must share a shape (V, 3), got {tuple(estimate.shape)} and {tuple(truth.shape)}")
-    v = estimate.shape[0]
-    if (not isinstance(symmetries, torch.Tensor) or symmetries.ndim != 2 or symmetries.shape[0] < 1
-            or symmetries.shape[1] != v or symmetries.dtype != torch.int64):
-        got = (tuple(symmetries.shape), symmetries.dtype) if isinstance(symmetries, torch.Tensor) else type(symmetries).__name__
-        raise InputError(f"symmetries must be an (S, {v}) int64 tensor with S >= 1, got {got}")
-    if int(symmetries.min()) < 0 or int(symmetries.max()) >= v:
-        raise InputError(f"symmetries must index vertices in [0, {v}), got values in [{int(symmetries.min())}, {int(symmetries.max())}]")
+    check_symmetries(symmetries, estimate.shape[0])
     errors = (estimate[None] - truth[symmetries.to(truth.device)]).norm(dim=-1)  # (S, V)
     best = int(errors.mean(1).argmin())
     return errors[best], best

@@ -18,7 +18,8 @@ from sft.io import atomic_write_bytes
 from sft.learned.model import DeformNet, DeformNetConfig
 from sft.template import Template
 
-__all__ = ["FORMAT", "VERSION", "template_signature", "save_checkpoint", "load_checkpoint", "load_model", "export_weights"]
+__all__ = ["FORMAT", "VERSION", "template_signature", "save_checkpoint", "read_checkpoint_file", "load_checkpoint", "load_model",
+           "export_weights"]
 
 FORMAT = "sft-deformnet"
 VERSION = 1
@@ -46,15 +47,25 @@ def save_checkpoint(path: str | os.PathLike, model: DeformNet, template: Templat
     return atomic_write_bytes(Path(path), buf.getvalue())
 
 
-def load_checkpoint(path: str | os.PathLike) -> dict:
-    """The checkpoint's contents, checked for format and version."""
+def read_checkpoint_file(path: str | os.PathLike):
+    """What a checkpoint file holds (``torch.load`` with ``weights_only=True``, on the CPU).
+
+    Raises:
+        InputError: no such file, or not a readable torch file (truncated, corrupted).
+    """
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such checkpoint file")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # truncated, corrupted or not a torch file
         raise InputError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    """The checkpoint's contents, checked for format and version."""
+    path = Path(path)
+    state = read_checkpoint_file(path)
     # `type(...) is` first: comparing a tensor stored there with `!=` gives a tensor, not a bool.
     if not isinstance(state, dict) or type(state.get("format")) is not str or state["format"] != FORMAT:
         raise InputError(f"{path}: not an sft DeformNet checkpoint (format {state.get('format') if isinstance(state, dict) else type(state).__name__!r})")

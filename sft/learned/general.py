@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from sft.errors import InputError
+from sft.learned.model import _small_cnn
 from sft.observation import Observation
 from sft.template import Template
 
@@ -165,15 +166,6 @@ def global_inputs(obs: Observation, rotation: torch.Tensor, template: Template, 
     return torch.cat([r, torch.tensor([width, math.log(aspect), 1.0 if has_rgb else 0.0])])
 
 
-def _small_cnn(in_ch: int, out_dim: int) -> nn.Module:
-    chans = [in_ch, 32, 64, 96, 128, 192, 256]
-    layers: list[nn.Module] = []
-    for a, b in zip(chans[:-1], chans[1:]):
-        layers += [nn.Conv2d(a, b, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(b), nn.ReLU(inplace=True)]
-    layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(chans[-1], out_dim)]
-    return nn.Sequential(*layers)
-
-
 class FamilyDeformNet(nn.Module):
     """(crop images, global inputs, vertex queries) -> per-vertex displacements in shorter sides.
 
@@ -273,13 +265,10 @@ def load_family_model(path, template: Template | None = None) -> FamilyDeformNet
     """
     from pathlib import Path
 
+    from sft.learned.checkpoint import read_checkpoint_file
+
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such checkpoint file")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # truncated, corrupted or not a torch file
-        raise InputError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
+    state = read_checkpoint_file(path)
     if not isinstance(state, dict) or type(state.get("format")) is not str or state["format"] != FAMILY_FORMAT:
         found = state.get("format") if isinstance(state, dict) else type(state).__name__
         raise InputError(f"{path}: not a family DeformNet checkpoint (format {found!r}, expected {FAMILY_FORMAT!r})")

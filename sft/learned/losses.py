@@ -23,9 +23,9 @@ from dataclasses import dataclass
 
 import torch
 
-from sft.errors import InputError
 from sft.geometry import face_normals, metric_tensor, rq_curvature
 from sft.settings import Settings
+from sft.template import check_symmetries
 
 __all__ = ["DeformLossWeights", "PAPER_DEFORM_WEIGHTS", "DEFAULT_DEFORM_WEIGHTS", "DISPLACEMENT_ONLY", "ISOMETRY_1", "deformnet_losses",
            "symmetric_truth", "symmetric_vertex_loss"]
@@ -68,12 +68,7 @@ def symmetric_truth(pred: torch.Tensor, truth: torch.Tensor, symmetries: torch.T
     """
     _check_pair(pred, truth)
     v = pred.shape[1]
-    if (not isinstance(symmetries, torch.Tensor) or symmetries.ndim != 2 or symmetries.shape[0] < 1
-            or symmetries.shape[1] != v or symmetries.dtype != torch.int64):
-        got = (tuple(symmetries.shape), symmetries.dtype) if isinstance(symmetries, torch.Tensor) else type(symmetries).__name__
-        raise InputError(f"symmetries must be an (S, {v}) int64 tensor with S >= 1, got {got}")
-    if int(symmetries.min()) < 0 or int(symmetries.max()) >= v:
-        raise InputError(f"symmetries must index vertices in [0, {v}), got values in [{int(symmetries.min())}, {int(symmetries.max())}]")
+    check_symmetries(symmetries, v)
     symmetries = symmetries.to(truth.device)
     with torch.no_grad():
         candidates = truth[:, symmetries]  # (B, S, V, 3)
