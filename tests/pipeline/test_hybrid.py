@@ -14,10 +14,18 @@ def hybrid(obs, template, *assignments):
     return sft.fit(obs, template, method="hybrid", settings=settings)
 
 
-def test_hybrid_falls_back_without_a_network_for_the_template(tiny_split):
+def test_hybrid_network_per_template(tiny_split):
+    """The tiny grid gets the shipped family network; a template that is not a grid gets none and
+    starts from the rigid placement, saying why for each network."""
     split = load_split(tiny_split)
-    result = hybrid(split.observation(0), split.template, "refine.iterations=10")  # shipped weights: 4 x 6 only
+    obs = split.observation(0)
+    family = hybrid(obs, split.template, "refine.iterations=10")
+    assert family and "the family DeformNet" in family.message
+    t = split.template
+    mesh = sft.Template(t.verts, t.faces, t.uvs, t.texture, grid_shape=None, name="mesh")
+    result = hybrid(obs, mesh, "refine.iterations=10")
     assert result and "DeformNet unavailable" in result.message and "another template" in result.message
+    assert "not a regular grid" in result.message
 
 
 def test_hybrid_start_options(tiny_split):
@@ -25,10 +33,10 @@ def test_hybrid_start_options(tiny_split):
     obs = split.observation(0)
     every = hybrid(obs, split.template, "refine.iterations=5", "starts=all")
     assert every and every.info["starts_tried"] >= 4  # the fallback start, 3 relabelings, flat bases
-    # No network for this template: the default start is the rigid fallback's, and it is always refined.
-    assert every.info["start"] in every.info["short_scores"] and "rigid-icp" in every.info["short_scores"]
+    # The family network's start is among the starts, and it is always refined.
+    assert every.info["start"] in every.info["short_scores"] and "family-network" in every.info["short_scores"]
     only = hybrid(obs, split.template, "refine.iterations=5", "starts=network")
-    assert only and only.info["start"] == "rigid-icp" and "starts_tried" not in only.info
+    assert only and only.info["start"] == "family-network" and "starts_tried" not in only.info
     bare = hybrid(obs, split.template, "refine.iterations=5", "landmarks=false")
     assert bare and "matches" not in bare.info
     with pytest.raises(sft.InputError, match="starts must be one of"):
@@ -71,11 +79,11 @@ def test_hybrid_classical_start(tiny_split, monkeypatch):
 
 
 def test_hybrid_weak_start_competes_with_arap_icp(tiny_split):
-    """No network is made for the tiny template: with ``classical_start='auto'`` (the default) the
-    rigid placement and the ``arap-icp`` estimate compete even where no other starts are tried, and
-    the search keeps the better by its short refinement's score."""
+    """No network is made for the tiny template (the family one serves it): with
+    ``classical_start='auto'`` (the default) its start and the ``arap-icp`` estimate compete even
+    where no other starts are tried, and the search keeps the better by its short refinement's score."""
     split = load_split(tiny_split)
-    obs = split.observation(0)
+    obs = split.observation(0).without_rgb()  # no texture matches: no fold starts either
     auto = hybrid(obs, split.template, "refine.iterations=3", "starts=auto")
     assert auto.info["starts_tried"] == 2 and len(auto.info["short_scores"]) == 2
     assert "arap-icp" in auto.info["short_scores"]
