@@ -19,7 +19,7 @@ from sft.learned.model import DeformNet, DeformNetConfig
 from sft.template import Template
 
 __all__ = ["FORMAT", "VERSION", "template_signature", "save_checkpoint", "read_checkpoint_file", "load_checkpoint", "load_model",
-           "export_weights"]
+           "export_weights", "write_half_weights"]
 
 FORMAT = "sft-deformnet"
 VERSION = 1
@@ -124,10 +124,15 @@ def _config(path: Path, state: dict) -> DeformNetConfig:
 
 def export_weights(src: str | os.PathLike, dst: str | os.PathLike, **extra) -> Path:
     """Write ``src``'s weights, config and template signature (no optimizer state) in float16 to ``dst``."""
+    return write_half_weights(load_checkpoint(src), ("format", "version", "config", "template"), dst, **extra)
+
+
+def write_half_weights(state: dict, keys, dst: str | os.PathLike, **extra) -> Path:
+    """Write ``state``'s ``keys``, its weights in float16, its history and ``extra`` to ``dst``
+    atomically (what a shipped checkpoint holds: no optimizer state)."""
     import io
 
-    state = load_checkpoint(src)
-    out = {k: state[k] for k in ("format", "version", "config", "template")}
+    out = {k: state[k] for k in keys}
     out["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in state["state_dict"].items()}
     out["history"] = state.get("history", [])
     out.update(extra)

@@ -29,7 +29,7 @@ import torch
 from torch import nn
 
 from sft.errors import InputError
-from sft.learned.model import _small_cnn
+from sft.learned.model import _mlp_body, _small_cnn, pixel_coords
 from sft.observation import Observation
 from sft.template import Template
 
@@ -181,21 +181,14 @@ class FamilyDeformNet(nn.Module):
         query_dim = 3 + 4 * c.fourier_frequencies
         self.first_global = nn.Linear(c.feature_dim + GLOBAL_DIM, c.hidden_dim)
         self.first_local = nn.Linear(query_dim, c.hidden_dim, bias=False)
-        body: list[nn.Module] = []
-        for _ in range(c.decoder_layers - 2):
-            body += [nn.Linear(c.hidden_dim, c.hidden_dim), nn.ReLU(inplace=True)]
-        self.body = nn.Sequential(*body)
+        self.body = _mlp_body(c.hidden_dim, c.decoder_layers - 2)
         self.head = nn.Linear(c.hidden_dim, 3)
         nn.init.zeros_(self.head.weight)  # start at the flat placement
         nn.init.zeros_(self.head.bias)
 
     def forward(self, images: torch.Tensor, globals_: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
         """images: (B, 8, S, S); globals_: (B, 12); queries: (B, V, Q). Returns (B, V, 3)."""
-        b, _, h, w = images.shape
-        ys = torch.linspace(-1.0, 1.0, h, dtype=images.dtype, device=images.device)
-        xs = torch.linspace(-1.0, 1.0, w, dtype=images.dtype, device=images.device)
-        coords = torch.stack(torch.meshgrid(ys, xs, indexing="ij"))[None].expand(b, -1, -1, -1)
-        g = torch.cat([self.encoder(torch.cat([images, coords], 1)), globals_], 1)
+        g = torch.cat([self.encoder(torch.cat([images, pixel_coords(images)], 1)), globals_], 1)
         hid = self.first_global(g)[:, None, :] + self.first_local(queries)
         return self.head(self.body(torch.relu(hid)))
 
@@ -215,20 +208,15 @@ def family_covers(family: dict, template: Template) -> str | None:
     return None
 
 
-def placement_frame(obs: Observation, template: Template) -> tuple[torch.Tensor, torch.Tensor]:
-    """(V, 3) flat placement and its (3, 3) rotation (:func:`sft.learned.placement.placement`)."""
-    from sft.learned.placement import placement
-
-    return placement(obs, template)
-
-
 def prepare(obs: Observation, template: Template, config: FamilyNetConfig, placed_rot=None
             ) -> dict[str, torch.Tensor]:
     """Every input of one observation: ``images`` (8, S, S), ``globals`` (12,), ``queries`` (V, Q),
     ``placed`` (V, 3), ``rot`` (3, 3)."""
     check_grid_template(template)
     has_rgb = bool(getattr(obs, "has_rgb", True))
-    placed, rot = placement_frame(obs, template) if placed_rot is None else placed_rot
+    from sft.learned.placement import placement
+
+    placed, rot = placement(obs, template) if placed_rot is None else placed_rot
     images, side = crop_inputs(obs, template.shorter_side, size=int(config.image_size), margin=config.crop_margin,
                                has_rgb=has_rgb)
     return {"images": images, "globals": global_inputs(obs, rot, template, side, has_rgb),
@@ -289,16 +277,6 @@ def load_family_model(path, template: Template | None = None) -> FamilyDeformNet
 
 def export_family_weights(src, dst, **extra):
     """Write ``src``'s config and weights (no optimizer state) in float16 to ``dst`` atomically."""
-    import io
-    from pathlib import Path
+    from sft.learned.checkpoint import read_checkpoint_file, write_half_weights
 
-    from sft.io import atomic_write_bytes
-
-    state = torch.load(src, map_location="cpu", weights_only=True)
-    out = {k: state[k] for k in ("format", "version", "config")}
-    out["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in state["state_dict"].items()}
-    out["history"] = state.get("history", [])
-    out.update(extra)
-    buf = io.BytesIO()
-    torch.save(out, buf)
-    return atomic_write_bytes(Path(dst), buf.getvalue())
+    return write_half_weights(read_checkpoint_file(src), ("format", "version", "config"), dst, **extra)

@@ -83,6 +83,23 @@ def fourier_features(uv: torch.Tensor, frequencies: int) -> torch.Tensor:
     return torch.cat([uv, torch.sin(x).flatten(-2), torch.cos(x).flatten(-2)], dim=-1)
 
 
+def pixel_coords(like: torch.Tensor) -> torch.Tensor:
+    """(B, 2, H, W) pixel coordinates in [-1, 1] (y, then x) for a (B, C, H, W) batch ``like``, in
+    its dtype and device: the CoordConv channels the encoders see."""
+    b, _, h, w = like.shape
+    ys = torch.linspace(-1.0, 1.0, h, dtype=like.dtype, device=like.device)
+    xs = torch.linspace(-1.0, 1.0, w, dtype=like.dtype, device=like.device)
+    return torch.stack(torch.meshgrid(ys, xs, indexing="ij"))[None].expand(b, -1, -1, -1)
+
+
+def _mlp_body(width: int, layers: int) -> nn.Sequential:
+    """``layers`` hidden ``Linear(width, width)`` + ReLU pairs (the decoder between its first layer and head)."""
+    body: list[nn.Module] = []
+    for _ in range(layers):
+        body += [nn.Linear(width, width), nn.ReLU(inplace=True)]
+    return nn.Sequential(*body)
+
+
 def _small_cnn(in_ch: int, out_dim: int) -> nn.Module:
     chans = [in_ch, 32, 64, 96, 128, 192, 256]
     layers: list[nn.Module] = []
@@ -145,10 +162,7 @@ class DeformNet(nn.Module):
         local_dim = self.uv_features.shape[1]
         self.first_global = nn.Linear(global_dim, c.hidden_dim)
         self.first_local = nn.Linear(local_dim, c.hidden_dim, bias=False)
-        body: list[nn.Module] = []
-        for _ in range(c.decoder_layers - 2):
-            body += [nn.Linear(c.hidden_dim, c.hidden_dim), nn.ReLU(inplace=True)]
-        self.body = nn.Sequential(*body)
+        self.body = _mlp_body(c.hidden_dim, c.decoder_layers - 2)
         self.head = nn.Linear(c.hidden_dim, 3)
         nn.init.zeros_(self.head.weight)  # start at the rest template
         nn.init.zeros_(self.head.bias)
@@ -171,10 +185,7 @@ class DeformNet(nn.Module):
         x = self.inputs(rgb, depth, normals)
         # Global pooling forgets where things are; the cloth's position in the image is what places
         # it in the world, so every encoder also sees the pixel coordinates (CoordConv).
-        b, _, h, w = rgb.shape
-        ys = torch.linspace(-1.0, 1.0, h, dtype=rgb.dtype, device=rgb.device)
-        xs = torch.linspace(-1.0, 1.0, w, dtype=rgb.dtype, device=rgb.device)
-        coords = torch.stack(torch.meshgrid(ys, xs, indexing="ij"))[None].expand(b, -1, -1, -1)
+        coords = pixel_coords(rgb)
         if "stacked" in self.encoders:
             feats = [self.encoders["stacked"](torch.cat([x[m] for m in self.config.modalities] + [coords], 1))]
         else:

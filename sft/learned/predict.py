@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,8 +24,11 @@ DEFAULT_CHECKPOINT = Path(__file__).parent / "weights" / "deformnet.pt"
 DEFAULT_FAMILY_CHECKPOINT = Path(__file__).parent / "weights" / "deformnet-family.pt"
 
 
-# Loaded models, newest last, keyed by checkpoint file (path and mtime) and template signature.
+# Loaded models, newest last, keyed by checkpoint file (path and mtime) and template signature; and
+# the refusals of the same keys (a checkpoint made for another template), so that a template the
+# 4 x 6 model refuses does not read its file again on every prediction.
 _MODELS: dict[tuple, torch.nn.Module] = {}
+_REFUSED: dict[tuple, InputError] = {}
 _MAX_MODELS = 4
 
 
@@ -35,10 +39,19 @@ def _model_for(template: Template, checkpoint: str | os.PathLike | None):
     if not path.is_file():
         raise InputError(f"no DeformNet weights at {path}; train some with `sft train` and pass checkpoint=PATH")
     key = (str(path), path.stat().st_mtime, tuple(sorted((k, str(v)) for k, v in template_signature(template).items())))
+    if key in _REFUSED:
+        raise _REFUSED[key]
     if key not in _MODELS:
+        try:
+            model = load_model(path, template)
+        except InputError as exc:
+            if len(_REFUSED) >= 16:
+                _REFUSED.pop(next(iter(_REFUSED)))
+            _REFUSED[key] = exc
+            raise
         if len(_MODELS) >= _MAX_MODELS:
             _MODELS.pop(next(iter(_MODELS)))
-        _MODELS[key] = load_model(path, template)
+        _MODELS[key] = model
     return _MODELS[key]
 
 
@@ -62,6 +75,12 @@ def _family_model_for(template: Template, path: Path):
 
 def is_family_checkpoint(path: Path) -> bool:
     """Whether ``path`` holds a family DeformNet checkpoint (False for anything unreadable)."""
+    path = Path(path)
+    return path.is_file() and _is_family_file(str(path), path.stat().st_mtime)
+
+
+@functools.lru_cache(maxsize=16)
+def _is_family_file(path: str, mtime: float) -> bool:
     from sft.learned.general import FAMILY_FORMAT
 
     try:
@@ -118,7 +137,11 @@ def predict(obs: Observation, template: Template, *, checkpoint: str | os.PathLi
     render agrees best with the observed silhouette and depth is kept
     (:func:`sft.classical.rigid.render_score`). CHANGELOG.md has the measured effect of both.
     """
-    kind, path = network_for(template, checkpoint)
+    return _predict_with(obs, template, *network_for(template, checkpoint))
+
+
+def _predict_with(obs: Observation, template: Template, kind: str, path: Path) -> torch.Tensor:
+    """:func:`predict` with the network :func:`network_for` chose."""
     if kind == "family":
         from sft.learned.general import predict_family
 
@@ -161,8 +184,8 @@ def estimate_deformnet(obs: Observation, template: Template, settings: DeformNet
     that says why."""
     checkpoint = None if settings is None else settings.checkpoint
     try:
-        kind, _ = network_for(template, checkpoint)
-        verts = predict(obs, template, checkpoint=checkpoint)
+        kind, path = network_for(template, checkpoint)
+        verts = _predict_with(obs, template, kind, path)
     except ValueError as exc:  # no weights, another template, another image size
         return FitResult(vertices=template.verts.clone(), method="deformnet", success=False, message=str(exc))
     note = "" if obs.has_rgb else " (depth only: a grey cloth as its colour input, the placement's half turn chosen by depth)"

@@ -113,11 +113,7 @@ def sample_camera(
     direction = np.array([math.sin(azim) * math.cos(elev), -math.cos(azim) * math.cos(elev), math.sin(elev)])
     eye = target + sampling.distance * scale * direction + rng.normal(0.0, sampling.eye_jitter * scale, 3)
     camera = Camera.look_at(eye=eye.tolist(), target=target.tolist(), width=width, height=height, fov_deg=sampling.fov_deg)
-    roll = math.radians(rng.normal(0.0, sampling.roll_jitter_deg))
-    # Roll about the optical axis: rotate the camera frame's x and y.
-    c, s = math.cos(roll), math.sin(roll)
-    rz = torch.tensor([[c, -s, 0.0, 0.0], [s, c, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
-    return Camera(camera.intrinsics, rz @ camera.world_to_camera, width=width, height=height)
+    return _rolled(rng, camera, sampling)
 
 
 def _framed_camera(rng: np.random.Generator, verts: np.ndarray, *, shorter_side: float, width: int, height: int,
@@ -145,7 +141,13 @@ def _framed_camera(rng: np.random.Generator, verts: np.ndarray, *, shorter_side:
     eye = target + distance * direction + rng.normal(0.0, sampling.eye_jitter * scale, 3)
     up = (np.array([0.0, 0.0, 1.0]) - horizontal).tolist()  # away from the camera across the table
     camera = Camera.look_at(eye=eye.tolist(), target=target.tolist(), up=up, width=width, height=height, fov_deg=fov)
+    return _rolled(rng, camera, sampling)
+
+
+def _rolled(rng: np.random.Generator, camera: Camera, sampling: CameraSampling) -> Camera:
+    """``camera`` rolled about its optical axis by an angle drawn with ``sampling.roll_jitter_deg``
+    (the camera frame's x and y turned)."""
     roll = math.radians(rng.normal(0.0, sampling.roll_jitter_deg))
     c, s = math.cos(roll), math.sin(roll)
     rz = torch.tensor([[c, -s, 0.0, 0.0], [s, c, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
-    return Camera(camera.intrinsics, rz @ camera.world_to_camera, width=width, height=height)
+    return Camera(camera.intrinsics, rz @ camera.world_to_camera, width=camera.width, height=camera.height)

@@ -99,8 +99,7 @@ class _Samples(torch.utils.data.Dataset):
     def __getitem__(self, k: int) -> dict:
         c = self.cache[self.indices[k]]
         s = float(c["shorter_side"])
-        rest = torch.from_numpy(c["rest"])
-        perms = torch.from_numpy(c["perms"])  # (S, V)
+        rest, perms = c["rest"], c["perms"]  # (V, 3), (S, V)
         perms = torch.cat([perms, perms[:1].expand(_MAX_SYMMETRIES - len(perms), -1)], 0)
         # the true displacement under each relabelling, in the placement's frame: R^T (truth[p] - placed) / s
         target = ((c["verts"][perms] - c["placed"][None]) @ c["rot"]) / s  # (S, V, 3)
@@ -118,19 +117,17 @@ def _cache_inputs(split, indices: list[int], config: FamilyNetConfig, path: Path
     if path.exists():
         done = torch.load(path, map_location="cpu", weights_only=True)
         done = {int(k): v for k, v in done.items()}
-        for v in done.values():
-            for key in ("rest", "perms"):
-                v[key] = np.asarray(v[key])
     todo = [i for i in indices if i not in done]
     for n, i in enumerate(tqdm(todo, desc="inputs", disable=not progress or not todo, unit="sample")):
         if split.is_family:  # a new texture per sample: only the grid's relabellings are known
             spec = split.cloth(i)
             template = spec.template()
-            rest, perms = grid_rest(spec), grid_relabellings(spec.ny, spec.nx)
+            rest = torch.from_numpy(grid_rest(spec))
+            perms = torch.from_numpy(grid_relabellings(spec.ny, spec.nx))
         else:  # one cloth (fine-tuning): the relabellings its texture does not break
             template = split.template
             check_grid_template(template)
-            rest, perms = template.verts.numpy().astype(np.float32), template.symmetries().numpy().astype(np.int64)
+            rest, perms = template.verts.float(), template.symmetries()
         obs = split.observation(i)
         placed, rot = placement(obs, template)
         images, side = crop_inputs(obs, template.shorter_side, size=config.image_size, margin=config.crop_margin)
@@ -146,8 +143,7 @@ def _cache_inputs(split, indices: list[int], config: FamilyNetConfig, path: Path
 
 def _save_cache(done: dict, path: Path) -> None:
     buf = io.BytesIO()
-    plain = {k: {**v, "rest": torch.from_numpy(v["rest"]), "perms": torch.from_numpy(v["perms"])} for k, v in done.items()}
-    torch.save(plain, buf)
+    torch.save(done, buf)
     atomic_write_bytes(path, buf.getvalue())
 
 
