@@ -62,5 +62,7 @@ def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdo
         s = summary["methods"][name]
         err = s["metrics"].get(headline)
         text = f"{err['mean']:.4f} +- {err['std']:.4f}" if err else "n/a"
-        click.echo(f"{name:12s} {label} {text}  ({s['succeeded']}/{s['samples']} ok, {s['seconds_per_sample']:.3f} s/sample)")
+        ratio = s.get("ratio_to_exact")
+        exact = f", {ratio['ratio']:.2f} x its exact-observation error {ratio['exact']:.4f}" if ratio else ""
+        click.echo(f"{name:12s} {label} {text}{exact}  ({s['succeeded']}/{s['samples']} ok, {s['seconds_per_sample']:.3f} s/sample)")
     click.echo(f"wrote {out / 'report.md'}")

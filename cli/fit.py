@@ -29,6 +29,8 @@ _PATH = click.Path(path_type=Path)
 @click.option("--no-clean", is_flag=True, help="Skip depth cleaning (flying pixels, holes, bilateral smoothing).")
 @click.option("--no-align", is_flag=True, help="Trust the depth-to-colour registration as given (no check against the cloth).")
 @click.option("--no-focal-check", is_flag=True, help="Trust the focal length as given (no check against the texture's distances).")
+@click.option("--mask-from-depth", is_flag=True, help="An OBS_DIR without mask.png: take every pixel of valid depth as "
+              "cloth (default: find the cloth on the table plane when the depth holds one).")
 @click.option("--template", "template_path", default=None, type=_PATH, help="Template mesh (OBJ/PLY with UVs); default: the 4 x 6 grid.")
 @click.option("--method", default="hybrid", show_default=True, help="Method name (see `sft fit --list-methods`).")
 @click.option("--out", default=Path("sft-fit"), show_default=True, type=_PATH, help="Output folder.")
@@ -39,12 +41,12 @@ _PATH = click.Path(path_type=Path)
 @click.option("--show-settings", is_flag=True, help="Print the method's settings (after --settings and --set) as JSON and exit.")
 @settings_options
 def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_intrinsics, depth_to_color, metres_per_unit,
-                fit_scale, no_clean, no_align, no_focal_check, template_path, method, out, overwrite, workers, list_methods,
+                fit_scale, no_clean, no_align, no_focal_check, mask_from_depth, template_path, method, out, overwrite, workers, list_methods,
                 list_examples, show_settings, assignments, settings_file) -> None:
     """Fit the template to an observation and write mesh.obj, result.json and comparison.png.
 
-    OBS_DIR is an observation folder (rgb.png, depth.png, camera.json with the pose, mask.png), or a
-    camera's raw files (rgb.png, depth.png and intrinsics.json, or a camera.json without a pose):
+    OBS_DIR is an observation folder (rgb.png, depth.png, camera.json with the pose, mask.png; without
+    mask.png the cloth is found on the table plane when the depth holds one), or a camera's raw files (rgb.png, depth.png and intrinsics.json, or a camera.json without a pose):
     those are cleaned and segmented first (table plane, cloth mask, world frame from the table).
     Without rgb.png (or --rgb) the fit is depth-only: every method but convex-sft runs without its
     colour terms, and result.json says so.
@@ -96,7 +98,7 @@ def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_in
             camera = dict(depth_scale=depth_scale, depth_intrinsics=depth_intrinsics, depth_to_color=depth_to_color,
                           metres_per_unit=metres_per_unit, fit_scale=fit_scale, clean=not no_clean, align=not no_align,
                           calibrate_focal=not no_focal_check)
-            _batch(obs_dirs, out, template_path, method, settings, workers, overwrite, camera)
+            _batch(obs_dirs, out, template_path, method, settings, workers, overwrite, camera, mask_from_depth)
             return
         folder = sft.example_path(example) if example else obs_dirs[0]
         raw = raw_camera_files(Path(folder))
@@ -108,7 +110,8 @@ def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_in
                            fit_scale=fit_scale, clean=not no_clean, align=not no_align,
                            calibrate_focal=not no_focal_check, settings=settings)
     else:
-        summary = fit_folder(folder, out, template=template_path, method=method, overwrite=overwrite, settings=settings)
+        summary = fit_folder(folder, out, template=template_path, method=method, overwrite=overwrite, settings=settings,
+                             mask_from_depth=mask_from_depth)
     # The results are written either way (the comparison shows what went wrong); a method that
     # could not produce an estimate must still fail the command, so scripts notice.
     if json.loads((Path(out) / "result.json").read_text()).get("success") is False:
@@ -116,11 +119,11 @@ def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_in
     click.echo(summary)
 
 
-def _batch(obs_dirs, out, template_path, method, settings, workers, overwrite, camera) -> None:
+def _batch(obs_dirs, out, template_path, method, settings, workers, overwrite, camera, mask_from_depth) -> None:
     from sft.pipeline.batch import fit_batch
 
     summary = fit_batch(obs_dirs, out, template=template_path, method=method, settings=settings, workers=workers,
-                        overwrite=overwrite, camera_options=camera)
+                        overwrite=overwrite, camera_options=camera, mask_from_depth=mask_from_depth)
     frames = summary["frames"]
     counts = ", ".join(f"{n} {status}" for status, n in sorted(summary["counts"].items()))
     for row in frames:

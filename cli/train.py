@@ -11,8 +11,12 @@ __all__ = ["train_command"]
 
 
 @click.command("train")
-@click.option("--data", required=True, multiple=True, type=click.Path(path_type=Path),
+@click.option("--data", multiple=True, type=click.Path(path_type=Path),
               help="Training split folder (e.g. data/train); repeat to mix splits (same template and image size).")
+@click.option("--sensor-data", multiple=True, type=click.Path(path_type=Path),
+              help="A split made with `sft generate --sensor`: its samples as the simulated depth camera saw them "
+                   "(prepared as `sft fit` prepares a camera's files) are training pairs too; give the same split as "
+                   "--data as well for a mix of exact and sensor pairs.")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Output folder: last.pt, best.pt, history.json, loss_curve.png.")
 @click.option("--epochs", default=10, show_default=True)
 @click.option("--encoder", default="small", show_default=True, help="small | resnet18 | resnet18-half.")
@@ -30,7 +34,7 @@ __all__ = ["train_command"]
 @click.option("--threads", default=None, type=int, help="torch threads (default: leave torch's choice).")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--init", "init", default=None, type=click.Path(path_type=Path), help="Start from this checkpoint's weights (fine-tune).")
-def train_command(data, out, epochs, encoder, modalities, batch_size, lr, loss_preset, no_fourier, val_data, max_samples,
+def train_command(data, sensor_data, out, epochs, encoder, modalities, batch_size, lr, loss_preset, no_fourier, val_data, max_samples,
                   device, bf16, channels_last, threads, seed, init) -> None:
     """Train DeformNet; re-running the same command resumes from OUT/last.pt.
 
@@ -44,6 +48,7 @@ def train_command(data, out, epochs, encoder, modalities, batch_size, lr, loss_p
       sft train --data family/train --val family/val --out runs/family --epochs 15 --batch-size 16
       sft train --data mytowel/train --init sft/learned/weights/deformnet-family.pt --out runs/mytowel
       sft train --data paper/train --data folds/train --out runs/mixed --init runs/small/best.pt
+      sft train --data sensor/train --sensor-data sensor/train --out runs/sensor-mix --init runs/small/best.pt
       torchrun --nproc_per_node 2 -m sft_cli.main train --data data/train --out runs/ddp
     """
     import torch
@@ -55,7 +60,11 @@ def train_command(data, out, epochs, encoder, modalities, batch_size, lr, loss_p
 
     from sft.learned.predict import is_family_checkpoint
 
-    if load_split(data[0], allow_incomplete=True).is_family or (init is not None and is_family_checkpoint(Path(init))):
+    if not data and not sensor_data:
+        raise click.UsageError("give --data or --sensor-data (or both)")
+    first = load_split((data or sensor_data)[0], allow_incomplete=True)
+    data = list(data) + [load_split(p, allow_incomplete=True).sensor_split() for p in sensor_data]
+    if first.is_family or (init is not None and is_family_checkpoint(Path(init))):
         from sft.training.family import FamilyTrainConfig, train_family
 
         if threads:

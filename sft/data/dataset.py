@@ -97,6 +97,69 @@ class SplitData:
         depth = torch.from_numpy(np.array(s["depth"]).astype(np.float32) / scale)[None]
         return Observation(rgb=rgb, depth=depth, normals=normals, mask=mask, camera=self.camera(index), depth_scale=scale)
 
+    @property
+    def has_sensor(self) -> bool:
+        """Whether the samples were also seen by the simulated depth camera (``sft generate --sensor``)."""
+        return "sensor_ok" in self.parts[0]
+
+    def sensor_observation(self, index: int) -> Observation | None:
+        """Sample ``index`` as the simulated depth camera gave it, prepared as ``sft fit`` prepares
+        a camera's files (the table frame the preparation found); None when the preparation found
+        no cloth in that frame.
+
+        Raises:
+            InputError: the split was made without ``--sensor``.
+        """
+        if not self.has_sensor:
+            raise InputError(f"{self.folder}: made without --sensor; it holds exact observations only")
+        s = self[index]
+        if not bool(s["sensor_ok"]):
+            return None
+        h, w = self.meta["image_size"]
+        cam = Camera(torch.from_numpy(np.array(s["sensor_intrinsics"])), torch.from_numpy(np.array(s["sensor_world_to_camera"])),
+                     width=w, height=h)
+        scale = self.depth_scale(index)
+        rgb = torch.from_numpy(np.array(s["sensor_rgb"])).permute(2, 0, 1).float() / 255.0
+        depth = torch.from_numpy(np.array(s["sensor_depth"]).astype(np.float32) / scale)[None]
+        mask = torch.from_numpy(np.array(s["sensor_mask"]))[None]
+        return Observation(rgb=rgb, depth=depth, normals=_decode_normals(np.array(s["sensor_normals"])), mask=mask,
+                           camera=cam, depth_scale=scale)
+
+    def sensor_split(self) -> SplitData:
+        """The split as the simulated depth camera saw it: the same samples, each read from its
+        prepared sensor observation (``observation``, ``verts``, :class:`ClothDataset` items and
+        ``done`` all follow; a sample whose preparation found no cloth reads as not made), so
+        training and benchmarks take it as any split (``sft train --sensor-data``).
+
+        Raises:
+            InputError: the split was made without ``--sensor``.
+        """
+        if not self.has_sensor:
+            raise InputError(f"{self.folder}: made without --sensor; it holds exact observations only")
+        parts = []
+        for part in self.parts:
+            view = {k: v for k, v in part.items() if not k.startswith("sensor_")}
+            for name in ("rgb", "depth", "normals", "mask", "verts", "intrinsics", "world_to_camera"):
+                view[name] = part[f"sensor_{name}"]
+            view["done"] = (np.asarray(part["done"]) != 0) & np.asarray(part["sensor_ok"])
+            parts.append(view)
+        return SplitData(folder=self.folder, meta={**self.meta, "view": "sensor"}, parts=tuple(parts), template=self.template)
+
+    @property
+    def name(self) -> str:
+        """The folder, with `` [sensor]`` for :meth:`sensor_split`'s view."""
+        return str(self.folder) + (" [sensor]" if self.meta.get("view") == "sensor" else "")
+
+    def sensor_verts(self, index: int) -> torch.Tensor:
+        """(V, 3) true vertices of sample ``index`` in its sensor observation's frame."""
+        if not self.has_sensor:
+            raise InputError(f"{self.folder}: made without --sensor; it holds exact observations only")
+        s = self[index]
+        verts = np.array(s["sensor_verts"])
+        if "num_verts" in s:
+            verts = verts[: int(s["num_verts"])]
+        return torch.from_numpy(verts)
+
     def verts(self, index: int) -> torch.Tensor:
         """(V, 3) ground-truth vertices of sample ``index`` (its own V in a family split)."""
         s = self[index]

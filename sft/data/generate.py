@@ -82,7 +82,7 @@ class _SampleMaker:
 
     def __init__(self, template: Template, *, preset: str | dict, seed: int, split: str, image_size: tuple[int, int],
                  sim_settings, camera_sampling: CameraSampling, depth_scale: float, family: dict | None = None,
-                 max_verts: int | None = None):
+                 max_verts: int | None = None, sensor: dict | None = None):
         from sft.family import ClothFamily
 
         self.template = template
@@ -98,6 +98,9 @@ class _SampleMaker:
         self.sim_settings = sim_settings
         self._scenes: dict = {}
         self.texture = template.texture_tensor()
+        from sft.data.sensor import SensorSampling
+
+        self.sensor = None if sensor is None else SensorSampling.from_dict(sensor)
 
     def _scene(self, template: Template):
         from sft.sim import ClothScene
@@ -160,6 +163,13 @@ class _SampleMaker:
         if self.family is not None:
             sample["num_verts"] = np.int32(template.num_verts)
             sample["depth_scale"] = np.float64(depth_scale)
+        if self.sensor is not None:
+            from sft.data.sensor import sensor_sample
+
+            # a fourth stream: the other three (and so the cloth and its exact render) stay as without it
+            rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(self.split_id, index)).spawn(4)[3])
+            sample.update(sensor_sample(template, result.verts, camera, rng, self.sensor, size=(self.height, self.width),
+                                        depth_scale=depth_scale, num_verts=self.max_verts, seed=index))
         sample["seconds"] = np.float32(time.perf_counter() - start)
         return index, sample
 
@@ -206,6 +216,7 @@ def generate_split(
     progress: bool = True,
     limit: int | None = None,
     family=None,
+    sensor=None,
 ) -> dict:
     """Make (or resume) one split of a dataset under ``out/<split>``; returns its ``meta.json``.
 
@@ -233,6 +244,10 @@ def generate_split(
             (size, grid, texture), stored in the ``cloth``, ``num_verts`` and ``depth_scale``
             fields; ``verts`` is padded with zeros to the family's largest cloth. ``template``
             and ``texture`` are then unused.
+        sensor: a :class:`sft.data.sensor.SensorSampling` (or its dict): each sample is also seen
+            by a simulated depth camera and prepared as ``sft fit`` prepares a camera's files, into
+            the ``sensor_*`` fields (:meth:`sft.data.SplitData.sensor_observation`); square images
+            of at least 64 pixels.
     """
     from sft.sim import PRESETS, SimSettings
 
@@ -248,6 +263,13 @@ def generate_split(
     height, width = (int(x) for x in image_size)
     if height < 8 or width < 8:
         raise InputError(f"image size must be at least 8 x 8, got {height} x {width}")
+    if sensor is not None:
+        from sft.data.sensor import SensorSampling
+
+        sensor = sensor if isinstance(sensor, SensorSampling) else SensorSampling.from_dict(sensor)
+        if height != width or height < 64:
+            raise InputError(f"--sensor needs square images of at least 64 x 64 pixels (the preparation's crop), "
+                             f"got {height} x {width}")
     base = Template.grid() if template is None else template
     if base.grid_shape is None:
         raise InputError(f"template {base.name!r} is not a regular grid; the cloth simulator needs one")
@@ -271,6 +293,8 @@ def generate_split(
         "sim_settings": asdict(sim_settings), "camera_sampling": camera_sampling.to_dict(), "depth_scale": depth_scale,
         "shard": None if shard is None else {"index": shard[0], "of": shard[1], "start": start, "stop": stop},
     }
+    if sensor is not None:
+        settings["sensor"] = sensor.to_dict()
     if family is not None:
         settings["family"] = family.to_dict()
         settings["template"] = None
@@ -279,12 +303,17 @@ def generate_split(
     settings = json.loads(json.dumps(settings))  # as meta.json will hold it (tuples become lists)
     max_verts = template.num_verts if family is None else family.max_verts
     spec = field_spec(height, width, max_verts, family=family is not None, mixed=isinstance(preset, dict))
+    if sensor is not None:
+        from sft.data.sensor import sensor_fields
+
+        spec.update(sensor_fields(height, width, max_verts))
     store = _open_or_create(folder, settings, spec, start, stop, template, overwrite)
 
     todo = [i for i in store.missing() if limit is None or i < limit]
     maker_kwargs = dict(template=template, preset=preset, seed=int(seed), split=split, image_size=(height, width),
                         sim_settings=sim_settings, camera_sampling=camera_sampling, depth_scale=depth_scale,
-                        family=None if family is None else family.to_dict(), max_verts=max_verts)
+                        family=None if family is None else family.to_dict(), max_verts=max_verts,
+                        sensor=None if sensor is None else sensor.to_dict())
     workers = min(workers or os.cpu_count() or 1, max(1, len(todo)))
     wanted = store.count if limit is None else max(0, min(stop, limit) - start)
     _run(store, todo, maker_kwargs, workers, progress, f"{split} {folder.name if shard else ''}".strip(), wanted)

@@ -103,36 +103,74 @@ def _append_record(path: Path, record: dict) -> None:
 
 # ------------------------------------------------------------------------- one (method, sample)
 class _Evaluator:
-    def __init__(self, data: str, settings: dict, hausdorff: bool, depth_only: bool = False):
+    """Fits one (method, sample) and measures it; ``view`` is how the protocol shows the samples
+    (``depth_only``, ``sensor``: see :class:`~sft.eval.protocols.Protocol`)."""
+
+    def __init__(self, data: str, settings: dict, hausdorff: bool, view: dict | None = None):
         from sft.data import load_split
 
         self.split = load_split(data, allow_incomplete=True)
         self.settings = settings
         self.hausdorff = hausdorff
-        self.depth_only = depth_only
+        self.depth_only = bool((view or {}).get("depth_only", False))
+        self.sensor = (view or {}).get("sensor")
         self._cache: tuple[int, object] | None = None
 
     def _sample(self, index: int):
+        """``(obs, truth, face_ids, template, error)``: what the methods see of sample ``index``
+        and its truth in that observation's frame (``error``: why the sensor's frame could not be
+        prepared, else None)."""
         if self._cache is None or self._cache[0] != index:
+            from sft.errors import InputError
             from sft.render.raycast import raycast
 
-            obs = self.split.observation(index)
+            template = self.split.template_at(index)
+            obs, truth, error = self.split.observation(index), self.split.verts(index), None
+            if self.sensor is not None:
+                from sft.eval.sensor import sensor_observation
+
+                try:
+                    obs, truth, _ = sensor_observation(self.split, index, self.sensor)
+                except InputError as exc:
+                    error = f"the sensor frame could not be prepared: {exc}"
             if self.depth_only:
                 obs = obs.without_rgb()
-            truth = self.split.verts(index)
-            template = self.split.template_at(index)
             face_ids = raycast(truth, template.faces, obs.camera).face_ids
-            self._cache = (index, (obs, truth, face_ids, template))
+            self._cache = (index, (obs, truth, face_ids, template, error))
         return self._cache[1]
+
+    def _exact_errors(self, method: str, index: int) -> dict:
+        """The method's errors on the sample's exact observation (the sensor protocol's reference)."""
+        from sft.eval.metrics import evaluate
+        from sft.pipeline import registry
+
+        obs, truth, template = self.split.observation(index), self.split.verts(index), self.split.template_at(index)
+        if self.depth_only:
+            obs = obs.without_rgb()
+        result = registry.fit(obs, template, method=method, settings=self.settings.get(method))
+        if not result.success:
+            return {}
+        m = evaluate(result.vertices.detach().cpu().float(), truth, template, hausdorff=False)
+        return {"exact_mean_vertex_error": m["mean_vertex_error"], "exact_symmetric_vertex_error": m["symmetric_vertex_error"]}
 
     def __call__(self, job: tuple[str, int]) -> tuple[dict, np.ndarray | None]:
         from sft.pipeline import registry
         from sft.eval.metrics import evaluate
 
         method, index = job
-        obs, truth, face_ids, template = self._sample(index)
+        obs, truth, face_ids, template, error = self._sample(index)
         record = {"method": method, "index": index}
         start = time.perf_counter()
+        if self.sensor is not None:
+            try:
+                record.update(self._exact_errors(method, index))
+            except Exception as exc:  # noqa: BLE001  (recorded, as for the sensor's fit)
+                record["exact_error"] = f"{type(exc).__name__}: {exc}"
+            record["exact_seconds"] = time.perf_counter() - start
+            start = time.perf_counter()
+        if error is not None:
+            record.update(success=False, error=error, seconds=0.0)
+            return record, None
         try:
             result = registry.fit(obs, template, method=method, settings=self.settings.get(method))
         except Exception as exc:  # a method that raises on one sample must not stop the benchmark
@@ -155,10 +193,10 @@ class _Evaluator:
 _EVALUATOR: _Evaluator | None = None
 
 
-def _init(data: str, settings: dict, hausdorff: bool, depth_only: bool) -> None:
+def _init(data: str, settings: dict, hausdorff: bool, view: dict | None) -> None:
     global _EVALUATOR
     torch.set_num_threads(1)
-    _EVALUATOR = _Evaluator(data, settings, hausdorff, depth_only)
+    _EVALUATOR = _Evaluator(data, settings, hausdorff, view)
 
 
 def _job(job):
@@ -215,6 +253,7 @@ def run_bench(
         raise InputError(f"workers must be >= 1, got {workers}")
     settings = {m: method_settings(m, (settings or {}).get(m)) for m in methods}
     depth_only = bool((protocol or {}).get("depth_only", False))
+    view = {"depth_only": depth_only, "sensor": (protocol or {}).get("sensor")}
     split = load_split(data, allow_incomplete=True)
     count = len(split) if limit is None else min(int(limit), len(split))
     if count <= 0:
@@ -228,6 +267,8 @@ def run_bench(
     run_info = {"data": str(Path(data).resolve()), "data_meta": {k: split.meta.get(k) for k in ("split", "count", "preset", "texture", "seed")}}
     if depth_only:
         run_info["data_meta"]["depth_only"] = True
+    if view["sensor"] is not None:
+        run_info["data_meta"]["sensor"] = view["sensor"]
     info_path = out / "run.json"
     wanted = {m: s.to_dict() for m, s in settings.items()}
     if info_path.is_file():
@@ -254,12 +295,12 @@ def run_bench(
         bar.update()
 
     if workers == 1 or len(jobs) <= 1:
-        evaluator = _Evaluator(str(data), settings, hausdorff, depth_only)
+        evaluator = _Evaluator(str(data), settings, hausdorff, view)
         for job in jobs:
             store(*evaluator(job))
     else:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init, initargs=(str(data), settings, hausdorff, depth_only)) as pool:
+        with ctx.Pool(workers, initializer=_init, initargs=(str(data), settings, hausdorff, view)) as pool:
             for record, verts in pool.imap(_job, jobs, chunksize=1):
                 store(record, verts)
     bar.close()
@@ -298,7 +339,7 @@ def summarize(records: list[dict], methods: list[str]) -> dict:
         rows = [r for r in records if r["method"] == method]
         ok = [r for r in rows if r.get("success")]
         stats = {}
-        for metric in TABLE_METRICS + ("occluded_fraction",):
+        for metric in TABLE_METRICS + ("occluded_fraction", "exact_mean_vertex_error", "exact_symmetric_vertex_error"):
             values = np.array([r[metric] for r in ok if r.get(metric) is not None], dtype=np.float64)
             if values.size:
                 stats[metric] = {"mean": float(values.mean()), "std": float(values.std()), "median": float(np.median(values)),
@@ -309,6 +350,11 @@ def summarize(records: list[dict], methods: list[str]) -> dict:
             "samples": len(rows), "succeeded": len(ok), "failed": len(failures), "failures": failures[:50],
             "seconds_per_sample": float(seconds.mean()) if seconds.size else None, "metrics": stats,
         }
+        both = [r for r in ok if r.get("exact_mean_vertex_error") is not None]
+        if both:  # the sensor protocol: the error through the camera against the exact observation's
+            sensor = float(np.mean([r["mean_vertex_error"] for r in both]))
+            exact = float(np.mean([r["exact_mean_vertex_error"] for r in both]))
+            per_method[method]["ratio_to_exact"] = {"sensor": sensor, "exact": exact, "ratio": sensor / exact, "n": len(both)}
     return {"methods": per_method}
 
 

@@ -25,6 +25,10 @@ class Protocol:
         family: a :class:`sft.family.ClothFamily` as a dict: each sample draws its own cloth.
         cameras: a key of :data:`sft.render.cameras.CAMERA_SAMPLINGS`.
         depth_only: the methods see no colour (the observation's ``has_rgb`` is False).
+        sensor: a :class:`sft.eval.sensor.SensorProtocol` as a dict: each sample is shown through the
+            simulated depth camera and the raw-camera path, and fitted on its exact observation too
+            (the results give the ratio of the two errors); None: the exact observation only.
+        data: the protocol whose data this one uses (None: its own).
     """
 
     name: str
@@ -39,12 +43,15 @@ class Protocol:
     family: dict | None = None
     cameras: str = "report"
     depth_only: bool = False
+    sensor: dict | None = None
+    data: str | None = None
 
     def to_dict(self) -> dict:
         """The protocol as JSON types; the settings added after the first three protocols are left
         out at their defaults, so those protocols' records stay as they were."""
         d = asdict(self)
-        for key, default in (("cloth", None), ("family", None), ("cameras", "report"), ("depth_only", False)):
+        for key, default in (("cloth", None), ("family", None), ("cameras", "report"), ("depth_only", False),
+                             ("sensor", None), ("data", None)):
             if d[key] == default:
                 del d[key]
         return d
@@ -64,6 +71,10 @@ PROTOCOLS = {
         Protocol("aspect", "textured rectangles of aspect 1:1.3 and 1:2.2 (outside the training family), paper grasps", 1000,
                  family={"aspects": [1.3, 2.2], "shorter_verts": [21], "shorter_side": [4.0, 4.0], "textures": ["textured"],
                          "texture_weights": [1.0]}),
+        Protocol("sensor", "the paper test samples as a 640 x 480 depth camera sees them (noise, holes, flying pixels, a table "
+                 "and a box in view, no mask, no pose), through the raw-camera path; each also fitted exactly", 1000,
+                 sensor={"width": 640, "height": 480, "metres_per_unit": 0.1, "noise": True, "distractor": True},
+                 data="paper"),
     )
 }
 
@@ -86,6 +97,8 @@ def protocol_data(protocol: Protocol, root: str | os.PathLike | None = None, *, 
     from sft.family import ClothSpec
     from sft.render.cameras import CAMERA_SAMPLINGS
 
+    if protocol.data is not None:  # another protocol's data, seen another way
+        protocol = get_protocol(protocol.data)
     root = Path(root or os.environ.get("SFT_DATA") or Path.home() / ".cache" / "sft") / f"bench-{protocol.name}"
     template = None if protocol.cloth is None else ClothSpec.from_dict(protocol.cloth).template()
     texture = protocol.texture if protocol.cloth is None else ClothSpec.from_dict(protocol.cloth).texture

@@ -61,6 +61,14 @@ class FamilyNetConfig:
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        for name in ("image_size", "feature_dim", "hidden_dim", "decoder_layers", "fourier_frequencies"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise InputError(f"{name} must be a positive integer, got {value!r}")
+        if isinstance(self.crop_margin, bool) or not isinstance(self.crop_margin, (int, float)):
+            raise InputError(f"crop_margin must be a number, got {self.crop_margin!r}")
+        if not isinstance(self.family, dict) or not isinstance(self.extra, dict):
+            raise InputError("family and extra must be JSON objects")
         if int(self.image_size) != self.image_size or self.image_size < 16:
             raise InputError(f"image_size must be an integer >= 16, got {self.image_size!r}")
         if self.decoder_layers < 2:

@@ -16,6 +16,7 @@ from __future__ import annotations
 from sft.errors import InputError
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -57,7 +58,19 @@ class DeformNetConfig:
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        self.image_size = tuple(int(x) for x in self.image_size)
+        for name in ("num_verts", "feature_dim", "hidden_dim", "decoder_layers", "fourier_frequencies"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+                raise InputError(f"{name} must be a positive integer, got {value!r}")
+        for name in ("depth_offset", "depth_scale", "output_scale"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+                raise InputError(f"{name} must be a finite number, got {value!r}")
+        size = self.image_size
+        if not (isinstance(size, (tuple, list)) and len(size) == 2
+                and all(isinstance(x, numbers.Integral) and not isinstance(x, bool) and x >= 1 for x in size)):
+            raise InputError(f"image_size must be two positive integers (H, W), got {size!r}")
+        self.image_size = tuple(int(x) for x in size)
         self.modalities = tuple(self.modalities)
         if self.encoder not in ENCODERS:
             raise InputError(f"encoder must be one of {ENCODERS}, got {self.encoder!r}")

@@ -104,7 +104,7 @@ def _fit_one(job: tuple) -> dict:
     """Fit one folder; never raises: a failure becomes the row's status and message."""
     from sft.pipeline.folder import fit_folder, fit_rgbd
 
-    frame, folder, out, template, method, settings, camera_options = job
+    frame, folder, out, template, method, settings, camera_options, mask_from_depth = job
     start = time.perf_counter()
     row = {"frame": frame, "input": str(folder), "out": str(out), "method": method}
     try:
@@ -112,7 +112,8 @@ def _fit_one(job: tuple) -> dict:
         if raw is not None:
             fit_rgbd(*raw, out, template=template, method=method, settings=settings, overwrite=True, **camera_options)
         else:
-            fit_folder(folder, out, template=template, method=method, settings=settings, overwrite=True)
+            fit_folder(folder, out, template=template, method=method, settings=settings, overwrite=True,
+                       mask_from_depth=mask_from_depth)
         return _record(frame, folder, out)
     except InputError as exc:
         row.update(status="input error", success=False, message=str(exc))
@@ -139,6 +140,7 @@ def fit_batch(
     workers: int = 1,
     overwrite: bool = False,
     camera_options: dict | None = None,
+    mask_from_depth: bool = False,
     progress: bool = True,
 ) -> dict:
     """Fit every folder of :func:`fit_inputs` ``(folders)`` into ``out/<name>/``.
@@ -152,6 +154,8 @@ def fit_batch(
         overwrite: fit again the frames already fitted (their ``result.json`` exists).
         camera_options: for the raw-camera frames, the keyword arguments of
             :func:`~sft.pipeline.folder.fit_rgbd` (``fit_scale``, ``metres_per_unit``, ``depth_scale``, ...).
+        mask_from_depth: for the observation folders without ``mask.png``, take all valid depth as
+            cloth instead of looking for a table (:func:`~sft.pipeline.folder.fit_folder`).
 
     Returns:
         The summary: ``frames`` (one row per folder, :data:`SUMMARY_FIELDS`), counts by status,
@@ -180,7 +184,7 @@ def fit_batch(
         if not overwrite and (target / "result.json").is_file():
             rows[i] = {**_record(name, folder, target), "status_this_run": "skipped (already fitted)"}
         else:
-            jobs.append((i, (name, folder, target, tmpl, method, resolved, dict(camera_options or {}))))
+            jobs.append((i, (name, folder, target, tmpl, method, resolved, dict(camera_options or {}), bool(mask_from_depth))))
     start = time.perf_counter()
     bar = tqdm(total=len(inputs), initial=len(rows), unit="frame", disable=not progress)
     if workers == 1 or len(jobs) <= 1:

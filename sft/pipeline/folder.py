@@ -43,9 +43,16 @@ def fit_folder(
     method: str = "hybrid",
     settings=None,
     overwrite: bool = False,
+    mask_from_depth: bool = False,
 ) -> str:
     """Load ``folder``, fit it with ``method`` (its ``settings``: an object, a mapping, or None for
     the defaults) and write the results to ``out``; returns a summary line.
+
+    A folder without ``mask.png`` whose depth holds a table plane (the camera pose's z = 0, or found
+    by RANSAC) has its cloth segmented (:func:`sft.rgbd.posed.find_cloth_mask`); otherwise, and
+    always with ``mask_from_depth``, every pixel of valid depth is cloth. ``result.json``'s
+    ``inputs_used.mask`` says which, and ``warnings`` (also in the summary line) when the valid
+    depth covers the whole image and no table was found.
 
     Raises:
         InputError: an unusable folder, template or settings, or ``out`` already holding results
@@ -59,11 +66,26 @@ def fit_folder(
     obs = Observation.load(folder)
     check_colour(method, obs.has_rgb)
     tmpl = _template(template)
-    result = fit(obs, tmpl, method=method, settings=settings)
     folder = Path(folder)
+    has_normals = (folder / "normals.png").is_file()
+    mask_source, warnings, segmentation = "mask.png", [], None
+    if not (folder / "mask.png").is_file():
+        mask_source = "from valid depth (--mask-from-depth)" if mask_from_depth else "from valid depth"
+        if not mask_from_depth:
+            from sft.rgbd.posed import find_cloth_mask, with_mask
+
+            found = find_cloth_mask(obs, tmpl)
+            mask_source, segmentation = found.source, found.info
+            warnings += [found.warning] if found.warning else []
+            if found.mask is not None:
+                obs = with_mask(obs, found.mask, normals_from_depth=not has_normals)
+    result = fit(obs, tmpl, method=method, settings=settings)
     record = {"observation": str(folder.resolve()),
-              "inputs_used": _inputs_used(obs, normals="normals.png" if (folder / "normals.png").is_file() else "from depth",
-                                          mask="mask.png" if (folder / "mask.png").is_file() else "from valid depth")}
+              "inputs_used": _inputs_used(obs, normals="normals.png" if has_normals else "from depth", mask=mask_source)}
+    if segmentation is not None:
+        record["segmentation"] = segmentation
+    if warnings:
+        record["warnings"] = warnings
     gt_path = folder / "gt_mesh.obj"
     truth = None
     if gt_path.is_file():
@@ -240,4 +262,6 @@ def write_results(out: str | os.PathLike, obs: Observation, tmpl: Template, resu
             summary += f", {record['mean_vertex_error_symmetric']:.4f} up to the cloth's symmetries"
     if not obs.has_rgb:
         summary += "; depth only: colour terms off"
+    for warning in record.get("warnings", []):
+        summary += f"; WARNING: {warning}"
     return summary + f"; wrote {out}"

@@ -22,6 +22,14 @@ With the estimate rendered by :func:`sft.render.splat.splat` and ``s`` the templ
 - flow (beyond the report): the landmarks' cost on dense correspondences from optical flow between
   the estimate's exact render and the observed image (:mod:`sft.refine.flow`).
 
+Robust penalties (:class:`RobustSettings`, off by default): the pixel terms (rgb, depth, normals)
+and both directions of the Chamfer term can take each squared residual ``r2`` through
+:func:`robust_penalty` instead: Huber, ``r2`` up to ``c^2`` and ``2 c |r| - c^2`` beyond (a
+quadratic core, linear tails), or Geman-McClure, ``r2 c^2 / (r2 + c^2)`` (flat tails; its scale
+annealed from a wide start). Both equal ``r2`` for small residuals, so a fit whose residuals all
+lie within ``c`` is the squared fit; a pixel or point far off (a flying pixel, a wrong segment, a
+distractor's edge) pulls with a bounded force (Huber) or none (Geman-McClure).
+
 A depth-only observation has no colour: the terms of :data:`COLOUR_TERMS` are off there (the
 refinement sets their weights to 0 and does not compute them), and the landmarks, which come from
 texture matches, are empty.
@@ -35,15 +43,74 @@ from typing import Callable
 
 import torch
 
+from sft.errors import InputError
 from sft.geometry import chamfer_distance, edge_lengths, laplacian_smoothing
 from sft.settings import Settings, check_choice, check_positive
 
 __all__ = ["LossWeights", "PAPER_WEIGHTS", "DEFAULT_WEIGHTS", "WIDE_WEIGHTS", "LossTerm", "TermInputs", "TERMS",
-           "SCHEDULES", "COLOUR_TERMS", "evaluate_terms", "refinement_losses", "term_names"]
+           "SCHEDULES", "COLOUR_TERMS", "ROBUST_KINDS", "RobustSettings", "robust_penalty", "evaluate_terms",
+           "refinement_losses", "term_names"]
 
 SCHEDULES = ("constant", "anneal", "fade")
 # The terms that compare colours (the observed RGB image): off for a depth-only observation.
 COLOUR_TERMS = ("rgb", "rgb_coarse", "flow")
+ROBUST_KINDS = ("none", "huber", "geman-mcclure")
+
+
+def robust_penalty(r2: torch.Tensor, scale: float, kind: str) -> torch.Tensor:
+    """Elementwise robust cost of squared residuals.
+
+    Args:
+        r2: (...) squared residuals, >= 0.
+        scale: ``c`` > 0, in the residual's units.
+        kind: ``'none'``: ``r2``; ``'huber'``: ``r2`` where ``r2 <= c^2``, else ``2 c sqrt(r2) - c^2``
+            (twice the Huber function of ``|r|``, continuous with its slope); ``'geman-mcclure'``:
+            ``r2 c^2 / (r2 + c^2)``.
+
+    Returns:
+        (...) the costs, same shape and dtype as ``r2``; the gradient is finite at ``r2 = 0``.
+    """
+    if kind == "none":
+        return r2
+    c2 = scale * scale
+    if kind == "huber":
+        far = r2 > c2
+        # sqrt only where r2 > c^2 > 0: no infinite slope at 0 in either branch of the where
+        root = torch.sqrt(torch.where(far, r2, torch.full_like(r2, c2)))
+        return torch.where(far, 2.0 * scale * root - c2, r2)
+    if kind == "geman-mcclure":
+        return r2 * c2 / (r2 + c2)
+    raise ValueError(f"unknown robust penalty {kind!r}")
+
+
+@dataclass(frozen=True)
+class RobustSettings(Settings):
+    """Robust penalties on the refinement's pixel and Chamfer terms (see the module notes).
+
+    Attributes:
+        kind: ``'none'`` (squared residuals, the report's), ``'huber'`` or ``'geman-mcclure'``.
+        depth: the depth term's scale ``c``, in shorter sides.
+        normals: the normals term's, on the difference of unit normals (0 to 2).
+        rgb: the rgb term's, on the colour difference (channels in [0, 1]).
+        chamfer: the Chamfer term's, on point distances in shorter sides.
+        anneal: Geman-McClure only: the scales start ``anneal`` times larger and fall geometrically
+            to the above over the landmarks' anneal share of the run (graduated non-convexity:
+            a far start still feels every pixel); 1: fixed.
+    """
+
+    kind: str = "none"
+    depth: float = 0.02
+    normals: float = 0.3
+    rgb: float = 0.3
+    chamfer: float = 0.03
+    anneal: float = 4.0
+
+    def _check(self) -> None:
+        check_choice("robust.kind", self.kind, ROBUST_KINDS)
+        for name in ("depth", "normals", "rgb", "chamfer"):
+            check_positive(f"robust.{name}", getattr(self, name))
+        if not (isinstance(self.anneal, (int, float)) and not isinstance(self.anneal, bool) and self.anneal >= 1.0):
+            raise InputError(f"robust.anneal must be a number >= 1, got {self.anneal!r}")
 
 
 @dataclass(frozen=True)
@@ -95,6 +162,11 @@ class TermInputs:
         coarse_sigma: the ``rgb_coarse`` term's Gaussian window, in pixels.
         flow: ``(corners, bary, points)`` of the optical-flow correspondences, or None.
         flow_sigma: the flow term's Geman-McClure scale, in shorter sides.
+        robust: the pixel and Chamfer terms' :class:`RobustSettings` (None: squared residuals).
+        robust_factor: the factor on its scales now (Geman-McClure's anneal; 1 at the end).
+        surface_weights: (1, Q) weights of the surface points in the Chamfer term's surface-to-
+            observation direction (0: a point over a depth hole, which neither pulls nor pushes);
+            None: all 1.
     """
 
     verts: torch.Tensor
@@ -111,14 +183,26 @@ class TermInputs:
     coarse_sigma: float = 4.0
     flow: tuple | None = None
     flow_sigma: float = 0.1
+    robust: RobustSettings | None = None
+    robust_factor: float = 1.0
+    surface_weights: torch.Tensor | None = None
+
+    def penalty(self, r2: torch.Tensor, term: str) -> torch.Tensor:
+        """``r2`` through the robust penalty of ``term`` (one of depth, normals, rgb, chamfer)."""
+        if self.robust is None or self.robust.kind == "none":
+            return r2
+        return robust_penalty(r2, getattr(self.robust, term) * self.robust_factor, self.robust.kind)
 
     @cached_property
     def compared(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(weight (1, 1, H, W), count)``: the pixels where the observation has valid depth inside
-        its mask and the estimate is drawn, and how many there are (at least 1)."""
+        its mask and the estimate is drawn, and how many there are (at least 1); with
+        ``images["edge_weight"]`` (the refinement's ``edge_band``) each pixel counts that much."""
         valid = (self.images["mask"] & (self.images["depth"] > 0)).to(self.verts.dtype)
         seen = self.rendered.silhouette.detach() > 0.5
         both = valid * seen.to(self.verts.dtype)
+        if "edge_weight" in self.images:
+            both = both * self.images["edge_weight"].to(both.dtype)
         return both, both.sum().clamp(min=1.0)
 
 
@@ -151,15 +235,15 @@ def _masked_mean(diff2: torch.Tensor, inputs: TermInputs) -> torch.Tensor:
 
 
 def _rgb(x: TermInputs) -> torch.Tensor:
-    return _masked_mean(((x.rendered.rgb - x.images["rgb"]) ** 2).sum(1, keepdim=True), x)
+    return _masked_mean(x.penalty(((x.rendered.rgb - x.images["rgb"]) ** 2).sum(1, keepdim=True), "rgb"), x)
 
 
 def _depth(x: TermInputs) -> torch.Tensor:
-    return _masked_mean(((x.rendered.depth - x.images["depth"]) / x.scale) ** 2, x)
+    return _masked_mean(x.penalty(((x.rendered.depth - x.images["depth"]) / x.scale) ** 2, "depth"), x)
 
 
 def _normals(x: TermInputs) -> torch.Tensor:
-    return _masked_mean(((x.rendered.normals - x.images["normals"]) ** 2).sum(1, keepdim=True), x)
+    return _masked_mean(x.penalty(((x.rendered.normals - x.images["normals"]) ** 2).sum(1, keepdim=True), "normals"), x)
 
 
 def _silhouette(x: TermInputs) -> torch.Tensor:
@@ -186,7 +270,16 @@ def _rgb_coarse(x: TermInputs) -> torch.Tensor:
 def _chamfer(x: TermInputs) -> torch.Tensor:
     if x.observed_points is None or x.surface_points is None or x.observed_points.shape[1] == 0:
         return x.verts.new_zeros(())
-    return chamfer_distance(x.observed_points / x.scale, x.surface_points / x.scale).distance.mean()
+    obs, surf = x.observed_points / x.scale, x.surface_points / x.scale
+    robust = x.robust is not None and x.robust.kind != "none"
+    if not robust:
+        return chamfer_distance(obs, surf, y_weights=x.surface_weights).distance.mean()
+    res = chamfer_distance(obs, surf)  # the neighbours; the costs from them, robustly
+    to_surface = ((obs - surf[0, res.x_nn[0]][None]) ** 2).sum(-1)
+    to_obs = ((surf - obs[0, res.y_nn[0]][None]) ** 2).sum(-1)
+    w = torch.ones_like(to_obs) if x.surface_weights is None else x.surface_weights.to(to_obs.dtype)
+    back = (x.penalty(to_obs, "chamfer") * w).sum() / w.sum().clamp(min=1e-12)
+    return x.penalty(to_surface, "chamfer").mean() + back
 
 
 def _landmarks(x: TermInputs) -> torch.Tensor:

@@ -14,10 +14,10 @@ import torch
 
 from sft.errors import InputError
 from sft.observation import Observation
-from sft.refine.losses import (COLOUR_TERMS, DEFAULT_WEIGHTS, PAPER_WEIGHTS, TERMS, WIDE_WEIGHTS, LossWeights, TermInputs,
-                               evaluate_terms)
+from sft.refine.losses import (COLOUR_TERMS, DEFAULT_WEIGHTS, PAPER_WEIGHTS, TERMS, WIDE_WEIGHTS, LossWeights,
+                               RobustSettings, TermInputs, evaluate_terms)
 from sft.render.splat import SplatSettings, face_samples, splat
-from sft.settings import Settings, check_int, check_positive, check_range
+from sft.settings import Settings, check_bool, check_int, check_positive, check_range
 from sft.template import Template
 
 __all__ = ["RefineResult", "RefineSettings", "WEIGHT_PRESETS", "refine", "resolve_weights"]
@@ -68,6 +68,14 @@ class RefineSettings(Settings):
         wide_until: the weights of the terms with a ``'fade'`` schedule (``rgb_coarse``, ``flow``)
             fall linearly to 0 at this share of the cap (1: never): they widen the basin, and the
             end is the other terms' fit.
+        robust: robust penalties on the pixel and Chamfer terms (:class:`~sft.refine.losses.RobustSettings`;
+            kind ``'none'``: squared residuals).
+        neutral_holes: depth holes (mask pixels without valid depth) neither pull nor push: the
+            surface points that project into one leave the Chamfer term's surface-to-observation
+            direction (they would otherwise be drawn to the nearest observed point across the hole).
+        edge_band: the pixel terms' weight rises from a quarter at the observed mask's edge to 1 at
+            this many pixels inside it (the segmentation's least certain pixels, where a camera's
+            depth mixes cloth and table); 0: every pixel weighs 1.
     """
 
     weights: str | LossWeights = "default"
@@ -84,6 +92,9 @@ class RefineSettings(Settings):
     flow_every: int = 0
     flow_sigma: float = 0.1
     wide_until: float = 1.0
+    robust: RobustSettings = RobustSettings()
+    neutral_holes: bool = False
+    edge_band: float = 0.0
 
     def _check(self) -> None:
         resolve_weights(self.weights)
@@ -103,6 +114,10 @@ class RefineSettings(Settings):
         check_int("refine.flow_every", self.flow_every, minimum=0)
         check_positive("refine.flow_sigma", self.flow_sigma)
         check_range("refine.wide_until", self.wide_until, 0.0, 1.0, lo_open=True)
+        if not isinstance(self.robust, RobustSettings):
+            raise InputError(f"refine.robust must be a RobustSettings, got {type(self.robust).__name__}")
+        check_bool("refine.neutral_holes", self.neutral_holes)
+        check_positive("refine.edge_band", self.edge_band, allow_zero=True)
 
     @property
     def loss_weights(self) -> LossWeights:
@@ -139,6 +154,7 @@ class _Problem:
     switch: int
     anneal_steps: float
     fixed_from: int
+    holes: torch.Tensor | None = None
 
 
 def _check_inputs(obs: Observation, template: Template, init_vertices) -> torch.Tensor:
@@ -157,6 +173,9 @@ def _prepare(obs: Observation, template: Template, settings: RefineSettings, mat
     levels = {1: (obs.camera, _images(obs, 1))}
     if s.coarse_fraction > 0 and min(obs.height, obs.width) >= 32:
         levels[2] = (_scaled_camera(obs.camera, 2), _images(obs, 2))
+    if s.edge_band > 0:
+        for f, (_, images) in levels.items():
+            images["edge_weight"] = _edge_weight(images["mask"], s.edge_band / f)
     pts = observed_points(obs, normals=False).points
     has_depth = len(pts) > 0
     w = s.loss_weights.to_dict()
@@ -177,10 +196,16 @@ def _prepare(obs: Observation, template: Template, settings: RefineSettings, mat
     # The step from which the objective is fixed: losses before it are not compared.
     fading = s.wide_until < 1.0 and any(
         _SCHEDULE[k] == "fade" and w[k] > 0 and (k != "flow" or s.flow_every > 0) for k in w)
+    annealed = s.robust.kind == "geman-mcclure" and s.robust.anneal > 1.0
     fixed_from = max(switch if 2 in levels else 0,
-                     int(anneal_steps) if landmarks is not None and sigma0 != sigma1 else 0,
+                     int(anneal_steps) if (landmarks is not None and sigma0 != sigma1) or annealed else 0,
                      int(s.wide_until * s.iterations) if fading else 0)
-    return _Problem(levels, pts[None] if has_depth else None, landmarks, w, has_depth, off, switch, anneal_steps, fixed_from)
+    holes = None
+    if s.neutral_holes and has_depth:
+        hole = obs.mask[0] & ~(obs.depth[0] > 0)
+        holes = hole if hole.any() else None
+    return _Problem(levels, pts[None] if has_depth else None, landmarks, w, has_depth, off, switch, anneal_steps, fixed_from,
+                    holes)
 
 
 class _Plateau:
@@ -260,10 +285,15 @@ def refine(
             flow = _as_landmarks(flow_matches(obs, template, verts.detach()[0]), template)
         rendered = splat(verts, template.faces, camera, uvs=template.uvs, texture=texture, settings=s.splat)
         surface = torch.einsum("sk,bfkc->bfsc", bary, verts[:, template.faces]).reshape(1, -1, 3)
+        progress_share = min(1.0, it / problem.anneal_steps)
         inputs = TermInputs(verts, rendered, images, problem.observed, surface, template.faces, edges, rest, scale,
                             landmarks=problem.landmarks,
-                            landmark_sigma=sigma0 * (sigma1 / sigma0) ** min(1.0, it / problem.anneal_steps),
-                            coarse_sigma=s.rgb_sigma, flow=flow, flow_sigma=s.flow_sigma)
+                            landmark_sigma=sigma0 * (sigma1 / sigma0) ** progress_share,
+                            coarse_sigma=s.rgb_sigma, flow=flow, flow_sigma=s.flow_sigma,
+                            robust=s.robust if s.robust.kind != "none" else None,
+                            robust_factor=s.robust.anneal ** (1.0 - progress_share) if s.robust.kind == "geman-mcclure" else 1.0,
+                            surface_weights=None if problem.holes is None else _off_holes(surface.detach(), obs.camera,
+                                                                                          problem.holes))
         factor = {k: fade if _SCHEDULE[k] == "fade" else 1.0 for k in w}
         terms = evaluate_terms(inputs, {k: w[k] * factor[k] for k in w}, off=problem.off)
         total = sum(w[k] * factor[k] * v for k, v in terms.items())
@@ -278,6 +308,31 @@ def refine(
         bar.set_postfix(loss=f"{value:.4g}")
     return RefineResult(vertices=plateau.best_verts, history=history, iterations=it + 1, converged=stop,
                         used_depth=problem.has_depth, used_colour=obs.has_rgb)
+
+
+def _edge_weight(mask: torch.Tensor, band: float) -> torch.Tensor:
+    """(1, 1, H, W) weights of a (1, 1, H, W) bool mask's pixels: 1/4 on its edge rising linearly
+    with the distance from the edge (OpenCV's exact Euclidean distance transform) to 1 at ``band``
+    pixels in."""
+    import cv2
+
+    m = mask[0, 0].detach().cpu().numpy().astype("uint8")
+    dist = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)  # 1 on the edge pixels
+    w = 0.25 + 0.75 * ((dist - 1.0) / max(band, 1e-6)).clip(0.0, 1.0)
+    return torch.from_numpy(w).to(mask.device)[None, None]
+
+
+def _off_holes(points: torch.Tensor, camera, holes: torch.Tensor) -> torch.Tensor:
+    """(1, Q) weights of (1, Q, 3) world points: 0 where a point projects into a ``holes`` (H, W)
+    pixel (nearest pixel), else 1."""
+    uv = camera.project(points.to(camera.dtype))[0]  # (Q, 2) pixel coordinates
+    h, w = holes.shape
+    x = uv[:, 0].round().long()
+    y = uv[:, 1].round().long()
+    inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+    hit = torch.zeros(len(uv), dtype=torch.bool, device=points.device)
+    hit[inside] = holes[y[inside], x[inside]]
+    return (~hit).to(points.dtype)[None]
 
 
 def _as_landmarks(matches, template: Template) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

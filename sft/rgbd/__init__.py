@@ -8,6 +8,8 @@
 - :mod:`sft.rgbd.scene`: the table plane (Open3D RANSAC), the cloth as the cluster above it (DBSCAN)
   that matches the template's size, the world frame from the plane, the cloth's scale.
 - :mod:`sft.rgbd.prepare`: all of the above, then a crop around the cloth at the working image size.
+- :mod:`sft.rgbd.posed`: the cloth's mask of a posed observation given without one (the table
+  plane from the pose or RANSAC, then the scene analysis's segmentation).
 - :mod:`sft.rgbd.focal`: the focal length checked against the template texture's metric distances.
 - :mod:`sft.rgbd.sensor`: a simulated depth sensor (noise, quantization, holes, flying pixels, a
   table and a distractor in view) for examples, tests and the robustness benchmark; its scene is

@@ -69,6 +69,23 @@ def _crop(image: np.ndarray, x0: int, y0: int, side: int, size: int, interpolati
     return cv2.resize(patch, (size, size), interpolation=interpolation)
 
 
+def _crop_depth_and_mask(depth: np.ndarray, mask: np.ndarray, x0: int, y0: int, side: int, size: int
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """The crop of a (H, W) depth (0 = invalid; zero outside the mask) and (H, W) bool mask, by
+    area: a working pixel is cloth when at least half of its area in the frame is, and its depth
+    is the mean of the valid depths under it when at least half of its area has one (else a hole).
+    Pixel centres map as the colour's do (nearest-neighbour picking would shift the depth and mask
+    by a quarter of a working pixel at a 2:1 reduction), and no depth is invented across the
+    cloth's edge (only cloth depths are averaged)."""
+    valid = (depth > 0).astype(np.float32)
+    frac = _crop(mask.astype(np.float32), x0, y0, side, size, cv2.INTER_AREA)
+    den = _crop(valid, x0, y0, side, size, cv2.INTER_AREA)
+    num = _crop((depth * valid).astype(np.float32), x0, y0, side, size, cv2.INTER_AREA)
+    out_mask = frac >= 0.5
+    out_depth = np.where(out_mask & (den >= 0.5), num / np.maximum(den, 1e-6), 0.0).astype(np.float32)
+    return out_depth, out_mask
+
+
 def training_fov_deg() -> float:
     """Horizontal field of view of the simulated training cameras (:class:`sft.render.cameras.CameraSampling`)."""
     from sft.render.cameras import CameraSampling
@@ -148,9 +165,7 @@ def prepare_rgbd(
             side = wide
         f = size / side
         rgb = _crop(rgb, x0, y0, side, size, cv2.INTER_AREA)
-        # Depth and mask by nearest neighbour: averaging across the cloth's edge would invent depths.
-        d = _crop(d, x0, y0, side, size, cv2.INTER_NEAREST)
-        mask = _crop(mask.astype(np.uint8), x0, y0, side, size, cv2.INTER_NEAREST).astype(bool)
+        d, mask = _crop_depth_and_mask(d, mask, x0, y0, side, size)
         rgb = np.where(mask[..., None], rgb, 0).astype(np.uint8)  # area averaging bled colour over the edge
         # cv2.resize maps pixel centres: x' = (x - x0 + 0.5) f - 0.5.
         k[0, 0], k[1, 1] = k[0, 0] * f, k[1, 1] * f

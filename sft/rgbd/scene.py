@@ -1,12 +1,13 @@
 """Scene understanding for a cloth on a table, seen by a camera whose pose is unknown.
 
-1. The table: the dominant plane of the depth's point cloud (Open3D ``segment_plane``, RANSAC).
+1. The table: the dominant plane of the depth's point cloud (scikit-image's seeded RANSAC).
 2. Cloth seeds: the points above the plane, clustered (Open3D ``cluster_dbscan``); a cluster whose
    colours match the template's texture (hue-saturation histograms, OpenCV) seeds the cloth; others
    (a cup, a box, a hand) are kept out.
-3. The mask: OpenCV GrabCut grows the seeds over the parts of the cloth that lie flat on the table,
-   where depth alone cannot tell cloth from table, and cuts the rest. Connected pieces of a size
-   comparable to the largest are separate cloths: more than one is refused.
+3. The mask: the pixels on the table whose colours are more likely on the cloth than on this table
+   (a two-class hue-saturation likelihood), and OpenCV GrabCut, which grows the seeds over the parts
+   of the cloth that lie flat on the table, where depth alone cannot tell cloth from table.
+   Connected pieces of a size comparable to the largest are separate cloths: more than one is refused.
 4. The world frame: z along the table normal (towards the camera), the origin under the cloth's
    centroid, y along the cloth footprint's longer axis (the template's longer side is y): the
    in-plane pose the methods start from.
@@ -36,7 +37,7 @@ from sft.rgbd.io import camera_points
 from sft.geometry import face_areas
 from sft.template import Template
 
-__all__ = ["Scene", "analyse_scene", "colour_likelihood", "fit_table_plane", "grid_sample", "template_area",
+__all__ = ["Scene", "analyse_scene", "cloth_table_likelihood", "colour_likelihood", "fit_table_plane", "grid_sample", "template_area",
            "texture_histogram", "texture_similarity", "visible_area"]
 
 
@@ -61,25 +62,65 @@ class Scene:
     info: dict = field(default_factory=dict)
 
 
+class _PlaneModel:
+    """A plane ``n . p + d = 0`` for :func:`skimage.measure.ransac`: the least-squares plane of
+    its points (the smallest singular vector about their centroid), residuals the distances."""
+
+    def __init__(self, params: np.ndarray | None = None):
+        self.params = params
+
+    @classmethod
+    def from_estimate(cls, data: np.ndarray) -> _PlaneModel:
+        model = cls()
+        model.estimate(data)
+        return model
+
+    def estimate(self, data: np.ndarray) -> bool:
+        self.params = None
+        if len(data) < 3:
+            return False
+        centre = data.mean(0)
+        _, sv, vt = np.linalg.svd(data - centre, full_matrices=False)
+        if sv[1] <= 1e-12 * max(sv[0], 1e-300):  # collinear points: no plane
+            return False
+        n = vt[-1]
+        self.params = np.array([*n, -float(n @ centre)])
+        return True
+
+    def __bool__(self) -> bool:
+        return self.params is not None
+
+    def residuals(self, data: np.ndarray) -> np.ndarray:
+        return np.abs(data @ self.params[:3] + self.params[3])
+
+
 def fit_table_plane(points: np.ndarray, *, distance: float, iterations: int = 1000, seed: int = 0,
                     min_fraction: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
-    """RANSAC plane of (N, 3) points (Open3D); returns the plane (4,) oriented towards the origin
-    (the camera) and the inlier mask (N,).
+    """RANSAC plane of (N, 3) points (scikit-image's ``ransac``, seeded: the same points give the
+    same plane; the plane is the least-squares fit to the best sample's inliers); returns the
+    plane (4,) oriented towards the origin (the camera) and the inlier mask (N,).
 
     Raises:
         InputError: fewer than ``min_fraction`` of the points lie on the best plane.
     """
+    import warnings
+
+    from skimage.measure import ransac
+
     if len(points) < 3:
         raise InputError("no table plane found: fewer than 3 valid depth points")
-    o3d.utility.random.seed(seed)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
-    plane, inliers = pcd.segment_plane(distance_threshold=float(distance), ransac_n=3, num_iterations=iterations)
-    plane = np.asarray(plane, dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "no inliers found" on degenerate clouds: handled below
+        model, inliers = ransac(pts, _PlaneModel, min_samples=3, residual_threshold=float(distance),
+                                max_trials=int(iterations), stop_probability=0.999, rng=int(seed))
+    if model is None or not model or inliers is None:
+        raise InputError("no table plane found: the valid depth holds no plane")
+    plane = np.asarray(model.params, dtype=np.float64)
     plane /= np.linalg.norm(plane[:3])
     if plane[3] < 0:  # the camera (origin) must be on the positive side
         plane = -plane
-    mask = np.zeros(len(points), bool)
-    mask[np.asarray(inliers, dtype=np.int64)] = True
+    mask = np.asarray(inliers, dtype=bool)
     if mask.mean() < min_fraction:
         raise InputError(f"no table plane found: the best plane holds {100 * mask.mean():.1f}% of the valid depth "
                          f"(at least {100 * min_fraction:.0f}% expected); is the table in view?")
@@ -124,6 +165,29 @@ def colour_likelihood(rgb: np.ndarray, texture: Template | np.ndarray, within: n
     return np.clip(np.log(ratio), -3.0, 3.0).astype(np.float32)
 
 
+def cloth_table_likelihood(rgb: np.ndarray, texture: Template | np.ndarray, near_table: np.ndarray,
+                           seeds: np.ndarray | None = None) -> np.ndarray:
+    """(H, W) float32 log of p(colour | cloth) / p(colour | table), clipped to [-3, 3].
+
+    The cloth's hue-saturation histogram is the texture's (``texture``: a template or a
+    :func:`texture_histogram`); the table's is that of the ``near_table`` pixels farther than 5% of
+    the image's size from the ``seeds`` (the cloth standing above the table), or of all the
+    ``near_table`` pixels when fewer than 100 are that far. A two-class ratio: a colour common on
+    the cloth but rare on this table scores high even where the cloth covers much of the image.
+    """
+    tex_hist = texture_histogram(texture) if isinstance(texture, Template) else texture
+    h, w = near_table.shape
+    table = near_table
+    if seeds is not None and seeds.any():
+        far = cv2.distanceTransform((~seeds).astype(np.uint8), cv2.DIST_L2, 3) > 0.05 * max(h, w)
+        if (near_table & far).sum() >= 100:
+            table = near_table & far
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    bins = (hsv[..., 0].astype(np.int64) * 30 // 180, hsv[..., 1].astype(np.int64) * 32 // 256)
+    ratio = np.maximum(tex_hist[bins], 1e-9) / np.maximum(_hs_histogram(rgb, table)[bins], 1e-9)
+    return np.clip(np.log(ratio), -3.0, 3.0).astype(np.float32)
+
+
 def visible_area(points: np.ndarray, mask: np.ndarray, *, stride: int = 1, max_edge: float = 0.05) -> float:
     """Surface area of the depth triangulated on a ``stride``-pixel grid inside ``mask`` (two
     triangles per grid cell whose four corners are in the mask), skipping cells that straddle a
@@ -155,6 +219,7 @@ def analyse_scene(
     cluster_eps: float = 0.02,
     texture_threshold: float = 0.6,
     seed: int = 0,
+    plane: np.ndarray | None = None,
 ) -> Scene:
     """Table plane, cloth mask and world frame of one registered RGB-D frame (steps 1-5 of the module notes).
 
@@ -169,6 +234,9 @@ def analyse_scene(
             median depth.
         texture_threshold: a cluster whose histogram distance to the texture is above this is not
             cloth (used only when several clusters compete).
+        plane: (4,) the table plane in the camera frame when it is known (``n . p + d = 0``, unit
+            ``n`` towards the camera: a posed frame's z = 0, :mod:`sft.rgbd.posed`); None: found by
+            RANSAC.
 
     Raises:
         InputError: no valid depth, no table plane, no cloth found, several cloths in view; for a
@@ -180,7 +248,9 @@ def analyse_scene(
     z_med = float(np.median(depth[valid]))
     pts = camera_points(depth, camera)
     sub = grid_sample(valid)  # RANSAC and DBSCAN on at most ~40k points
-    plane, _ = fit_table_plane(pts[valid & sub], distance=plane_distance * z_med, seed=seed)
+    if plane is None:
+        plane, _ = fit_table_plane(pts[valid & sub], distance=plane_distance * z_med, seed=seed)
+    plane = np.asarray(plane, dtype=np.float64)
     heights = np.where(valid, pts @ plane[:3] + plane[3], 0.0)
     above = valid & (heights > plane_distance * z_med)
     near_table = valid & (np.abs(heights) <= plane_distance * z_med)
@@ -290,17 +360,22 @@ def _depth_only_mask(clusters: list[dict], threshold_m: float) -> tuple[np.ndarr
 
 def _grow_seeds(rgb: np.ndarray, valid: np.ndarray, near_table: np.ndarray, below: np.ndarray, seeds: np.ndarray,
                 avoid: np.ndarray, tex_hist: np.ndarray, *, seed: int = 0) -> np.ndarray:
-    """Step 3: the (H, W) bool cloth mask, GrabCut (4 iterations, colour models of cloth and table)
-    grown from the ``seeds`` (sure cloth), ``avoid`` and ``below`` the table (sure background),
-    and the pixels ``near_table`` whose colours are at least twice as likely on the cloth
-    (:func:`colour_likelihood`; probably cloth), then opened by a 5 x 5 ellipse.
+    """Step 3: the (H, W) bool cloth mask.
+
+    The pixels ``near_table`` whose colours are at least twice as likely on the cloth as on the
+    table (:func:`cloth_table_likelihood`) are probably cloth; OpenCV GrabCut (4 iterations, colour
+    models of cloth and table) grows the ``seeds`` (sure cloth) and those over the rest, with
+    ``avoid`` and the pixels ``below`` the table as sure background. The mask is GrabCut's cloth
+    together with the probable pixels (GrabCut's smoothness cuts corners and strips of a
+    many-coloured cloth lying flat, where its colour models are weakest), opened by a 3 x 3 ellipse.
 
     Raises:
         InputError: no cloth pixel to start from, or no background pixel.
     """
     h, w = valid.shape
     gc = np.full((h, w), cv2.GC_PR_BGD, np.uint8)
-    gc[near_table & (colour_likelihood(rgb, tex_hist, valid) > np.log(2.0))] = cv2.GC_PR_FGD
+    likely = near_table & (cloth_table_likelihood(rgb, tex_hist, near_table, seeds) > np.log(2.0))
+    gc[likely] = cv2.GC_PR_FGD
     gc[seeds] = cv2.GC_FGD
     gc[avoid] = cv2.GC_BGD
     gc[below] = cv2.GC_BGD  # below the table: not on it
@@ -310,11 +385,12 @@ def _grow_seeds(rgb: np.ndarray, valid: np.ndarray, near_table: np.ndarray, belo
         raise InputError("the cloth would cover the whole image: no table or background to tell it from")
     if not ((gc == cv2.GC_BGD) | (gc == cv2.GC_PR_BGD)).any():
         raise InputError("no background pixels: the mask would cover the whole image")
+    probable = (gc == cv2.GC_PR_FGD) | (gc == cv2.GC_FGD)
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     cv2.setRNGSeed(seed)
     cv2.grabCut(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), gc, None, bgd, fgd, 4, cv2.GC_INIT_WITH_MASK)
-    mask = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    mask = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD) | probable
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
     return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, kernel).astype(bool)
 
 

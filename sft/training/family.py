@@ -197,7 +197,10 @@ def train_family(data: str | os.PathLike | Sequence[str | os.PathLike], out: str
     datas = [data] if isinstance(data, (str, os.PathLike)) else list(data)
     if not datas:
         raise InputError("no training split given")
-    splits = [load_split(d, allow_incomplete=True) for d in datas]
+    from sft.data.dataset import SplitData
+
+    splits = [d if isinstance(d, SplitData) else load_split(d, allow_incomplete=True) for d in datas]
+    datas = [s.name if isinstance(d, SplitData) else d for d, s in zip(datas, splits)]
     for d, s in zip(datas, splits):
         if not s.is_family:
             check_grid_template(s.template)

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sft.data.dataset import SplitData
 from sft.errors import InputError
 from sft.io import atomic_write_json
 from sft.learned.checkpoint import load_checkpoint, save_checkpoint, template_signature
@@ -212,7 +213,9 @@ def train_deformnet(
 
     Args:
         data: a split folder made by ``sft generate`` (training pairs), or several (same template and
-            image size; e.g. ``paper`` and ``folds`` pairs mixed).
+            image size; e.g. ``paper`` and ``folds`` pairs mixed); an entry may be a
+            :class:`~sft.data.SplitData`, such as :meth:`~sft.data.SplitData.sensor_split` (the pairs
+            as the simulated depth camera saw them: with the same split's exact pairs, a mix).
         out: output folder (checkpoints, history, loss curve).
         config: the training settings (:class:`TrainConfig`); None: the defaults. Stored as
             ``train_config`` (:meth:`TrainConfig.to_dict`) in ``best.pt`` and ``last.pt``.
@@ -244,6 +247,7 @@ def train_deformnet(
     if not datas:
         raise InputError("no training split given")
     splits = _load_splits(datas)
+    datas = [s.name if isinstance(d, SplitData) else d for d, s in zip(datas, splits)]  # names from here on
     template = splits[0].template
     train_parts, val_parts = _hold_out(datas, splits, config, separate_val=val_data is not None)
     val_split = None if val_data is None else _load_val_split(val_data, template, datas[0])
@@ -300,7 +304,8 @@ def _load_splits(datas: list) -> list:
     refusing one whose template or image size differs from the first's."""
     from sft.data import load_split
 
-    splits = [load_split(d, allow_incomplete=True) for d in datas]
+    splits = [d if isinstance(d, SplitData) else load_split(d, allow_incomplete=True) for d in datas]
+    datas = [s.name if isinstance(d, SplitData) else d for d, s in zip(datas, splits)]
     first = splits[0]
     for d, s in zip(datas[1:], splits[1:]):
         if template_signature(s.template) != template_signature(first.template):

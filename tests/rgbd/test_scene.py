@@ -14,7 +14,7 @@ from sft.camera import Camera
 from sft.errors import InputError
 from sft.examples._make import rolled_towel
 from sft.rgbd.io import RGBD
-from sft.rgbd.prepare import crop_square, prepare_rgbd
+from sft.rgbd.prepare import _crop_depth_and_mask, crop_square, prepare_rgbd
 from sft.rgbd.scene import (
     _check_scale,
     _cloth_seeds,
@@ -24,6 +24,7 @@ from sft.rgbd.scene import (
     _one_cloth,
     _table_frame,
     analyse_scene,
+    cloth_table_likelihood,
     fit_table_plane,
     visible_area,
 )
@@ -235,6 +236,48 @@ def test_grow_seeds():
         _grow_seeds(rgb, valid, valid, none, ~_square(shape, 0, 0, 2), none, grey)
 
 
+def test_cloth_table_likelihood_against_a_loop():
+    """Each pixel's log ratio of the texture's histogram to the table's, counted by hand."""
+    rng = np.random.default_rng(3)
+    shape = (30, 40)
+    rgb = rng.integers(0, 256, (*shape, 3), dtype=np.uint8)
+    near = rng.random(shape) < 0.7
+    seeds = _square(shape, 10, 10, 6)
+    tex = _hs_histogram(rng.integers(0, 256, (16, 16, 3), dtype=np.uint8))
+    got = cloth_table_likelihood(rgb, tex, near, seeds)
+    import cv2
+
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    far = cv2.distanceTransform((~seeds).astype(np.uint8), cv2.DIST_L2, 3) > 0.05 * 40
+    table = near & far
+    counts = np.zeros((30, 32))
+    for y, x in zip(*np.nonzero(table)):
+        counts[int(hsv[y, x, 0]) * 30 // 180, int(hsv[y, x, 1]) * 32 // 256] += 1
+    counts /= counts.sum()
+    for y in range(0, 30, 7):
+        for x in range(0, 40, 9):
+            b = (int(hsv[y, x, 0]) * 30 // 180, int(hsv[y, x, 1]) * 32 // 256)
+            want = np.clip(np.log(max(tex[b], 1e-9) / max(counts[b], 1e-9)), -3, 3)
+            assert got[y, x] == pytest.approx(want, abs=1e-4)
+
+
+@pytest.mark.parametrize("eye", [(0.8, -6.5, 8.0), (3.0, -5.0, 7.0)])
+def test_mask_of_a_textured_cloth_lying_flat(eye):
+    """The procedural texture lying flat on the table but for a bump at its centre (the only
+    depth seed): the mask keeps the corners and edges on the table, IoU with the truth >= 0.99
+    (GrabCut's cut alone cut corners off, IoU about 0.98)."""
+    t = sft.Template.grid(4.0, 6.0, 21, 31)
+    v = t.verts.clone()
+    r2 = ((v[:, :2] - v[:, :2].mean(0)) ** 2).sum(-1)
+    v[:, 2] = 0.02 + 0.6 * torch.exp(-r2 / 0.8)
+    cam = Camera.look_at(eye=eye, target=(0.0, 0.3, 0.0), width=256, height=192, fov_deg=50.0)
+    view = render_sensor_view(t, v, cam, metres_per_unit=MPU, seed=2)
+    frame = _frame(view)
+    scene = analyse_scene(frame.rgb, frame.depth, frame.camera, t, metres_per_unit=MPU)
+    valid = frame.depth > 0
+    assert _iou(scene.mask & valid, view.cloth_mask & valid) >= 0.99
+
+
 def test_one_cloth():
     shape = (40, 40)
     big, speck = _square(shape, 5, 5, 20), _square(shape, 30, 30, 3)
@@ -270,3 +313,21 @@ def test_check_scale(template):
     for area in (0.01, 0.5):
         with pytest.raises(InputError, match=f"{area:.4g} m\\^2 of visible surface but the template covers 0.24 m\\^2"):
             _check_scale(area, template, MPU)
+
+
+def test_crop_depth_and_mask_against_blocks():
+    """A 2:1 reduction: each working pixel is its 2 x 2 block (cloth when half of it is; the mean
+    of its valid depths when half of it has one), as a loop over the blocks says."""
+    rng = np.random.default_rng(0)
+    mask = np.zeros((64, 64), bool)
+    mask[10:50, 13:47] = True
+    mask[30:36, 5:13] = True
+    yy, xx = np.mgrid[0:64, 0:64]
+    depth = np.where(mask & (rng.random((64, 64)) > 0.2), 1.0 + 0.01 * xx + 0.02 * yy, 0.0).astype(np.float32)
+    d, m = _crop_depth_and_mask(depth, mask, 0, 0, 64, 32)
+    for y in range(32):
+        for x in range(32):
+            bm, bd = mask[2 * y:2 * y + 2, 2 * x:2 * x + 2], depth[2 * y:2 * y + 2, 2 * x:2 * x + 2]
+            assert m[y, x] == (bm.mean() >= 0.5)
+            ok = m[y, x] and (bd > 0).mean() >= 0.5
+            assert d[y, x] == pytest.approx(bd[bd > 0].mean() if ok else 0.0, abs=1e-5)
