@@ -112,13 +112,15 @@ def unmasked_observation(split, index: int):
     return obs, split.verts(index).double()
 
 
-def _init(data: str, assignments: tuple = ()) -> None:
+def _init(data: str, assignments: tuple = (), prepare: tuple = ()) -> None:
     torch.set_num_threads(1)
     import sft.pipeline.registry  # noqa: F401  (registers the methods)
     from sft.data import load_split
+    from sft.settings import parse_assignments
 
     _STATE["split"] = load_split(data, allow_incomplete=True)
     _STATE["assignments"] = list(assignments)
+    _STATE["prepare"] = parse_assignments(prepare)
 
 
 def run_one(job) -> dict:
@@ -146,7 +148,7 @@ def run_one(job) -> dict:
             err = float((est - truth).norm(dim=-1).mean())
         else:
             frame, truth = make_frame(split, index, condition)
-            prepared = prepare_rgbd(frame, split.template, metres_per_unit=MPU)
+            prepared = prepare_rgbd(frame, split.template, metres_per_unit=MPU, **_STATE.get("prepare", {}))
             result = fit(prepared.observation, split.template, method=method, settings=settings)
             w2c = prepared.observation.camera.world_to_camera[0].double()
             est = result.vertices.detach().double() @ w2c[:3, :3].T + w2c[:3, 3]  # template units, camera frame
@@ -187,6 +189,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--set", dest="assignments", action="append", default=[], metavar="KEY=VALUE",
                         help="override a setting of every method (as `sft fit --set`), e.g. refine.robust.kind=huber")
+    parser.add_argument("--prepare", dest="prepare", action="append", default=[], metavar="KEY=VALUE",
+                        help="a keyword argument of sft.rgbd.prepare.prepare_rgbd, e.g. min_focal_change=0.025")
     parser.add_argument("--conditions", default=",".join(CONDITIONS), help="comma-separated; 'exact' and 'clean' always run")
     parser.add_argument("--data", default=None, help="root of the paper protocol's data (made if missing)")
     parser.add_argument("--out", type=Path, required=True)
@@ -213,7 +217,7 @@ def main() -> None:
     records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()] if log.exists() else []
     done = {(r["index"], r["condition"], r["method"]) for r in records}
     jobs = [(i, c, m) for i in range(args.samples) for c in conditions for m in methods if (i, c, m) not in done]
-    with get_context("spawn").Pool(args.workers, initializer=_init, initargs=(data, tuple(args.assignments))) as pool, log.open("a") as fh:
+    with get_context("spawn").Pool(args.workers, initializer=_init, initargs=(data, tuple(args.assignments), tuple(args.prepare))) as pool, log.open("a") as fh:
         for record in tqdm(pool.imap_unordered(run_one, jobs), total=len(jobs), desc="robustness"):
             fh.write(json.dumps(record) + "\n")
             fh.flush()
@@ -236,8 +240,9 @@ def main() -> None:
             summary[m][c]["within_50_percent_of_exact"] = bool(ratio <= 1.5)
     report = {"command": f"OMP_NUM_THREADS=1 python benchmarks/rgbd_robustness.py --samples {args.samples} --methods {args.methods} "
                          f"--workers {args.workers} --conditions {','.join(conditions)}"
-                         + "".join(f" --set {a}" for a in args.assignments) + f" --out {args.out}",
-              "assignments": args.assignments,
+                         + "".join(f" --set {a}" for a in args.assignments)
+                         + "".join(f" --prepare {a}" for a in args.prepare) + f" --out {args.out}",
+              "assignments": args.assignments, "prepare": args.prepare,
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "workers": args.workers, "torch_threads": 1},
               "versions": library_versions(), "samples": args.samples, "image_size": SIZE, "metres_per_unit": MPU,
               "conditions": conditions, "methods": summary}

@@ -102,7 +102,7 @@ def prepare_rgbd(
     clean: bool = True,
     align: bool = True,
     calibrate_focal: bool = True,
-    min_focal_change: float = 0.01,
+    min_focal_change: float = 0.025,
     working_size: int | None = 128,
     match_fov_deg: float | None = None,
     seed: int = 0,
@@ -117,7 +117,8 @@ def prepare_rgbd(
             misregistration (:func:`sft.rgbd.align.align_depth_to_colour`).
         calibrate_focal: check the focal length against the template's texture
             (:func:`sft.rgbd.focal.estimate_focal_scale`; needs the scale known, not ``fit_scale``,
-            and a textured cloth) and, when it is off by more than ``min_focal_change`` (relative),
+            and a textured cloth) and, when it is off by more than ``min_focal_change`` (relative;
+            above the estimate's own scatter on frames whose focal length is right),
             prepare the frame again with the corrected focal length.
         working_size: side of the square crop around the cloth; ``None`` keeps the full image.
         match_fov_deg: size the crop so that it spans this field of view (the simulated training

@@ -6,22 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-import sft
 from sft.refine import DEFAULT_WEIGHTS, WIDE_WEIGHTS, RefineSettings, refine, refinement_losses
 from sft.refine.flow import flow_matches
-from sft.render import render_template
 from sft.render.splat import splat
-
-
-@pytest.fixture
-def setup():
-    t = sft.Template.grid(2.0, 3.0, 9, 13, texture_px_per_unit=48)
-    truth = t.verts.clone()
-    truth[:, 2] = 0.25 * torch.cos(1.2 * truth[:, 1]) + 0.25
-    camera = sft.Camera.look_at(eye=(0.3, -3.5, 5.0), target=(0.0, 0.0, 0.2), width=64, height=64, fov_deg=45.0)
-    r = render_template(t, camera, truth)
-    obs = sft.Observation(rgb=r.rgb[0], depth=r.depth[0], normals=r.normals[0], mask=r.mask[0], camera=camera)
-    return t, truth, obs
 
 
 def _slid(truth, dy):

@@ -12,7 +12,6 @@ import sft
 from sft.errors import InputError
 from sft.refine import RefineSettings, refine
 from sft.refine.losses import TERMS, RobustSettings, TermInputs, robust_penalty
-from sft.render import render_template
 
 
 @pytest.mark.parametrize("kind", ["none", "huber", "geman-mcclure"])
@@ -52,17 +51,6 @@ def test_robust_settings_are_checked():
     assert RefineSettings.from_dict(s.to_dict()) == s
 
 
-@pytest.fixture
-def scene():
-    t = sft.Template.grid(2.0, 3.0, 9, 13, texture_px_per_unit=48)
-    truth = t.verts.clone()
-    truth[:, 2] = 0.25 * torch.cos(1.2 * truth[:, 1]) + 0.25
-    camera = sft.Camera.look_at(eye=(0.3, -3.5, 5.0), target=(0.0, 0.0, 0.2), width=64, height=64, fov_deg=45.0)
-    r = render_template(t, camera, truth)
-    obs = sft.Observation(rgb=r.rgb[0], depth=r.depth[0], normals=r.normals[0], mask=r.mask[0], camera=camera)
-    return t, truth, obs
-
-
 def _inputs(t, obs, verts, robust):
     from sft.pointcloud import observed_points
     from sft.render.splat import splat
@@ -73,9 +61,9 @@ def _inputs(t, obs, verts, robust):
                       t.faces, t.edges, t.rest_edge_lengths, t.shorter_side, robust=robust)
 
 
-def test_robust_terms_equal_the_squared_ones_for_small_residuals(scene):
+def test_robust_terms_equal_the_squared_ones_for_small_residuals(setup):
     """Residuals all within the scales: each robust term is the squared one; beyond, it is smaller."""
-    t, truth, obs = scene
+    t, truth, obs = setup
     near = truth + torch.tensor([0.0, 0.0, 0.002])
     big = RobustSettings(kind="huber", depth=10.0, normals=10.0, rgb=10.0, chamfer=10.0)
     fns = {term.name: term.fn for term in TERMS}
@@ -88,9 +76,9 @@ def test_robust_terms_equal_the_squared_ones_for_small_residuals(scene):
         assert fns[name](_inputs(t, obs, far, small)) < 0.5 * fns[name](_inputs(t, obs, far, None))
 
 
-def test_chamfer_robust_against_a_loop(scene):
+def test_chamfer_robust_against_a_loop(setup):
     """The robust Chamfer term: the mean penalty of each direction's nearest squared distance."""
-    t, truth, obs = scene
+    t, truth, obs = setup
     verts = truth + 0.05 * torch.sin(3.0 * truth[:, [1, 0, 0]])
     x = _inputs(t, obs, verts, RobustSettings(kind="huber", chamfer=0.02))
     got = float(next(term.fn for term in TERMS if term.name == "chamfer")(x))
@@ -101,13 +89,13 @@ def test_chamfer_robust_against_a_loop(scene):
     assert got == pytest.approx(want, rel=1e-4)
 
 
-def test_a_depth_hole_neither_pulls_nor_pushes(scene):
+def test_a_depth_hole_neither_pulls_nor_pushes(setup):
     """A hole in the observed depth under part of the cloth: with neutral holes the refinement leaves
     that part where the rest of the fit puts it; without, the surface over the hole is drawn to the
     nearest observed points across it (the Chamfer term alone, so that nothing else sees the hole)."""
     from sft.refine import LossWeights
 
-    t, truth, obs = scene
+    t, truth, obs = setup
     depth = obs.depth.clone()
     u = obs.camera.project(truth[None])[0]
     hole_verts = (truth[:, 1] > 0.6)
@@ -147,9 +135,9 @@ def test_edge_weight_against_a_loop():
             assert float(got[y, x]) == pytest.approx(0.25 + 0.75 * min(max((d - 1.0) / 3.0, 0.0), 1.0), abs=1e-3)
 
 
-def test_edge_band_weights_the_pixel_terms(scene):
+def test_edge_band_weights_the_pixel_terms(setup):
     """With edge weights the pixel terms are weighted means: a uniform weight changes nothing."""
-    t, truth, obs = scene
+    t, truth, obs = setup
     verts = truth + torch.tensor([0.0, 0.0, 0.03])
     x = _inputs(t, obs, verts, None)
     fns = {term.name: term.fn for term in TERMS}
