@@ -102,6 +102,9 @@ def test_fit_folder_segments_and_says_so(template, scene, tmp_path):
     a = json.loads((tmp_path / "a" / "result.json").read_text())
     assert a["inputs_used"]["mask"].startswith("segmented from colour and depth; table plane from the camera pose")
     assert a["segmentation"]["plane_from"] == "the camera pose's z = 0"
+    from sft.schemas import validate
+
+    validate(a, "result")
     fit_folder(folder, tmp_path / "b", template=tmp_path / "t.obj", method="template", mask_from_depth=True)
     b = json.loads((tmp_path / "b" / "result.json").read_text())
     assert b["inputs_used"]["mask"] == "from valid depth (--mask-from-depth)" and "segmentation" not in b
@@ -139,3 +142,6 @@ def test_fit_folder_warns_when_nothing_tells_the_cloth_apart(template, tmp_path)
     assert "WARNING: no mask.png and no table plane" in summary
     assert result["warnings"] and "no table plane" in result["warnings"][0]
     assert result["inputs_used"]["mask"] == "from valid depth (no table plane in view)"
+    from sft.schemas import validate
+
+    validate(result, "result")
