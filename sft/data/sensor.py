@@ -32,7 +32,8 @@ class SensorSampling(Settings):
 
     Attributes:
         resolutions: (height, width) choices, drawn uniformly.
-        distance_m: range of the camera's distance to the cloth's centre, metres.
+        distance_m: range of the camera's distance to the cloth's centre, metres (a draw too close
+            for the whole cloth to be in view is moved back until it is).
         fov_deg: range of the horizontal field of view, degrees.
         shorter_side_m: range of the cloth's shorter side in metres (its metres per template unit).
         distractor: probability of a box beside the cloth.
@@ -146,10 +147,14 @@ def sensor_sample(template, verts: np.ndarray, exact_camera, rng: np.random.Gene
     turn_axis, turn_deg = np.array([*rng.normal(size=2), 0.0]), float(rng.uniform(0.0, sampling.registration_deg))
     layout_seed = int(rng.integers(2**31 - 1))
 
-    # the exact camera's direction onto the cloth's centre, at the drawn distance
+    # the exact camera's direction onto the cloth's centre, at the drawn distance, or farther where
+    # the cloth would not fit in the view (its bounding sphere inside the narrower field of view)
     w2c0 = exact_camera.world_to_camera[0].double().numpy()
     forward = w2c0[2, :3]
     target = verts.mean(0).astype(np.float64)
+    radius_m = float(np.linalg.norm(verts - target, axis=1).max()) * mpu
+    half_fov = min(fov, 2.0 * math.atan(math.tan(fov / 2.0) * h_img / w_img)) / 2.0
+    distance = max(distance, 1.05 * radius_m / math.sin(half_fov))
     eye = target - forward * distance / mpu
     w2c = _look_at(eye, target)
     f = (w_img / 2.0) / math.tan(fov / 2.0)

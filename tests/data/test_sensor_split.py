@@ -107,3 +107,30 @@ def test_sensor_split_view_and_training_on_a_mix(sensor_split, tmp_path):
     assert state["config"]["extra"]["train_samples"] < 3 + len(ok)  # both views, less the held-out pairs
     res = CliRunner().invoke(cli, ["train", "--sensor-data", str(out / "missing"), "--out", str(tmp_path / "r2")])
     assert res.exit_code == 2
+
+
+def test_sensor_camera_backs_off_until_the_cloth_is_in_view(tmp_path):
+    """A draw closer than the cloth allows is moved back: the whole cloth projects inside the image."""
+    from sft.data.sensor import sensor_sample
+
+    t = sft.Template.grid(4.0, 6.0, 9, 13)
+    cam = sft.Camera.look_at(eye=(0.0, -4.0, 9.0), target=(0.0, 0.0, 0.0), width=64, height=64, fov_deg=50.0)
+    near = SensorSampling(resolutions=((120, 160),), distance_m=(0.3, 0.3), shorter_side_m=(0.4, 0.4), distractor=0.0,
+                          focal_error=0.0, registration_deg=0.0)
+    captured = {}
+    import sft.rgbd.sensor as S
+
+    real = S.render_sensor_view
+
+    def spy(template, verts, camera, **kw):
+        captured["camera"] = camera
+        return real(template, verts, camera, **kw)
+
+    S.render_sensor_view = spy
+    try:
+        sensor_sample(t, t.verts.numpy(), cam, np.random.default_rng(0), near, size=(64, 64), depth_scale=1000.0,
+                      num_verts=t.num_verts, seed=0)
+    finally:
+        S.render_sensor_view = real
+    uv = captured["camera"].project(t.verts[None].float())[0]
+    assert (uv[:, 0] >= 0).all() and (uv[:, 0] <= 159).all() and (uv[:, 1] >= 0).all() and (uv[:, 1] <= 119).all()
