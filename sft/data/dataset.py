@@ -83,24 +83,47 @@ class SplitData:
         return float(self.meta["depth_scale"])
 
     def camera(self, index: int) -> Camera:
-        s = self[index]
+        return self._camera(self[index])
+
+    def _camera(self, s: dict, prefix: str = "") -> Camera:
         h, w = self.meta["image_size"]
-        return Camera(torch.from_numpy(np.array(s["intrinsics"])), torch.from_numpy(np.array(s["world_to_camera"])), width=w, height=h)
+        return Camera(torch.from_numpy(np.array(s[prefix + "intrinsics"])),
+                      torch.from_numpy(np.array(s[prefix + "world_to_camera"])), width=w, height=h)
+
+    def _observation(self, index: int, prefix: str = "") -> Observation:
+        """Sample ``index``'s observation from the fields named ``prefix + rgb``, ``... depth`` etc."""
+        s = self[index]
+        rgb = torch.from_numpy(np.array(s[prefix + "rgb"])).permute(2, 0, 1).float() / 255.0
+        normals = _decode_normals(np.array(s[prefix + "normals"]))
+        mask = torch.from_numpy(np.array(s[prefix + "mask"]))[None]
+        scale = self.depth_scale(index)
+        depth = torch.from_numpy(np.array(s[prefix + "depth"]).astype(np.float32) / scale)[None]
+        return Observation(rgb=rgb, depth=depth, normals=normals, mask=mask, camera=self._camera(s, prefix),
+                           depth_scale=scale)
+
+    def _verts(self, index: int, prefix: str = "") -> torch.Tensor:
+        s = self[index]
+        verts = np.array(s[prefix + "verts"])
+        if "num_verts" in s:
+            verts = verts[: int(s["num_verts"])]
+        return torch.from_numpy(verts)
 
     def observation(self, index: int) -> Observation:
         """Sample ``index`` as an :class:`~sft.Observation` (channels first, float)."""
-        s = self[index]
-        rgb = torch.from_numpy(np.array(s["rgb"])).permute(2, 0, 1).float() / 255.0
-        normals = _decode_normals(np.array(s["normals"]))
-        mask = torch.from_numpy(np.array(s["mask"]))[None]
-        scale = self.depth_scale(index)
-        depth = torch.from_numpy(np.array(s["depth"]).astype(np.float32) / scale)[None]
-        return Observation(rgb=rgb, depth=depth, normals=normals, mask=mask, camera=self.camera(index), depth_scale=scale)
+        return self._observation(index)
+
+    def verts(self, index: int) -> torch.Tensor:
+        """(V, 3) ground-truth vertices of sample ``index`` (its own V in a family split)."""
+        return self._verts(index)
 
     @property
     def has_sensor(self) -> bool:
         """Whether the samples were also seen by the simulated depth camera (``sft generate --sensor``)."""
         return "sensor_ok" in self.parts[0]
+
+    def _require_sensor(self) -> None:
+        if not self.has_sensor:
+            raise InputError(f"{self.folder}: made without --sensor; it holds exact observations only")
 
     def sensor_observation(self, index: int) -> Observation | None:
         """Sample ``index`` as the simulated depth camera gave it, prepared as ``sft fit`` prepares
@@ -110,20 +133,17 @@ class SplitData:
         Raises:
             InputError: the split was made without ``--sensor``.
         """
-        if not self.has_sensor:
-            raise InputError(f"{self.folder}: made without --sensor; it holds exact observations only")
-        s = self[index]
-        if not bool(s["sensor_ok"]):
-            return None
-        h, w = self.meta["image_size"]
-        cam = Camera(torch.from_numpy(np.array(s["sensor_intrinsics"])), torch.from_numpy(np.array(s["sensor_world_to_camera"])),
-                     width=w, height=h)
-        scale = self.depth_scale(index)
-        rgb = torch.from_numpy(np.array(s["sensor_rgb"])).permute(2, 0, 1).float() / 255.0
-        depth = torch.from_numpy(np.array(s["sensor_depth"]).astype(np.float32) / scale)[None]
-        mask = torch.from_numpy(np.array(s["sensor_mask"]))[None]
-        return Observation(rgb=rgb, depth=depth, normals=_decode_normals(np.array(s["sensor_normals"])), mask=mask,
-                           camera=cam, depth_scale=scale)
+        self._require_sensor()
+        return self._observation(index, "sensor_") if bool(self[index]["sensor_ok"]) else None
+
+    def sensor_verts(self, index: int) -> torch.Tensor:
+        """(V, 3) true vertices of sample ``index`` in its sensor observation's frame.
+
+        Raises:
+            InputError: the split was made without ``--sensor``.
+        """
+        self._require_sensor()
+        return self._verts(index, "sensor_")
 
     def sensor_split(self) -> SplitData:
         """The split as the simulated depth camera saw it: the same samples, each read from its
@@ -134,8 +154,7 @@ class SplitData:
         Raises:
             InputError: the split was made without ``--sensor``.
         """
-        if not self.has_sensor:
-            raise InputError(f"{self.folder}: made without --sensor; it holds exact observations only")
+        self._require_sensor()
         parts = []
         for part in self.parts:
             view = {k: v for k, v in part.items() if not k.startswith("sensor_")}
@@ -149,24 +168,6 @@ class SplitData:
     def name(self) -> str:
         """The folder, with `` [sensor]`` for :meth:`sensor_split`'s view."""
         return str(self.folder) + (" [sensor]" if self.meta.get("view") == "sensor" else "")
-
-    def sensor_verts(self, index: int) -> torch.Tensor:
-        """(V, 3) true vertices of sample ``index`` in its sensor observation's frame."""
-        if not self.has_sensor:
-            raise InputError(f"{self.folder}: made without --sensor; it holds exact observations only")
-        s = self[index]
-        verts = np.array(s["sensor_verts"])
-        if "num_verts" in s:
-            verts = verts[: int(s["num_verts"])]
-        return torch.from_numpy(verts)
-
-    def verts(self, index: int) -> torch.Tensor:
-        """(V, 3) ground-truth vertices of sample ``index`` (its own V in a family split)."""
-        s = self[index]
-        verts = np.array(s["verts"])
-        if "num_verts" in s:
-            verts = verts[: int(s["num_verts"])]
-        return torch.from_numpy(verts)
 
 
 def _decode_normals(n8: np.ndarray) -> torch.Tensor:

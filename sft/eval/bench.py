@@ -117,36 +117,39 @@ class _Evaluator:
         self._cache: tuple[int, object] | None = None
 
     def _sample(self, index: int):
-        """``(obs, truth, face_ids, template, error)``: what the methods see of sample ``index``
+        """``(obs, truth, face_ids, template, error, exact)``: what the methods see of sample ``index``
         and its truth in that observation's frame (``error``: why the sensor's frame could not be
-        prepared, else None)."""
+        prepared, else None; ``exact``: the exact ``(observation, truth)``, which the sensor
+        protocol fits too)."""
         if self._cache is None or self._cache[0] != index:
             from sft.errors import InputError
             from sft.render.raycast import raycast
 
             template = self.split.template_at(index)
-            obs, truth, error = self.split.observation(index), self.split.verts(index), None
+            exact = self.split.observation(index), self.split.verts(index)
+            if self.depth_only:
+                exact = exact[0].without_rgb(), exact[1]
+            (obs, truth), error = exact, None
             if self.sensor is not None:
                 from sft.eval.sensor import sensor_observation
 
                 try:
                     obs, truth, _ = sensor_observation(self.split, index, self.sensor)
+                    if self.depth_only:
+                        obs = obs.without_rgb()
                 except InputError as exc:
                     error = f"the sensor frame could not be prepared: {exc}"
-            if self.depth_only:
-                obs = obs.without_rgb()
             face_ids = raycast(truth, template.faces, obs.camera).face_ids
-            self._cache = (index, (obs, truth, face_ids, template, error))
+            self._cache = (index, (obs, truth, face_ids, template, error, exact))
         return self._cache[1]
 
-    def _exact_errors(self, method: str, index: int) -> dict:
-        """The method's errors on the sample's exact observation (the sensor protocol's reference)."""
+    def _exact_errors(self, method: str, template, exact) -> dict:
+        """The method's errors on the sample's ``exact`` ``(observation, truth)`` (the sensor
+        protocol's reference)."""
         from sft.eval.metrics import evaluate
         from sft.pipeline import registry
 
-        obs, truth, template = self.split.observation(index), self.split.verts(index), self.split.template_at(index)
-        if self.depth_only:
-            obs = obs.without_rgb()
+        obs, truth = exact
         result = registry.fit(obs, template, method=method, settings=self.settings.get(method))
         if not result.success:
             return {}
@@ -158,12 +161,12 @@ class _Evaluator:
         from sft.eval.metrics import evaluate
 
         method, index = job
-        obs, truth, face_ids, template, error = self._sample(index)
+        obs, truth, face_ids, template, error, exact = self._sample(index)
         record = {"method": method, "index": index}
         start = time.perf_counter()
         if self.sensor is not None:
             try:
-                record.update(self._exact_errors(method, index))
+                record.update(self._exact_errors(method, template, exact))
             except Exception as exc:  # noqa: BLE001  (recorded, as for the sensor's fit)
                 record["exact_error"] = f"{type(exc).__name__}: {exc}"
             record["exact_seconds"] = time.perf_counter() - start

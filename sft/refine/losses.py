@@ -37,15 +37,15 @@ texture matches, are empty.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import Callable
 
 import torch
 
-from sft.errors import InputError
 from sft.geometry import chamfer_distance, edge_lengths, laplacian_smoothing
-from sft.settings import Settings, check_choice, check_positive
+from sft.settings import Settings, check_choice, check_positive, check_range
 
 __all__ = ["LossWeights", "PAPER_WEIGHTS", "DEFAULT_WEIGHTS", "WIDE_WEIGHTS", "LossTerm", "TermInputs", "TERMS",
            "SCHEDULES", "COLOUR_TERMS", "ROBUST_KINDS", "RobustSettings", "robust_penalty", "evaluate_terms",
@@ -109,8 +109,7 @@ class RobustSettings(Settings):
         check_choice("robust.kind", self.kind, ROBUST_KINDS)
         for name in ("depth", "normals", "rgb", "chamfer"):
             check_positive(f"robust.{name}", getattr(self, name))
-        if not (isinstance(self.anneal, (int, float)) and not isinstance(self.anneal, bool) and self.anneal >= 1.0):
-            raise InputError(f"robust.anneal must be a number >= 1, got {self.anneal!r}")
+        check_range("robust.anneal", self.anneal, 1.0, math.inf)
 
 
 @dataclass(frozen=True)

@@ -159,9 +159,15 @@ def colour_likelihood(rgb: np.ndarray, texture: Template | np.ndarray, within: n
     hue-saturation histogram of the template's texture (or ``texture``, a :func:`texture_histogram`)
     against that of the image's pixels (those in ``within`` when given)."""
     tex_hist = texture_histogram(texture) if isinstance(texture, Template) else texture
+    return _log_ratio(rgb, tex_hist, _hs_histogram(rgb, within))
+
+
+def _log_ratio(rgb: np.ndarray, cloth_hist: np.ndarray, other_hist: np.ndarray) -> np.ndarray:
+    """(H, W) float32 log of each pixel's bin in ``cloth_hist`` over that in ``other_hist`` (two
+    :func:`_hs_histogram` s), clipped to [-3, 3]."""
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
     bins = (hsv[..., 0].astype(np.int64) * 30 // 180, hsv[..., 1].astype(np.int64) * 32 // 256)
-    ratio = np.maximum(tex_hist[bins], 1e-9) / np.maximum(_hs_histogram(rgb, within)[bins], 1e-9)
+    ratio = np.maximum(cloth_hist[bins], 1e-9) / np.maximum(other_hist[bins], 1e-9)
     return np.clip(np.log(ratio), -3.0, 3.0).astype(np.float32)
 
 
@@ -182,10 +188,7 @@ def cloth_table_likelihood(rgb: np.ndarray, texture: Template | np.ndarray, near
         far = cv2.distanceTransform((~seeds).astype(np.uint8), cv2.DIST_L2, 3) > 0.05 * max(h, w)
         if (near_table & far).sum() >= 100:
             table = near_table & far
-    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
-    bins = (hsv[..., 0].astype(np.int64) * 30 // 180, hsv[..., 1].astype(np.int64) * 32 // 256)
-    ratio = np.maximum(tex_hist[bins], 1e-9) / np.maximum(_hs_histogram(rgb, table)[bins], 1e-9)
-    return np.clip(np.log(ratio), -3.0, 3.0).astype(np.float32)
+    return _log_ratio(rgb, tex_hist, _hs_histogram(rgb, table))
 
 
 def visible_area(points: np.ndarray, mask: np.ndarray, *, stride: int = 1, max_edge: float = 0.05) -> float:

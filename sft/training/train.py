@@ -246,8 +246,7 @@ def train_deformnet(
     datas = [data] if isinstance(data, (str, os.PathLike)) else list(data)
     if not datas:
         raise InputError("no training split given")
-    splits = _load_splits(datas)
-    datas = [s.name if isinstance(d, SplitData) else d for d, s in zip(datas, splits)]  # names from here on
+    splits, datas = _load_splits(datas)  # from here on a SplitData entry goes by its name
     template = splits[0].template
     train_parts, val_parts = _hold_out(datas, splits, config, separate_val=val_data is not None)
     val_split = None if val_data is None else _load_val_split(val_data, template, datas[0])
@@ -299,9 +298,10 @@ def train_deformnet(
 
 
 # --------------------------------------------------------------------------- data
-def _load_splits(datas: list) -> list:
-    """The splits of ``datas`` (a split still being generated: only its finished samples are used),
-    refusing one whose template or image size differs from the first's."""
+def _load_splits(datas: list) -> tuple[list, list]:
+    """``(splits, names)`` of ``datas`` (a split still being generated: only its finished samples are
+    used; a :class:`SplitData` entry named by :attr:`SplitData.name`), refusing one whose template or
+    image size differs from the first's."""
     from sft.data import load_split
 
     splits = [d if isinstance(d, SplitData) else load_split(d, allow_incomplete=True) for d in datas]
@@ -312,7 +312,7 @@ def _load_splits(datas: list) -> list:
             raise InputError(f"{d}: uses another template than {datas[0]}")
         if list(s.meta["image_size"]) != list(first.meta["image_size"]):
             raise InputError(f"{d}: image size {s.meta['image_size']} differs from {datas[0]}'s {first.meta['image_size']}")
-    return splits
+    return splits, datas
 
 
 def _hold_out(datas: list, splits: list, config: TrainConfig, *, separate_val: bool) -> tuple[list[list[int]], list[list[int]]]:

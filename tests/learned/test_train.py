@@ -253,7 +253,7 @@ def test_train_deformnet_wants_a_train_config(tmp_path):
 # --------------------------------------------------------------------------- training phases
 def _sets(tiny_split, tmp_path, val_fraction=0.34):
     """The tiny split's first four samples to train on and last two to validate on, placed at rest."""
-    splits = _load_splits([tiny_split])
+    splits, _ = _load_splits([tiny_split])
     train_parts, val_parts = _hold_out([tiny_split], splits, TrainConfig(val_fraction=val_fraction), separate_val=False)
     train_set, val_set = _datasets(splits, train_parts, val_parts, None, splits[0].template, "rest", tmp_path, world=1,
                                    rank=0, progress=False)
@@ -266,7 +266,7 @@ def _model(template, seed=0):
 
 
 def test_hold_out(tiny_split):
-    splits = _load_splits([tiny_split])
+    splits, _ = _load_splits([tiny_split])
     assert _hold_out([tiny_split], splits, TrainConfig(val_fraction=0.34), separate_val=False) == ([[0, 1, 2, 3]], [[4, 5]])
     # at least one sample held out, of the first max_samples
     assert _hold_out([tiny_split], splits, TrainConfig(max_samples=3), separate_val=False) == ([[0, 1]], [[2]])
