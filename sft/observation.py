@@ -26,7 +26,7 @@ from sft.camera import Camera
 from sft.errors import InputError
 from sft.io import atomic_save_npy, atomic_write_image
 
-__all__ = ["Observation", "normals_from_depth", "DEFAULT_DEPTH_SCALE"]
+__all__ = ["Observation", "fill_depth_holes", "normals_from_depth", "DEFAULT_DEPTH_SCALE"]
 
 DEFAULT_DEPTH_SCALE = 1000.0  # depth.png counts 1/1000 of a unit: millimetres for a metric template
 
@@ -247,6 +247,33 @@ class Observation:
         atomic_write_image(folder / "mask.png", self.mask.detach().cpu()[0].numpy().astype(np.uint8) * 255)
         self.camera.save(folder / "camera.json", extra={"depth_scale": self.depth_scale})
         return folder
+
+
+def fill_depth_holes(obs: Observation) -> Observation:
+    """``obs`` with the depth holes inside its mask filled from the cloth's own valid depth
+    (OpenCV Navier-Stokes inpainting, nothing taken from outside the mask) and the normals there
+    computed from the filled depth; every other pixel as it was. A camera leaves holes where the
+    training renders never do, so this is what the networks see; the fit's data terms still use
+    the depth as measured.
+
+    Returns ``obs`` itself when the mask has no hole in its depth (or none to fill from).
+    """
+    holes = (obs.mask & (obs.depth <= 0))[0]
+    known = (obs.mask & (obs.depth > 0))[0]
+    if not holes.any() or not known.any():
+        return obs
+    d = obs.depth[0].detach().cpu().numpy().astype(np.float32)
+    # Every pixel without the cloth's depth is inpainted (so that the zeros outside the mask do not
+    # bleed in); only the holes inside the mask are kept.
+    unknown = (~known).cpu().numpy().astype(np.uint8)
+    filled = cv2.inpaint(d, unknown, 3, cv2.INPAINT_NS)
+    hole = holes.cpu().numpy()
+    d = np.where(hole, filled, d).astype(np.float32)
+    depth = torch.from_numpy(d).to(device=obs.depth.device, dtype=obs.depth.dtype)[None]
+    depth = torch.where(obs.mask, depth, obs.depth)
+    new_normals = normals_from_depth(depth[None], obs.camera.to(depth.device))[0]
+    normals = torch.where(holes[None] | ((obs.normals == 0).all(0, keepdim=True) & obs.mask), new_normals, obs.normals)
+    return replace(obs, depth=depth, normals=normals)
 
 
 def normals_from_depth(depth: torch.Tensor, camera: Camera, *, erode: int = 1) -> torch.Tensor:

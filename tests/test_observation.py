@@ -141,3 +141,45 @@ def test_example_loads():
     assert obs.rgb.shape == (3, 128, 128) and obs.mask.any()
     gt = sft.Template.load(sft.example_path("towel-fold") / "gt_mesh.obj")
     assert gt.verts.shape == (651, 3)
+
+
+class TestFillDepthHoles:
+    def test_holes_in_a_tilted_plane(self):
+        """A plane's depth with blobs dropped inside the mask: they are filled close to the plane,
+        their normals close to its normal, and nothing else changes."""
+        from sft.camera import Camera
+        from sft.observation import fill_depth_holes
+
+        h = w = 64
+        k = torch.tensor([[60.0, 0.0, 31.5], [0.0, 60.0, 31.5], [0.0, 0.0, 1.0]])
+        camera = Camera(k, None, width=w, height=h)
+        ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+        # z = 2 + 0.2 X (a plane tilted about the y axis), solved along each pixel's ray.
+        x_ray = (xs - 31.5) / 60.0
+        plane = 2.0 / (1.0 - 0.2 * x_ray)
+        mask = torch.zeros(h, w, dtype=torch.bool)
+        mask[8:56, 8:56] = True
+        holes = torch.zeros_like(mask)
+        holes[20:28, 20:30] = True
+        holes[40:46, 50:56] = True  # at the mask's edge: filled from the cloth side only
+        depth = torch.where(mask & ~holes, plane, torch.zeros_like(plane))[None]
+        obs = sft.Observation.from_images(torch.rand(3, h, w), depth, camera, mask=mask[None])
+        filled = fill_depth_holes(obs)
+        assert bool((filled.depth[0][holes] > 0).all())
+        assert float((filled.depth[0] - plane)[holes].abs().max()) < 0.01 * 2.0
+        assert torch.equal(filled.depth[0][~holes], obs.depth[0][~holes])
+        assert torch.equal(filled.rgb, obs.rgb) and torch.equal(filled.mask, obs.mask)
+        truth = normals_from_depth(plane[None, None], camera)[0]
+        inner = torch.zeros_like(holes)
+        inner[21:27, 21:29] = True
+        cos = (filled.normals * truth).sum(0)[inner]
+        assert float(cos.min()) > np.cos(np.radians(6.0))  # inpainting is not exactly linear
+        unchanged = mask & ~holes
+        unchanged[15:35, 15:35] = False
+        unchanged[35:52, 45:56] = False  # away from the holes (where eroded normals were 0)
+        assert torch.equal(filled.normals[:, unchanged], obs.normals[:, unchanged])
+
+    def test_no_holes_returns_the_observation(self, rendered):
+        from sft.observation import fill_depth_holes
+
+        assert fill_depth_holes(rendered) is rendered

@@ -13,7 +13,7 @@ import torch
 from sft.camera import Camera
 from sft.errors import InputError
 from sft.io import read_json
-from sft.observation import Observation
+from sft.observation import Observation, fill_depth_holes
 from sft.template import Template
 
 __all__ = ["SplitData", "load_split", "ClothDataset", "export_sample"]
@@ -243,7 +243,10 @@ class ClothDataset(torch.utils.data.Dataset):
     (1, H, W) bool, ``verts`` (V, 3), ``intrinsics`` (3, 3), ``world_to_camera`` (4, 4), ``index``.
     A family split's items add ``cloth`` (6,) (the :class:`sft.family.ClothSpec` row) and
     ``num_verts``; their ``verts`` stay zero-padded to the family's largest cloth so they batch.
-    Arrays stay memory-mapped, so workers of a ``DataLoader`` share the page cache.
+    Depth holes inside the mask (a sensor view's) are filled, and their normals computed, as
+    prediction fills them (:func:`sft.observation.fill_depth_holes`), so that a network is trained
+    on what it will be given. Arrays stay memory-mapped, so workers of a ``DataLoader`` share the
+    page cache.
     """
 
     def __init__(self, folder: str | os.PathLike | SplitData):
@@ -264,6 +267,11 @@ class ClothDataset(torch.utils.data.Dataset):
             "world_to_camera": torch.from_numpy(np.array(s["world_to_camera"])),
             "index": torch.tensor(index),
         }
+        if bool((item["mask"] & (item["depth"] <= 0)).any()):
+            h, w = item["depth"].shape[-2:]
+            obs = fill_depth_holes(Observation(rgb=item["rgb"], depth=item["depth"], normals=item["normals"], mask=item["mask"],
+                                               camera=Camera(item["intrinsics"].float(), None, width=w, height=h)))
+            item["depth"], item["normals"] = obs.depth, obs.normals
         if self.split.is_family:
             item["cloth"] = torch.from_numpy(np.array(s["cloth"]))
             item["num_verts"] = torch.tensor(int(s["num_verts"]))

@@ -16,6 +16,7 @@ split made with ``--sensor`` holds the same simulated cloths and exact renders a
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -160,16 +161,20 @@ def sensor_sample(template, verts: np.ndarray, exact_camera, rng: np.random.Gene
     f = (w_img / 2.0) / math.tan(fov / 2.0)
     k = torch.tensor([[f, 0.0, (w_img - 1) / 2.0], [0.0, f, (h_img - 1) / 2.0], [0.0, 0.0, 1.0]], dtype=torch.float32)
     cam = Camera(k, torch.from_numpy(w2c).float(), width=w_img, height=h_img)
-    view = render_sensor_view(template, verts, cam, metres_per_unit=mpu, sensor=SensorModel(), distractor=distractor,
-                              seed=layout_seed)
-    depth = view.depth.astype(np.float32) / view.depth_scale
-    if turn_deg > 0:  # depth from a slightly turned camera, the registration given as the identity
-        turn = _rotation(turn_axis, turn_deg)
-        w2c_t = w2c.copy()
-        w2c_t[:3, :3], w2c_t[:3, 3] = turn @ w2c[:3, :3], turn @ w2c[:3, 3]
-        other = render_sensor_view(template, verts, Camera(k, torch.from_numpy(w2c_t).float(), width=w_img, height=h_img),
-                                   metres_per_unit=mpu, sensor=SensorModel(), distractor=distractor, seed=layout_seed)
-        depth = other.depth.astype(np.float32) / other.depth_scale
+    with warnings.catch_warnings():
+        # A drawn box that cannot stand wholly in view is placed beside the cloth anyway: still a
+        # distractor, not something to tell the user about once per sample.
+        warnings.filterwarnings("ignore", message="no position beside the cloth puts the whole distractor")
+        view = render_sensor_view(template, verts, cam, metres_per_unit=mpu, sensor=SensorModel(), distractor=distractor,
+                                  seed=layout_seed)
+        depth = view.depth.astype(np.float32) / view.depth_scale
+        if turn_deg > 0:  # depth from a slightly turned camera, the registration given as the identity
+            turn = _rotation(turn_axis, turn_deg)
+            w2c_t = w2c.copy()
+            w2c_t[:3, :3], w2c_t[:3, 3] = turn @ w2c[:3, :3], turn @ w2c[:3, 3]
+            other = render_sensor_view(template, verts, Camera(k, torch.from_numpy(w2c_t).float(), width=w_img, height=h_img),
+                                       metres_per_unit=mpu, sensor=SensorModel(), distractor=distractor, seed=layout_seed)
+            depth = other.depth.astype(np.float32) / other.depth_scale
     given = k.clone()
     given[0, 0] *= 1.0 + focal_off
     given[1, 1] *= 1.0 + focal_off

@@ -12,7 +12,7 @@ import torch
 
 from sft.errors import InputError
 from sft.result import FitResult
-from sft.observation import Observation
+from sft.observation import Observation, fill_depth_holes
 from sft.settings import Settings
 from sft.template import Template
 
@@ -131,6 +131,7 @@ def network_for(template: Template, checkpoint: str | os.PathLike | None = None)
 def predict(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None) -> torch.Tensor:
     """(V, 3) vertices predicted by DeformNet from one observation.
 
+    Depth holes inside the mask are filled first (:func:`sft.observation.fill_depth_holes`).
     A depth-only observation (``obs.has_rgb`` False) given to a model that takes RGB gets a flat
     grey cloth (0.5 inside the mask, 0 outside) as its colour image; and since no colour tells the
     two half-turns of the placement apart, the prediction is made from both and the one whose
@@ -142,6 +143,7 @@ def predict(obs: Observation, template: Template, *, checkpoint: str | os.PathLi
 
 def _predict_with(obs: Observation, template: Template, kind: str, path: Path) -> torch.Tensor:
     """:func:`predict` with the network :func:`network_for` chose."""
+    obs = fill_depth_holes(obs)  # the networks were trained on renders without holes
     if kind == "family":
         from sft.learned.general import predict_family
 

@@ -264,11 +264,12 @@ def analyse_scene(
     if rgb is None:
         mask, info["segmentation"] = _depth_only_mask(clusters, plane_distance * z_med)
     else:
-        seeds, avoid = _cloth_seeds(clusters, texture_threshold, valid.shape)
-        mask = _grow_seeds(rgb, valid, near_table, valid & (heights < -3 * plane_distance * z_med), seeds, avoid, tex_hist,
+        seeds = _cloth_seeds(clusters, texture_threshold, valid.shape)
+        mask = _grow_seeds(rgb, valid, near_table, valid & (heights < -3 * plane_distance * z_med), seeds, clusters, tex_hist,
                            seed=seed)
     info["clusters"] = [{k: v for k, v in c.items() if k != "mask"} for c in clusters]
     mask, info["pieces"] = _one_cloth(mask, valid)
+    mask, info["holes_filled"] = _fill_depthless_holes(mask, valid)
     table_to_camera, evals = _table_frame(pts[mask & valid], plane)
     fx = float(camera.intrinsics[0, 0, 0])
     cell = max(1, int(round(0.01 * fx)))  # grid cells of about 1% of the depth: above the noise
@@ -318,9 +319,9 @@ def _clusters_above(rgb: np.ndarray | None, pts: np.ndarray, above: np.ndarray, 
     return clusters
 
 
-def _cloth_seeds(clusters: list[dict], texture_threshold: float, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+def _cloth_seeds(clusters: list[dict], texture_threshold: float, shape: tuple[int, int]) -> np.ndarray:
     """Step 2: each cluster marked ``cloth`` (True or False, in place) by its texture distance;
-    returns the (H, W) bool pixels of the cloth clusters (seeds) and of the others (to avoid).
+    returns the (H, W) bool pixels of the cloth clusters (the seeds).
 
     A cluster is cloth when its distance is at most ``min(0.9, max(texture_threshold, best + 0.15))``,
     ``best`` the smallest distance of all: small pieces of cloth have noisy histograms, so those
@@ -328,13 +329,25 @@ def _cloth_seeds(clusters: list[dict], texture_threshold: float, shape: tuple[in
     with the texture.
     """
     seeds = np.zeros(shape, bool)
-    avoid = np.zeros(shape, bool)
     if clusters:
         best = min(c["texture_distance"] for c in clusters)
         for c in clusters:
             c["cloth"] = c["texture_distance"] <= min(0.9, max(texture_threshold, best + 0.15))
-            (seeds if c["cloth"] else avoid)[c["mask"]] = True
-    return seeds, avoid
+            if c["cloth"]:
+                seeds[c["mask"]] = True
+    return seeds
+
+
+# A cluster that fails the texture test but whose surroundings are at least this share cloth is
+# left to GrabCut rather than kept out.
+ENCLOSED = 0.5
+
+
+def _surrounded_by(mask: np.ndarray, inside: np.ndarray, width: int = 3) -> float:
+    """The share of the ``width``-pixel ring around the (H, W) bool ``mask`` that is ``inside``."""
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * width + 1, 2 * width + 1))
+    ring = cv2.dilate(mask.astype(np.uint8), kernel).astype(bool) & ~mask
+    return float(inside[ring].mean()) if ring.any() else 0.0
 
 
 def _depth_only_mask(clusters: list[dict], threshold_m: float) -> tuple[np.ndarray, str]:
@@ -362,15 +375,18 @@ def _depth_only_mask(clusters: list[dict], threshold_m: float) -> tuple[np.ndarr
 
 
 def _grow_seeds(rgb: np.ndarray, valid: np.ndarray, near_table: np.ndarray, below: np.ndarray, seeds: np.ndarray,
-                avoid: np.ndarray, tex_hist: np.ndarray, *, seed: int = 0) -> np.ndarray:
+                clusters: list[dict], tex_hist: np.ndarray, *, seed: int = 0) -> np.ndarray:
     """Step 3: the (H, W) bool cloth mask.
 
     The pixels ``near_table`` whose colours are at least twice as likely on the cloth as on the
     table (:func:`cloth_table_likelihood`) are probably cloth; OpenCV GrabCut (4 iterations, colour
-    models of cloth and table) grows the ``seeds`` (sure cloth) and those over the rest, with
-    ``avoid`` and the pixels ``below`` the table as sure background. The mask is GrabCut's cloth
-    together with the probable pixels (GrabCut's smoothness cuts corners and strips of a
-    many-coloured cloth lying flat, where its colour models are weakest), opened by a 3 x 3 ellipse.
+    models of cloth and table) grows the ``seeds`` (sure cloth) and those over the rest, with the
+    pixels ``below`` the table and the ``clusters`` not marked ``cloth`` as sure background, except
+    such a cluster whose surroundings are mostly cloth (seeds or probable pixels; marked
+    ``enclosed`` in place): a small ridge of the cloth has too few pixels for its histogram to
+    match the texture, and GrabCut's colour models decide it. The mask is GrabCut's cloth together
+    with the probable pixels (GrabCut's smoothness cuts corners and strips of a many-coloured
+    cloth lying flat, where its colour models are weakest), opened by a 3 x 3 ellipse.
 
     Raises:
         InputError: no cloth pixel to start from, or no background pixel.
@@ -380,7 +396,11 @@ def _grow_seeds(rgb: np.ndarray, valid: np.ndarray, near_table: np.ndarray, belo
     likely = near_table & (cloth_table_likelihood(rgb, tex_hist, near_table, seeds) > np.log(2.0))
     gc[likely] = cv2.GC_PR_FGD
     gc[seeds] = cv2.GC_FGD
-    gc[avoid] = cv2.GC_BGD
+    for c in clusters:
+        if not c["cloth"]:
+            c["enclosed"] = _surrounded_by(c["mask"], seeds | likely) >= ENCLOSED
+            if not c["enclosed"]:
+                gc[c["mask"]] = cv2.GC_BGD
     gc[below] = cv2.GC_BGD  # below the table: not on it
     if not (gc == cv2.GC_FGD).any() and not (gc == cv2.GC_PR_FGD).any():
         raise InputError("no cloth found: nothing stands above the table plane and no pixel has the template's colours")
@@ -421,6 +441,24 @@ def _one_cloth(mask: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, list[in
     if (mask & valid).sum() < 50:
         raise InputError("no cloth found: the cloth mask holds fewer than 50 pixels with depth")
     return mask, pieces
+
+
+def _fill_depthless_holes(mask: np.ndarray, valid: np.ndarray, *, max_valid: float = 0.1) -> tuple[np.ndarray, int]:
+    """Step 3: the (H, W) bool ``mask`` with its holes (background pieces it encloses, 4-connected)
+    that have almost no depth (at most ``max_valid`` of their pixels valid) made cloth, and the
+    number of pixels so added. The sensor dropped the depth there; a hole through which the table
+    is seen has the table's depth and stays."""
+    count, labels, stats, _ = cv2.connectedComponentsWithStats((~mask).astype(np.uint8), connectivity=4)
+    h, w = mask.shape
+    out = mask.copy()
+    for i in range(1, count):
+        x, y, bw, bh, _ = stats[i]
+        if x == 0 or y == 0 or x + bw == w or y + bh == h:
+            continue  # open to the image's border: outside the cloth
+        hole = labels == i
+        if valid[hole].mean() <= max_valid:
+            out |= hole
+    return out, int(out.sum() - mask.sum())
 
 
 def _table_frame(cloth_pts: np.ndarray, plane: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

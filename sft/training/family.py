@@ -112,6 +112,7 @@ def _cache_inputs(split, indices: list[int], config: FamilyNetConfig, path: Path
     from tqdm import tqdm
 
     from sft.learned.placement import placement
+    from sft.observation import fill_depth_holes
 
     done: dict = {}
     if path.exists():
@@ -128,7 +129,7 @@ def _cache_inputs(split, indices: list[int], config: FamilyNetConfig, path: Path
             template = split.template
             check_grid_template(template)
             rest, perms = template.verts.float(), template.symmetries()
-        obs = split.observation(i)
+        obs = fill_depth_holes(split.observation(i))  # as prediction gives it to the network
         placed, rot = placement(obs, template)
         images, side = crop_inputs(obs, template.shorter_side, size=config.image_size, margin=config.crop_margin)
         done[i] = {

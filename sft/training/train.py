@@ -72,6 +72,7 @@ def _placements(split, indices, template, relative_to: str, cache: Path, progres
     from tqdm import tqdm
 
     from sft.learned.placement import placement
+    from sft.observation import fill_depth_holes
 
     if relative_to == "rest":
         eye = torch.eye(3)
@@ -82,7 +83,7 @@ def _placements(split, indices, template, relative_to: str, cache: Path, progres
         done = {int(i): (p, r) for i, p, r in zip(state["index"].tolist(), state["placed"], state["rot"])}
     todo = [i for i in indices if i not in done]
     for i in tqdm(todo, desc="placements", disable=not progress or not todo):
-        done[i] = placement(split.observation(i), template)
+        done[i] = placement(fill_depth_holes(split.observation(i)), template)  # as prediction places it
     if todo:
         import io
 

@@ -134,3 +134,35 @@ def test_sensor_camera_backs_off_until_the_cloth_is_in_view(tmp_path):
         S.render_sensor_view = real
     uv = captured["camera"].project(t.verts[None].float())[0]
     assert (uv[:, 0] >= 0).all() and (uv[:, 0] <= 159).all() and (uv[:, 1] >= 0).all() and (uv[:, 1] <= 119).all()
+
+
+def test_training_items_have_their_depth_holes_filled(sensor_split):
+    """A training pair whose depth has holes inside its mask (a sensor view's) is given to the
+    network filled, as prediction fills it; the depth measured elsewhere is unchanged."""
+    from dataclasses import replace
+
+    from sft.data.dataset import ClothDataset
+
+    out, _ = sensor_split
+    view = load_split(out / "train").sensor_split()
+    i = int(np.flatnonzero(view.field("done"))[0])
+    part = dict(view.parts[0])
+    depth, mask = np.array(part["depth"]), np.asarray(part["mask"])
+    ys, xs = np.nonzero(mask[i] & (depth[i] > 0))
+    cy, cx = int(np.median(ys)), int(np.median(xs))
+    hole = np.zeros(mask[i].shape, bool)
+    hole[cy - 2:cy + 2, cx - 2:cx + 2] = True
+    hole &= mask[i]
+    depth[i][hole] = 0
+    part["depth"] = depth
+    holed = replace(view, parts=(part, *view.parts[1:]))
+    before = ClothDataset(view)[i]
+    item = ClothDataset(holed)[i]
+    m = item["mask"][0]
+    assert hole.sum() >= 8 and bool((item["depth"][0][m] > 0).all())
+    keep = torch.from_numpy(~hole)
+    assert torch.equal(item["depth"][0][keep], before["depth"][0][keep])
+    import cv2
+
+    inner = hole & cv2.erode(mask[i].astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)  # normals need neighbours
+    assert inner.sum() >= 4 and bool((item["normals"][:, torch.from_numpy(inner)].norm(dim=0) > 0.5).all())

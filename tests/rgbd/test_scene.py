@@ -19,7 +19,9 @@ from sft.rgbd.scene import (
     _check_scale,
     _cloth_seeds,
     _clusters_above,
+    _fill_depthless_holes,
     _grow_seeds,
+    _surrounded_by,
     _hs_histogram,
     _one_cloth,
     _table_frame,
@@ -209,31 +211,49 @@ def test_cloth_seeds():
     shape = (4, 4)
     masks = [_square(shape, 0, 0, 1), _square(shape, 1, 1, 1), _square(shape, 2, 2, 1), _square(shape, 3, 3, 1)]
     clusters = [{"mask": m, "texture_distance": d} for m, d in zip(masks, (0.3, 0.2, 0.5, 0.95))]
-    seeds, avoid = _cloth_seeds(clusters, 0.25, shape)
+    seeds = _cloth_seeds(clusters, 0.25, shape)
     # cloth up to min(0.9, max(0.25, 0.2 + 0.15)) = 0.35
     assert [c["cloth"] for c in clusters] == [True, True, False, False]
     np.testing.assert_array_equal(seeds, masks[0] | masks[1])
-    np.testing.assert_array_equal(avoid, masks[2] | masks[3])
-    seeds, avoid = _cloth_seeds([], 0.6, shape)
-    assert not seeds.any() and not avoid.any()
+    assert not _cloth_seeds([], 0.6, shape).any()
+
+
+def test_surrounded_by():
+    shape = (20, 20)
+    blob = _square(shape, 8, 8, 4)
+    assert _surrounded_by(blob, np.ones(shape, bool)) == 1.0
+    assert _surrounded_by(blob, np.zeros(shape, bool)) == 0.0
+    left = np.zeros(shape, bool)
+    left[:, :10] = True  # the left half of the ring (its columns 5-9 of 5-14)
+    assert _surrounded_by(blob, left) == pytest.approx(0.5, abs=0.1)
 
 
 def test_grow_seeds():
-    """A red square on a grey table, flat (all near the table): GrabCut grows a seed to the square."""
+    """A red square on a grey table, flat (all near the table): GrabCut grows a seed to the square.
+    A cluster that failed the texture test is kept out when the table surrounds it (a red box on
+    the table) and left to the colours when the cloth does (a ridge of the square)."""
     shape = (60, 80)
     square = _square(shape, 15, 25, 30)
+    box = _square(shape, 2, 2, 8)
     rng = np.random.default_rng(0)
-    rgb = np.where(square[..., None], _solid(shape, (190, 30, 30)), _solid(shape, (110, 105, 100)))
+    rgb = np.where((square | box)[..., None], _solid(shape, (190, 30, 30)), _solid(shape, (110, 105, 100)))
     rgb = np.clip(rgb + rng.normal(0, 4, rgb.shape), 0, 255).astype(np.uint8)
     valid, none = np.ones(shape, bool), np.zeros(shape, bool)
+    ridge = _square(shape, 24, 34, 6)
+    near = valid & ~ridge & ~box  # the ridge and the box stand above the table
     tex_hist = _hs_histogram(_solid((8, 8), (190, 30, 30)))
-    mask = _grow_seeds(rgb, valid, valid, none, _square(shape, 28, 38, 4), none, tex_hist)
-    assert _iou(mask, square) > 0.95
+    grown = _grow_seeds(rgb, valid, valid & ~box, none, _square(shape, 28, 38, 4), [], tex_hist)
+    assert _iou(grown & ~box, square) > 0.95  # (the red box, left to the colours, may join)
+    clusters = [{"mask": ridge, "cloth": False}, {"mask": box, "cloth": False}]
+    seeds = _square(shape, 18, 28, 24) & ~ridge  # the cloth standing above the table around the ridge
+    mask = _grow_seeds(rgb, valid, near, none, seeds, clusters, tex_hist)
+    assert [c["enclosed"] for c in clusters] == [True, False]
+    assert _iou(mask, square) > 0.95 and mask[ridge].all() and not mask[box].any()
     grey = _hs_histogram(_solid((8, 8), (30, 200, 30)))  # colours found nowhere in the image
     with pytest.raises(InputError, match="no cloth found: nothing stands above the table"):
-        _grow_seeds(rgb, valid, valid, none, none, none, grey)
+        _grow_seeds(rgb, valid, valid, none, none, [], grey)
     with pytest.raises(InputError, match="would cover the whole image"):
-        _grow_seeds(rgb, valid, valid, none, ~_square(shape, 0, 0, 2), none, grey)
+        _grow_seeds(rgb, valid, valid, none, ~_square(shape, 0, 0, 2), [], grey)
 
 
 def test_cloth_table_likelihood_against_a_loop():
@@ -331,3 +351,20 @@ def test_crop_depth_and_mask_against_blocks():
             assert m[y, x] == (bm.mean() >= 0.5)
             ok = m[y, x] and (bd > 0).mean() >= 0.5
             assert d[y, x] == pytest.approx(bd[bd > 0].mean() if ok else 0.0, abs=1e-5)
+
+
+def test_fill_depthless_holes():
+    """Enclosed holes of the mask without depth become cloth; one through which the table's depth
+    is seen stays, and so does everything open to the image's border."""
+    shape = (40, 40)
+    mask = _square(shape, 5, 5, 30)
+    dropped, window = _square(shape, 10, 10, 5), _square(shape, 20, 20, 6)
+    mask &= ~(dropped | window)
+    valid = ~dropped
+    valid[0, :] = False  # the border region's validity does not matter
+    out, added = _fill_depthless_holes(mask, valid)
+    np.testing.assert_array_equal(out, mask | dropped)
+    assert added == 25
+    out, added = _fill_depthless_holes(mask, np.ones(shape, bool))
+    np.testing.assert_array_equal(out, mask)
+    assert added == 0
