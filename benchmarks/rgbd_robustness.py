@@ -97,7 +97,7 @@ def unmasked_observation(split, index: int):
     """(observation without a mask, its true vertices in its world frame): the sample's camera and
     pose, seen by the default sensor with the table and the box, the cloth then found on the table."""
     from sft.observation import Observation
-    from sft.rgbd.posed import find_cloth_mask, with_mask
+    from sft.rgbd.posed import masked_posed_observation
     from sft.rgbd.sensor import SensorModel, render_sensor_view
 
     cam = split.camera(index)
@@ -105,10 +105,7 @@ def unmasked_observation(split, index: int):
                               distractor=True, seed=index)
     depth = torch.from_numpy(view.depth.astype(np.float32) / view.depth_scale / MPU)[None]
     rgb = torch.from_numpy(view.rgb).permute(2, 0, 1).float() / 255.0
-    obs = Observation.from_images(rgb, depth, cam)
-    found = find_cloth_mask(obs, split.template)
-    if found.mask is not None:
-        obs = with_mask(obs, found.mask, normals_from_depth=True)
+    obs, _ = masked_posed_observation(Observation.from_images(rgb, depth, cam), split.template)
     return obs, split.verts(index).double()
 
 

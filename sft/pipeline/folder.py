@@ -72,13 +72,11 @@ def fit_folder(
     if not (folder / "mask.png").is_file():
         mask_source = "from valid depth (--mask-from-depth)" if mask_from_depth else "from valid depth"
         if not mask_from_depth:
-            from sft.rgbd.posed import find_cloth_mask, with_mask
+            from sft.rgbd.posed import masked_posed_observation
 
-            found = find_cloth_mask(obs, tmpl)
+            obs, found = masked_posed_observation(obs, tmpl, normals_from_depth=not has_normals)
             mask_source, segmentation = found.source, found.info
             warnings += [found.warning] if found.warning else []
-            if found.mask is not None:
-                obs = with_mask(obs, found.mask, normals_from_depth=not has_normals)
     result = fit(obs, tmpl, method=method, settings=settings)
     record = {"observation": str(folder.resolve()),
               "inputs_used": _inputs_used(obs, normals="normals.png" if has_normals else "from depth", mask=mask_source)}

@@ -27,7 +27,7 @@ from sft.rgbd.io import camera_points
 from sft.rgbd.scene import analyse_scene, fit_table_plane, grid_sample
 from sft.template import Template
 
-__all__ = ["PosedMask", "find_cloth_mask", "pose_table_plane", "with_mask"]
+__all__ = ["PosedMask", "find_cloth_mask", "masked_posed_observation", "pose_table_plane", "with_mask"]
 
 # The share of the valid depth a plane must hold to be the table (as fit_table_plane's default).
 MIN_TABLE_FRACTION = 0.15
@@ -147,3 +147,18 @@ def with_mask(obs: Observation, mask: torch.Tensor, *, normals_from_depth: bool 
     normals = None if normals_from_depth else obs.normals * keep
     return Observation.from_images(rgb, obs.depth * keep, obs.camera, normals=normals, mask=m,
                                    depth_scale=obs.depth_scale)
+
+
+def masked_posed_observation(obs: Observation, template: Template, *, normals_from_depth: bool = True,
+                             seed: int = 0) -> tuple[Observation, PosedMask]:
+    """``obs`` (a posed view given without a mask) with the cloth's mask :func:`find_cloth_mask`
+    found applied (:func:`with_mask`), or as it was when it keeps the valid depth; and what was found.
+
+    Args:
+        normals_from_depth: the normals came from the depth (no ``normals.png``): recompute them
+            from the cleared depth.
+    """
+    found = find_cloth_mask(obs, template, seed=seed)
+    if found.mask is not None:
+        obs = with_mask(obs, found.mask, normals_from_depth=normals_from_depth)
+    return obs, found

@@ -13,7 +13,7 @@ import sft
 from sft.camera import Camera
 from sft.examples._make import rolled_towel
 from sft.observation import Observation
-from sft.rgbd.posed import find_cloth_mask, pose_table_plane, with_mask
+from sft.rgbd.posed import find_cloth_mask, masked_posed_observation, pose_table_plane, with_mask
 from sft.rgbd.sensor import render_sensor_view
 
 MPU = 0.1
@@ -78,6 +78,15 @@ def test_depth_cut_to_the_cloth_is_kept(template, scene):
     cut = Observation.from_images(obs.rgb * only, obs.depth * only, obs.camera)
     found = find_cloth_mask(cut, template)
     assert found.mask is None and found.warning is None and "valid depth" in found.source
+    same, again = masked_posed_observation(cut, template)
+    assert same is cut and again.mask is None
+
+
+def test_masked_posed_observation_applies_the_mask(template, scene):
+    obs = _posed(scene)
+    masked, found = masked_posed_observation(obs, template)
+    assert found.mask is not None and masked.mask.equal(found.mask)
+    assert masked.depth.equal(with_mask(obs, found.mask, normals_from_depth=True).depth)
 
 
 def test_full_depth_without_a_plane_warns(template):
