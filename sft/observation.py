@@ -251,8 +251,9 @@ class Observation:
 
 def fill_depth_holes(obs: Observation) -> Observation:
     """``obs`` with the depth holes inside its mask filled from the cloth's own valid depth
-    (OpenCV Navier-Stokes inpainting, nothing taken from outside the mask) and the normals there
-    computed from the filled depth; every other pixel as it was. A camera leaves holes where the
+    (OpenCV Navier-Stokes inpainting, nothing taken from outside the mask) and the normals computed
+    from the filled depth there and wherever in the mask the holes had left them unknown (0);
+    every other pixel as it was. A camera leaves holes where the
     training renders never do, so this is what the networks see; the fit's data terms still use
     the depth as measured.
 
@@ -270,7 +271,6 @@ def fill_depth_holes(obs: Observation) -> Observation:
     hole = holes.cpu().numpy()
     d = np.where(hole, filled, d).astype(np.float32)
     depth = torch.from_numpy(d).to(device=obs.depth.device, dtype=obs.depth.dtype)[None]
-    depth = torch.where(obs.mask, depth, obs.depth)
     new_normals = normals_from_depth(depth[None], obs.camera.to(depth.device))[0]
     normals = torch.where(holes[None] | ((obs.normals == 0).all(0, keepdim=True) & obs.mask), new_normals, obs.normals)
     return replace(obs, depth=depth, normals=normals)

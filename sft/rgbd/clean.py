@@ -11,7 +11,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["remove_flying_pixels", "fill_small_holes", "smooth_depth", "clean_depth"]
+__all__ = ["remove_flying_pixels", "enclosed_components", "fill_small_holes", "smooth_depth", "clean_depth"]
 
 
 def _check(depth: np.ndarray) -> np.ndarray:
@@ -35,19 +35,28 @@ def remove_flying_pixels(depth: np.ndarray, *, relative_jump: float = 0.02) -> n
     return np.where(flying, 0.0, d).astype(np.float32)
 
 
+def enclosed_components(binary: np.ndarray) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """The 4-connected pieces of the (H, W) bool ``binary`` that do not reach the image's border
+    (holes that the rest encloses): the (H, W) int label image and ``(label, pixel count)`` of each."""
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(binary.astype(np.uint8), connectivity=4)
+    h, w = binary.shape
+    enclosed = []
+    for i in range(1, count):
+        x, y, bw, bh, area = stats[i]
+        if not (x == 0 or y == 0 or x + bw == w or y + bh == h):
+            enclosed.append((i, int(area)))
+    return labels, enclosed
+
+
 def fill_small_holes(depth: np.ndarray, *, max_area: int = 64) -> np.ndarray:
     """Fill holes of at most ``max_area`` pixels that valid depth surrounds (not those open to the
     image border) by inpainting (OpenCV Navier-Stokes); larger holes stay 0: what is behind them is
     unknown."""
     d = _check(depth)
-    holes = (d <= 0).astype(np.uint8)
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(holes, connectivity=4)
-    h, w = d.shape
-    fill = np.zeros_like(holes)
-    for i in range(1, count):
-        x, y, bw, bh, area = stats[i]
-        touches_border = x == 0 or y == 0 or x + bw == w or y + bh == h
-        if area <= max_area and not touches_border:
+    labels, enclosed = enclosed_components(d <= 0)
+    fill = np.zeros(d.shape, np.uint8)
+    for i, area in enclosed:
+        if area <= max_area:
             fill[labels == i] = 1
     if not fill.any():
         return d

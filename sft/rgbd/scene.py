@@ -33,6 +33,7 @@ import numpy as np
 from sft._open3d import o3d
 from sft.camera import Camera
 from sft.errors import InputError
+from sft.rgbd.clean import enclosed_components
 from sft.rgbd.io import camera_points
 from sft.geometry import face_areas
 from sft.template import Template
@@ -448,13 +449,9 @@ def _fill_depthless_holes(mask: np.ndarray, valid: np.ndarray, *, max_valid: flo
     that have almost no depth (at most ``max_valid`` of their pixels valid) made cloth, and the
     number of pixels so added. The sensor dropped the depth there; a hole through which the table
     is seen has the table's depth and stays."""
-    count, labels, stats, _ = cv2.connectedComponentsWithStats((~mask).astype(np.uint8), connectivity=4)
-    h, w = mask.shape
+    labels, enclosed = enclosed_components(~mask)  # what reaches the border is outside the cloth
     out = mask.copy()
-    for i in range(1, count):
-        x, y, bw, bh, _ = stats[i]
-        if x == 0 or y == 0 or x + bw == w or y + bh == h:
-            continue  # open to the image's border: outside the cloth
+    for i, _ in enclosed:
         hole = labels == i
         if valid[hole].mean() <= max_valid:
             out |= hole
