@@ -37,7 +37,7 @@ def _run(job: tuple[str, int, dict]) -> dict:
     split = load_split(root, allow_incomplete=True)
     obs, truth = split.observation(index), split.verts(index)
     t0 = time.perf_counter()
-    result = estimate_hybrid(obs, split.template, HybridSettings().override(options))
+    result = estimate_hybrid(obs, split.template_at(index), HybridSettings().override(options))
     seconds = time.perf_counter() - t0
     error = float((result.vertices - truth).norm(dim=-1).mean())
     return {"index": index, "mean_vertex_error": error, "seconds": seconds, "start": result.info.get("start"),

@@ -8,7 +8,8 @@ functions that make up each stage is read from the profile:
 - refinement: ``refine`` (the final one and the start search's short ones), split into the splat
   renderer's forward pass (``splat``), the loss terms (``evaluate_terms``, of which ``chamfer_distance``
   and ``_coarse_rgb``), the backward pass (``Tensor.backward``), the flow correspondences
-  (``flow_matches``) and the optimiser step (``Adam.step``);
+  (``flow_matches``) and Adam's optimiser step (``Adam.step``; L-BFGS's step calls the renders itself,
+  so its own arithmetic is the rest of ``refine``);
 - writing: ``write_results`` (mesh, figures, 3D view, result.json), timed on a few of the fits.
 
 Stages overlap where one calls another (the start search calls ``refine``); the table says which
@@ -61,7 +62,7 @@ def _stage_seconds(stats: pstats.Stats) -> dict[str, float]:
     return out
 
 
-def _profile_one(split, index: int, write_dir: Path | None) -> dict:
+def _profile_one(split, index: int, write_dir: Path | None, speed: str = "default") -> dict:
     from sft.pipeline.folder import write_results
     from sft.pipeline.registry import fit
 
@@ -69,7 +70,7 @@ def _profile_one(split, index: int, write_dir: Path | None) -> dict:
     profiler = cProfile.Profile()
     start = time.perf_counter()
     profiler.enable()
-    result = fit(obs, template, method="hybrid")
+    result = fit(obs, template, method="hybrid", speed=speed)
     if write_dir is not None:
         write_results(write_dir / f"{index:05d}", obs, template, result, method="hybrid")
     profiler.disable()
@@ -79,7 +80,8 @@ def _profile_one(split, index: int, write_dir: Path | None) -> dict:
         stages.pop("write_results")
     steps = result.info.get("iterations", 0)
     return {"index": index, "wall": wall, "fit_seconds": result.info.get("seconds"), "stages": stages,
-            "final_iterations": steps, "starts_tried": result.info.get("starts_tried", 1)}
+            "final_iterations": steps, "final_evaluations": result.info.get("evaluations"),
+            "starts_tried": result.info.get("starts_tried", 1)}
 
 
 def main() -> None:
@@ -89,6 +91,7 @@ def main() -> None:
     parser.add_argument("--limit", type=int, default=50)
     parser.add_argument("--threads", default="1,2", help="torch thread counts to profile, comma-separated")
     parser.add_argument("--write-every", type=int, default=10, help="also time write_results on every k-th fit")
+    parser.add_argument("--speed", default="default", help="hybrid's speed preset: fast, default, accurate")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
 
@@ -101,7 +104,8 @@ def main() -> None:
 
     report = {"command": "OMP_NUM_THREADS=1 python benchmarks/hybrid_profile.py " + " ".join(
         [f"--protocols {args.protocols}", f"--limit {args.limit}", f"--threads {args.threads}",
-         f"--write-every {args.write_every}", f"--json {args.json}"]),
+         f"--write-every {args.write_every}", f"--speed {args.speed}", f"--json {args.json}"]),
+        "speed": args.speed,
         "stages": {k: [f"{s}:{f}" for s, f in v] for k, v in STAGES.items()}, "parts": PARTS,
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform()}, "versions": library_versions(), "runs": {}}
     with tempfile.TemporaryDirectory() as tmp:
@@ -113,7 +117,7 @@ def main() -> None:
                 rows = []
                 for i in range(args.limit):
                     write_dir = Path(tmp) if args.write_every and i % args.write_every == 0 else None
-                    rows.append(_profile_one(split, i, write_dir))
+                    rows.append(_profile_one(split, i, write_dir, args.speed))
                     print(f"{protocol} threads={threads} sample {i}: {rows[-1]['wall']:.2f} s", flush=True)
                 median = {name: statistics.median([r["stages"][name] for r in rows if name in r["stages"]])
                           for name in STAGES if any(name in r["stages"] for r in rows)}

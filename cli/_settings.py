@@ -1,4 +1,4 @@
-"""The ``--set KEY=VALUE`` and ``--settings FILE`` options that `sft fit` and `sft bench` share."""
+"""The ``--speed``, ``--set KEY=VALUE`` and ``--settings FILE`` options that `sft fit` and `sft bench` share."""
 
 from __future__ import annotations
 
@@ -10,7 +10,12 @@ __all__ = ["settings_options", "method_settings_from_cli", "bench_settings_from_
 
 
 def settings_options(fn):
-    """Add ``--set`` (repeatable) and ``--settings`` to a command."""
+    """Add ``--speed``, ``--set`` (repeatable) and ``--settings`` to a command."""
+    from sft.pipeline.registry import SPEEDS
+
+    fn = click.option("--speed", default="default", show_default=True, type=click.Choice(SPEEDS),
+                      help="Speed preset of methods that have them (hybrid: fast, default, accurate); "
+                           "--set changes apply on top.")(fn)
     fn = click.option("--settings", "settings_file", default=None, type=click.Path(path_type=Path),
                       help="JSON file of settings (a result.json's \"settings\" works as it is).")(fn)
     fn = click.option("--set", "assignments", multiple=True, metavar="KEY=VALUE",
@@ -30,21 +35,25 @@ def _read(path: Path | None) -> dict | None:
     return data
 
 
-def method_settings_from_cli(method: str, settings_file: Path | None, assignments: tuple[str, ...]):
-    """The method's settings object from ``--settings`` then ``--set`` (checked before any work)."""
+def method_settings_from_cli(method: str, settings_file: Path | None, assignments: tuple[str, ...],
+                             speed: str = "default"):
+    """The method's settings object from ``--speed`` or ``--settings``, then ``--set`` (checked
+    before any work)."""
     from sft.pipeline.registry import method_settings
 
     data = _read(settings_file)
     if data is not None and "settings" in data and "method" in data:  # a result.json
         data = data["settings"]
-    return method_settings(method, data, assignments)
+    return method_settings(method, data, assignments, speed=speed)
 
 
-def bench_settings_from_cli(methods: list[str], settings_file: Path | None, assignments: tuple[str, ...]) -> dict:
-    """``{method: settings}``. The file maps method names to their settings; ``--set KEY=VALUE``
-    applies to every method, ``--set METHOD:KEY=VALUE`` to one."""
+def bench_settings_from_cli(methods: list[str], settings_file: Path | None, assignments: tuple[str, ...],
+                            speed: str = "default") -> dict:
+    """``{method: settings}``. The file maps method names to their settings; ``--speed`` applies to
+    the methods that have the preset (the others run their defaults); ``--set KEY=VALUE`` applies
+    to every method, ``--set METHOD:KEY=VALUE`` to one."""
     from sft.errors import InputError
-    from sft.pipeline.registry import method_settings
+    from sft.pipeline.registry import get_method, method_settings
 
     data = _read(settings_file) or {}
     unknown = sorted(set(data) - set(methods))
@@ -60,4 +69,6 @@ def bench_settings_from_cli(methods: list[str], settings_file: Path | None, assi
         else:
             for m in methods:
                 per_method[m].append(text)
-    return {m: method_settings(m, data.get(m), per_method[m]) for m in methods}
+    return {m: method_settings(m, data.get(m), per_method[m],
+                               speed=speed if m not in data and speed in get_method(m).speeds else "default")
+            for m in methods}

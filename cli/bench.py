@@ -26,7 +26,8 @@ __all__ = ["bench_command"]
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Results folder (resumes when re-run).")
 @click.option("--report", default=None, type=click.Path(path_type=Path), help="Markdown report path (default OUT/report.md).")
 @settings_options
-def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdorff, out, report, assignments, settings_file) -> None:
+def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdorff, out, report, speed, assignments,
+                  settings_file) -> None:
     """Run METHODS on the same samples and write samples.jsonl, results.json/.csv, report.md and figures.
 
     \b
@@ -35,6 +36,7 @@ def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdo
       sft bench --data data --split test --methods template --out bench-mine
       sft bench --protocol folds --methods hybrid,optimize --set refine.iterations=300 --out bench-300
       sft bench --protocol paper --methods hybrid,arap-icp --set hybrid:starts=all --out bench-all
+      sft bench --protocol paper --methods hybrid,rigid-icp --speed fast --out bench-fast
 
     --set KEY=VALUE changes a setting of every method; --set METHOD:KEY=VALUE of one. --settings
     FILE is a JSON object {method: settings}.
@@ -45,7 +47,7 @@ def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdo
     if protocol is None and data_root is None:
         raise click.UsageError("give --data DIR or --protocol NAME")
     names = [m.strip() for m in methods.split(",") if m.strip()]
-    settings = bench_settings_from_cli(names, settings_file, assignments)  # checked before any data is made
+    settings = bench_settings_from_cli(names, settings_file, assignments, speed)  # checked before any data is made
     proto = None
     if protocol is not None:
         proto = get_protocol(protocol)
@@ -55,7 +57,8 @@ def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdo
         folder = data_root / split
     summary = run_bench(folder, methods=names, out=out, limit=limit, workers=workers, settings=settings,
                         protocol=None if proto is None else proto.to_dict(), hausdorff=not no_hausdorff,
-                        report=report, command="sft " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+                        report=report, command="sft " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+                        speed=speed)
     headline = summary.get("headline", "mean_vertex_error")
     label = headline.replace("_", " ").replace("symmetric vertex error", "symmetric error")
     for name in names:

@@ -74,5 +74,5 @@ def test_a_part_of_nested_settings_keeps_the_outer_defaults():
 
     s = method_settings("hybrid", {"refine": {"iterations": 300}})
     assert s.refine == HybridSettings().refine.replace(iterations=300)
-    assert s.refine.weights == "wide" and s.refine.flow_every == 40
+    assert s.refine.weights == "wide" and s.refine.flow_every == 10 and s.refine.optimizer == "lbfgs"
     assert s == method_settings("hybrid", overrides=["refine.iterations=300"])

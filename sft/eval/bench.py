@@ -221,6 +221,7 @@ def run_bench(
     progress: bool = True,
     report: str | os.PathLike | None = None,
     command: str | None = None,
+    speed: str = "default",
 ) -> dict:
     """Run ``methods`` on the first ``limit`` samples of the split ``data``; returns the summary.
 
@@ -239,6 +240,8 @@ def run_bench(
         report: where to write the markdown report (default ``out/report.md``); figure links are
             relative to it, so a report in ``docs/`` shows figures kept under ``docs/results/``.
         command: the command line that made the results, written at the top of the report.
+        speed: the speed preset (:data:`~sft.pipeline.registry.SPEEDS`) of the methods that have it
+            and are not given ``settings``; recorded per method in the summary.
     """
     from tqdm import tqdm
 
@@ -246,7 +249,7 @@ def run_bench(
     from sft.data import load_split
 
     from sft.errors import InputError
-    from sft.pipeline.registry import method_settings
+    from sft.pipeline.registry import get_method, method_settings
 
     available = available_methods()
     unknown = [m for m in methods if m not in available]
@@ -254,7 +257,13 @@ def run_bench(
         raise InputError(f"unknown method(s) {unknown}; available: {', '.join(available)}")
     if workers < 1:
         raise InputError(f"workers must be >= 1, got {workers}")
-    settings = {m: method_settings(m, (settings or {}).get(m)) for m in methods}
+    from sft.pipeline.registry import SPEEDS
+
+    if speed not in SPEEDS:
+        raise InputError(f"speed must be one of {', '.join(SPEEDS)}, got {speed!r}")
+    given = settings or {}
+    speeds = {m: speed if m not in given and speed in get_method(m).speeds else "default" for m in methods}
+    settings = {m: method_settings(m, given.get(m), speed=speeds[m]) for m in methods}
     depth_only = bool((protocol or {}).get("depth_only", False))
     view = {"depth_only": depth_only, "sensor": (protocol or {}).get("sensor")}
     split = load_split(data, allow_incomplete=True)
@@ -312,6 +321,7 @@ def run_bench(
     summary = summarize(records, methods)
     for m in methods:
         summary["methods"][m]["settings"] = wanted[m]
+        summary["methods"][m]["speed"] = speeds[m]
     symmetries = int(split.template_at(0).symmetries().shape[0])
     summary.update(
         headline=headline_metric(symmetries), symmetries=symmetries,

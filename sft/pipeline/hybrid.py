@@ -24,9 +24,18 @@ from sft.result import FitResult
 from sft.settings import Settings, check_bool, check_choice, check_int, check_range
 from sft.template import Template
 
-__all__ = ["HybridSettings", "STARTS", "estimate_hybrid"]
+__all__ = ["HybridSettings", "SPEED_PRESETS", "STARTS", "estimate_hybrid"]
 
 STARTS = ("auto", "all", "network")
+
+# ``sft fit --speed``: the changes each preset makes to the defaults (L-BFGS, 45 iterations, short
+# runs of 25 in the start search). ``'accurate'`` is the earlier default: Adam's 200 steps, 60 in
+# the start search.
+SPEED_PRESETS = {
+    "fast": {"refine.iterations": 20, "refine.flow_every": 5, "search.iterations": 15},
+    "default": {},
+    "accurate": {"refine.optimizer": "adam", "refine.iterations": 200, "refine.flow_every": 40, "search.iterations": 60},
+}
 
 
 @dataclass(frozen=True)
@@ -35,9 +44,9 @@ class HybridSettings(Settings):
 
     Attributes:
         network: the DeformNet checkpoint (the shipped one by default).
-        refine: the final refinement's settings (200 steps, the ``'wide'`` weights with the flow
-            term recomputed every 40 steps and both wide-reach terms faded out by 60% of the run).
-            The short runs of the start search use them too, without the fade.
+        refine: the final refinement's settings (45 L-BFGS iterations, the ``'wide'`` weights with
+            the flow term recomputed every 10 iterations and both wide-reach terms faded out by 60%
+            of the run). The short runs of the start search use them too, without the fade.
         landmarks: tie the refinement to the texture matches
             (:func:`sft.classical.matching.texture_matches`, the ``landmarks`` term); they say which
             part of the cloth is where, which the pixel and Chamfer terms cannot.
@@ -60,11 +69,12 @@ class HybridSettings(Settings):
     """
 
     network: DeformNetSettings = DeformNetSettings()
-    refine: RefineSettings = RefineSettings(iterations=200, weights="wide", flow_every=40, wide_until=0.6)
+    refine: RefineSettings = RefineSettings(optimizer="lbfgs", iterations=45, weights="wide", flow_every=10,
+                                            wide_until=0.6)
     landmarks: bool = True
     starts: str = "auto"
     agreement: float = 0.6
-    search: StartSearch = StartSearch()
+    search: StartSearch = StartSearch(iterations=25)
     iterations_after_starts: int | None = None
     classical_start: bool | str = "auto"
     min_matches: int = 10
@@ -148,5 +158,6 @@ def estimate_hybrid(obs: Observation, template: Template, settings: HybridSettin
     return FitResult(vertices=result.vertices, method="hybrid",
                      message=f"{result.iterations} refinement iterations from {note}, final loss "
                              f"{last.get('total', float('nan')):.4g}{colour}",
-                     info={"history": result.history, "iterations": result.iterations, "converged": result.converged,
+                     info={"history": result.history, "iterations": result.iterations,
+                           "evaluations": result.evaluations, "converged": result.converged,
                            "used_depth": result.used_depth, **info})

@@ -7,7 +7,7 @@ from sft.classical.convex import estimate_convex_sft
 from sft.classical.rigid import estimate_rigid_icp, estimate_template
 from sft.classical.settings import ArapSettings, ConvexSettings, RigidIcpSettings, TemplateSettings
 from sft.learned.predict import DeformNetSettings, estimate_deformnet
-from sft.pipeline.hybrid import HybridSettings, estimate_hybrid
+from sft.pipeline.hybrid import SPEED_PRESETS, HybridSettings, estimate_hybrid
 from sft.pipeline.optimize import OptimizeSettings, estimate_optimize
 from sft.pipeline.registry import register_method
 
@@ -32,4 +32,5 @@ _BUILTINS = (
 _NEEDS_COLOUR = ("convex-sft",)  # the others run on a depth-only observation, without their colour terms
 
 for _name, _estimate, _settings, _description in _BUILTINS:
-    register_method(_name, settings=_settings, description=_description, needs_colour=_name in _NEEDS_COLOUR)(_estimate)
+    register_method(_name, settings=_settings, description=_description, needs_colour=_name in _NEEDS_COLOUR,
+                    speeds=SPEED_PRESETS if _name == "hybrid" else None)(_estimate)

@@ -30,7 +30,12 @@ from sft.result import FitResult
 from sft.settings import Settings
 from sft.template import Template
 
-__all__ = ["Method", "register_method", "get_method", "available_methods", "check_colour", "method_settings", "fit"]
+__all__ = ["Method", "SPEEDS", "register_method", "get_method", "available_methods", "check_colour", "method_settings",
+           "fit"]
+
+# The speed presets, fastest first: each method maps them to changes of its settings (``'default'``
+# is its settings' defaults); a method without presets has only ``'default'``.
+SPEEDS = ("fast", "default", "accurate")
 
 # The module whose import registers the built-in methods; imported on first use of the registry so
 # that `import sft` stays light.
@@ -41,23 +46,36 @@ _BUILTIN_MODULES = ("sft.pipeline.methods",)
 class Method:
     """A registered method: its ``name``, ``estimate(obs, template, settings) -> FitResult``, its
     ``settings`` class (constructible with no arguments: the defaults), a one-line ``description``
-    and whether it ``needs_colour`` (it cannot run on a depth-only observation; the others run
-    without their colour terms there)."""
+    whether it ``needs_colour`` (it cannot run on a depth-only observation; the others run
+    without their colour terms there) and its ``speeds``: ``{preset: {setting: value}}``, the
+    changes each of :data:`SPEEDS` makes to the defaults (``'default'``: none)."""
 
     name: str
     estimate: Callable[[Observation, Template, Settings], FitResult]
     settings: type[Settings]
     description: str = ""
     needs_colour: bool = False
+    speeds: Mapping[str, Mapping] = None
+
+    def __post_init__(self) -> None:
+        speeds = {"default": {}} if self.speeds is None else dict(self.speeds)
+        unknown = set(speeds) - set(SPEEDS)
+        if unknown or speeds.get("default"):
+            raise ValueError(f"speeds of {self.name!r}: presets must be among {SPEEDS} and 'default' must change "
+                             f"nothing, got {speeds}")
+        speeds.setdefault("default", {})
+        object.__setattr__(self, "speeds", speeds)
 
 
 _REGISTRY: dict[str, Method] = {}
 
 
-def register_method(name: str, *, settings: type[Settings], description: str = "", needs_colour: bool = False) -> Callable:
+def register_method(name: str, *, settings: type[Settings], description: str = "", needs_colour: bool = False,
+                    speeds: Mapping[str, Mapping] | None = None) -> Callable:
     """Decorator adding ``estimate(obs, template, settings) -> FitResult`` to the registry under
     ``name``, with its settings class; ``needs_colour``: :func:`fit` refuses a depth-only
-    observation for it.
+    observation for it; ``speeds``: its presets (see :class:`Method`), each checked against the
+    settings class here.
 
     Raises:
         ValueError: another function is already registered under ``name``, or ``settings`` is not a
@@ -69,7 +87,10 @@ def register_method(name: str, *, settings: type[Settings], description: str = "
     def decorator(fn: Callable[..., FitResult]) -> Callable[..., FitResult]:
         if name in _REGISTRY and _REGISTRY[name].estimate is not fn:
             raise ValueError(f"a method named {name!r} is already registered")
-        _REGISTRY[name] = Method(name, fn, settings, description, needs_colour=bool(needs_colour))
+        entry = Method(name, fn, settings, description, needs_colour=bool(needs_colour), speeds=speeds)
+        for changes in entry.speeds.values():
+            settings().override(changes)  # a preset naming a setting the class lacks fails here
+        _REGISTRY[name] = entry
         return fn
 
     return decorator
@@ -111,17 +132,25 @@ def check_colour(method: str, has_rgb: bool) -> None:
                          f"observation is depth-only (no rgb.png / --rgb); methods that run on depth alone: {others}")
 
 
-def method_settings(method: str, settings: Settings | Mapping | None = None, overrides: Iterable[str] | Mapping = ()) -> Settings:
+def method_settings(method: str, settings: Settings | Mapping | None = None, overrides: Iterable[str] | Mapping = (),
+                    *, speed: str = "default") -> Settings:
     """The settings object of ``method``: ``settings`` itself (an instance of the method's settings
-    class), built from a mapping (:meth:`~sft.settings.Settings.from_dict`), or the defaults; then
-    ``overrides`` applied (``["refine.iterations=300"]``).
+    class), built from a mapping (:meth:`~sft.settings.Settings.from_dict`), or the defaults with
+    the ``speed`` preset's changes; then ``overrides`` applied (``["refine.iterations=300"]``).
 
     Raises:
-        InputError: settings of another class, an unknown key, or a bad value.
+        InputError: settings of another class, an unknown key, a bad value, a speed preset the
+            method does not have, or a preset other than ``'default'`` together with ``settings``.
     """
-    cls = get_method(method).settings
+    entry = get_method(method)
+    cls = entry.settings
+    if speed not in entry.speeds:
+        raise InputError(f"method {method!r} has the speed presets {', '.join(s for s in SPEEDS if s in entry.speeds)}; "
+                         f"got {speed!r}")
+    if speed != "default" and settings is not None:
+        raise InputError(f"give either settings or a speed preset for {method!r}, not both (got speed {speed!r})")
     if settings is None:
-        resolved = cls()
+        resolved = cls().override(entry.speeds[speed]) if entry.speeds[speed] else cls()
     elif isinstance(settings, cls):
         resolved = settings
     elif isinstance(settings, Mapping):
@@ -132,7 +161,7 @@ def method_settings(method: str, settings: Settings | Mapping | None = None, ove
 
 
 def fit(observation: Observation, template: Template | None = None, *, method: str = "hybrid",
-        settings: Settings | Mapping | None = None) -> FitResult:
+        settings: Settings | Mapping | None = None, speed: str = "default") -> FitResult:
     """Estimate the cloth's vertices from one observation.
 
     Args:
@@ -141,6 +170,8 @@ def fit(observation: Observation, template: Template | None = None, *, method: s
         method: a name from :func:`available_methods`.
         settings: the method's settings object (``sft.get_method(method).settings``), or a mapping
             of its fields (nested settings as mappings); its defaults when None.
+        speed: one of the method's speed presets (``sft.get_method(method).speeds``, among
+            :data:`SPEEDS`) when ``settings`` is None.
 
     Returns:
         :class:`~sft.result.FitResult`; ``info['seconds']`` holds the wall time and ``settings`` the
@@ -163,7 +194,7 @@ def fit(observation: Observation, template: Template | None = None, *, method: s
     if not isinstance(template, Template):
         raise TypeError(f"template must be an sft.Template, got {type(template).__name__}")
     entry = get_method(method)
-    resolved = method_settings(method, settings)
+    resolved = method_settings(method, settings, speed=speed)
     check_colour(method, observation.has_rgb)
     start = time.perf_counter()
     result = entry.estimate(observation, template, resolved)

@@ -1,9 +1,16 @@
-"""Shape refinement by differentiable rendering: Adam over the vertices (report section 3.2).
+"""Shape refinement by differentiable rendering: Adam or L-BFGS over the vertices (report section 3.2).
 
 ``refine(obs, template, init_vertices, settings)`` starts from any initial shape (the template
 placed by rigid ICP for the ``optimize`` method, DeformNet's prediction for ``hybrid``), renders it
 with the splat renderer and minimises the weighted sum of the terms of :mod:`sft.refine.losses`,
 with early stopping on a loss plateau and an iteration cap.
+
+Two optimisers (``RefineSettings.optimizer``): Adam, the report's, one render per step; and
+L-BFGS (``torch.optim.LBFGS`` with a strong-Wolfe line search), whose curvature estimate handles
+the stiff terms (edge lengths, normals) that hold Adam's steps small, so that it gets as far in
+a fraction of the renders. L-BFGS runs in phases of ``lbfgs_phase`` iterations within which the
+objective is held fixed (its landmark scale, fades and flow correspondences change between phases
+only), since the line search compares values of one function.
 """
 
 from __future__ import annotations
@@ -17,10 +24,12 @@ from sft.observation import Observation
 from sft.refine.losses import (COLOUR_TERMS, DEFAULT_WEIGHTS, PAPER_WEIGHTS, TERMS, WIDE_WEIGHTS, LossWeights,
                                RobustSettings, TermInputs, evaluate_terms)
 from sft.render.splat import SplatSettings, face_samples, splat
-from sft.settings import Settings, check_bool, check_int, check_positive, check_range
+from sft.settings import Settings, check_bool, check_choice, check_int, check_positive, check_range
 from sft.template import Template
 
-__all__ = ["RefineResult", "RefineSettings", "WEIGHT_PRESETS", "refine", "resolve_weights"]
+__all__ = ["OPTIMIZERS", "RefineResult", "RefineSettings", "WEIGHT_PRESETS", "refine", "resolve_weights"]
+
+OPTIMIZERS = ("adam", "lbfgs")
 
 WEIGHT_PRESETS = {"default": DEFAULT_WEIGHTS, "paper": PAPER_WEIGHTS, "wide": WIDE_WEIGHTS}
 _SCHEDULE = {t.name: t.schedule for t in TERMS}
@@ -47,12 +56,17 @@ class RefineSettings(Settings):
 
     Attributes:
         weights: a :class:`~sft.refine.losses.LossWeights` or a preset name {'default', 'paper', 'wide'}.
-        iterations: cap on Adam steps.
+        optimizer: ``'adam'`` (one render per iteration) or ``'lbfgs'`` (see the module notes).
+        iterations: cap on the optimiser's iterations.
         lr: Adam step (None: 0.005 of the template's shorter side), cosine-decayed to a tenth.
+            L-BFGS takes the step its line search finds and ignores it.
+        lbfgs_phase: L-BFGS iterations per phase (the objective's schedule is held within one).
+        lbfgs_evaluations: L-BFGS's cap on objective evaluations (renders) per iteration, the line
+            search's included, pooled over a phase.
         patience, min_improvement: stop when the best loss has not improved by ``min_improvement``
             (relative) for ``patience`` iterations, counted once the objective stops changing (the
             landmark scale has fallen and the faded terms are gone): before that a rise is the
-            objective's, not the fit's.
+            objective's, not the fit's. (L-BFGS checks at the start of each phase.)
         splat: the splat renderer's settings.
         max_points: observed points kept for the Chamfer term (a fixed, seeded subset): the
             nearest-neighbour search dominates an iteration's cost otherwise.
@@ -79,8 +93,11 @@ class RefineSettings(Settings):
     """
 
     weights: str | LossWeights = "default"
+    optimizer: str = "adam"
     iterations: int = 300
     lr: float | None = None
+    lbfgs_phase: int = 5
+    lbfgs_evaluations: int = 2
     patience: int = 30
     min_improvement: float = 1e-4
     splat: SplatSettings = SplatSettings()
@@ -98,7 +115,10 @@ class RefineSettings(Settings):
 
     def _check(self) -> None:
         resolve_weights(self.weights)
+        check_choice("refine.optimizer", self.optimizer, OPTIMIZERS)
         check_int("refine.iterations", self.iterations, minimum=1)
+        check_int("refine.lbfgs_phase", self.lbfgs_phase, minimum=1)
+        check_int("refine.lbfgs_evaluations", self.lbfgs_evaluations, minimum=1)
         if self.lr is not None:
             check_positive("refine.lr", self.lr)
         check_int("refine.patience", self.patience, minimum=1)
@@ -126,8 +146,9 @@ class RefineSettings(Settings):
 
 @dataclass
 class RefineResult:
-    """Attributes: ``vertices`` (V, 3), ``history`` (per iteration, total and each term),
-    ``iterations`` run, whether it ``converged`` (plateau) before the cap, ``used_depth``
+    """Attributes: ``vertices`` (V, 3), ``history`` (total and each term: per Adam iteration; at
+    the start of each L-BFGS phase and at its end), ``iterations`` run, ``evaluations`` (renders
+    with gradients), whether it ``converged`` (plateau) before the cap, ``used_depth``
     (False when the observation had no valid depth: RGB and silhouette terms only) and
     ``used_colour`` (False for a depth-only observation: the :data:`~sft.refine.losses.COLOUR_TERMS`
     and the landmarks were off)."""
@@ -135,6 +156,7 @@ class RefineResult:
     vertices: torch.Tensor
     history: list[dict] = field(default_factory=list)
     iterations: int = 0
+    evaluations: int = 0
     converged: bool = False
     used_depth: bool = True
     used_colour: bool = True
@@ -215,14 +237,15 @@ class _Plateau:
         self.best, self.best_verts, self.since = float("inf"), init.clone(), 0
         self.fixed_from, self.patience, self.min_improvement = fixed_from, patience, min_improvement
 
-    def update(self, it: int, value: float, verts: torch.Tensor) -> bool:
+    def update(self, it: int, value: float, verts: torch.Tensor, iterations: int = 1) -> bool:
+        """``value`` at ``verts`` (1, V, 3), ``iterations`` since the last update."""
         if it < self.fixed_from:
             # No plateau stop (nor a best to keep) while the objective changes or before the fine level.
             self.best, self.best_verts, self.since = float("inf"), verts.detach()[0].clone(), 0
         elif value < self.best * (1.0 - self.min_improvement):
             self.best, self.best_verts, self.since = value, verts.detach()[0].clone(), 0
         else:
-            self.since += 1
+            self.since += iterations
         return self.since >= self.patience
 
 
@@ -265,24 +288,24 @@ def refine(
     texture = template.texture_tensor()
     edges, rest = template.edges, template.rest_edge_lengths
     verts = init.clone()[None].requires_grad_()
-    opt = torch.optim.Adam([verts], lr=lr)
-    # Cosine decay to a tenth of the step: large moves first, then settle into the details.
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, s.iterations), eta_min=0.1 * lr)
-    plateau = _Plateau(init, problem.fixed_from, s.patience, s.min_improvement)
-    history, flow, stop = [], None, False
-    bar = tqdm(range(s.iterations), disable=not progress, unit="it")
-    it = 0
-    for it in bar:
-        opt.zero_grad()
-        # Coarse to fine: the first iterations at half resolution (wider basins, cheaper steps).
-        camera, images = problem.levels[2] if 2 in problem.levels and it < problem.switch else problem.levels[1]
+    lbfgs = s.optimizer == "lbfgs"
+    stride = s.lbfgs_phase if lbfgs else 1
+
+    def new_optimizer():
+        if lbfgs:
+            return torch.optim.LBFGS([verts], lr=1.0, max_iter=s.lbfgs_phase, history_size=20,
+                                     max_eval=s.lbfgs_evaluations * s.lbfgs_phase, line_search_fn="strong_wolfe")
+        return torch.optim.Adam([verts], lr=lr)
+
+    def fade_at(it: int) -> float:
         # The faded terms guide the first part only; the end is the other terms' fit (and once
         # faded out they are not computed).
-        fade = max(0.0, 1.0 - it / max(1.0, s.wide_until * s.iterations)) if s.wide_until < 1.0 else 1.0
-        if fade == 0.0:
-            flow = None
-        elif s.flow_every > 0 and w["flow"] > 0 and it % s.flow_every == 0:
-            flow = _as_landmarks(flow_matches(obs, template, verts.detach()[0]), template)
+        return max(0.0, 1.0 - it / max(1.0, s.wide_until * s.iterations)) if s.wide_until < 1.0 else 1.0
+
+    def objective(it: int, flow) -> tuple[torch.Tensor, dict]:
+        """The weighted total and the terms at ``verts`` under iteration ``it``'s schedule."""
+        # Coarse to fine: the first iterations at half resolution (wider basins, cheaper steps).
+        camera, images = problem.levels[2] if 2 in problem.levels and it < problem.switch else problem.levels[1]
         rendered = splat(verts, template.faces, camera, uvs=template.uvs, texture=texture, settings=s.splat)
         surface = torch.einsum("sk,bfkc->bfsc", bary, verts[:, template.faces]).reshape(1, -1, 3)
         progress_share = min(1.0, it / problem.anneal_steps)
@@ -294,20 +317,74 @@ def refine(
                             robust_factor=s.robust.anneal ** (1.0 - progress_share) if s.robust.kind == "geman-mcclure" else 1.0,
                             surface_weights=None if problem.holes is None else _off_holes(surface.detach(), obs.camera,
                                                                                           problem.holes))
+        fade = fade_at(it)
         factor = {k: fade if _SCHEDULE[k] == "fade" else 1.0 for k in w}
         terms = evaluate_terms(inputs, {k: w[k] * factor[k] for k in w}, off=problem.off)
-        total = sum(w[k] * factor[k] * v for k, v in terms.items())
-        total.backward()
-        opt.step()
-        sched.step()
+        return sum(w[k] * factor[k] * v for k, v in terms.items()), terms
+
+    opt = new_optimizer()
+    # Adam: cosine decay to a tenth of the step, large moves first, then settle into the details.
+    sched = None if lbfgs else torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, s.iterations),
+                                                                          eta_min=0.1 * lr)
+    plateau = _Plateau(init, problem.fixed_from, s.patience, s.min_improvement)
+    history, flow, flow_round, stop, evaluations = [], None, -1, False, 0
+    bar = tqdm(range(s.iterations), disable=not progress, unit="it")
+    it = 0
+    for it in bar:
+        if it % stride:
+            continue
+        if fade_at(it) == 0.0:
+            flow = None
+        elif s.flow_every > 0 and w["flow"] > 0 and it // s.flow_every != flow_round:
+            flow_round = it // s.flow_every
+            flow = _as_landmarks(flow_matches(obs, template, verts.detach()[0]), template)
+        if lbfgs:
+            if 2 in problem.levels and problem.switch <= it < problem.switch + stride:
+                opt = new_optimizer()  # the fine level is another function: the curvature pairs no longer hold
+            here = verts.detach().clone()
+            group = opt.param_groups[0]
+            group["max_iter"] = min(stride, s.iterations - it)  # the last phase ends at the cap
+            group["max_eval"] = s.lbfgs_evaluations * group["max_iter"]
+            total, terms, n = _lbfgs_phase(opt, lambda: objective(it, flow))
+        else:
+            opt.zero_grad()
+            total, terms = objective(it, flow)
+            total.backward()
+            opt.step()
+            sched.step()
+            here, n = verts, 1
+        evaluations += n
         value = float(total.detach())
         history.append({"total": value, **{k: float(v.detach()) for k, v in terms.items()}})
-        stop = plateau.update(it, value, verts)
+        stop = plateau.update(it, value, here, stride)
         if stop:
             break
         bar.set_postfix(loss=f"{value:.4g}")
-    return RefineResult(vertices=plateau.best_verts, history=history, iterations=it + 1, converged=stop,
-                        used_depth=problem.has_depth, used_colour=obs.has_rgb)
+    done = min(s.iterations, it + stride) if lbfgs and not stop else it + 1
+    if lbfgs and not stop:  # the value where the last phase ended
+        with torch.no_grad():
+            total, terms = objective(done - 1, flow)
+        value = float(total)
+        history.append({"total": value, **{k: float(v) for k, v in terms.items()}})
+        plateau.update(done - 1, value, verts, 0)
+    return RefineResult(vertices=plateau.best_verts, history=history, iterations=done, evaluations=evaluations,
+                        converged=stop, used_depth=problem.has_depth, used_colour=obs.has_rgb)
+
+
+def _lbfgs_phase(opt, evaluate) -> tuple[torch.Tensor, dict, int]:
+    """One ``opt.step`` of L-BFGS over ``evaluate() -> (total, terms)``: the total and the terms at
+    the phase's start, and how many evaluations it made."""
+    record = []
+
+    def closure():
+        opt.zero_grad()
+        total, terms = evaluate()
+        total.backward()
+        record.append((total.detach(), {k: v.detach() for k, v in terms.items()}))
+        return total
+
+    opt.step(closure)
+    return record[0][0], record[0][1], len(record)
 
 
 def _edge_weight(mask: torch.Tensor, band: float) -> torch.Tensor:

@@ -88,3 +88,21 @@ def test_cli(tiny_data, tmp_path):
     assert res.exit_code == 2 and "available:" in res.output
     res = CliRunner().invoke(cli, ["bench", "--protocol", "nope", "--out", str(tmp_path / "e")])
     assert res.exit_code == 2 and "unknown protocol 'nope'; available: paper, folds, plain, square, crumple, crumple-plain, aspect" in res.output
+
+
+def test_speed_is_recorded(tiny_data, tmp_path):
+    """The preset goes to the methods that have it; the others run their defaults; both are recorded."""
+    import json
+
+    from sft.pipeline.registry import method_settings
+
+    out = tmp_path / "s"
+    summary = run_bench(tiny_data, methods=["template", "hybrid"], out=out, limit=1, progress=False, hausdorff=False,
+                        speed="fast")
+    assert summary["methods"]["hybrid"]["speed"] == "fast"
+    assert summary["methods"]["hybrid"]["settings"] == method_settings("hybrid", speed="fast").to_dict()
+    assert summary["methods"]["template"]["speed"] == "default"
+    assert summary["methods"]["template"]["settings"] == method_settings("template").to_dict()
+    assert json.loads((out / "results.json").read_text())["methods"]["template"]["speed"] == "default"
+    with pytest.raises(InputError, match="speed must be one of fast, default, accurate, got 'turbo'"):
+        run_bench(tiny_data, methods=["template"], out=out, limit=1, progress=False, speed="turbo")

@@ -1,0 +1,101 @@
+"""`hybrid`'s speed presets side by side on the same samples: error, seconds, renders, memory.
+
+Each sample is fitted with every preset (``fast``, ``default``, ``accurate``) and with ``rigid-icp``
+(the speed reference) one after the other in the same process, so that the presets share the
+machine's state and the time ratios are fair on a noisy machine. One process, ``--threads`` torch
+threads (the speed targets are for one process with two threads). Writes per-sample rows and a
+summary per preset: mean and median vertex error, median and p95 seconds, the ratio of each
+preset's median time to ``accurate``'s and to ``rigid-icp``'s, renders per fit, and the process's
+peak resident memory. Resumes: samples already in the JSON are not run again.
+
+    python benchmarks/speed_presets.py --protocol paper --limit 50 --threads 2 \\
+        --json benchmarks/results/speed_presets_paper50.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import time
+from pathlib import Path
+
+import numpy as np
+
+PRESETS = ("fast", "default", "accurate")
+
+
+def _fit(obs, template, truth, method: str, speed: str = "default") -> dict:
+    import sft
+
+    t0 = time.perf_counter()
+    result = sft.fit(obs, template, method=method, speed=speed)
+    seconds = time.perf_counter() - t0
+    history = result.info.get("history") or []
+    return {"mean_vertex_error": float((result.vertices - truth).norm(dim=-1).mean()), "seconds": seconds,
+            "iterations": result.info.get("iterations"), "starts_tried": result.info.get("starts_tried", 1),
+            "start": result.info.get("start"), "history_entries": len(history)}
+
+
+def summary(rows: list[dict], name: str, reference: str = "accurate") -> dict:
+    e = np.array([r[name]["mean_vertex_error"] for r in rows])
+    t = np.array([r[name]["seconds"] for r in rows])
+    ref = np.median([r[reference]["seconds"] for r in rows])
+    icp = np.median([r["rigid-icp"]["seconds"] for r in rows])
+    return {"samples": len(rows), "mean_vertex_error": float(e.mean()), "median_vertex_error": float(np.median(e)),
+            "max_vertex_error": float(e.max()), "seconds_median": float(np.median(t)),
+            "seconds_p95": float(np.percentile(t, 95)), "seconds_mean": float(t.mean()),
+            f"time_ratio_to_{reference}": float(np.median(t) / ref), "time_ratio_to_rigid_icp": float(np.median(t) / icp),
+            "other_start_taken": int(sum(r[name]["start"] not in (None, "network") for r in rows))}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--protocol", default="paper")
+    parser.add_argument("--data", default=None, help="where the protocol's data are kept (made if missing)")
+    parser.add_argument("--limit", type=int, default=50)
+    parser.add_argument("--threads", type=int, default=2, help="torch threads of the one process")
+    parser.add_argument("--json", type=Path, required=True)
+    args = parser.parse_args()
+    os.environ["OMP_NUM_THREADS"] = str(args.threads)
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from tqdm import tqdm
+
+    from sft.data import load_split
+    from sft.eval.protocols import get_protocol, protocol_data
+    from sft.io import atomic_write_json
+    from sft.pipeline.registry import method_settings
+    from sft.versions import library_versions
+
+    root = protocol_data(get_protocol(args.protocol), args.data, limit=args.limit, progress=False)
+    split = load_split(root, allow_incomplete=True)
+    report = json.loads(args.json.read_text()) if args.json.is_file() else {}
+    rows = report.get("rows", [])
+    done = {r["index"] for r in rows}
+    report.update(
+        command=f"python benchmarks/speed_presets.py --protocol {args.protocol} --limit {args.limit} "
+                f"--threads {args.threads} --json {args.json}",
+        protocol=args.protocol, threads=args.threads,
+        machine={"cpus": os.cpu_count(), "platform": platform.platform(), "processes": 1},
+        versions=library_versions(),
+        presets={p: method_settings("hybrid", speed=p).to_dict() for p in PRESETS})
+    for index in tqdm([i for i in range(args.limit) if i not in done], desc=args.protocol, unit="sample"):
+        obs, truth, template = split.observation(index), split.verts(index), split.template_at(index)
+        row = {"index": index, "rigid-icp": _fit(obs, template, truth, "rigid-icp")}
+        for preset in PRESETS:
+            row[preset] = _fit(obs, template, truth, "hybrid", preset)
+        rows.append(row)
+        rows.sort(key=lambda r: r["index"])
+        report["rows"] = rows
+        report["summary"] = {name: summary(rows, name) for name in PRESETS + ("rigid-icp",)}
+        report["peak_rss_mb"] = max(report.get("peak_rss_mb", 0.0), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+        atomic_write_json(args.json, report)  # after every sample: a crash loses at most one
+    print(json.dumps(report.get("summary"), indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,60 @@
+"""Speed presets: what each resolves to, where they apply, and the errors."""
+
+from __future__ import annotations
+
+import pytest
+
+import sft
+from sft.pipeline.registry import SPEEDS, get_method, method_settings
+
+
+def test_hybrid_presets_resolve_to_the_documented_settings():
+    fast, default, accurate = (method_settings("hybrid", speed=s) for s in SPEEDS)
+    assert default == sft.get_method("hybrid").settings()
+    assert (default.refine.optimizer, default.refine.iterations, default.refine.flow_every, default.search.iterations) \
+        == ("lbfgs", 45, 10, 25)
+    assert (fast.refine.optimizer, fast.refine.iterations, fast.refine.flow_every, fast.search.iterations) \
+        == ("lbfgs", 20, 5, 15)
+    assert (accurate.refine.optimizer, accurate.refine.iterations, accurate.refine.flow_every,
+            accurate.search.iterations) == ("adam", 200, 40, 60)
+    # everything else is the default's
+    assert accurate.replace(refine=default.refine, search=default.search) == default
+    assert fast.refine.replace(iterations=45, flow_every=10) == default.refine
+    # --set applies on top of the preset
+    assert method_settings("hybrid", None, ["refine.iterations=30"], speed="fast").refine.iterations == 30
+
+
+def test_speed_errors():
+    assert set(get_method("arap-icp").speeds) == {"default"}
+    with pytest.raises(sft.InputError, match="method 'arap-icp' has the speed presets default; got 'fast'"):
+        method_settings("arap-icp", speed="fast")
+    with pytest.raises(sft.InputError, match="give either settings or a speed preset"):
+        method_settings("hybrid", {"landmarks": True}, speed="fast")
+    with pytest.raises(ValueError, match="presets must be among"):
+        sft.pipeline.registry.Method("x", lambda *a: None, type(method_settings("template")), speeds={"turbo": {}})
+    with pytest.raises(sft.InputError, match="unknown setting|no setting|refine.fancy"):
+        sft.register_method("speed-probe", settings=type(method_settings("hybrid")),
+                            speeds={"fast": {"refine.fancy": 1}})(lambda *a: None)
+
+
+def test_fit_takes_a_speed():
+    obs = sft.Observation.load(sft.example_path("towel"))
+    result = sft.fit(obs, method="template", speed="default")
+    assert result.settings == method_settings("template").to_dict()
+    with pytest.raises(sft.InputError, match="has the speed presets default"):
+        sft.fit(obs, method="template", speed="accurate")
+
+
+def test_cli_speed_and_show_settings():
+    import json
+
+    from click.testing import CliRunner
+
+    from sft_cli.main import cli
+
+    res = CliRunner().invoke(cli, ["fit", "--method", "hybrid", "--speed", "fast", "--show-settings"])
+    assert res.exit_code == 0, res.output
+    shown = json.loads(res.output)
+    assert shown["refine"]["iterations"] == 20 and shown["refine"]["optimizer"] == "lbfgs"
+    res = CliRunner().invoke(cli, ["fit", "--method", "hybrid", "--speed", "turbo", "--show-settings"])
+    assert res.exit_code != 0 and "turbo" in res.output
