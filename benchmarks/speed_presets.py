@@ -66,6 +66,7 @@ def main() -> None:
     from tqdm import tqdm
 
     from sft.data import load_split
+    from sft.eval.bench import _git_revision
     from sft.eval.protocols import get_protocol, protocol_data
     from sft.io import atomic_write_json
     from sft.pipeline.registry import method_settings
@@ -81,7 +82,7 @@ def main() -> None:
                 f"--threads {args.threads} --json {args.json}",
         protocol=args.protocol, threads=args.threads,
         machine={"cpus": os.cpu_count(), "platform": platform.platform(), "processes": 1},
-        versions=library_versions(),
+        versions=library_versions(), git_revision=_git_revision(),
         presets={p: method_settings("hybrid", speed=p).to_dict() for p in PRESETS})
     for index in tqdm([i for i in range(args.limit) if i not in done], desc=args.protocol, unit="sample"):
         obs, truth, template = split.observation(index), split.verts(index), split.template_at(index)

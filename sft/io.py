@@ -76,3 +76,13 @@ def atomic_save_npy(path: str | os.PathLike, array: np.ndarray) -> Path:
     buf = io.BytesIO()
     np.save(buf, np.asarray(array), allow_pickle=False)
     return atomic_write_bytes(path, buf.getvalue())
+
+
+def cache_dir(kind: str) -> Path | None:
+    """The folder for cached ``kind`` files: ``$SFT_CACHE/kind`` (``$SFT_CACHE`` empty: no cache,
+    None), else ``~/.cache/sft/kind``. Nothing is created here."""
+    root = os.environ.get("SFT_CACHE")
+    if root is not None and root.strip() == "":
+        return None
+    return Path(root or Path.home() / ".cache" / "sft") / kind
+

@@ -7,6 +7,8 @@ import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
+# Caches (texture features) in a folder of the test run's own, not the user's ~/.cache/sft.
+os.environ.setdefault("SFT_CACHE", __import__("tempfile").mkdtemp(prefix="sft-test-cache-"))
 
 import pytest
 import torch

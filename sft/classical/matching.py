@@ -25,6 +25,7 @@ Choices made for small views of the cloth (a few thousand pixels):
 from __future__ import annotations
 
 import hashlib
+import zipfile
 from collections import OrderedDict
 
 import cv2
@@ -33,6 +34,7 @@ import torch
 
 from sft.errors import InputError
 from sft.geometry.correspondences import Matches
+from sft.io import atomic_write_bytes, cache_dir
 from sft.observation import Observation
 from sft.template import Template
 from sft.texture import rgb_to_uint8
@@ -143,23 +145,69 @@ _MAX_TEXTURE_FEATURES = 24
 
 def _texture_features(tex: np.ndarray, digest: str, flip: bool, scale: float, sift, descriptor: str) -> tuple[np.ndarray, np.ndarray]:
     """Keypoints (K, 2) of the texture (RGB uint8, mirrored left-right when ``flip``), found at
-    ``scale`` and given in full-resolution pixels of the texture as it is, and their descriptors."""
+    ``scale`` and given in full-resolution pixels of the texture as it is, and their descriptors.
+
+    Kept in memory (the last few) and on disk (:func:`sft.io.cache_dir`, ``texture-features``), by
+    the texture's digest, the descriptor, the flip, the scale and OpenCV's version: a new process
+    fitting the same cloth reads them instead of running SIFT over the texture again. A cache file
+    that cannot be read is computed again; one that cannot be written is skipped."""
     key = (digest, descriptor, flip, round(scale, 6))
     if key in _TEXTURE_FEATURES:
         _TEXTURE_FEATURES.move_to_end(key)
         return _TEXTURE_FEATURES[key]
-    channels = _channels(np.ascontiguousarray(tex[:, ::-1]) if flip else tex, descriptor)
-    small = [cv2.resize(c, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) for c in channels] if scale < 1 else channels
-    xy, desc = _detect_describe(small, None, sift)
-    xy = (xy + 0.5) / (small[0].shape[1] / channels[0].shape[1]) - 0.5
-    if flip:
-        xy[:, 0] = tex.shape[1] - 1 - xy[:, 0]
+    folder = cache_dir("texture-features")
+    path = None if folder is None else folder / (
+        f"{digest}-{descriptor}-{int(flip)}-{key[3]:.6f}-opencv{cv2.__version__}-v{_FEATURES_VERSION}.npz")
+    found = _read_features(path)
+    if found is None:
+        found = _compute_features(tex, flip, scale, sift, descriptor)
+        _write_features(path, *found)
+    xy, desc = found
     xy.setflags(write=False)
     desc.setflags(write=False)
     _TEXTURE_FEATURES[key] = (xy, desc)
     while len(_TEXTURE_FEATURES) > _MAX_TEXTURE_FEATURES:
         _TEXTURE_FEATURES.popitem(last=False)
     return xy, desc
+
+
+_FEATURES_VERSION = 1  # raise when the features computed for a key change
+
+
+def _compute_features(tex: np.ndarray, flip: bool, scale: float, sift, descriptor: str) -> tuple[np.ndarray, np.ndarray]:
+    channels = _channels(np.ascontiguousarray(tex[:, ::-1]) if flip else tex, descriptor)
+    small = [cv2.resize(c, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) for c in channels] if scale < 1 else channels
+    xy, desc = _detect_describe(small, None, sift)
+    xy = (xy + 0.5) / (small[0].shape[1] / channels[0].shape[1]) - 0.5
+    if flip:
+        xy[:, 0] = tex.shape[1] - 1 - xy[:, 0]
+    return xy, desc
+
+
+def _read_features(path) -> tuple[np.ndarray, np.ndarray] | None:
+    if path is None or not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            xy, desc = np.array(data["xy"]), np.array(data["desc"])
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None  # torn or foreign: computed again (and rewritten)
+    if xy.ndim != 2 or xy.shape[1:] != (2,) or desc.ndim != 2 or len(desc) != len(xy):
+        return None
+    return xy, desc
+
+
+def _write_features(path, xy: np.ndarray, desc: np.ndarray) -> None:
+    if path is None:
+        return
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, xy=xy, desc=desc)
+    try:
+        atomic_write_bytes(path, buf.getvalue())
+    except OSError:
+        pass  # a read-only or full cache folder costs time, not the fit
 
 
 def _ratio_matches(d_img, d_tex, uv_tex, ratio: float, distinct_uv: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

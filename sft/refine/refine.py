@@ -62,7 +62,8 @@ class RefineSettings(Settings):
             L-BFGS takes the step its line search finds and ignores it.
         lbfgs_phase: L-BFGS iterations per phase (the objective's schedule is held within one).
         lbfgs_evaluations: L-BFGS's cap on objective evaluations (renders) per iteration, the line
-            search's included, pooled over a phase.
+            search's included, pooled over a phase (checked between iterations: a line search under
+            way finishes).
         patience, min_improvement: stop when the best loss has not improved by ``min_improvement``
             (relative) for ``patience`` iterations, counted once the objective stops changing (the
             landmark scale has fallen and the faded terms are gone): before that a rise is the

@@ -160,3 +160,36 @@ def test_texture_features_are_reused_and_bounded(textured, camera, observe, monk
     texture_matches(observe(other, other.verts, camera), other)
     assert len(matching._TEXTURE_FEATURES) == 8
     assert sum(k in matching._TEXTURE_FEATURES for k in cached) == 2
+
+
+def test_texture_features_are_cached_on_disk(textured, camera, observe, monkeypatch, tmp_path):
+    """A new process (here: an empty memory cache) reads the features from disk instead of running
+    SIFT again, and gets the same matches; a torn file is computed again; an unwritable folder, or
+    ``SFT_CACHE=""``, only costs the time."""
+    from sft.classical import matching
+
+    monkeypatch.setenv("SFT_CACHE", str(tmp_path / "cache"))
+    obs = observe(textured, textured.verts, camera)
+    monkeypatch.setattr(matching, "_TEXTURE_FEATURES", type(matching._TEXTURE_FEATURES)())
+    first = texture_matches(obs, textured)
+    files = sorted((tmp_path / "cache" / "texture-features").glob("*.npz"))
+    assert len(files) == 6
+    computed = []
+    real = matching._compute_features
+    monkeypatch.setattr(matching, "_compute_features", lambda *a: computed.append(1) or real(*a))
+    monkeypatch.setattr(matching, "_TEXTURE_FEATURES", type(matching._TEXTURE_FEATURES)())
+    again = texture_matches(obs, textured)
+    assert computed == []  # all six read from disk
+    for a, b in ((first.pixels, again.pixels), (first.faces, again.faces), (first.bary, again.bary)):
+        np.testing.assert_array_equal(a, b)
+    files[0].write_bytes(b"not an npz")
+    monkeypatch.setattr(matching, "_TEXTURE_FEATURES", type(matching._TEXTURE_FEATURES)())
+    texture_matches(obs, textured)
+    assert computed == [1] and matching._read_features(files[0]) is not None  # recomputed and rewritten
+    blocked = tmp_path / "blocked"
+    blocked.write_text("a file where the cache folder should be")
+    for root in (str(blocked), ""):
+        monkeypatch.setenv("SFT_CACHE", root)
+        monkeypatch.setattr(matching, "_TEXTURE_FEATURES", type(matching._TEXTURE_FEATURES)())
+        np.testing.assert_array_equal(texture_matches(obs, textured).pixels, first.pixels)
+    assert sft.io.cache_dir("x") is None
