@@ -45,7 +45,7 @@ _BUILTIN_MODULES = ("sft.pipeline.methods",)
 @dataclass(frozen=True)
 class Method:
     """A registered method: its ``name``, ``estimate(obs, template, settings) -> FitResult``, its
-    ``settings`` class (constructible with no arguments: the defaults), a one-line ``description``
+    ``settings`` class (constructible with no arguments: the defaults), a one-line ``description``,
     whether it ``needs_colour`` (it cannot run on a depth-only observation; the others run
     without their colour terms there) and its ``speeds``: ``{preset: {setting: value}}``, the
     changes each of :data:`SPEEDS` makes to the defaults (``'default'``: none)."""
@@ -55,7 +55,7 @@ class Method:
     settings: type[Settings]
     description: str = ""
     needs_colour: bool = False
-    speeds: Mapping[str, Mapping] = None
+    speeds: Mapping[str, Mapping] | None = None
 
     def __post_init__(self) -> None:
         speeds = {"default": {}} if self.speeds is None else dict(self.speeds)
