@@ -53,7 +53,7 @@ def bench_settings_from_cli(methods: list[str], settings_file: Path | None, assi
     the methods that have the preset (the others run their defaults); ``--set KEY=VALUE`` applies
     to every method, ``--set METHOD:KEY=VALUE`` to one."""
     from sft.errors import InputError
-    from sft.pipeline.registry import get_method, method_settings
+    from sft.pipeline.registry import method_settings, preset_for
 
     data = _read(settings_file) or {}
     unknown = sorted(set(data) - set(methods))
@@ -69,6 +69,5 @@ def bench_settings_from_cli(methods: list[str], settings_file: Path | None, assi
         else:
             for m in methods:
                 per_method[m].append(text)
-    return {m: method_settings(m, data.get(m), per_method[m],
-                               speed=speed if m not in data and speed in get_method(m).speeds else "default")
+    return {m: method_settings(m, data.get(m), per_method[m], speed=preset_for(m, speed) if m not in data else "default")
             for m in methods}

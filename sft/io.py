@@ -78,6 +78,14 @@ def atomic_save_npy(path: str | os.PathLike, array: np.ndarray) -> Path:
     return atomic_write_bytes(path, buf.getvalue())
 
 
+def atomic_save_npz(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    return atomic_write_bytes(path, buf.getvalue())
+
+
 def cache_dir(kind: str) -> Path | None:
     """The folder for cached ``kind`` files: ``$SFT_CACHE/kind`` (``$SFT_CACHE`` empty: no cache,
     None), else ``~/.cache/sft/kind``. Nothing is created here."""

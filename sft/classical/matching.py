@@ -34,7 +34,7 @@ import torch
 
 from sft.errors import InputError
 from sft.geometry.correspondences import Matches
-from sft.io import atomic_write_bytes, cache_dir
+from sft.io import atomic_save_npz, cache_dir
 from sft.observation import Observation
 from sft.template import Template
 from sft.texture import rgb_to_uint8
@@ -200,12 +200,8 @@ def _read_features(path) -> tuple[np.ndarray, np.ndarray] | None:
 def _write_features(path, xy: np.ndarray, desc: np.ndarray) -> None:
     if path is None:
         return
-    import io
-
-    buf = io.BytesIO()
-    np.savez(buf, xy=xy, desc=desc)
     try:
-        atomic_write_bytes(path, buf.getvalue())
+        atomic_save_npz(path, xy=xy, desc=desc)
     except OSError:
         pass  # a read-only or full cache folder costs time, not the fit
 

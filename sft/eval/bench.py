@@ -241,7 +241,8 @@ def run_bench(
             relative to it, so a report in ``docs/`` shows figures kept under ``docs/results/``.
         command: the command line that made the results, written at the top of the report.
         speed: the speed preset (:data:`~sft.pipeline.registry.SPEEDS`) of the methods that have it
-            and are not given ``settings``; recorded per method in the summary.
+            and are not given ``settings``. The summary records per method the preset its settings
+            are (:func:`~sft.pipeline.registry.speed_of`; None: changed by hand).
     """
     from tqdm import tqdm
 
@@ -249,7 +250,7 @@ def run_bench(
     from sft.data import load_split
 
     from sft.errors import InputError
-    from sft.pipeline.registry import get_method, method_settings
+    from sft.pipeline.registry import method_settings, preset_for, speed_of
 
     available = available_methods()
     unknown = [m for m in methods if m not in available]
@@ -257,13 +258,9 @@ def run_bench(
         raise InputError(f"unknown method(s) {unknown}; available: {', '.join(available)}")
     if workers < 1:
         raise InputError(f"workers must be >= 1, got {workers}")
-    from sft.pipeline.registry import SPEEDS
-
-    if speed not in SPEEDS:
-        raise InputError(f"speed must be one of {', '.join(SPEEDS)}, got {speed!r}")
     given = settings or {}
-    speeds = {m: speed if m not in given and speed in get_method(m).speeds else "default" for m in methods}
-    settings = {m: method_settings(m, given.get(m), speed=speeds[m]) for m in methods}
+    settings = {m: method_settings(m, given.get(m), speed=preset_for(m, speed) if m not in given else "default")
+                for m in methods}
     depth_only = bool((protocol or {}).get("depth_only", False))
     view = {"depth_only": depth_only, "sensor": (protocol or {}).get("sensor")}
     split = load_split(data, allow_incomplete=True)
@@ -321,7 +318,7 @@ def run_bench(
     summary = summarize(records, methods)
     for m in methods:
         summary["methods"][m]["settings"] = wanted[m]
-        summary["methods"][m]["speed"] = speeds[m]
+        summary["methods"][m]["speed"] = speed_of(m, settings[m])
     symmetries = int(split.template_at(0).symmetries().shape[0])
     summary.update(
         headline=headline_metric(symmetries), symmetries=symmetries,

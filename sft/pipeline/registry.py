@@ -31,7 +31,7 @@ from sft.settings import Settings
 from sft.template import Template
 
 __all__ = ["Method", "SPEEDS", "register_method", "get_method", "available_methods", "check_colour", "method_settings",
-           "fit"]
+           "preset_for", "speed_of", "fit"]
 
 # The speed presets, fastest first: each method maps them to changes of its settings (``'default'``
 # is its settings' defaults); a method without presets has only ``'default'``.
@@ -130,6 +130,27 @@ def check_colour(method: str, has_rgb: bool) -> None:
         others = ", ".join(n for n, m in sorted(_REGISTRY.items()) if not m.needs_colour)
         raise InputError(f"method {method!r} needs colour (it fits texture matches found in the RGB image) and the "
                          f"observation is depth-only (no rgb.png / --rgb); methods that run on depth alone: {others}")
+
+
+def preset_for(method: str, speed: str) -> str:
+    """The preset ``method`` runs under a run-wide ``speed`` (``sft bench --speed``): ``speed``
+    itself where the method has it, else ``'default'``.
+
+    Raises:
+        InputError: ``speed`` is none of :data:`SPEEDS`, or an unknown method.
+    """
+    if speed not in SPEEDS:
+        raise InputError(f"speed must be one of {', '.join(SPEEDS)}, got {speed!r}")
+    return speed if speed in get_method(method).speeds else "default"
+
+
+def speed_of(method: str, settings: Settings) -> str | None:
+    """The speed preset of ``method`` whose settings ``settings`` are, or None (none of them:
+    settings changed by hand)."""
+    for speed in SPEEDS:
+        if speed in get_method(method).speeds and method_settings(method, speed=speed) == settings:
+            return speed
+    return None
 
 
 def method_settings(method: str, settings: Settings | Mapping | None = None, overrides: Iterable[str] | Mapping = (),

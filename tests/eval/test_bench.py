@@ -106,3 +106,20 @@ def test_speed_is_recorded(tiny_data, tmp_path):
     assert json.loads((out / "results.json").read_text())["methods"]["template"]["speed"] == "default"
     with pytest.raises(InputError, match="speed must be one of fast, default, accurate, got 'turbo'"):
         run_bench(tiny_data, methods=["template"], out=out, limit=1, progress=False, speed="turbo")
+
+
+def test_cli_records_the_speed(tiny_data, tmp_path):
+    """`sft bench --speed fast` hands the CLI's resolved settings to run_bench; the preset is still
+    recorded, and settings changed by --set are recorded as none of the presets."""
+    import json
+
+    out = tmp_path / "f"
+    res = CliRunner().invoke(cli, ["bench", "--data", str(tiny_data.parent), "--methods", "hybrid,template", "--limit",
+                                   "1", "--no-hausdorff", "--speed", "fast", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    methods = json.loads((out / "results.json").read_text())["methods"]
+    assert methods["hybrid"]["speed"] == "fast" and methods["template"]["speed"] == "default"
+    res = CliRunner().invoke(cli, ["bench", "--data", str(tiny_data.parent), "--methods", "rigid-icp", "--limit", "1",
+                                   "--no-hausdorff", "--set", "rigid-icp:iterations=20", "--out", str(tmp_path / "g")])
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "g" / "results.json").read_text())["methods"]["rigid-icp"]["speed"] is None
