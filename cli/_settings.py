@@ -1,4 +1,4 @@
-"""The ``--speed``, ``--set KEY=VALUE`` and ``--settings FILE`` options that `sft fit` and `sft bench` share."""
+"""The ``--speed``, ``--device``, ``--set KEY=VALUE`` and ``--settings FILE`` options that `sft fit` and `sft bench` share."""
 
 from __future__ import annotations
 
@@ -10,9 +10,12 @@ __all__ = ["settings_options", "method_settings_from_cli", "bench_settings_from_
 
 
 def settings_options(fn):
-    """Add ``--speed``, ``--set`` (repeatable) and ``--settings`` to a command."""
+    """Add ``--speed``, ``--device``, ``--set`` (repeatable) and ``--settings`` to a command."""
     from sft.pipeline.registry import SPEEDS
 
+    fn = click.option("--device", default=None, metavar="DEVICE",
+                      help="Run the methods' torch work there: cpu, cuda, cuda:1 (hybrid, optimize: the refinement; "
+                           "the classical methods run on the CPU). Default: as the settings say (cpu).")(fn)
     fn = click.option("--speed", default="default", show_default=True, type=click.Choice(SPEEDS),
                       help="Speed preset of methods that have them (hybrid: fast, default, accurate); "
                            "--set changes apply on top.")(fn)
@@ -35,23 +38,33 @@ def _read(path: Path | None) -> dict | None:
     return data
 
 
+def _on(settings, device: str | None):
+    from sft.settings import resolve_device, with_device
+
+    if device is None:
+        return settings
+    resolve_device("--device", device)  # before any work: a GPU this machine lacks is refused here
+    return with_device(settings, device)
+
+
 def method_settings_from_cli(method: str, settings_file: Path | None, assignments: tuple[str, ...],
-                             speed: str = "default"):
-    """The method's settings object from ``--speed`` or ``--settings``, then ``--set`` (checked
-    before any work)."""
+                             speed: str = "default", device: str | None = None):
+    """The method's settings object from ``--speed`` or ``--settings``, then ``--set``, then
+    ``--device`` (checked before any work)."""
     from sft.pipeline.registry import method_settings
 
     data = _read(settings_file)
     if data is not None and "settings" in data and "method" in data:  # a result.json
         data = data["settings"]
-    return method_settings(method, data, assignments, speed=speed)
+    return _on(method_settings(method, data, assignments, speed=speed), device)
 
 
 def bench_settings_from_cli(methods: list[str], settings_file: Path | None, assignments: tuple[str, ...],
-                            speed: str = "default") -> dict:
+                            speed: str = "default", device: str | None = None) -> dict:
     """``{method: settings}``. The file maps method names to their settings; ``--speed`` applies to
     the methods that have the preset (the others run their defaults); ``--set KEY=VALUE`` applies
-    to every method, ``--set METHOD:KEY=VALUE`` to one."""
+    to every method, ``--set METHOD:KEY=VALUE`` to one; ``--device`` to every method that has a
+    ``device`` setting."""
     from sft.errors import InputError
     from sft.pipeline.registry import method_settings, preset_for
 
@@ -69,5 +82,6 @@ def bench_settings_from_cli(methods: list[str], settings_file: Path | None, assi
         else:
             for m in methods:
                 per_method[m].append(text)
-    return {m: method_settings(m, data.get(m), per_method[m], speed=preset_for(m, speed) if m not in data else "default")
+    return {m: _on(method_settings(m, data.get(m), per_method[m],
+                                   speed=preset_for(m, speed) if m not in data else "default"), device)
             for m in methods}

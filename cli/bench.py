@@ -26,8 +26,8 @@ __all__ = ["bench_command"]
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Results folder (resumes when re-run).")
 @click.option("--report", default=None, type=click.Path(path_type=Path), help="Markdown report path (default OUT/report.md).")
 @settings_options
-def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdorff, out, report, speed, assignments,
-                  settings_file) -> None:
+def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdorff, out, report, speed, device,
+                  assignments, settings_file) -> None:
     """Run METHODS on the same samples and write samples.jsonl, results.json/.csv, report.md and figures.
 
     \b
@@ -37,6 +37,7 @@ def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdo
       sft bench --protocol folds --methods hybrid,optimize --set refine.iterations=300 --out bench-300
       sft bench --protocol paper --methods hybrid,arap-icp --set hybrid:starts=all --out bench-all
       sft bench --protocol paper --methods hybrid,rigid-icp --speed fast --out bench-fast
+      sft bench --protocol paper --methods hybrid,rigid-icp --device cuda --out bench-gpu
 
     --set KEY=VALUE changes a setting of every method; --set METHOD:KEY=VALUE of one. --settings
     FILE is a JSON object {method: settings}.
@@ -47,7 +48,7 @@ def bench_command(data_root, split, protocol, methods, limit, workers, no_hausdo
     if protocol is None and data_root is None:
         raise click.UsageError("give --data DIR or --protocol NAME")
     names = [m.strip() for m in methods.split(",") if m.strip()]
-    settings = bench_settings_from_cli(names, settings_file, assignments, speed)  # checked before any data is made
+    settings = bench_settings_from_cli(names, settings_file, assignments, speed, device)  # checked before any data is made
     proto = None
     if protocol is not None:
         proto = get_protocol(protocol)

@@ -42,7 +42,7 @@ _PATH = click.Path(path_type=Path)
 @settings_options
 def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_intrinsics, depth_to_color, metres_per_unit,
                 fit_scale, no_clean, no_align, no_focal_check, mask_from_depth, template_path, method, out, overwrite, workers, list_methods,
-                list_examples, show_settings, speed, assignments, settings_file) -> None:
+                list_examples, show_settings, speed, device, assignments, settings_file) -> None:
     """Fit the template to an observation and write mesh.obj, result.json and comparison.png.
 
     OBS_DIR is an observation folder (rgb.png, depth.png, camera.json with the pose, mask.png; without
@@ -63,6 +63,7 @@ def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_in
       sft fit --depth depth.png --intrinsics intrinsics.json --fit-scale --method arap-icp --out fit-out
       sft fit obs/ --template towel.obj --method template --out fit-out
       sft fit obs/ --speed fast --out fit-out
+      sft fit obs/ --device cuda --out fit-out
       sft fit obs/ --set refine.iterations=300 --set starts=all --out fit-out
       sft fit obs/ --settings fit-out/result.json --out fit-again
       sft fit --method hybrid --show-settings
@@ -82,7 +83,7 @@ def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_in
         for name, desc in EXAMPLES.items():
             click.echo(f"{name:13s} {desc}")
         return
-    settings = method_settings_from_cli(method, settings_file, assignments, speed)
+    settings = method_settings_from_cli(method, settings_file, assignments, speed, device)
     if show_settings:
         click.echo(settings.to_json())
         return

@@ -29,7 +29,8 @@ from typing import Any, TypeVar
 
 from sft.errors import InputError
 
-__all__ = ["Settings", "check_bool", "check_choice", "check_positive", "check_range", "check_int", "parse_assignments"]
+__all__ = ["Settings", "check_bool", "check_choice", "check_device", "check_positive", "check_range", "check_int",
+           "field_paths", "parse_assignments", "resolve_device", "with_device"]
 
 S = TypeVar("S", bound="Settings")
 
@@ -208,3 +209,56 @@ def check_range(name: str, value, lo: float, hi: float, *, lo_open: bool = False
     ok = ok and (value > lo if lo_open else value >= lo) and (value < hi if hi_open else value <= hi)
     if not ok:
         raise InputError(f"{name} must lie in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}, got {value!r}")
+
+
+def check_device(name: str, value) -> None:
+    """``value`` must be a device string torch can parse (``'cpu'``, ``'cuda'``, ``'cuda:1'``);
+    whether this machine has that device is checked where it is used (:func:`resolve_device`), so
+    settings made on a GPU machine still load on another."""
+    import torch
+
+    try:
+        ok = isinstance(value, str) and torch.device(value) is not None
+    except (RuntimeError, ValueError):
+        ok = False
+    if not ok:
+        raise InputError(f"{name} must be a torch device such as 'cpu' or 'cuda', got {value!r}")
+
+
+def resolve_device(name: str, value: str):
+    """The ``torch.device`` that ``value`` names, on this machine.
+
+    Raises:
+        InputError: not a device string, or a CUDA device that torch does not see here.
+    """
+    import torch
+
+    check_device(name, value)
+    device = torch.device(value)
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise InputError(f"{name} is {value!r}, but torch sees no CUDA device here (torch {torch.__version__}, "
+                             f"torch.cuda.is_available() is False); use 'cpu'")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise InputError(f"{name} is {value!r}, but torch sees {torch.cuda.device_count()} CUDA device(s)")
+    return device
+
+
+def field_paths(settings: Settings, name: str, *, _prefix: str = "") -> tuple[str, ...]:
+    """Dotted paths of every field called ``name`` in ``settings`` and in the settings it nests
+    (``('refine.device',)`` for ``HybridSettings`` and ``'device'``)."""
+    out: list[str] = []
+    for f in dataclasses.fields(settings):
+        value = getattr(settings, f.name)
+        if f.name == name:
+            out.append(_prefix + f.name)
+        elif isinstance(value, Settings):
+            out.extend(field_paths(value, name, _prefix=f"{_prefix}{f.name}."))
+    return tuple(out)
+
+
+def with_device(settings: S, device: str) -> S:
+    """``settings`` with every ``device`` field (:func:`field_paths`) set to ``device``; unchanged
+    when it has none (a method whose work does not run on torch devices)."""
+    paths = field_paths(settings, "device")
+    return settings.override({p: device for p in paths}) if paths else settings

@@ -250,7 +250,7 @@ def run_bench(
     from sft.data import load_split
 
     from sft.errors import InputError
-    from sft.pipeline.registry import method_settings, preset_for, speed_of
+    from sft.pipeline.registry import device_of, method_settings, preset_for, speed_of
 
     available = available_methods()
     unknown = [m for m in methods if m not in available]
@@ -319,6 +319,7 @@ def run_bench(
     for m in methods:
         summary["methods"][m]["settings"] = wanted[m]
         summary["methods"][m]["speed"] = speed_of(m, settings[m])
+        summary["methods"][m]["device"] = device_of(settings[m])
     symmetries = int(split.template_at(0).symmetries().shape[0])
     summary.update(
         headline=headline_metric(symmetries), symmetries=symmetries,

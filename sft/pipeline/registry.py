@@ -27,11 +27,11 @@ from typing import Callable
 from sft.errors import InputError
 from sft.observation import Observation
 from sft.result import FitResult
-from sft.settings import Settings
+from sft.settings import Settings, field_paths, resolve_device, with_device
 from sft.template import Template
 
 __all__ = ["Method", "SPEEDS", "register_method", "get_method", "available_methods", "check_colour", "method_settings",
-           "preset_for", "speed_of", "fit"]
+           "preset_for", "speed_of", "device_of", "fit"]
 
 # The speed presets, fastest first: each method maps them to changes of its settings (``'default'``
 # is its settings' defaults); a method without presets has only ``'default'``.
@@ -147,10 +147,32 @@ def preset_for(method: str, speed: str) -> str:
 def speed_of(method: str, settings: Settings) -> str | None:
     """The speed preset of ``method`` whose settings ``settings`` are, or None (none of them:
     settings changed by hand)."""
+    where = device_of(settings)  # a preset run on another device is the same preset
     for speed in SPEEDS:
-        if speed in get_method(method).speeds and method_settings(method, speed=speed) == settings:
+        if speed in get_method(method).speeds and with_device(method_settings(method, speed=speed), where) == settings:
             return speed
     return None
+
+
+def device_of(settings: Settings) -> str:
+    """Where a method with ``settings`` runs its torch work: the value of its ``device`` fields
+    (``'cpu'`` when it has none).
+
+    Raises:
+        InputError: ``device`` fields that disagree (``--set`` changed one of them).
+    """
+    values = {p: _get(settings, p) for p in field_paths(settings, "device")}
+    distinct = set(values.values())
+    if len(distinct) > 1:
+        raise InputError(f"the settings' device fields disagree: {values}; set them together with --device")
+    return distinct.pop() if distinct else "cpu"
+
+
+def _get(settings: Settings, path: str):
+    value = settings
+    for part in path.split("."):
+        value = getattr(value, part)
+    return value
 
 
 def method_settings(method: str, settings: Settings | Mapping | None = None, overrides: Iterable[str] | Mapping = (),
@@ -182,7 +204,7 @@ def method_settings(method: str, settings: Settings | Mapping | None = None, ove
 
 
 def fit(observation: Observation, template: Template | None = None, *, method: str = "hybrid",
-        settings: Settings | Mapping | None = None, speed: str = "default") -> FitResult:
+        settings: Settings | Mapping | None = None, speed: str = "default", device: str | None = None) -> FitResult:
     """Estimate the cloth's vertices from one observation.
 
     Args:
@@ -193,14 +215,20 @@ def fit(observation: Observation, template: Template | None = None, *, method: s
             of its fields (nested settings as mappings); its defaults when None.
         speed: one of the method's speed presets (``sft.get_method(method).speeds``, among
             :data:`SPEEDS`) when ``settings`` is None.
+        device: where the method's torch work runs (``'cpu'``, ``'cuda'``): sets every ``device``
+            field of its settings (:func:`sft.settings.with_device`; ``hybrid`` and ``optimize``:
+            the refinement). None: as the settings say (the CPU by default). A method without
+            such a field (the classical ones: Open3D, OpenCV, cvxpy) runs on the CPU.
+            ``info['device']`` says where it ran.
 
     Returns:
         :class:`~sft.result.FitResult`; ``info['seconds']`` holds the wall time and ``settings`` the
         settings used, as JSON.
 
     Raises:
-        InputError: an unknown method, settings that do not fit it, unusable input, or a
-            depth-only observation (``has_rgb`` False) for a method that needs colour.
+        InputError: an unknown method, settings that do not fit it, unusable input, a
+            depth-only observation (``has_rgb`` False) for a method that needs colour, or a
+            device this machine does not have.
 
     Example:
         >>> import sft
@@ -216,10 +244,15 @@ def fit(observation: Observation, template: Template | None = None, *, method: s
         raise TypeError(f"template must be an sft.Template, got {type(template).__name__}")
     entry = get_method(method)
     resolved = method_settings(method, settings, speed=speed)
+    if device is not None:
+        resolve_device("device", device)
+        resolved = with_device(resolved, device)
+    where = device_of(resolved)
     check_colour(method, observation.has_rgb)
     start = time.perf_counter()
     result = entry.estimate(observation, template, resolved)
     result.info.setdefault("seconds", time.perf_counter() - start)
+    result.info.setdefault("device", where)
     result.settings = resolved.to_dict()
     if result.vertices.shape != template.verts.shape:
         raise RuntimeError(

@@ -15,7 +15,7 @@ only), since the line search compares values of one function.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 
@@ -24,7 +24,8 @@ from sft.observation import Observation
 from sft.refine.losses import (COLOUR_TERMS, DEFAULT_WEIGHTS, PAPER_WEIGHTS, TERMS, WIDE_WEIGHTS, LossWeights,
                                RobustSettings, TermInputs, evaluate_terms)
 from sft.render.splat import SplatSettings, face_samples, splat
-from sft.settings import Settings, check_bool, check_choice, check_int, check_positive, check_range
+from sft.settings import (Settings, check_bool, check_choice, check_device, check_int, check_positive, check_range,
+                          resolve_device)
 from sft.template import Template
 
 __all__ = ["OPTIMIZERS", "RefineResult", "RefineSettings", "WEIGHT_PRESETS", "refine", "resolve_weights"]
@@ -91,6 +92,10 @@ class RefineSettings(Settings):
         edge_band: the pixel terms' weight rises from a quarter at the observed mask's edge to 1 at
             this many pixels inside it (the segmentation's least certain pixels, where a camera's
             depth mixes cloth and table); 0: every pixel weighs 1.
+        device: where the refinement runs (``'cpu'``, ``'cuda'``, ``'cuda:1'``): the renders, the
+            terms, the Chamfer search and the optimiser. The observation and template stay where
+            they are and are copied there once; only the optical flow (OpenCV, every
+            ``flow_every`` iterations) goes through the host. The result is on the CPU.
     """
 
     weights: str | LossWeights = "default"
@@ -113,6 +118,7 @@ class RefineSettings(Settings):
     robust: RobustSettings = RobustSettings()
     neutral_holes: bool = False
     edge_band: float = 0.0
+    device: str = "cpu"
 
     def _check(self) -> None:
         resolve_weights(self.weights)
@@ -139,6 +145,7 @@ class RefineSettings(Settings):
             raise InputError(f"refine.robust must be a RobustSettings, got {type(self.robust).__name__}")
         check_bool("refine.neutral_holes", self.neutral_holes)
         check_positive("refine.edge_band", self.edge_band, allow_zero=True)
+        check_device("refine.device", self.device)
 
     @property
     def loss_weights(self) -> LossWeights:
@@ -178,6 +185,14 @@ class _Problem:
     anneal_steps: float
     fixed_from: int
     holes: torch.Tensor | None = None
+
+    def to(self, device: torch.device) -> "_Problem":
+        """The same problem with its tensors (and the levels' cameras) on ``device``."""
+        move = lambda x: None if x is None else x.to(device)  # noqa: E731
+        levels = {f: (camera.to(device=device), {k: v.to(device) for k, v in images.items()})
+                  for f, (camera, images) in self.levels.items()}
+        landmarks = None if self.landmarks is None else tuple(x.to(device) for x in self.landmarks)
+        return replace(self, levels=levels, observed=move(self.observed), landmarks=landmarks, holes=move(self.holes))
 
 
 def _check_inputs(obs: Observation, template: Template, init_vertices) -> torch.Tensor:
@@ -279,16 +294,19 @@ def refine(
     s = RefineSettings() if settings is None else settings
     if not isinstance(s, RefineSettings):
         raise InputError(f"settings must be a RefineSettings, got {type(s).__name__}")
+    device = resolve_device("refine.device", s.device)
     init = _check_inputs(obs, template, init_vertices)
-    problem = _prepare(obs, template, s, matches)
+    problem = _prepare(obs, template, s, matches).to(device)
     w = problem.weights
     scale = template.shorter_side
     lr = 0.005 * scale if s.lr is None else s.lr
     sigma0, sigma1 = s.landmark_sigma
-    bary = face_samples(1)  # one surface point per face (its centroid) for the Chamfer term
-    texture = template.texture_tensor()
-    edges, rest = template.edges, template.rest_edge_lengths
-    verts = init.clone()[None].requires_grad_()
+    bary = face_samples(1, device=device)  # one surface point per face (its centroid) for the Chamfer term
+    texture = template.texture_tensor(device=device)
+    faces, uvs = template.faces.to(device), template.uvs.to(device)
+    edges, rest = template.edges.to(device), template.rest_edge_lengths.to(device)
+    hole_camera = obs.camera.to(device=device)
+    verts = init.clone().to(device)[None].requires_grad_()
     lbfgs = s.optimizer == "lbfgs"
     stride = s.lbfgs_phase if lbfgs else 1
 
@@ -307,16 +325,16 @@ def refine(
         """The weighted total and the terms at ``verts`` under iteration ``it``'s schedule."""
         # Coarse to fine: the first iterations at half resolution (wider basins, cheaper steps).
         camera, images = problem.levels[2] if 2 in problem.levels and it < problem.switch else problem.levels[1]
-        rendered = splat(verts, template.faces, camera, uvs=template.uvs, texture=texture, settings=s.splat)
-        surface = torch.einsum("sk,bfkc->bfsc", bary, verts[:, template.faces]).reshape(1, -1, 3)
+        rendered = splat(verts, faces, camera, uvs=uvs, texture=texture, settings=s.splat)
+        surface = torch.einsum("sk,bfkc->bfsc", bary, verts[:, faces]).reshape(1, -1, 3)
         progress_share = min(1.0, it / problem.anneal_steps)
-        inputs = TermInputs(verts, rendered, images, problem.observed, surface, template.faces, edges, rest, scale,
+        inputs = TermInputs(verts, rendered, images, problem.observed, surface, faces, edges, rest, scale,
                             landmarks=problem.landmarks,
                             landmark_sigma=sigma0 * (sigma1 / sigma0) ** progress_share,
                             coarse_sigma=s.rgb_sigma, flow=flow, flow_sigma=s.flow_sigma,
                             robust=s.robust if s.robust.kind != "none" else None,
                             robust_factor=s.robust.anneal ** (1.0 - progress_share) if s.robust.kind == "geman-mcclure" else 1.0,
-                            surface_weights=None if problem.holes is None else _off_holes(surface.detach(), obs.camera,
+                            surface_weights=None if problem.holes is None else _off_holes(surface.detach(), hole_camera,
                                                                                           problem.holes))
         fade = fade_at(it)
         factor = {k: fade if _SCHEDULE[k] == "fade" else 1.0 for k in w}
@@ -338,7 +356,9 @@ def refine(
             flow = None
         elif s.flow_every > 0 and w["flow"] > 0 and it // s.flow_every != flow_round:
             flow_round = it // s.flow_every
-            flow = _as_landmarks(flow_matches(obs, template, verts.detach()[0]), template)
+            # OpenCV's flow runs on the host: the estimate's (V, 3) vertices go there, the matches come back.
+            flow = tuple(x.to(device) for x in _as_landmarks(flow_matches(obs, template, verts.detach()[0].cpu()),
+                                                             template))
         if lbfgs:
             if 2 in problem.levels and problem.switch <= it < problem.switch + stride:
                 opt = new_optimizer()  # the fine level is another function: the curvature pairs no longer hold
@@ -355,8 +375,9 @@ def refine(
             sched.step()
             here, n = verts, 1
         evaluations += n
-        value = float(total.detach())
-        history.append({"total": value, **{k: float(v.detach()) for k, v in terms.items()}})
+        entry = _history_entry(total, terms)  # one copy to the host per iteration
+        value = entry["total"]
+        history.append(entry)
         stop = plateau.update(it, value, here, stride)
         if stop:
             break
@@ -365,11 +386,18 @@ def refine(
     if lbfgs and not stop:  # the value where the last phase ended
         with torch.no_grad():
             total, terms = objective(done - 1, flow)
-        value = float(total)
-        history.append({"total": value, **{k: float(v) for k, v in terms.items()}})
+        entry = _history_entry(total, terms)
+        value = entry["total"]
+        history.append(entry)
         plateau.update(done - 1, value, verts, 0)
-    return RefineResult(vertices=plateau.best_verts, history=history, iterations=done, evaluations=evaluations,
+    return RefineResult(vertices=plateau.best_verts.cpu(), history=history, iterations=done, evaluations=evaluations,
                         converged=stop, used_depth=problem.has_depth, used_colour=obs.has_rgb)
+
+
+def _history_entry(total: torch.Tensor, terms: dict) -> dict[str, float]:
+    """``{'total': ..., term: ...}`` as floats, fetched from the device in one copy."""
+    values = torch.stack([total.detach().reshape(())] + [v.detach().reshape(()).to(total.dtype) for v in terms.values()])
+    return dict(zip(["total", *terms], values.tolist()))
 
 
 def _lbfgs_phase(opt, evaluate) -> tuple[torch.Tensor, dict, int]:

@@ -115,10 +115,11 @@ def test_cli_records_the_speed(tiny_data, tmp_path):
 
     out = tmp_path / "f"
     res = CliRunner().invoke(cli, ["bench", "--data", str(tiny_data.parent), "--methods", "hybrid,template", "--limit",
-                                   "1", "--no-hausdorff", "--speed", "fast", "--out", str(out)])
+                                   "1", "--no-hausdorff", "--speed", "fast", "--device", "cpu", "--out", str(out)])
     assert res.exit_code == 0, res.output
     methods = json.loads((out / "results.json").read_text())["methods"]
     assert methods["hybrid"]["speed"] == "fast" and methods["template"]["speed"] == "default"
+    assert methods["hybrid"]["device"] == "cpu" and methods["template"]["device"] == "cpu"
     res = CliRunner().invoke(cli, ["bench", "--data", str(tiny_data.parent), "--methods", "rigid-icp", "--limit", "1",
                                    "--no-hausdorff", "--set", "rigid-icp:iterations=20", "--out", str(tmp_path / "g")])
     assert res.exit_code == 0, res.output
