@@ -27,14 +27,18 @@ __all__ = ["generate_command"]
 @click.option("--sensor", is_flag=True, help="Also see each sample through a simulated depth camera (640 x 480 or "
               "848 x 480, 0.5-1.2 m, noise, holes, a table, sometimes a box) and store it prepared as `sft fit` prepares "
               "a camera's files (sensor_* fields).")
+@click.option("--sequence", "sequence_frames", default=None, type=int, metavar="N",
+              help="Also store N frames of each sample's manipulation (grasp, move, release, settle), seen by its one "
+                   "camera (seq_* fields; for sft track and the track-* protocols).")
+@click.option("--fps", default=10.0, show_default=True, type=float, help="Frames per second of simulated time, with --sequence.")
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--workers", default=None, type=int, help="Processes (default: all cores).")
 @click.option("--shard", default=None, help="K/N: make only the K-th of N contiguous parts (0-based).")
 @click.option("--image-size", default=128, show_default=True, type=int, help="Square image size in pixels.")
 @click.option("--template", "template_path", default=None, type=click.Path(path_type=Path), help="Grid template mesh (default: 4 x 6).")
 @click.option("--overwrite", is_flag=True, help="Replace a dataset made with other settings.")
-def generate_command(out, split, count, preset, texture, family_path, cameras, sensor, seed, workers, shard, image_size,
-                     template_path, overwrite) -> None:
+def generate_command(out, split, count, preset, texture, family_path, cameras, sensor, sequence_frames, fps, seed, workers,
+                     shard, image_size, template_path, overwrite) -> None:
     """Simulate, render and store COUNT samples; re-running the same command resumes.
 
     \b
@@ -44,6 +48,7 @@ def generate_command(out, split, count, preset, texture, family_path, cameras, s
       sft generate --out data --split train --count 10000 --shard 3/8   # one of 8 machines
       sft generate --out family --count 6000 --family --cameras varied --preset paper:0.4,folds:0.3,crumple:0.3
       sft generate --out sensor --split train --count 2000 --sensor
+      sft generate --out seq --split test --count 50 --sequence 40 --fps 10
     """
     from sft.data import generate_split, parse_shard
     from sft.data.sensor import SensorSampling
@@ -65,5 +70,6 @@ def generate_command(out, split, count, preset, texture, family_path, cameras, s
         out, split=split, count=count, preset=preset, texture=texture, seed=seed, workers=workers,
         shard=parse_shard(shard), image_size=(image_size, image_size), template=template, overwrite=overwrite,
         family=family, camera_sampling=CAMERA_SAMPLINGS[cameras], sensor=SensorSampling() if sensor else None,
+        sequence=None if sequence_frames is None else (sequence_frames, fps),
     )
     click.echo(json.dumps({"split": split, "quality": meta["quality"]}, indent=2))

@@ -14,6 +14,7 @@ from sft_cli.fit import fit_command
 from sft_cli.generate import generate_command
 from sft_cli.render import render_command
 from sft_cli.template import template_group
+from sft_cli.track import track_command
 from sft_cli.train import train_command
 from sft_cli.view import view_command
 
@@ -72,6 +73,7 @@ cli.add_command(fit_command)
 cli.add_command(generate_command)
 cli.add_command(render_command)
 cli.add_command(template_group)
+cli.add_command(track_command)
 cli.add_command(train_command)
 cli.add_command(view_command)
 

@@ -27,5 +27,16 @@ __all__ = [
     "fit",
     "get_method",
     "register_method",
+    "track",
+    "TrackSettings",
     "__version__",
 ]
+
+
+def __getattr__(name: str):
+    # The tracker pulls in every method; import it when it is first asked for.
+    if name in ("track", "TrackSettings"):
+        from sft.pipeline import track as _track
+
+        return getattr(_track, name)
+    raise AttributeError(f"module 'sft' has no attribute {name!r}")

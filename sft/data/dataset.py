@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import tokenize
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -164,10 +165,88 @@ class SplitData:
             parts.append(view)
         return SplitData(folder=self.folder, meta={**self.meta, "view": "sensor"}, parts=tuple(parts), template=self.template)
 
+    # ------------------------------------------------------------------ sequences
+    @property
+    def is_sequence(self) -> bool:
+        """Whether each sample holds a sequence of frames (``sft generate --sequence``)."""
+        return "seq_verts" in self.parts[0]
+
+    @property
+    def num_frames(self) -> int:
+        """Frames per sequence (0 in a split without sequences)."""
+        return int(self.parts[0]["seq_verts"].shape[1]) if self.is_sequence else 0
+
+    def _require_sequence(self, index: int, frame: int | None = None) -> None:
+        if not self.is_sequence:
+            raise InputError(f"{self.folder}: made without --sequence; its samples are single frames")
+        if frame is not None and not -self.num_frames <= frame < self.num_frames:
+            raise IndexError(f"frame {frame} out of range for sequences of {self.num_frames} frames")
+
+    def frame_observation(self, index: int, frame: int) -> Observation:
+        """Frame ``frame`` of sample ``index``'s sequence as an :class:`~sft.Observation` (the
+        sample's camera).
+
+        Raises:
+            InputError: a split without sequences.
+        """
+        self._require_sequence(index, frame)
+        return self.frame_split()._observation(index * self.num_frames + frame % self.num_frames)
+
+    def frame_verts(self, index: int, frame: int) -> torch.Tensor:
+        """(V, 3) true vertices of frame ``frame`` of sample ``index``."""
+        self._require_sequence(index, frame)
+        return self.frame_split()._verts(index * self.num_frames + frame % self.num_frames)
+
+    def sequence_verts(self, index: int) -> torch.Tensor:
+        """(T, V, 3) true vertices of every frame of sample ``index``'s sequence."""
+        self._require_sequence(index)
+        part, local = self._locate(index)
+        verts = np.array(part["seq_verts"][local])
+        if "num_verts" in part:
+            verts = verts[:, : int(part["num_verts"][local])]
+        return torch.from_numpy(verts)
+
+    def sequence(self, index: int) -> list[Observation]:
+        """Every frame of sample ``index``'s sequence, in order, as observations."""
+        self._require_sequence(index)
+        return [self.frame_observation(index, k) for k in range(self.num_frames)]
+
+    def frame_split(self) -> SplitData:
+        """The split with every frame of every sequence as a sample (sample ``i * T + k`` is frame
+        ``k`` of sequence ``i``; ``observation``, ``verts``, :class:`ClothDataset` items and
+        ``done`` all follow), so that training and benchmarks take the frames as any split.
+
+        Raises:
+            InputError: a split without sequences.
+        """
+        self._require_sequence(0)
+        return self if self.meta.get("view") == "frames" else self._frames
+
+    @cached_property
+    def _frames(self) -> SplitData:
+        t = self.num_frames
+        framed = ("rgb", "depth", "normals", "mask", "verts")
+        parts = []
+        for part in self.parts:
+            view = {}
+            for name, arr in part.items():
+                if name.startswith("seq_") or name in framed:
+                    continue
+                view[name] = np.repeat(np.asarray(arr), t, axis=0)  # per-sample fields: small
+            for name in framed:
+                arr = part[f"seq_{name}"]
+                view[name] = arr.reshape((arr.shape[0] * t,) + arr.shape[2:])
+            view["frame_time"] = np.asarray(part["seq_time"]).reshape(-1)
+            view["frame_held"] = np.asarray(part["seq_held"]).reshape(-1)
+            parts.append(view)
+        return SplitData(folder=self.folder, meta={**self.meta, "view": "frames"}, parts=tuple(parts), template=self.template)
+
     @property
     def name(self) -> str:
-        """The folder, with `` [sensor]`` for :meth:`sensor_split`'s view."""
-        return str(self.folder) + (" [sensor]" if self.meta.get("view") == "sensor" else "")
+        """The folder, with `` [sensor]`` for :meth:`sensor_split`'s view, `` [frames]`` for
+        :meth:`frame_split`'s."""
+        view = self.meta.get("view")
+        return str(self.folder) + (f" [{view}]" if view in ("sensor", "frames") else "")
 
 
 def _decode_normals(n8: np.ndarray) -> torch.Tensor:

@@ -22,7 +22,7 @@ import numpy as np
 
 from sft.data.quality import sample_quality, summarize_quality
 from sft.render.cameras import CameraSampling, sample_camera
-from sft.data.storage import SplitStore, field_spec
+from sft.data.storage import SplitStore, field_spec, sequence_fields
 from sft.errors import InputError
 from sft.template import Template
 from sft.texture import TEXTURE_KINDS, rgb_to_uint8
@@ -34,7 +34,7 @@ FORMAT_VERSION = 1
 # Keys of meta.json that describe how the data was made: a re-run must match them to resume.
 _SETTING_KEYS = (
     "format_version", "split", "count", "preset", "texture", "seed", "image_size", "template",
-    "sim_settings", "camera_sampling", "depth_scale", "shard", "family",
+    "sim_settings", "camera_sampling", "depth_scale", "shard", "family", "sequence",
 )
 
 
@@ -82,7 +82,7 @@ class _SampleMaker:
 
     def __init__(self, template: Template, *, preset: str | dict, seed: int, split: str, image_size: tuple[int, int],
                  sim_settings, camera_sampling: CameraSampling, depth_scale: float, family: dict | None = None,
-                 max_verts: int | None = None, sensor: dict | None = None):
+                 max_verts: int | None = None, sensor: dict | None = None, sequence: dict | None = None):
         from sft.family import ClothFamily
 
         self.template = template
@@ -101,6 +101,7 @@ class _SampleMaker:
         from sft.data.sensor import SensorSampling
 
         self.sensor = None if sensor is None else SensorSampling.from_dict(sensor)
+        self.sequence = None if sequence is None else (int(sequence["frames"]), float(sequence["fps"]))
 
     def _scene(self, template: Template):
         from sft.sim import ClothScene
@@ -135,9 +136,12 @@ class _SampleMaker:
                 k = int(draw.choice(len(names), p=np.array([self.presets[n] for n in names], float)))
                 preset = names[k]
                 extra["preset"] = np.int8(k)
-        result = simulate_sample(template, np.random.default_rng(sim_seq), preset=preset, scene=self._scene(template))
+        result = simulate_sample(template, np.random.default_rng(sim_seq), preset=preset, scene=self._scene(template),
+                                 frames=self.sequence)
+        # A sequence's one fixed camera frames every frame of it.
+        framed = result.verts if self.sequence is None else np.concatenate([result.verts, result.frames.reshape(-1, 3)])
         camera = sample_camera(
-            np.random.default_rng(cam_seq), result.verts, shorter_side=template.shorter_side,
+            np.random.default_rng(cam_seq), framed, shorter_side=template.shorter_side,
             width=self.width, height=self.height, sampling=self.camera_sampling,
         )
         images = raycast(torch.from_numpy(result.verts), template.faces, camera, uvs=template.uvs, texture=texture)
@@ -163,6 +167,8 @@ class _SampleMaker:
         if self.family is not None:
             sample["num_verts"] = np.int32(template.num_verts)
             sample["depth_scale"] = np.float64(depth_scale)
+        if self.sequence is not None:
+            sample.update(_sequence_fields(result, template, texture, camera, depth_scale, self.max_verts, index))
         if self.sensor is not None:
             from sft.data.sensor import sensor_sample
 
@@ -172,6 +178,31 @@ class _SampleMaker:
                                         depth_scale=depth_scale, num_verts=self.max_verts, seed=index))
         sample["seconds"] = np.float32(time.perf_counter() - start)
         return index, sample
+
+
+def _sequence_fields(result, template: Template, texture, camera, depth_scale: float, max_verts: int,
+                     index: int) -> dict[str, np.ndarray]:
+    """The ``seq_*`` fields of one sample: every frame rendered exactly with the sample's camera."""
+    import torch
+
+    from sft.render.raycast import raycast
+
+    frames = result.frames
+    images = raycast(torch.from_numpy(frames), template.faces, camera, uvs=template.uvs, texture=texture)
+    depth = images.depth[:, 0].double().numpy() * depth_scale
+    if depth.max() > np.iinfo(np.uint16).max:
+        raise RuntimeError(f"sample {index}: a frame's depth overflows 16 bits at depth_scale {depth_scale}")
+    verts = np.zeros((len(frames), max_verts, 3), np.float32)
+    verts[:, : template.num_verts] = frames
+    return {
+        "seq_rgb": np.stack([rgb_to_uint8(x) for x in images.rgb]),
+        "seq_depth": np.round(depth).astype(np.uint16),
+        "seq_normals": np.round(images.normals.permute(0, 2, 3, 1).numpy() * 127.0).astype(np.int8),
+        "seq_mask": images.mask[:, 0].numpy(),
+        "seq_verts": verts,
+        "seq_time": result.frame_times.astype(np.float32),
+        "seq_held": result.frame_held.astype(bool),
+    }
 
 
 _WORKER: _SampleMaker | None = None
@@ -217,6 +248,7 @@ def generate_split(
     limit: int | None = None,
     family=None,
     sensor=None,
+    sequence: tuple[int, float] | None = None,
 ) -> dict:
     """Make (or resume) one split of a dataset under ``out/<split>``; returns its ``meta.json``.
 
@@ -248,6 +280,11 @@ def generate_split(
             by a simulated depth camera and prepared as ``sft fit`` prepares a camera's files, into
             the ``sensor_*`` fields (:meth:`sft.data.SplitData.sensor_observation`); square images
             of at least 64 pixels.
+        sequence: ``(N, fps)``: each sample also holds N frames of its manipulation at ``fps``
+            frames per second of simulated time, from the grasp's start (the cloth at rest once it
+            has settled), rendered exactly with the sample's one camera, which frames them all:
+            the ``seq_*`` fields (:meth:`sft.data.SplitData.frame_observation`). The single-frame
+            fields hold the settled cloth as without it (its camera frames the whole sequence).
     """
     from sft.sim import PRESETS, SimSettings
 
@@ -270,6 +307,15 @@ def generate_split(
         if height != width or height < 64:
             raise InputError(f"--sensor needs square images of at least 64 x 64 pixels (the preparation's crop), "
                              f"got {height} x {width}")
+    if sequence is not None:
+        n, fps = sequence
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 2 <= n <= 1000:
+            raise InputError(f"a sequence needs 2 to 1000 frames, got {n!r}")
+        if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0.1 <= fps <= 1000:
+            raise InputError(f"a sequence's frame rate must lie in [0.1, 1000] frames per second, got {fps!r}")
+        if sensor is not None:
+            raise InputError("--sequence with --sensor is not supported: sequences are rendered exactly")
+        sequence = (int(n), float(fps))
     base = Template.grid() if template is None else template
     if base.grid_shape is None:
         raise InputError(f"template {base.name!r} is not a regular grid; the cloth simulator needs one")
@@ -295,6 +341,8 @@ def generate_split(
     }
     if sensor is not None:
         settings["sensor"] = sensor.to_dict()
+    if sequence is not None:
+        settings["sequence"] = {"frames": sequence[0], "fps": sequence[1]}
     if family is not None:
         settings["family"] = family.to_dict()
         settings["template"] = None
@@ -307,13 +355,16 @@ def generate_split(
         from sft.data.sensor import sensor_fields
 
         spec.update(sensor_fields(height, width, max_verts))
+    if sequence is not None:
+        spec.update(sequence_fields(sequence[0], height, width, max_verts))
     store = _open_or_create(folder, settings, spec, start, stop, template, overwrite)
 
     todo = [i for i in store.missing() if limit is None or i < limit]
     maker_kwargs = dict(template=template, preset=preset, seed=int(seed), split=split, image_size=(height, width),
                         sim_settings=sim_settings, camera_sampling=camera_sampling, depth_scale=depth_scale,
                         family=None if family is None else family.to_dict(), max_verts=max_verts,
-                        sensor=None if sensor is None else sensor.to_dict())
+                        sensor=None if sensor is None else sensor.to_dict(),
+                        sequence=settings.get("sequence"))
     workers = min(workers or os.cpu_count() or 1, max(1, len(todo)))
     wanted = store.count if limit is None else max(0, min(stop, limit) - start)
     _run(store, todo, maker_kwargs, workers, progress, f"{split} {folder.name if shard else ''}".strip(), wanted)

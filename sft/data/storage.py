@@ -20,6 +20,13 @@ A split of a cloth family (``sft generate --family``) also holds, per sample, ``
 (N,); a split of mixed presets ``preset.npy`` int8 (N,) (index into the sorted preset names of
 ``meta["preset"]``).
 
+A split of sequences (``sft generate --sequence N --fps F``) also holds, per sample, its N frames:
+``seq_rgb`` uint8 (N_s, N, H, W, 3), ``seq_depth`` uint16 (N_s, N, H, W), ``seq_normals`` int8
+(N_s, N, H, W, 3), ``seq_mask`` bool (N_s, N, H, W), ``seq_verts`` float32 (N_s, N, V, 3),
+``seq_time`` float32 (N_s, N) (simulated seconds from the grasp's start) and ``seq_held`` bool
+(N_s, N) (the gripper holds the cloth), all seen by the sample's one camera
+(``intrinsics``, ``world_to_camera``).
+
 A sharded run (``--shard K/N``) writes the same layout for its contiguous index range into
 ``DIR/<split>/shard-K-of-N/``; :func:`sft.data.load_split` stitches the shards together.
 
@@ -39,12 +46,27 @@ import numpy as np
 from sft.errors import InputError
 from sft.io import atomic_write_json
 
-__all__ = ["field_spec", "SplitStore", "DATA_FIELDS", "OPTIONAL_FIELDS"]
+__all__ = ["field_spec", "sequence_fields", "SplitStore", "DATA_FIELDS", "OPTIONAL_FIELDS", "SEQUENCE_FIELDS"]
 
 # Fields that hold data (compared for determinism); `seconds` and `done` are bookkeeping.
 DATA_FIELDS = ("rgb", "depth", "normals", "mask", "verts", "intrinsics", "world_to_camera", "steps", "settled")
 # Data fields of family and mixed-preset splits only.
 OPTIONAL_FIELDS = ("cloth", "num_verts", "depth_scale", "preset")
+# Data fields of a split of sequences.
+SEQUENCE_FIELDS = ("seq_rgb", "seq_depth", "seq_normals", "seq_mask", "seq_verts", "seq_time", "seq_held")
+
+
+def sequence_fields(frames: int, height: int, width: int, num_verts: int) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Per-sample shape and dtype of the fields of a sequence of ``frames`` frames."""
+    return {
+        "seq_rgb": ((frames, height, width, 3), np.dtype(np.uint8)),
+        "seq_depth": ((frames, height, width), np.dtype(np.uint16)),
+        "seq_normals": ((frames, height, width, 3), np.dtype(np.int8)),
+        "seq_mask": ((frames, height, width), np.dtype(bool)),
+        "seq_verts": ((frames, num_verts, 3), np.dtype(np.float32)),
+        "seq_time": ((frames,), np.dtype(np.float32)),
+        "seq_held": ((frames,), np.dtype(bool)),
+    }
 
 
 def field_spec(height: int, width: int, num_verts: int, *, family: bool = False,

@@ -29,6 +29,9 @@ class Protocol:
             simulated depth camera and the raw-camera path, and fitted on its exact observation too
             (the results give the ratio of the two errors); None: the exact observation only.
         data: the protocol whose data this one uses (None: its own).
+        sequence: ``{"frames": N, "fps": F}``: each sample is a sequence of N frames of its
+            manipulation (``sft generate --sequence``), benchmarked by tracking
+            (:mod:`sft.eval.track`); None: single frames.
     """
 
     name: str
@@ -45,13 +48,14 @@ class Protocol:
     depth_only: bool = False
     sensor: dict | None = None
     data: str | None = None
+    sequence: dict | None = None
 
     def to_dict(self) -> dict:
         """The protocol as JSON types; the settings added after the first three protocols are left
         out at their defaults, so those protocols' records stay as they were."""
         d = asdict(self)
         for key, default in (("cloth", None), ("family", None), ("cameras", "report"), ("depth_only", False),
-                             ("sensor", None), ("data", None)):
+                             ("sensor", None), ("data", None), ("sequence", None)):
             if d[key] == default:
                 del d[key]
         return d
@@ -75,6 +79,10 @@ PROTOCOLS = {
                  "and a box in view, no mask, no pose), through the raw-camera path; each also fitted exactly", 1000,
                  sensor={"width": 640, "height": 480, "metres_per_unit": 0.1, "noise": True, "distractor": True},
                  data="paper"),
+        Protocol("track-paper", "sequences of the paper setting: 40 frames at 10 per second from the grasp through the "
+                 "move and release to the settled cloth", 50, sequence={"frames": 40, "fps": 10.0}),
+        Protocol("track-folds", "sequences of the folds setting: 40 frames at 10 per second of larger lifts and "
+                 "multi-grasp manipulation", 50, preset="folds", sequence={"frames": 40, "fps": 10.0}),
     )
 }
 
@@ -105,5 +113,6 @@ def protocol_data(protocol: Protocol, root: str | os.PathLike | None = None, *, 
     generate_split(root, split=protocol.split, count=protocol.count, preset=protocol.preset, texture=texture,
                    seed=protocol.seed, image_size=(protocol.image_size, protocol.image_size), workers=workers,
                    progress=progress, limit=limit, template=template, family=protocol.family,
-                   camera_sampling=CAMERA_SAMPLINGS[protocol.cameras])
+                   camera_sampling=CAMERA_SAMPLINGS[protocol.cameras],
+                   sequence=None if protocol.sequence is None else (protocol.sequence["frames"], protocol.sequence["fps"]))
     return root / protocol.split

@@ -21,6 +21,9 @@ With the estimate rendered by :func:`sft.render.splat.splat` and ``s`` the templ
   a slope where the fine texture's term has flattened out (a slide of a few pixels or more).
 - flow (beyond the report): the landmarks' cost on dense correspondences from optical flow between
   the estimate's exact render and the observed image (:mod:`sft.refine.flow`).
+- temporal (tracking): mean squared distance / s^2 of each vertex from a prior shape, the motion
+  model's prediction from the previous frames (:mod:`sft.pipeline.track`); with a constant-velocity
+  prediction it penalises the vertices' acceleration. 0 without a prior.
 
 Robust penalties (:class:`RobustSettings`, off by default): the pixel terms (rgb, depth, normals)
 and both directions of the Chamfer term can take each squared residual ``r2`` through
@@ -127,6 +130,7 @@ class LossWeights(Settings):
     landmarks: float = 0.0
     rgb_coarse: float = 0.0
     flow: float = 0.0
+    temporal: float = 0.0
 
     def _check(self) -> None:
         for name, value in self.to_dict().items():
@@ -166,6 +170,7 @@ class TermInputs:
         surface_weights: (1, Q) weights of the surface points in the Chamfer term's surface-to-
             observation direction (0: a point over a depth hole, which neither pulls nor pushes);
             None: all 1.
+        prior: (1, V, 3) the shape the ``temporal`` term ties the estimate to, or None (no term).
     """
 
     verts: torch.Tensor
@@ -185,6 +190,7 @@ class TermInputs:
     robust: RobustSettings | None = None
     robust_factor: float = 1.0
     surface_weights: torch.Tensor | None = None
+    prior: torch.Tensor | None = None
 
     def penalty(self, r2: torch.Tensor, term: str) -> torch.Tensor:
         """``r2`` through the robust penalty of ``term`` (one of depth, normals, rgb, chamfer)."""
@@ -289,6 +295,12 @@ def _flow(x: TermInputs) -> torch.Tensor:
     return _landmark_cost(x.verts, x.flow, x.flow_sigma, x.scale)
 
 
+def _temporal(x: TermInputs) -> torch.Tensor:
+    if x.prior is None:
+        return x.verts.new_zeros(())
+    return (((x.verts - x.prior.to(x.verts.dtype)) / x.scale) ** 2).sum(-1).mean()
+
+
 # Every term, in the order the refinement computes and sums them. Adding a term: its function
 # here, its entry in TERMS, its weight in LossWeights, and a test.
 TERMS: tuple[LossTerm, ...] = (
@@ -303,6 +315,7 @@ TERMS: tuple[LossTerm, ...] = (
     LossTerm("chamfer", _chamfer),
     LossTerm("landmarks", _landmarks, schedule="anneal", lazy=True),
     LossTerm("flow", _flow, schedule="fade", lazy=True),
+    LossTerm("temporal", _temporal, lazy=True),
 )
 
 

@@ -272,6 +272,7 @@ def refine(
     settings: RefineSettings | None = None,
     *,
     matches=None,
+    prior: torch.Tensor | None = None,
     progress: bool = False,
 ) -> RefineResult:
     """Refine ``init_vertices`` (V, 3) to explain ``obs``.
@@ -280,6 +281,8 @@ def refine(
         settings: :class:`RefineSettings` (its defaults when None).
         matches: texture matches (:class:`sft.geometry.correspondences.Matches`) for the
             ``landmarks`` term; those without depth are left out. None: no landmark term.
+        prior: (V, 3) the shape the ``temporal`` term ties the estimate to (a tracker's
+            prediction for this frame); None: no temporal term.
             A depth-only observation (``obs.has_rgb`` False) runs without the colour terms
             (:data:`~sft.refine.losses.COLOUR_TERMS`: weights 0, never computed) and the landmarks.
         progress: show a progress bar.
@@ -307,6 +310,11 @@ def refine(
     edges, rest = template.edges.to(device), template.rest_edge_lengths.to(device)
     hole_camera = obs.camera.to(device=device)
     verts = init.clone().to(device)[None].requires_grad_()
+    if prior is not None:
+        prior = torch.as_tensor(prior, dtype=torch.float32)
+        if prior.shape != init.shape:
+            raise InputError(f"prior must have shape {tuple(init.shape)}, got {tuple(prior.shape)}")
+        prior = prior.to(device)[None]
     lbfgs = s.optimizer == "lbfgs"
     stride = s.lbfgs_phase if lbfgs else 1
 
@@ -335,7 +343,8 @@ def refine(
                             robust=s.robust if s.robust.kind != "none" else None,
                             robust_factor=s.robust.anneal ** (1.0 - progress_share) if s.robust.kind == "geman-mcclure" else 1.0,
                             surface_weights=None if problem.holes is None else _off_holes(surface.detach(), hole_camera,
-                                                                                          problem.holes))
+                                                                                          problem.holes),
+                            prior=prior)
         fade = fade_at(it)
         factor = {k: fade if _SCHEDULE[k] == "fade" else 1.0 for k in w}
         terms = evaluate_terms(inputs, {k: w[k] * factor[k] for k in w}, off=problem.off)

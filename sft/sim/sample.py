@@ -52,6 +52,10 @@ class SimResult:
         ``kind='arc'`` and ``grasp`` ('corner' or 'edge'), a drop's ``kind='drop'``, the hanging
         vertex, ``height`` (of the cloth's lowest point, template units), ``tilt`` and ``yaw``
         (radians), ``move_steps`` (holding) and ``fall_steps``.
+    frames, frame_times, frame_held : np.ndarray or None
+        With ``frames=(N, fps)`` (see :func:`simulate_sample`): (N, V, 3) float32 vertices at
+        ``fps`` frames per second from the grasp's start; (N,) float32 their simulated times
+        (seconds); (N,) bool whether the gripper held the cloth. None otherwise.
     """
 
     verts: np.ndarray
@@ -63,6 +67,9 @@ class SimResult:
     intersecting: int = 0
     attempts: int = 1
     mode: str = ""
+    frames: np.ndarray | None = None
+    frame_times: np.ndarray | None = None
+    frame_held: np.ndarray | None = None
 
 
 def _check_scene(scene: ClothScene, template, settings: SimSettings | None) -> None:
@@ -306,6 +313,37 @@ def _run_modes(scene: ClothScene, recipe: Preset, rng: np.random.Generator) -> t
     return settled, [{**info, "settle_steps": n_settle}], mode
 
 
+class _Recorder:
+    """Keeps the cloth's vertices at every multiple of ``1 / fps`` seconds of simulated time."""
+
+    def __init__(self, fps: float) -> None:
+        self.period = 1.0 / float(fps)
+        self.frames: list[np.ndarray] = []
+        self.times: list[float] = []
+        self.held: list[bool] = []
+
+    def __call__(self, scene: ClothScene) -> None:
+        """After a step: the frames whose time has come (each the state at the first step at or
+        after its time). A clock that went back means a new attempt: it starts again."""
+        now = float(scene.data.time)
+        if self.times and now + 1e-9 < self.times[-1]:
+            self.frames, self.times, self.held = [], [], []
+        while len(self.times) * self.period <= now + 1e-9:  # a long step may pass two frame times
+            self.frames.append(scene.vertices().astype(np.float32))
+            self.times.append(len(self.times) * self.period)
+            self.held.append(scene.grasped is not None)
+
+    def window(self, final: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The first ``count`` frames from the grasp's start, then the settled ``final`` state at
+        the next frame times while fewer were recorded (the cloth lies still)."""
+        frames, times, held = list(self.frames[:count]), list(self.times[:count]), list(self.held[:count])
+        while len(frames) < count:
+            frames.append(final.astype(np.float32))
+            times.append(len(times) * self.period)
+            held.append(False)
+        return np.stack(frames), np.asarray(times, np.float32), np.asarray(held, bool)
+
+
 def simulate_sample(
     template,
     rng: np.random.Generator,
@@ -314,6 +352,7 @@ def simulate_sample(
     settings: SimSettings | None = None,
     scene: ClothScene | None = None,
     attempts: int = 3,
+    frames: tuple[int, float] | None = None,
 ) -> SimResult:
     """Simulate one deformed cloth: grasps from ``preset``, then settle.
 
@@ -348,6 +387,12 @@ def simulate_sample(
         fully, so the result equals a fresh scene's.
     attempts : int
         Most draws to get a cloth that does not pass through itself (1 keeps the first).
+    frames : (int, float), optional
+        ``(N, fps)``: also record N frames at ``fps`` frames per second of simulated time from the
+        grasp's start (the result's ``frames``; frame k is the state at the first step at or after
+        k / fps seconds). A run shorter than N frames ends with the settled cloth repeated (it lies
+        still); a longer one is cut (the sequence ends before the cloth has settled). Recording
+        only reads the state: ``verts`` is the same with or without it.
 
     Returns
     -------
@@ -365,10 +410,26 @@ def simulate_sample(
         raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     if isinstance(attempts, bool) or not isinstance(attempts, (int, np.integer)) or attempts < 1:
         raise ValueError(f"attempts must be an integer >= 1, got {attempts!r}")
+    recorder = None
+    if frames is not None:
+        count, fps = frames
+        if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
+            raise ValueError(f"frames: the frame count must be an integer >= 1, got {count!r}")
+        if not (isinstance(fps, (int, float)) and np.isfinite(fps) and fps > 0):
+            raise ValueError(f"frames: fps must be a positive number, got {fps!r}")
+        recorder = _Recorder(fps)
     if scene is None:
         scene = ClothScene(template, settings)
     else:
         _check_scene(scene, template, settings)
+    scene.on_step = recorder
+    try:
+        return _simulate(scene, recipe, rng, attempts, recorder, None if frames is None else int(frames[0]), t0)
+    finally:
+        scene.on_step = None
+
+
+def _simulate(scene: ClothScene, recipe: Preset, rng: np.random.Generator, attempts: int, recorder, count, t0) -> SimResult:
     mode = ""
     for attempt in range(1, int(attempts) + 1):
         if recipe.modes is None:
@@ -383,6 +444,7 @@ def simulate_sample(
         )
         if crossing == 0 and not failed:
             break
+    sequence = (None, None, None) if recorder is None else recorder.window(verts, count)
     return SimResult(
         verts=verts,
         settled=bool(settled),
@@ -393,4 +455,7 @@ def simulate_sample(
         intersecting=int(crossing),
         attempts=attempt,
         mode=mode,
+        frames=sequence[0],
+        frame_times=sequence[1],
+        frame_held=sequence[2],
     )

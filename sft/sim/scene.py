@@ -166,6 +166,8 @@ class ClothScene:
         self.grasped: int | None = None
         self._patch: np.ndarray = np.zeros(0, dtype=np.int64)
         self.mj_steps = 0
+        # Called as on_step(scene) after every step (a sequence recorder); it must not change the state.
+        self.on_step = None
 
     # ----------------------------------------------------------------- model
     def _mjcf(self, nx: int, ny: int, dx: float, dy: float, cx: float, cy: float) -> str:
@@ -325,6 +327,8 @@ class ClothScene:
         self.mj_steps += 1
         if self._drag > 0.0:
             d.qvel *= np.exp(-self._drag * m.opt.timestep)
+        if self.on_step is not None:
+            self.on_step(self)
 
     def _speed_sq(self) -> np.ndarray:
         v = self.data.qvel[self._vadr]

@@ -1,0 +1,322 @@
+"""Tracking a manipulated cloth over a sequence of frames: :func:`track`.
+
+The first frame is fitted by a single-frame method (``hybrid``). Every later frame starts from a
+prediction of the motion model (the previous estimate moved on by a damped share of its last
+velocity), is refined briefly against the frame (:func:`sft.refine.refine`, a few L-BFGS
+iterations at half resolution, with a ``temporal`` term that ties it to the prediction), and is
+scored on the frame (:func:`sft.pipeline.quality.fit_quality`: silhouette IoU, depth residual,
+stretch). A frame whose tracked estimate scores poorly is fitted again by the single-frame method
+(a re-initialisation, logged per frame with its reasons) and the better of the two is kept, so the
+tracker does not drift away silently.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import torch
+
+from sft.errors import InputError
+from sft.observation import Observation
+from sft.pipeline.hybrid import HybridSettings, estimate_hybrid
+from sft.pipeline.quality import QualitySettings, fit_quality
+from sft.refine.losses import WIDE_WEIGHTS
+from sft.refine.refine import RefineSettings, refine
+from sft.result import FitResult
+from sft.settings import Settings, check_bool, check_choice, check_range
+from sft.template import Template
+
+__all__ = ["MOTION_MODELS", "TRACK_WEIGHTS", "TrackSettings", "sequence_folders", "track"]
+
+MOTION_MODELS = ("constant-velocity", "static")
+
+# hybrid's weights (the wide-reach terms included) with the temporal term; no landmarks (no
+# texture matches per frame: the flow correspondences from the prediction's render take their place).
+TRACK_WEIGHTS = replace(WIDE_WEIGHTS, landmarks=0.0, temporal=1.0)
+
+
+@dataclass(frozen=True)
+class TrackSettings(Settings):
+    """Settings of :func:`track`.
+
+    Attributes:
+        first: the single-frame method (``hybrid``) for the first frame and the re-initialisations.
+        refine: each frame's refinement from the prediction: 20 L-BFGS iterations of hybrid's
+            objective (the ``wide`` terms, flow correspondences every 5 iterations, the wide-reach
+            terms faded out by 60%) without landmarks, plus the ``temporal`` term (weight
+            ``weights.temporal``) towards the prediction.
+        motion: ``'constant-velocity'``: the prediction is the last estimate plus ``damping`` times
+            its last step; ``'static'``: the last estimate.
+        damping: the share of the last step carried into the prediction, in [0, 1].
+        min_prediction_iou: a frame whose observed mask the prediction's silhouette overlaps by
+            less than this IoU is re-initialised without being tracked: the cloth moved further
+            than a refinement follows, or the frame shows something else (in (0, 1]; the
+            prediction from the true shapes of simulated sequences overlaps by 0.89 or more).
+        still: a frame whose observed mask overlaps the previous frame's by an IoU of at least
+            0.995 and whose depth differs from it by a median of at most ``still`` shorter sides
+            (over the pixels with depth in both; the previous frame that was refined, so that a slow
+            drift adds up) shows the cloth where it was: the last estimate
+            is kept without a refinement (``info['still']``); 0: every frame is refined.
+        quality: the scores below which a tracked frame is re-initialised
+            (:class:`~sft.pipeline.quality.QualitySettings`).
+        reinit: re-initialise poorly scored frames (False: never; each frame's score is still
+            recorded).
+    """
+
+    first: HybridSettings = HybridSettings()
+    refine: RefineSettings = RefineSettings(optimizer="lbfgs", iterations=20, weights=TRACK_WEIGHTS, flow_every=5,
+                                            wide_until=0.6)
+    motion: str = "constant-velocity"
+    damping: float = 0.7
+    min_prediction_iou: float = 0.6
+    still: float = 0.0005
+    quality: QualitySettings = QualitySettings()
+    reinit: bool = True
+
+    def _check(self) -> None:
+        check_choice("motion", self.motion, MOTION_MODELS)
+        check_range("damping", self.damping, 0.0, 1.0)
+        check_range("min_prediction_iou", self.min_prediction_iou, 0.0, 1.0)
+        check_range("still", self.still, 0.0, 1.0)
+        check_bool("reinit", self.reinit)
+        for name, cls in (("first", HybridSettings), ("refine", RefineSettings), ("quality", QualitySettings)):
+            if not isinstance(getattr(self, name), cls):
+                raise InputError(f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
+
+
+def _load(frame, index: int, template: Template) -> Observation:
+    """A frame as an observation: a folder is loaded as `sft fit` loads it (without mask.png the
+    cloth is segmented on the table plane when the depth holds one)."""
+    if isinstance(frame, Observation):
+        return frame
+    if isinstance(frame, (str, os.PathLike)):
+        try:
+            obs = Observation.load(frame)
+            if not (Path(frame) / "mask.png").is_file():
+                from sft.rgbd.posed import masked_posed_observation
+
+                obs, _ = masked_posed_observation(obs, template, normals_from_depth=not (Path(frame) / "normals.png").is_file())
+            return obs
+        except InputError as exc:
+            raise InputError(f"frame {index} ({frame}) failed to load: {exc}") from exc
+        except (OSError, ValueError) as exc:  # a torn or unreadable file
+            raise InputError(f"frame {index} ({frame}) failed to load: {type(exc).__name__}: {exc}") from exc
+    raise TypeError(f"frame {index}: expected an sft.Observation or an observation folder, got {type(frame).__name__}")
+
+
+def _name(frame, index: int) -> str:
+    return f"frame {index} ({Path(frame).name})" if isinstance(frame, (str, os.PathLike)) else f"frame {index}"
+
+
+def _same_camera(a: Observation, b: Observation) -> str | None:
+    """Why ``b`` was seen by another camera than ``a``, or None."""
+    if (a.height, a.width) != (b.height, b.width):
+        return f"its images are {b.width} x {b.height}, the first frame's {a.width} x {a.height}"
+    ka, kb = a.camera.intrinsics.reshape(-1, 3, 3)[0].double(), b.camera.intrinsics.reshape(-1, 3, 3)[0].double()
+    if not torch.allclose(ka, kb, rtol=1e-4, atol=1e-3):
+        return "its camera intrinsics differ from the first frame's"
+    pa, pb = a.camera.world_to_camera.reshape(-1, 4, 4)[0].double(), b.camera.world_to_camera.reshape(-1, 4, 4)[0].double()
+    if not torch.allclose(pa, pb, rtol=1e-4, atol=1e-4):
+        return "its camera pose differs from the first frame's (a tracked sequence is seen by one fixed camera)"
+    return None
+
+
+def track(frames: Iterable[Observation | str | os.PathLike], template: Template, settings: TrackSettings | None = None,
+          *, previous: Sequence[torch.Tensor] = (), skip_bad_frames: bool = False,
+          progress: bool = False) -> Iterator[FitResult]:
+    """Track the cloth over ``frames``, yielding each frame's result as soon as it is ready.
+
+    Args:
+        frames: observations in time order (``sft.Observation`` or observation folders, loaded
+            one at a time), all seen by one fixed camera.
+        template: the cloth's template.
+        settings: :class:`TrackSettings` (its defaults when None).
+        previous: the estimates (each (V, 3)) of up to two frames just before ``frames``, older
+            first: the track goes on from them (the first frame is tracked, not fitted alone), as
+            when a stopped track is resumed.
+        skip_bad_frames: a frame that fails to load or was seen by another camera is skipped (its
+            result has ``success`` False, the motion model's prediction as its vertices and
+            ``info['skipped']`` the reason) instead of stopping the track.
+        progress: show a progress bar.
+
+    Yields:
+        one :class:`~sft.result.FitResult` per frame, ``method='track'``: ``vertices`` (V, 3);
+        ``info``: ``frame`` (its index), ``reinitialised`` (the single-frame method fitted it),
+        ``reasons`` (why: the first frame, a prediction that overlaps the observed mask too little,
+        or the tracked estimate's failed scores), ``prediction_iou`` (that overlap),
+        ``still`` (the frame showed no motion: the last estimate kept, see ``TrackSettings.still``),
+        ``quality`` (the kept estimate's :func:`~sft.pipeline.quality.fit_quality`), ``tracked_quality``
+        (the tracked estimate's, before a re-initialisation), ``seconds``, ``evaluations``
+        (renders of the frame's refinement) and ``skipped``.
+
+    Raises:
+        InputError: (without ``skip_bad_frames``) a frame that fails to load or was seen by
+            another camera or at another image size, named by its index (and folder); no frames.
+
+    Example:
+        >>> import sft
+        >>> obs = sft.Observation.load(sft.example_path("towel"))
+        >>> fast = sft.TrackSettings(first=sft.get_method("hybrid").settings().override({"refine.iterations": 5}))
+        >>> results = list(sft.track([obs, obs], sft.Template.grid(), fast))
+        >>> [r.info["reinitialised"] for r in results]
+        [True, False]
+    """
+    from tqdm import tqdm
+
+    s = TrackSettings() if settings is None else settings
+    if not isinstance(s, TrackSettings):
+        raise InputError(f"settings must be a TrackSettings, got {type(s).__name__}")
+    if not isinstance(template, Template):
+        raise TypeError(f"template must be an sft.Template, got {type(template).__name__}")
+    previous = [torch.as_tensor(v, dtype=torch.float32) for v in previous]
+    if len(previous) > 2 or any(v.shape != template.verts.shape for v in previous):
+        raise InputError(f"previous must hold at most two estimates of shape {tuple(template.verts.shape)}, got "
+                         f"{[tuple(v.shape) for v in previous]}")
+    first_obs: Observation | None = None
+    # the last two kept estimates (V, 3); ``before`` None after a (re)start
+    last = previous[-1] if previous else None
+    before = previous[-2] if len(previous) == 2 else None
+    last_obs, last_quality = None, None
+    count = 0
+    for index, frame in enumerate(tqdm(frames, disable=not progress, unit="frame")):
+        count += 1
+        start = time.perf_counter()
+        prediction = None if last is None else _predict(last, before, s)
+        try:
+            obs = _load(frame, index, template)
+            why = None if first_obs is None else _same_camera(first_obs, obs)
+            if why is not None:
+                raise InputError(f"{_name(frame, index)}: {why}")
+        except InputError as exc:
+            if not skip_bad_frames:
+                raise
+            vertices = template.verts.clone() if prediction is None else prediction
+            if prediction is not None:  # the motion goes on through the skipped frame
+                before, last = last, prediction
+            yield FitResult(vertices=vertices, method="track", success=False, message=f"skipped: {exc}",
+                            info={"frame": index, "skipped": str(exc), "reinitialised": False, "reasons": [],
+                                  "quality": None, "tracked_quality": None, "evaluations": 0,
+                                  "seconds": time.perf_counter() - start})
+            continue
+        first_obs = obs if first_obs is None else first_obs
+        info: dict = {"frame": index, "skipped": None, "tracked_quality": None, "evaluations": 0,
+                      "prediction_iou": None, "still": False}
+        restart = prediction is None  # no velocity across a (re)start
+        if last is not None and last_obs is not None and s.still > 0 and _unchanged(last_obs, obs, s.still * template.shorter_side):
+            # nothing moved: the last estimate stands (and the cloth is at rest: no velocity)
+            info.update(still=True, reinitialised=False, reasons=[], quality=last_quality,
+                        seconds=time.perf_counter() - start)
+            before = last  # compared with the frame last refined, so that a slow drift adds up
+            yield FitResult(vertices=last.clone(), method="track", message="still: the frame shows no motion", info=info)
+            continue
+        if prediction is not None:
+            info["prediction_iou"] = overlap = _silhouette_iou(obs, template, prediction)
+            if s.reinit and overlap < s.min_prediction_iou:
+                prediction = None
+        if prediction is None:
+            vertices, quality = _single_frame(obs, template, s), None
+            reasons = (["first frame"] if info["prediction_iou"] is None else
+                       [f"the prediction's silhouette IoU {info['prediction_iou']:.3g} < {s.min_prediction_iou:g}: the "
+                        "cloth moved further than the tracker follows, or the frame shows another scene"])
+            info["reinitialised"], restart = True, True
+        else:
+            result = refine(obs, template, prediction, s.refine, prior=prediction)
+            vertices, info["evaluations"] = result.vertices, result.evaluations
+            quality = fit_quality(obs, template, vertices, s.quality)
+            info["tracked_quality"], reasons = quality, list(quality["reasons"])
+            info["reinitialised"] = False
+            if reasons and s.reinit:
+                fresh = _single_frame(obs, template, s)
+                fresh_quality = fit_quality(obs, template, fresh, s.quality)
+                info["reinitialised"] = True
+                if _better(fresh_quality, quality):
+                    vertices, quality, restart = fresh, fresh_quality, True
+                else:
+                    reasons = reasons + ["the single-frame fit scored no better: the tracked estimate is kept"]
+        if quality is None:
+            quality = fit_quality(obs, template, vertices, s.quality)
+        info.update(reasons=reasons, quality=quality, seconds=time.perf_counter() - start)
+        before, last = (None if restart else last), vertices
+        last_obs, last_quality = obs, quality
+        message = ("re-initialised: " + "; ".join(reasons)) if info["reinitialised"] else "tracked"
+        yield FitResult(vertices=vertices, method="track", message=message, info=info)
+    if count == 0:
+        raise InputError("no frames to track: the sequence is empty")
+
+
+def _unchanged(a: Observation, b: Observation, depth_tolerance: float) -> bool:
+    """Whether ``b`` shows what ``a`` showed: masks of IoU >= 0.995 and a median depth change of
+    at most ``depth_tolerance`` over the pixels with depth in both."""
+    ma, mb = a.mask[0].cpu(), b.mask[0].cpu()
+    union = int((ma | mb).sum())
+    if union == 0 or int((ma & mb).sum()) / union < 0.995:
+        return False
+    da, db = a.depth[0].cpu(), b.depth[0].cpu()
+    both = ma & mb & (da > 0) & (db > 0)
+    if not both.any():
+        return False
+    return float((da[both] - db[both]).abs().median()) <= depth_tolerance
+
+
+def _silhouette_iou(obs: Observation, template: Template, verts: torch.Tensor) -> float:
+    """IoU of the exact render's silhouette of ``verts`` (V, 3) and the observed mask."""
+    from sft.render.raycast import render_template
+
+    drawn = render_template(template, obs.camera, verts.detach().cpu().float()).mask[0, 0]
+    seen = obs.mask[0].cpu()
+    union = int((drawn | seen).sum())
+    return int((drawn & seen).sum()) / union if union else 0.0
+
+
+def _predict(last: torch.Tensor, before: torch.Tensor | None, s: TrackSettings) -> torch.Tensor:
+    """(V, 3) the motion model's prediction for the next frame."""
+    if before is None or s.motion == "static":
+        return last.clone()
+    return last + s.damping * (last - before)
+
+
+def _single_frame(obs: Observation, template: Template, s: TrackSettings) -> torch.Tensor:
+    result = estimate_hybrid(obs, template, s.first)
+    return result.vertices
+
+
+def _better(a: dict, b: dict) -> bool:
+    """Whether quality ``a`` beats ``b``: good over poor, then the higher silhouette IoU."""
+    return (a["quality"] == "good", a["silhouette_iou"]) > (b["quality"] == "good", b["silhouette_iou"])
+
+
+def sequence_folders(folder: str | os.PathLike) -> list[Path]:
+    """The observation folders of a sequence, in frame order: the subfolders of ``folder`` whose
+    names end in a frame number (``frame_0007``, ``7``), sorted by it.
+
+    Raises:
+        InputError: ``folder`` missing or without numbered subfolders, two folders with one
+            number, or a gap in the numbering (naming the missing frame).
+    """
+    import re
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not a folder; expected a folder of numbered observation folders (frame_0000, ...)")
+    numbered: dict[int, Path] = {}
+    for sub in sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        m = re.search(r"(\d+)$", sub.name)
+        if m is None:
+            continue
+        n = int(m.group(1))
+        if n in numbered:
+            raise InputError(f"{folder}: frames {numbered[n].name} and {sub.name} have the same number {n}")
+        numbered[n] = sub
+    if not numbered:
+        raise InputError(f"{folder}: no frames: expected subfolders named with a frame number (frame_0000, frame_0001, ...)")
+    order = sorted(numbered)
+    for a, b in zip(order, order[1:]):
+        if b != a + 1:
+            missing = a + 1
+            raise InputError(f"{folder}: a gap in the frame numbering: frame {missing} is missing between "
+                             f"{numbered[a].name} and {numbered[b].name}")
+    return [numbered[n] for n in order]
