@@ -219,8 +219,10 @@ class SplitData:
         Raises:
             InputError: a split without sequences.
         """
+        if self.meta.get("view") == "frames":
+            return self
         self._require_sequence(0)
-        return self if self.meta.get("view") == "frames" else self._frames
+        return self._frames
 
     @cached_property
     def _frames(self) -> SplitData:

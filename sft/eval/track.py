@@ -52,8 +52,8 @@ class _SequenceRunner:
         self.every = every
 
     def __call__(self, index: int) -> dict:
-        import sft
         from sft.eval.metrics import symmetric_vertex_errors
+        from sft.pipeline.registry import fit
         from sft.pipeline.track import track
 
         split = self.split
@@ -78,11 +78,11 @@ class _SequenceRunner:
             out = []
             for k in compared:
                 t0 = time.perf_counter()
-                fit = sft.fit(frames[k], template, method=method, settings=settings)
-                err = float((fit.vertices - truth[k]).norm(dim=-1).mean())
-                sym = float(symmetric_vertex_errors(fit.vertices, truth[k], symmetries)[0].mean())
+                fitted = fit(frames[k], template, method=method, settings=settings)
+                err = float((fitted.vertices - truth[k]).norm(dim=-1).mean())
+                sym = float(symmetric_vertex_errors(fitted.vertices, truth[k], symmetries)[0].mean())
                 out.append({"frame": k, "error": err, "symmetric_error": sym, "seconds": time.perf_counter() - t0,
-                            "success": bool(fit.success)})
+                            "success": bool(fitted.success)})
             single[method] = out
         errors = np.array([r["error"] for r in rows])
         return {

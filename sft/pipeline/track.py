@@ -61,6 +61,10 @@ class TrackSettings(Settings):
             (over the pixels with depth in both; the previous frame that was refined, so that a slow
             drift adds up) shows the cloth where it was: the last estimate
             is kept without a refinement (``info['still']``); 0: every frame is refined.
+        settle: when the cloth comes to rest (the first still frame after a refined one), refine
+            the last estimate once with the single-frame method's refinement (``first.refine``,
+            with texture-match landmarks when ``first.landmarks``): the time a cloth at rest leaves
+            goes into the estimate the following still frames keep (``info['settled']``).
         quality: the scores below which a tracked frame is re-initialised
             (:class:`~sft.pipeline.quality.QualitySettings`).
         reinit: re-initialise poorly scored frames (False: never; each frame's score is still
@@ -74,6 +78,7 @@ class TrackSettings(Settings):
     damping: float = 0.7
     min_prediction_iou: float = 0.6
     still: float = 0.0005
+    settle: bool = True
     quality: QualitySettings = QualitySettings()
     reinit: bool = True
 
@@ -82,6 +87,7 @@ class TrackSettings(Settings):
         check_range("damping", self.damping, 0.0, 1.0)
         check_range("min_prediction_iou", self.min_prediction_iou, 0.0, 1.0)
         check_range("still", self.still, 0.0, 1.0)
+        check_bool("settle", self.settle)
         check_bool("reinit", self.reinit)
         for name, cls in (("first", HybridSettings), ("refine", RefineSettings), ("quality", QualitySettings)):
             if not isinstance(getattr(self, name), cls):
@@ -149,6 +155,7 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
         ``reasons`` (why: the first frame, a prediction that overlaps the observed mask too little,
         or the tracked estimate's failed scores), ``prediction_iou`` (that overlap),
         ``still`` (the frame showed no motion: the last estimate kept, see ``TrackSettings.still``),
+        ``settled`` (the resting cloth refined once, ``TrackSettings.settle``),
         ``quality`` (the kept estimate's :func:`~sft.pipeline.quality.fit_quality`), ``tracked_quality``
         (the tracked estimate's, before a re-initialisation), ``seconds``, ``evaluations``
         (renders of the frame's refinement) and ``skipped``.
@@ -180,7 +187,7 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
     # the last two kept estimates (V, 3); ``before`` None after a (re)start
     last = previous[-1] if previous else None
     before = previous[-2] if len(previous) == 2 else None
-    last_obs, last_quality = None, None
+    last_obs, last_quality, settled = None, None, False
     count = 0
     for index, frame in enumerate(tqdm(frames, disable=not progress, unit="frame")):
         count += 1
@@ -204,14 +211,19 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
             continue
         first_obs = obs if first_obs is None else first_obs
         info: dict = {"frame": index, "skipped": None, "tracked_quality": None, "evaluations": 0,
-                      "prediction_iou": None, "still": False}
+                      "prediction_iou": None, "still": False, "settled": False}
         restart = prediction is None  # no velocity across a (re)start
         if last is not None and last_obs is not None and s.still > 0 and _unchanged(last_obs, obs, s.still * template.shorter_side):
             # nothing moved: the last estimate stands (and the cloth is at rest: no velocity)
+            message = "still: the frame shows no motion"
+            if s.settle and not settled:
+                last, info["evaluations"] = _settle(obs, template, last, s)
+                last_quality = fit_quality(obs, template, last, s.quality)
+                info["settled"], settled, message = True, True, message + "; the resting cloth refined once"
             info.update(still=True, reinitialised=False, reasons=[], quality=last_quality,
                         seconds=time.perf_counter() - start)
             before = last  # compared with the frame last refined, so that a slow drift adds up
-            yield FitResult(vertices=last.clone(), method="track", message="still: the frame shows no motion", info=info)
+            yield FitResult(vertices=last.clone(), method="track", message=message, info=info)
             continue
         if prediction is not None:
             info["prediction_iou"] = overlap = _silhouette_iou(obs, template, prediction)
@@ -242,6 +254,7 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
         info.update(reasons=reasons, quality=quality, seconds=time.perf_counter() - start)
         before, last = (None if restart else last), vertices
         last_obs, last_quality = obs, quality
+        settled = bool(info["reinitialised"])  # a frame fitted by the single-frame method needs no settling
         message = ("re-initialised: " + "; ".join(reasons)) if info["reinitialised"] else "tracked"
         yield FitResult(vertices=vertices, method="track", message=message, info=info)
     if count == 0:
@@ -277,6 +290,16 @@ def _predict(last: torch.Tensor, before: torch.Tensor | None, s: TrackSettings) 
     if before is None or s.motion == "static":
         return last.clone()
     return last + s.damping * (last - before)
+
+
+def _settle(obs: Observation, template: Template, verts: torch.Tensor, s: TrackSettings) -> tuple[torch.Tensor, int]:
+    """The resting cloth's estimate refined by the single-frame method's refinement (with texture
+    matches when it uses them), and the renders it took."""
+    from sft.classical.matching import texture_matches
+
+    matches = texture_matches(obs, template) if s.first.landmarks else None
+    result = refine(obs, template, verts, s.first.refine, matches=matches)
+    return result.vertices, result.evaluations
 
 
 def _single_frame(obs: Observation, template: Template, s: TrackSettings) -> torch.Tensor:

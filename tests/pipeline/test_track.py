@@ -195,10 +195,18 @@ def test_cli_track_writes_and_resumes(sheet, tmp_path):
 def test_a_still_frame_keeps_the_estimate(sheet):
     t, _, observe = sheet
     truth = [rigid(t, k) for k in range(3)]
-    frames = [observe(truth[1]), observe(truth[1]), observe(truth[2])]
-    results = list(track(frames, t, QUICK, previous=[truth[0]]))
-    assert [r.info["still"] for r in results] == [False, True, False]
+    frames = [observe(truth[1]), observe(truth[1]), observe(truth[1]), observe(truth[2])]
+    quiet = QUICK.replace(settle=False)
+    results = list(track(frames, t, quiet, previous=[truth[0]]))
+    assert [r.info["still"] for r in results] == [False, True, True, False]
     assert results[1].info["evaluations"] == 0 and torch.equal(results[1].vertices, results[0].vertices)
-    assert float((results[2].vertices - truth[2]).norm(dim=-1).mean()) < 0.04
-    off = list(track(frames, t, QUICK.replace(still=0.0), previous=[truth[0]]))
+    assert float((results[3].vertices - truth[2]).norm(dim=-1).mean()) < 0.04
+    off = list(track(frames, t, quiet.replace(still=0.0), previous=[truth[0]]))
     assert not any(r.info["still"] for r in off) and off[1].info["evaluations"] > 0
+    # settling: the first still frame refines the resting cloth once, the next ones keep it
+    settled = list(track(frames, t, QUICK, previous=[truth[0]]))
+    assert [r.info["settled"] for r in settled] == [False, True, False, False]
+    assert settled[1].info["evaluations"] > 0 and settled[2].info["evaluations"] == 0
+    assert torch.equal(settled[2].vertices, settled[1].vertices)
+    err = lambda r: float((r.vertices - truth[1]).norm(dim=-1).mean())  # noqa: E731
+    assert err(settled[1]) <= err(settled[0]) + 1e-3
