@@ -12,7 +12,7 @@ _PATH = click.Path(path_type=Path)
 
 
 @click.command("track")
-@click.argument("sequence", type=_PATH)
+@click.argument("sequence", type=_PATH, required=False)
 @click.option("--template", "template_path", default=None, type=_PATH, help="Template mesh (OBJ/PLY with UVs); default: the 4 x 6 grid.")
 @click.option("--out", default=Path("sft-track"), show_default=True, type=_PATH, help="Output folder.")
 @click.option("--skip-bad-frames", is_flag=True, help="Skip a frame that fails to load or was seen by another camera "
@@ -40,7 +40,8 @@ def track_command(sequence, template_path, out, skip_bad_frames, overwrite, no_o
     Examples:
       sft track frames/ --out track-out
       sft track frames/ --template towel.obj --skip-bad-frames --out track-out
-      sft track frames/ --set refine.iterations=20 --out track-fast
+      sft track frames/ --set refine.iterations=10 --set settle=false --out track-fast
+      sft track --show-settings
     """
     from sft.io import read_json
     from sft.pipeline.track import TrackSettings
@@ -58,6 +59,8 @@ def track_command(sequence, template_path, out, skip_bad_frames, overwrite, no_o
     if show_settings:
         click.echo(settings.to_json())
         return
+    if sequence is None:
+        raise click.UsageError("give SEQUENCE, a folder of numbered observation folders")
     summary = track_folder(sequence, out, template=template_path, settings=settings, skip_bad_frames=skip_bad_frames,
                            overwrite=overwrite, overlay=not no_overlay)
     click.echo(summary)

@@ -18,11 +18,6 @@ TINY = dict(count=4, image_size=(32, 32), progress=False)
 
 
 @pytest.fixture(scope="module")
-def tiny_template() -> sft.Template:
-    return sft.Template.grid(1.0, 1.4, 6, 8, texture_px_per_unit=32)
-
-
-@pytest.fixture(scope="module")
 def reference(tmp_path_factory, tiny_template):
     out = tmp_path_factory.mktemp("ref")
     meta = generate_split(out, split="test", template=tiny_template, workers=1, seed=7, **TINY)

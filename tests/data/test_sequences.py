@@ -10,18 +10,12 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-import sft
 from sft.data import ClothDataset, generate_split, load_split
 from sft.data.storage import SEQUENCE_FIELDS
 from sft.errors import InputError
 from sft_cli.main import cli
 
 TINY = dict(count=2, image_size=(32, 32), progress=False, workers=1, seed=3)
-
-
-@pytest.fixture(scope="module")
-def tiny_template() -> sft.Template:
-    return sft.Template.grid(1.0, 1.4, 6, 8, texture_px_per_unit=32)
 
 
 @pytest.fixture(scope="module")

@@ -210,3 +210,18 @@ def test_a_still_frame_keeps_the_estimate(sheet):
     assert torch.equal(settled[2].vertices, settled[1].vertices)
     err = lambda r: float((r.vertices - truth[1]).norm(dim=-1).mean())  # noqa: E731
     assert err(settled[1]) <= err(settled[0]) + 1e-3
+
+
+def test_cli_track_settings():
+    import json
+
+    from sft_cli.main import cli
+
+    res = CliRunner().invoke(cli, ["track", "--show-settings", "--set", "refine.iterations=7"])
+    assert res.exit_code == 0, res.output
+    shown = json.loads(res.output)
+    assert shown["refine"]["iterations"] == 7 and TrackSettings.from_dict(shown).refine.iterations == 7
+    res = CliRunner().invoke(cli, ["track"])
+    assert res.exit_code == 2 and "give SEQUENCE" in res.output
+    res = CliRunner().invoke(cli, ["track", "--show-settings", "--set", "motion=teleport"])
+    assert res.exit_code == 2 and "motion must be one of" in res.output
