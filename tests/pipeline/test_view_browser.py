@@ -14,7 +14,9 @@ import torch
 import sft
 from sft.pipeline.view import write_view
 
-MAX_SECONDS = 10.0  # browser start, page load and screenshot together
+# A guard against a page that hangs the browser, not a speed target (the time is recorded as a
+# property): browser start, page load and screenshot together took 10.5 s on a loaded 2-core machine.
+MAX_SECONDS = 30.0
 # Console lines (Chromium logs every level as "INFO:CONSOLE") that say the page went wrong.
 _PAGE_ERROR = re.compile(r"Uncaught|\b\w*Error\b|WebGL is not supported|Failed to load", re.IGNORECASE)
 
