@@ -38,25 +38,17 @@ def _read(path: Path | None) -> dict | None:
     return data
 
 
-def _on(settings, device: str | None):
-    from sft.settings import resolve_device, with_device
-
-    if device is None:
-        return settings
-    resolve_device("--device", device)  # before any work: a GPU this machine lacks is refused here
-    return with_device(settings, device)
-
-
 def method_settings_from_cli(method: str, settings_file: Path | None, assignments: tuple[str, ...],
                              speed: str = "default", device: str | None = None):
     """The method's settings object from ``--speed`` or ``--settings``, then ``--set``, then
     ``--device`` (checked before any work)."""
     from sft.pipeline.registry import method_settings
+    from sft.settings import on_device
 
     data = _read(settings_file)
     if data is not None and "settings" in data and "method" in data:  # a result.json
         data = data["settings"]
-    return _on(method_settings(method, data, assignments, speed=speed), device)
+    return on_device(method_settings(method, data, assignments, speed=speed), device, name="--device")
 
 
 def bench_settings_from_cli(methods: list[str], settings_file: Path | None, assignments: tuple[str, ...],
@@ -67,6 +59,7 @@ def bench_settings_from_cli(methods: list[str], settings_file: Path | None, assi
     ``device`` setting."""
     from sft.errors import InputError
     from sft.pipeline.registry import method_settings, preset_for
+    from sft.settings import on_device
 
     data = _read(settings_file) or {}
     unknown = sorted(set(data) - set(methods))
@@ -82,6 +75,7 @@ def bench_settings_from_cli(methods: list[str], settings_file: Path | None, assi
         else:
             for m in methods:
                 per_method[m].append(text)
-    return {m: _on(method_settings(m, data.get(m), per_method[m],
-                                   speed=preset_for(m, speed) if m not in data else "default"), device)
+    return {m: on_device(method_settings(m, data.get(m), per_method[m],
+                                         speed=preset_for(m, speed) if m not in data else "default"), device,
+                         name="--device")
             for m in methods}

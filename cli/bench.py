@@ -86,15 +86,12 @@ def bench_command(data_root, split, protocol, methods, every, limit, workers, no
 
 
 def _is_sequence_split(folder: Path) -> bool:
-    import json
+    from sft.data import load_split
+    from sft.errors import InputError
 
-    meta = folder / "meta.json"
-    if not meta.is_file():
-        shards = sorted(folder.glob("shard-*-of-*/meta.json"))
-        meta = shards[0] if shards else meta
     try:
-        return meta.is_file() and json.loads(meta.read_text()).get("sequence") is not None
-    except (OSError, ValueError):
+        return load_split(folder, allow_incomplete=True).is_sequence
+    except InputError:
         return False  # run_bench says what is wrong with the folder
 
 
@@ -104,7 +101,7 @@ def _bench_sequences(proto, data_root, split, names, every, limit, workers, out,
     from sft.eval.protocols import protocol_data
     from sft.eval.track import run_track_bench
     from sft.pipeline.track import TrackSettings
-    from sft.settings import resolve_device, with_device
+    from sft.settings import on_device
 
     if "track" not in names:
         raise InputError(f"on sequences --methods must include track (the tracker), got {','.join(names)}")
@@ -112,9 +109,7 @@ def _bench_sequences(proto, data_root, split, names, every, limit, workers, out,
     ours = tuple(a.partition(":")[2] for a in assignments if a.partition(":")[0] == "track" and "=" not in a.partition(":")[0])
     others = tuple(a for a in assignments if a.partition(":")[0] != "track" or "=" in a.partition(":")[0])
     track_settings = TrackSettings().override(list(ours)) if ours else TrackSettings()
-    if device is not None:
-        resolve_device("--device", device)
-        track_settings = with_device(track_settings, device)
+    track_settings = on_device(track_settings, device, name="--device")
     single_settings = bench_settings_from_cli(single, settings_file, others, speed, device) if single else {}
     if proto is not None:
         limit = proto.count if limit is None else limit

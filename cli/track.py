@@ -46,16 +46,14 @@ def track_command(sequence, template_path, out, skip_bad_frames, overwrite, no_o
     from sft.io import read_json
     from sft.pipeline.track import TrackSettings
     from sft.pipeline.track_folder import track_folder
-    from sft.settings import resolve_device, with_device
+    from sft.settings import on_device
 
     data = None if settings_file is None else read_json(settings_file)
     if isinstance(data, dict) and "settings" in data and "frames" in data:  # a track's result.json
         data = data["settings"]
     settings = TrackSettings.from_dict(data) if data is not None else TrackSettings()
     settings = settings.override(list(assignments)) if assignments else settings
-    if device is not None:
-        resolve_device("--device", device)
-        settings = with_device(settings, device)
+    settings = on_device(settings, device, name="--device")  # before any work: a missing GPU is refused here
     if show_settings:
         click.echo(settings.to_json())
         return

@@ -30,7 +30,7 @@ from typing import Any, TypeVar
 from sft.errors import InputError
 
 __all__ = ["Settings", "check_bool", "check_choice", "check_device", "check_positive", "check_range", "check_int",
-           "field_paths", "parse_assignments", "resolve_device", "with_device"]
+           "field_paths", "on_device", "parse_assignments", "resolve_device", "with_device"]
 
 S = TypeVar("S", bound="Settings")
 
@@ -262,3 +262,16 @@ def with_device(settings: S, device: str) -> S:
     when it has none (a method whose work does not run on torch devices)."""
     paths = field_paths(settings, "device")
     return settings.override({p: device for p in paths}) if paths else settings
+
+
+def on_device(settings: S, device: str | None, *, name: str = "device") -> S:
+    """``settings`` to run on ``device`` (:func:`with_device`), after checking that this machine has
+    it (:func:`resolve_device`, errors naming the option ``name``); unchanged when ``device`` is None.
+
+    Raises:
+        InputError: not a device string, or a CUDA device that torch does not see here.
+    """
+    if device is None:
+        return settings
+    resolve_device(name, device)
+    return with_device(settings, device)

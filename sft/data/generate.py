@@ -147,17 +147,10 @@ class _SampleMaker:
         images = raycast(torch.from_numpy(result.verts), template.faces, camera, uvs=template.uvs, texture=texture)
         # A family's cloths differ in size: each sample's depth counts 1/4000 of its own shorter side.
         depth_scale = self.depth_scale if self.family is None else _depth_scale(template)
-        depth = images.depth[0, 0].double().numpy() * depth_scale
-        if depth.max() > np.iinfo(np.uint16).max:
-            raise RuntimeError(f"sample {index}: depth overflows 16 bits at depth_scale {depth_scale}")
-        verts = np.zeros((self.max_verts, 3), np.float32)
-        verts[: template.num_verts] = result.verts
+        stored = _stored_images(images, depth_scale, f"sample {index}")
         sample = {
-            "rgb": rgb_to_uint8(images.rgb[0]),
-            "depth": np.round(depth).astype(np.uint16),
-            "normals": np.round(images.normals[0].permute(1, 2, 0).numpy() * 127.0).astype(np.int8),
-            "mask": images.mask[0, 0].numpy(),
-            "verts": verts,
+            **{name: image[0] for name, image in stored.items()},
+            "verts": _padded(result.verts[None], self.max_verts)[0],
             "intrinsics": camera.intrinsics[0].numpy().astype(np.float32),
             "world_to_camera": camera.world_to_camera[0].numpy().astype(np.float32),
             "steps": np.int32(result.steps),
@@ -187,22 +180,39 @@ def _sequence_fields(result, template: Template, texture, camera, depth_scale: f
 
     from sft.render.raycast import raycast
 
-    frames = result.frames
-    images = raycast(torch.from_numpy(frames), template.faces, camera, uvs=template.uvs, texture=texture)
-    depth = images.depth[:, 0].double().numpy() * depth_scale
-    if depth.max() > np.iinfo(np.uint16).max:
-        raise RuntimeError(f"sample {index}: a frame's depth overflows 16 bits at depth_scale {depth_scale}")
-    verts = np.zeros((len(frames), max_verts, 3), np.float32)
-    verts[:, : template.num_verts] = frames
+    images = raycast(torch.from_numpy(result.frames), template.faces, camera, uvs=template.uvs, texture=texture)
+    stored = _stored_images(images, depth_scale, f"sample {index}, a frame")
     return {
-        "seq_rgb": np.stack([rgb_to_uint8(x) for x in images.rgb]),
-        "seq_depth": np.round(depth).astype(np.uint16),
-        "seq_normals": np.round(images.normals.permute(0, 2, 3, 1).numpy() * 127.0).astype(np.int8),
-        "seq_mask": images.mask[:, 0].numpy(),
-        "seq_verts": verts,
+        **{f"seq_{name}": image for name, image in stored.items()},
+        "seq_verts": _padded(result.frames, max_verts),
         "seq_time": result.frame_times.astype(np.float32),
         "seq_held": result.frame_held.astype(bool),
     }
+
+
+def _stored_images(images, depth_scale: float, what: str) -> dict[str, np.ndarray]:
+    """B exact renders as stored: ``rgb`` uint8 (B, H, W, 3), ``depth`` uint16 (B, H, W) in counts of
+    ``1 / depth_scale``, ``normals`` int8 (B, H, W, 3) = round(127 n), ``mask`` bool (B, H, W).
+
+    Raises:
+        RuntimeError: a depth beyond 16 bits (``what`` names it).
+    """
+    depth = images.depth[:, 0].double().numpy() * depth_scale
+    if depth.max() > np.iinfo(np.uint16).max:
+        raise RuntimeError(f"{what}: depth overflows 16 bits at depth_scale {depth_scale}")
+    return {
+        "rgb": np.stack([rgb_to_uint8(x) for x in images.rgb]),
+        "depth": np.round(depth).astype(np.uint16),
+        "normals": np.round(images.normals.permute(0, 2, 3, 1).numpy() * 127.0).astype(np.int8),
+        "mask": images.mask[:, 0].numpy(),
+    }
+
+
+def _padded(verts: np.ndarray, max_verts: int) -> np.ndarray:
+    """(B, V, 3) vertices zero-padded to (B, max_verts, 3) float32 (a family's largest cloth)."""
+    out = np.zeros((len(verts), max_verts, 3), np.float32)
+    out[:, : verts.shape[1]] = verts
+    return out
 
 
 _WORKER: _SampleMaker | None = None

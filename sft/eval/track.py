@@ -52,7 +52,7 @@ class _SequenceRunner:
         self.every = every
 
     def __call__(self, index: int) -> dict:
-        from sft.eval.metrics import symmetric_vertex_errors
+        from sft.eval.metrics import symmetric_vertex_errors, vertex_errors
         from sft.pipeline.registry import fit
         from sft.pipeline.track import track
 
@@ -64,7 +64,7 @@ class _SequenceRunner:
         rows, estimates = [], []
         start = time.perf_counter()
         for k, result in enumerate(track(frames, template, self.track_settings)):
-            err = float((result.vertices - truth[k]).norm(dim=-1).mean())
+            err = float(vertex_errors(result.vertices, truth[k]).mean())
             sym = float(symmetric_vertex_errors(result.vertices, truth[k], symmetries)[0].mean())
             rows.append({"frame": k, "error": err, "symmetric_error": sym, "seconds": result.info["seconds"],
                          "reinitialised": bool(result.info["reinitialised"]), "evaluations": result.info["evaluations"],
@@ -79,7 +79,7 @@ class _SequenceRunner:
             for k in compared:
                 t0 = time.perf_counter()
                 fitted = fit(frames[k], template, method=method, settings=settings)
-                err = float((fitted.vertices - truth[k]).norm(dim=-1).mean())
+                err = float(vertex_errors(fitted.vertices, truth[k]).mean())
                 sym = float(symmetric_vertex_errors(fitted.vertices, truth[k], symmetries)[0].mean())
                 out.append({"frame": k, "error": err, "symmetric_error": sym, "seconds": time.perf_counter() - t0,
                             "success": bool(fitted.success)})
@@ -228,7 +228,7 @@ def run_track_bench(folder: str | os.PathLike, out: str | os.PathLike, *, track_
     from tqdm import tqdm
 
     from sft.data import load_split
-    from sft.eval.bench import _append_record, _drop_torn_line, _git_revision, read_records
+    from sft.eval.bench import _append_record, _drop_torn_line, _git_revision, headline_metric, read_records
     from sft.pipeline.registry import method_settings
     from sft.pipeline.track import TrackSettings
 
@@ -278,7 +278,8 @@ def run_track_bench(folder: str | os.PathLike, out: str | os.PathLike, *, track_
     bar.close()
     records = sorted((r for r in read_records(records_path) if r["sequence"] < count), key=lambda r: r["sequence"])
     symmetries = int(split.template_at(0).symmetries().shape[0])
-    headline = "symmetric_error" if symmetries > 1 else "error"
+    # the benchmarks' one rule for the headline: the error up to the symmetries where there are several
+    headline = "symmetric_error" if headline_metric(symmetries) == "symmetric_vertex_error" else "error"
     summary = {
         **summarize_sequences(records, list(single_settings), headline), "headline": headline,
         "protocol": protocol, "data": str(folder), "every": every, "workers": workers,

@@ -24,7 +24,7 @@ from sft.io import atomic_write_json
 from sft.observation import Observation
 from sft.template import Template
 
-__all__ = ["fit_folder", "fit_rgbd", "write_results"]
+__all__ = ["fit_folder", "fit_rgbd", "load_template", "write_results"]
 
 RESULT_FILES = ("mesh.obj", "result.json", "comparison.png")
 
@@ -65,7 +65,7 @@ def fit_folder(
     settings = method_settings(method, settings)
     obs = Observation.load(folder)
     check_colour(method, obs.has_rgb)
-    tmpl = _template(template)
+    tmpl = load_template(template)
     folder = Path(folder)
     has_normals = (folder / "normals.png").is_file()
     mask_source, warnings, segmentation = "mask.png", [], None
@@ -156,7 +156,7 @@ def fit_rgbd(
     _refuse_overwrite(out, overwrite)
     settings = method_settings(method, settings)
     check_colour(method, rgb is not None)
-    tmpl = _template(template)
+    tmpl = load_template(template)
     frame = read_rgbd(rgb, depth, intrinsics, depth_scale=depth_scale, depth_intrinsics=depth_intrinsics,
                       depth_to_color=depth_to_color)
     prepared = prepare_rgbd(frame, tmpl, metres_per_unit=1.0 if metres_per_unit is None else metres_per_unit,
@@ -198,7 +198,8 @@ def _sensor_truth_error(path: Path, verts_m: torch.Tensor, world_to_camera_m: to
     return {"mean_vertex_error_m": err, **_vertex_errors(est_cam, gt_cam, tmpl, unit=mpu), "true_metres_per_unit": mpu}
 
 
-def _template(template: str | os.PathLike | Template | None) -> Template:
+def load_template(template: str | os.PathLike | Template | None) -> Template:
+    """``template`` itself, the mesh file it names, or the 4 x 6 grid when None."""
     if template is None:
         return Template.grid()
     return template if isinstance(template, Template) else Template.load(template)

@@ -31,7 +31,7 @@ from sft.observation import Observation
 from sft.settings import Settings, check_positive, check_range
 from sft.template import Template
 
-__all__ = ["QualitySettings", "fit_quality"]
+__all__ = ["QualitySettings", "fit_quality", "mask_iou"]
 
 
 @dataclass(frozen=True)
@@ -63,6 +63,12 @@ class QualitySettings(Settings):
         check_positive("max_stretch", self.max_stretch)
 
 
+def mask_iou(a: torch.Tensor, b: torch.Tensor) -> float:
+    """``|a & b| / |a | b|`` of two (H, W) bool masks; 0 when both are empty."""
+    union = int((a | b).sum())
+    return int((a & b).sum()) / union if union else 0.0
+
+
 def fit_quality(obs: Observation, template: Template, vertices: torch.Tensor,
                 settings: QualitySettings | None = None) -> dict:
     """Score the estimate ``vertices`` (V, 3) of ``template`` against ``obs``.
@@ -84,8 +90,7 @@ def fit_quality(obs: Observation, template: Template, vertices: torch.Tensor,
         raise InputError(f"vertices must have the template's shape {tuple(template.verts.shape)}, got {tuple(verts.shape)}")
     rendered = render_template(template, obs.camera, verts)
     obs_mask, est_mask = obs.mask[0].cpu(), rendered.mask[0, 0]
-    union = int((obs_mask | est_mask).sum())
-    iou = int((obs_mask & est_mask).sum()) / union if union else 0.0
+    iou = mask_iou(obs_mask, est_mask)
     obs_depth = obs.depth[0].cpu()
     both = obs_mask & est_mask & (obs_depth > 0) & (rendered.depth[0, 0] > 0)
     residual = (rendered.depth[0, 0] - obs_depth).abs()[both].double()

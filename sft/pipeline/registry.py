@@ -27,7 +27,7 @@ from typing import Callable
 from sft.errors import InputError
 from sft.observation import Observation
 from sft.result import FitResult
-from sft.settings import Settings, field_paths, resolve_device, with_device
+from sft.settings import Settings, field_paths, on_device, with_device
 from sft.template import Template
 
 __all__ = ["Method", "SPEEDS", "register_method", "get_method", "available_methods", "check_colour", "method_settings",
@@ -244,9 +244,7 @@ def fit(observation: Observation, template: Template | None = None, *, method: s
         raise TypeError(f"template must be an sft.Template, got {type(template).__name__}")
     entry = get_method(method)
     resolved = method_settings(method, settings, speed=speed)
-    if device is not None:
-        resolve_device("device", device)
-        resolved = with_device(resolved, device)
+    resolved = on_device(resolved, device)
     where = device_of(resolved)
     check_colour(method, observation.has_rgb)
     start = time.perf_counter()

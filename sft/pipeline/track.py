@@ -2,12 +2,14 @@
 
 The first frame is fitted by a single-frame method (``hybrid``). Every later frame starts from a
 prediction of the motion model (the previous estimate moved on by a damped share of its last
-velocity), is refined briefly against the frame (:func:`sft.refine.refine`, a few L-BFGS
-iterations at half resolution, with a ``temporal`` term that ties it to the prediction), and is
-scored on the frame (:func:`sft.pipeline.quality.fit_quality`: silhouette IoU, depth residual,
-stretch). A frame whose tracked estimate scores poorly is fitted again by the single-frame method
-(a re-initialisation, logged per frame with its reasons) and the better of the two is kept, so the
-tracker does not drift away silently.
+velocity), is refined briefly against the frame (:func:`sft.refine.refine`, 20 L-BFGS iterations
+of ``hybrid``'s objective with a ``temporal`` term that ties it to the prediction), and is scored
+on the frame (:func:`sft.pipeline.quality.fit_quality`: silhouette IoU, depth residual, stretch).
+A frame that shows no motion keeps the last estimate (the first such frame refines the resting
+cloth once). A frame the prediction overlaps too little, or whose tracked estimate scores poorly,
+is fitted again by the single-frame method (a re-initialisation, logged per frame with its
+reasons; of a poorly scored one the better of the two is kept), so the tracker does not drift
+away silently.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import torch
 from sft.errors import InputError
 from sft.observation import Observation
 from sft.pipeline.hybrid import HybridSettings, estimate_hybrid
-from sft.pipeline.quality import QualitySettings, fit_quality
+from sft.pipeline.quality import QualitySettings, fit_quality, mask_iou
 from sft.refine.losses import WIDE_WEIGHTS
 from sft.refine.refine import RefineSettings, refine
 from sft.result import FitResult
@@ -265,8 +267,7 @@ def _unchanged(a: Observation, b: Observation, depth_tolerance: float) -> bool:
     """Whether ``b`` shows what ``a`` showed: masks of IoU >= 0.995 and a median depth change of
     at most ``depth_tolerance`` over the pixels with depth in both."""
     ma, mb = a.mask[0].cpu(), b.mask[0].cpu()
-    union = int((ma | mb).sum())
-    if union == 0 or int((ma & mb).sum()) / union < 0.995:
+    if mask_iou(ma, mb) < 0.995:
         return False
     da, db = a.depth[0].cpu(), b.depth[0].cpu()
     both = ma & mb & (da > 0) & (db > 0)
@@ -280,9 +281,7 @@ def _silhouette_iou(obs: Observation, template: Template, verts: torch.Tensor) -
     from sft.render.raycast import render_template
 
     drawn = render_template(template, obs.camera, verts.detach().cpu().float()).mask[0, 0]
-    seen = obs.mask[0].cpu()
-    union = int((drawn | seen).sum())
-    return int((drawn & seen).sum()) / union if union else 0.0
+    return mask_iou(drawn, obs.mask[0].cpu())
 
 
 def _predict(last: torch.Tensor, before: torch.Tensor | None, s: TrackSettings) -> torch.Tensor:

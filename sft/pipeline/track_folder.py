@@ -26,17 +26,12 @@ import torch
 
 from sft.errors import InputError
 from sft.io import atomic_save_npz, atomic_write_bytes, atomic_write_json, read_json
+from sft.pipeline.folder import load_template
 from sft.pipeline.track import TrackSettings, sequence_folders, track
 from sft.template import Template
 from sft.versions import library_versions
 
 __all__ = ["track_folder", "overlay_frame"]
-
-
-def _template(template) -> Template:
-    if template is None:
-        return Template.grid()
-    return template if isinstance(template, Template) else Template.load(template)
 
 
 def _resume_state(out: Path, names: list[str], template: Template, settings: TrackSettings) -> tuple[int, list, dict]:
@@ -93,7 +88,7 @@ def track_folder(sequence: str | os.PathLike, out: str | os.PathLike, *, templat
         raise InputError(f"settings must be a TrackSettings, got {type(settings).__name__}")
     frames = sequence_folders(sequence)
     names = [f.name for f in frames]
-    tmpl = _template(template)
+    tmpl = load_template(template)
     out = Path(out)
     if overwrite and out.exists():
         for name in ("track.npz", "result.json", "overlay.gif"):
@@ -168,9 +163,7 @@ def overlay_frame(obs, template: Template, verts: torch.Tensor) -> np.ndarray:
     if obs.has_rgb:
         base = (obs.rgb.permute(1, 2, 0).clamp(0, 1).cpu().numpy() * 255).astype(np.uint8)
     else:
-        base = depth_image(obs.depth[0].cpu().numpy())
-        base = (base * 255).astype(np.uint8) if base.dtype != np.uint8 else base
-        base = base[..., :3]
+        base = (depth_image(obs.depth[0]) * 255).astype(np.uint8)
     r = render_template(template, obs.camera, verts)
     mask = r.mask[0, 0].numpy()
     tint = ((r.normals[0].permute(1, 2, 0).numpy() + 1.0) * 127.5).astype(np.uint8)

@@ -281,10 +281,10 @@ def refine(
         settings: :class:`RefineSettings` (its defaults when None).
         matches: texture matches (:class:`sft.geometry.correspondences.Matches`) for the
             ``landmarks`` term; those without depth are left out. None: no landmark term.
-        prior: (V, 3) the shape the ``temporal`` term ties the estimate to (a tracker's
-            prediction for this frame); None: no temporal term.
             A depth-only observation (``obs.has_rgb`` False) runs without the colour terms
             (:data:`~sft.refine.losses.COLOUR_TERMS`: weights 0, never computed) and the landmarks.
+        prior: (V, 3) the shape the ``temporal`` term ties the estimate to (a tracker's
+            prediction for this frame); None: no temporal term.
         progress: show a progress bar.
 
     Raises:
@@ -308,7 +308,6 @@ def refine(
     texture = template.texture_tensor(device=device)
     faces, uvs = template.faces.to(device), template.uvs.to(device)
     edges, rest = template.edges.to(device), template.rest_edge_lengths.to(device)
-    hole_camera = obs.camera.to(device=device)
     verts = init.clone().to(device)[None].requires_grad_()
     if prior is not None:
         prior = torch.as_tensor(prior, dtype=torch.float32)
@@ -342,7 +341,7 @@ def refine(
                             coarse_sigma=s.rgb_sigma, flow=flow, flow_sigma=s.flow_sigma,
                             robust=s.robust if s.robust.kind != "none" else None,
                             robust_factor=s.robust.anneal ** (1.0 - progress_share) if s.robust.kind == "geman-mcclure" else 1.0,
-                            surface_weights=None if problem.holes is None else _off_holes(surface.detach(), hole_camera,
+                            surface_weights=None if problem.holes is None else _off_holes(surface.detach(), problem.levels[1][0],
                                                                                           problem.holes),
                             prior=prior)
         fade = fade_at(it)
