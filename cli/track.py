@@ -25,13 +25,25 @@ _PATH = click.Path(path_type=Path)
               help="JSON file of tracker settings (a track's result.json works as it is).")
 @click.option("--show-settings", is_flag=True, help="Print the tracker's settings as JSON and exit.")
 @click.option("--device", default=None, metavar="DEVICE", help="Run the refinements there (cpu, cuda).")
+@click.option("--depth-scale", default=1000.0, show_default=True, help="A camera's files: depth PNG units per metre.")
+@click.option("--scale", "metres_per_unit", default=1.0, show_default=True, type=float,
+              help="A camera's files: metres per template unit (1: a metric template).")
+@click.option("--fit-scale", is_flag=True, help="A camera's files: estimate the template's scale on the first frame.")
+@click.option("--no-clean", is_flag=True, help="A camera's files: skip depth cleaning.")
+@click.option("--no-align", is_flag=True, help="A camera's files: trust the depth-to-colour registration as given.")
+@click.option("--no-focal-check", is_flag=True, help="A camera's files: trust the focal length as given.")
 def track_command(sequence, template_path, out, skip_bad_frames, overwrite, no_overlay, assignments, settings_file,
-                  show_settings, device) -> None:
-    """Track the cloth over SEQUENCE, a folder of observation folders numbered in time order
-    (frame_0000, frame_0001, ...; each as `sft fit` takes it, all seen by one fixed camera).
+                  show_settings, device, depth_scale, metres_per_unit, fit_scale, no_clean, no_align, no_focal_check) -> None:
+    """Track the cloth over SEQUENCE, seen by one fixed camera: a folder of observation folders
+    numbered in time order (frame_0000, frame_0001, ...; each as `sft fit` takes it), or a
+    camera's RGB-D files: color/ and depth/ folders of numbered images beside intrinsics.json
+    (depth/ alone for a depth-only camera), or numbered folders each holding rgb.png, depth.png
+    and intrinsics.json. A camera's frames are cleaned and segmented as `sft fit` does; the table
+    frame, scale and crop found on the first frame are kept for all.
 
-    Writes OUT/meshes/<frame>.obj, OUT/track.npz (vertices (T, V, 3) and per-frame scores),
-    OUT/result.json and OUT/overlay.gif. The first frame is fitted by hybrid; each later one is
+    Writes OUT/meshes/<frame>.obj (metres, in the table frame, for a camera's files),
+    OUT/track.npz (vertices (T, V, 3) and per-frame scores), OUT/result.json, OUT/overlay.gif and,
+    for a camera's files, OUT/observations/<frame>/. The first frame is fitted by hybrid; each later one is
     refined from the motion model's prediction, scored, and fitted again by hybrid when its score
     is poor (a re-initialisation, logged per frame). track.npz and result.json are rewritten after
     every frame, and running the same command again resumes after the last frame written.
@@ -40,12 +52,14 @@ def track_command(sequence, template_path, out, skip_bad_frames, overwrite, no_o
     Examples:
       sft track frames/ --out track-out
       sft track frames/ --template towel.obj --skip-bad-frames --out track-out
+      sft track recording/ --template towel.obj --out track-out     (recording/color, recording/depth, intrinsics.json)
       sft track frames/ --set refine.iterations=10 --set settle=false --out track-fast
       sft track --show-settings
     """
     from sft.io import read_json
     from sft.pipeline.track import TrackSettings
     from sft.pipeline.track_folder import track_folder
+    from sft.rgbd.sequence import PrepareSettings
     from sft.settings import on_device
 
     data = None if settings_file is None else read_json(settings_file)
@@ -58,7 +72,9 @@ def track_command(sequence, template_path, out, skip_bad_frames, overwrite, no_o
         click.echo(settings.to_json())
         return
     if sequence is None:
-        raise click.UsageError("give SEQUENCE, a folder of numbered observation folders")
-    summary = track_folder(sequence, out, template=template_path, settings=settings, skip_bad_frames=skip_bad_frames,
-                           overwrite=overwrite, overlay=not no_overlay)
+        raise click.UsageError("give SEQUENCE, a folder of numbered observation folders or of a camera's files")
+    prepare = PrepareSettings(depth_scale=depth_scale, metres_per_unit=metres_per_unit, fit_scale=fit_scale,
+                              clean=not no_clean, align=not no_align, calibrate_focal=not no_focal_check)
+    summary = track_folder(sequence, out, template=template_path, settings=settings, prepare=prepare,
+                           skip_bad_frames=skip_bad_frames, overwrite=overwrite, overlay=not no_overlay)
     click.echo(summary)

@@ -17,7 +17,7 @@ from sft.io import read_json
 from sft.observation import Observation, fill_depth_holes
 from sft.template import Template
 
-__all__ = ["SplitData", "load_split", "ClothDataset", "export_sample"]
+__all__ = ["SplitData", "load_split", "ClothDataset", "export_sample", "export_sequence"]
 
 
 @dataclass(frozen=True)
@@ -373,4 +373,65 @@ def export_sample(folder: str | os.PathLike, index: int, out: str | os.PathLike,
         raise InputError(f"{folder}: sample {index} is not made yet")
     split.observation(index).save(out)
     split.template_at(index).save(out / "gt_mesh.obj", verts=split.verts(index))
+    return out
+
+
+def export_sequence(folder: str | os.PathLike, index: int, out: str | os.PathLike, *, sensor=None,
+                    overwrite: bool = False) -> Path:
+    """Write sample ``index``'s sequence (a split made with ``--sequence``) as numbered frame
+    folders ``out/frame_0000/``, ... for ``sft track``.
+
+    Args:
+        sensor: None: each frame an observation folder with ``gt_mesh.obj``. A
+            :class:`~sft.data.sensor.SensorProtocol`: each frame a camera's files as the simulated
+            sensor gives them (``rgb.png``, 16-bit ``depth.png``, ``intrinsics.json``; the truth in
+            ``truth.json`` and ``labels.png``, :func:`sft.rgbd.sensor.save_sensor_view`), seen by
+            one fixed camera at the sensor's resolution (the sample's pose,
+            :func:`~sft.data.sensor.sensor_camera`), with one table and one box for the whole
+            sequence and the sensor's noise drawn anew for every frame.
+
+    Raises:
+        InputError: not a split of sequences, ``index`` out of range or not made yet, ``out``
+            holding frames already (without ``overwrite``).
+    """
+    from sft.data.sensor import SensorProtocol, sensor_camera
+    from sft.rgbd.sensor import SensorModel, render_sensor_view, save_sensor_view
+    from sft.rgbd.sensor_scene import TABLE_FACTOR
+
+    out = Path(out)
+    if not overwrite and out.is_dir() and any(p.name.startswith("frame_") for p in out.iterdir()):
+        raise InputError(f"{out}: already holds frames; pass --overwrite to replace them")
+    if sensor is not None and not isinstance(sensor, SensorProtocol):
+        raise InputError(f"sensor must be a SensorProtocol or None, got {type(sensor).__name__}")
+    split = load_split(folder, allow_incomplete=True)
+    if not split.is_sequence:
+        raise InputError(f"{folder}: not a split of sequences (made without --sequence)")
+    if not -len(split) <= index < len(split):
+        raise InputError(f"{folder}: sample {index} out of range (the split has {len(split)})")
+    if not split[index]["done"]:
+        raise InputError(f"{folder}: sample {index} is not made yet")
+    index = index % len(split)
+    template = split.template_at(index)
+    verts = split.sequence_verts(index)
+    frames = [out / f"frame_{k:04d}" for k in range(split.num_frames)]
+    if sensor is None:
+        for k, frame in enumerate(frames):
+            split.frame_observation(index, k).save(frame)
+            template.save(frame / "gt_mesh.obj", verts=verts[k])
+        return out
+    camera = sensor_camera(split.frame_observation(index, 0).camera, sensor.width, sensor.height)
+    model = SensorModel() if sensor.noise else SensorModel(noise_at_1m=0.0, grazing_cos=0.0, flying_pixels=0.0,
+                                                           missing=0.0, rgb_noise=0.0)
+    lo, hi = verts.reshape(-1, 3).min(0).values.numpy(), verts.reshape(-1, 3).max(0).values.numpy()
+    side = TABLE_FACTOR * float(max(hi[0] - lo[0], hi[1] - lo[1], template.shorter_side))
+    scene = {"table_size": (side, side), "table_centre": tuple(0.5 * (lo[:2] + hi[:2]))}
+    position = None
+    for k, frame in enumerate(frames):
+        view = render_sensor_view(template, verts[k], camera, metres_per_unit=sensor.metres_per_unit, sensor=model,
+                                  distractor=sensor.distractor, distractor_position=position,
+                                  seed=index * 10007 + k, **scene)
+        if sensor.distractor and position is None:  # the box drawn for the first frame stays
+            box = view.distractor_box / sensor.metres_per_unit
+            position = tuple(0.5 * (box[0, :2] + box[1, :2]))
+        save_sensor_view(view, frame, overwrite=True)
     return out

@@ -20,11 +20,51 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from sft.errors import InputError
-from sft.settings import Settings, check_range
+from sft.settings import Settings, check_bool, check_int, check_positive, check_range
 
-__all__ = ["SensorSampling", "SENSOR_FIELDS", "sensor_fields", "sensor_sample", "truth_in_prepared_frame"]
+__all__ = ["SensorProtocol", "SensorSampling", "SENSOR_FIELDS", "sensor_camera", "sensor_fields", "sensor_sample",
+           "truth_in_prepared_frame"]
+
+
+@dataclass(frozen=True)
+class SensorProtocol(Settings):
+    """How the ``sensor`` protocol shows a sample to the methods.
+
+    Attributes:
+        width, height: the camera's image, pixels (at least 64 each).
+        metres_per_unit: the template's scale (0.1: the 4 x 6 cloth is a 0.4 x 0.6 m towel).
+        noise: the default sensor model (:class:`sft.rgbd.sensor.SensorModel`); False: exact depth
+            to the millimetre and exact colour (the clean sensor frame).
+        distractor: a box on the table beside the cloth.
+    """
+
+    width: int = 640
+    height: int = 480
+    metres_per_unit: float = 0.1
+    noise: bool = True
+    distractor: bool = True
+
+    def _check(self) -> None:
+        check_int("sensor.width", self.width, minimum=64)
+        check_int("sensor.height", self.height, minimum=64)
+        check_positive("sensor.metres_per_unit", self.metres_per_unit)
+        check_bool("sensor.noise", self.noise)
+        check_bool("sensor.distractor", self.distractor)
+
+
+def sensor_camera(camera, width: int, height: int):
+    """``camera`` (one view) at ``width`` x ``height``: the same pose, the principal point at the
+    centre and the focal length that keeps its vertical field of view."""
+    from sft.camera import Camera
+
+    k = camera.intrinsics[0].clone().double()
+    fov_y = 2.0 * math.atan(camera.height / (2.0 * float(k[1, 1])))
+    f = height / (2.0 * math.tan(fov_y / 2.0))
+    k = torch.tensor([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]], dtype=torch.float32)
+    return Camera(k, camera.world_to_camera, width=width, height=height)
 
 
 @dataclass(frozen=True)

@@ -175,11 +175,11 @@ def fit_rgbd(
               "metres_per_unit": mpu, "mesh_units": "metres", "world_to_camera_metres": w2c.tolist(),
               "preparation": prepared.info}
     truth_path = Path(depth if rgb is None else rgb).parent / "truth.json"
-    record.update(_sensor_truth_error(truth_path, result.vertices.detach().cpu().double() * mpu, w2c, tmpl))
+    record.update(sensor_truth_error(truth_path, result.vertices.detach().cpu().double() * mpu, w2c, tmpl))
     return write_results(out, obs, tmpl, result, method=method, record=record, mesh_scale=mpu)
 
 
-def _sensor_truth_error(path: Path, verts_m: torch.Tensor, world_to_camera_m: torch.Tensor, tmpl: Template) -> dict:
+def sensor_truth_error(path: Path, verts_m: torch.Tensor, world_to_camera_m: torch.Tensor, tmpl: Template) -> dict:
     """Vertex errors against a simulated sensor's ``truth.json`` (:mod:`sft.rgbd.sensor`), compared
     in the camera frame (the table frame found need not be the one simulated)."""
     from sft.io import read_json

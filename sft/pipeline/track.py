@@ -59,9 +59,10 @@ class TrackSettings(Settings):
             than a refinement follows, or the frame shows something else (in (0, 1]; the
             prediction from the true shapes of simulated sequences overlaps by 0.89 or more).
         still: a frame whose observed mask overlaps the previous frame's by an IoU of at least
-            0.995 and whose depth differs from it by a median of at most ``still`` shorter sides
-            (over the pixels with depth in both; the previous frame that was refined, so that a slow
-            drift adds up) shows the cloth where it was: the last estimate
+            0.995 and whose depth differs from it by at most ``still`` shorter sides (the median
+            over 8 x 8 pixel blocks of the mean change over the pixels with depth in both, so
+            that a sensor's noise averages out; against the previous frame that was refined, so
+            that a slow drift adds up) shows the cloth where it was: the last estimate
             is kept without a refinement (``info['still']``); 0: every frame is refined.
         settle: when the cloth comes to rest (the first still frame after a refined one), refine
             the last estimate once with the single-frame method's refinement (``first.refine``,
@@ -101,6 +102,16 @@ def _load(frame, index: int, template: Template) -> Observation:
     cloth is segmented on the table plane when the depth holds one)."""
     if isinstance(frame, Observation):
         return frame
+    if callable(getattr(frame, "load", None)):  # a lazy frame (a camera's files: sft.rgbd.sequence.RawSequence)
+        try:
+            obs = frame.load()
+        except InputError as exc:
+            raise InputError(f"{_name(frame, index)} failed to load: {exc}") from exc
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{_name(frame, index)} failed to load: {type(exc).__name__}: {exc}") from exc
+        if not isinstance(obs, Observation):
+            raise TypeError(f"frame {index}: load() gave {type(obs).__name__}, not an sft.Observation")
+        return obs
     if isinstance(frame, (str, os.PathLike)):
         try:
             obs = Observation.load(frame)
@@ -117,7 +128,10 @@ def _load(frame, index: int, template: Template) -> Observation:
 
 
 def _name(frame, index: int) -> str:
-    return f"frame {index} ({Path(frame).name})" if isinstance(frame, (str, os.PathLike)) else f"frame {index}"
+    if isinstance(frame, (str, os.PathLike)):
+        return f"frame {index} ({Path(frame).name})"
+    name = getattr(frame, "name", None)
+    return f"frame {index} ({name})" if isinstance(name, str) else f"frame {index}"
 
 
 def _same_camera(a: Observation, b: Observation) -> str | None:
@@ -139,8 +153,10 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
     """Track the cloth over ``frames``, yielding each frame's result as soon as it is ready.
 
     Args:
-        frames: observations in time order (``sft.Observation`` or observation folders, loaded
-            one at a time), all seen by one fixed camera.
+        frames: observations in time order, all seen by one fixed camera: ``sft.Observation``,
+            observation folders, or lazy frames (objects with ``load()`` giving an observation,
+            and a ``name``: the frames of a camera's RGB-D files, :class:`sft.rgbd.sequence.RawSequence`),
+            loaded one at a time.
         template: the cloth's template.
         settings: :class:`TrackSettings` (its defaults when None).
         previous: the estimates (each (V, 3)) of up to two frames just before ``frames``, older
@@ -264,16 +280,26 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
 
 
 def _unchanged(a: Observation, b: Observation, depth_tolerance: float) -> bool:
-    """Whether ``b`` shows what ``a`` showed: masks of IoU >= 0.995 and a median depth change of
-    at most ``depth_tolerance`` over the pixels with depth in both."""
+    """Whether ``b`` shows what ``a`` showed: masks of IoU >= 0.995 and a depth change of at most
+    ``depth_tolerance``: the median, over 8 x 8 pixel blocks at least half covered by pixels with
+    depth in both, of the block's mean change (a sensor's per-pixel noise averages out in a block,
+    a moving cloth's change does not)."""
+    import torch.nn.functional as F
+
     ma, mb = a.mask[0].cpu(), b.mask[0].cpu()
     if mask_iou(ma, mb) < 0.995:
         return False
-    da, db = a.depth[0].cpu(), b.depth[0].cpu()
-    both = ma & mb & (da > 0) & (db > 0)
-    if not both.any():
+    da, db = a.depth[0].cpu().float(), b.depth[0].cpu().float()
+    both = (ma & mb & (da > 0) & (db > 0)).float()
+    sums = F.avg_pool2d(((da - db) * both)[None, None], _STILL_BLOCK, ceil_mode=True)[0, 0]
+    counts = F.avg_pool2d(both[None, None], _STILL_BLOCK, ceil_mode=True)[0, 0]
+    full = counts >= 0.5
+    if not full.any():
         return False
-    return float((da[both] - db[both]).abs().median()) <= depth_tolerance
+    return float((sums[full] / counts[full]).abs().median()) <= depth_tolerance
+
+
+_STILL_BLOCK = 8
 
 
 def _silhouette_iou(obs: Observation, template: Template, verts: torch.Tensor) -> float:

@@ -173,16 +173,19 @@ def shift_rotation(shift_px, camera: Camera, at=None) -> np.ndarray:
 def align_depth_to_colour(rgb: np.ndarray, depth: np.ndarray, camera: Camera, template: Template, *,
                           seed: int = 0, **kwargs) -> tuple[np.ndarray, dict]:
     """Depth re-registered by the rotation of :func:`estimate_depth_shift`'s shift (unchanged when
-    there is no evidence), and what was found (``info["rotation_deg"]``: the correction's angle).
+    there is no evidence), and what was found (``info["rotation_deg"]``: the correction's angle;
+    ``info["rotation"]``: its (3, 3) rotation as nested lists, the identity without evidence).
 
     Pixels that the re-registration leaves without depth are 0 (fill them with
     :func:`sft.rgbd.clean.fill_small_holes`).
     """
     info = estimate_depth_shift(rgb, depth, camera, template, seed=seed, **kwargs)
     info["rotation_deg"] = 0.0
+    info["rotation"] = np.eye(3).tolist()
     if not info["evidence"]:
         return depth, info
     transform = np.eye(4)
     transform[:3, :3] = shift_rotation(info["shift_px"], camera, at=info.get("at_px"))
     info["rotation_deg"] = math.degrees(math.acos(np.clip((np.trace(transform[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+    info["rotation"] = transform[:3, :3].tolist()
     return register_depth(depth, camera, camera, transform), info

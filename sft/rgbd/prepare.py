@@ -30,7 +30,7 @@ from sft.rgbd.io import RGBD
 from sft.rgbd.scene import Scene, analyse_scene, template_area
 from sft.template import Template
 
-__all__ = ["Prepared", "prepare_rgbd", "crop_square"]
+__all__ = ["Prepared", "prepare_rgbd", "crop_square", "crop_window", "cropped_observation"]
 
 
 @dataclass
@@ -93,6 +93,74 @@ def training_fov_deg() -> float:
     return CameraSampling().fov_deg
 
 
+def crop_window(mask: np.ndarray, intrinsics: torch.Tensor, match_fov_deg: float | None = None) -> tuple[int, int, int]:
+    """``(x0, y0, side)`` of the square crop :func:`prepare_rgbd` takes around ``mask`` (H, W) bool
+    in an image of ``intrinsics`` (3, 3): the training cameras' field of view (``match_fov_deg``,
+    default :func:`training_fov_deg`) centred on the principal point when the cloth lies inside it,
+    else shifted to hold it, else the tight square of :func:`crop_square` when the cloth does not
+    fit in that field of view."""
+    x0, y0, side = crop_square(mask)
+    k = intrinsics
+    fov = training_fov_deg() if match_fov_deg is None else float(match_fov_deg)
+    wide = int(round(2.0 * float(k[0, 0]) * math.tan(math.radians(fov) / 2.0)))
+    if wide > side:  # the cloth fits in the training field of view: keep its apparent size
+        # Centred on the principal point, as the training cameras are, when the cloth stays inside.
+        px, py = int(round(float(k[0, 2]) + 0.5 - wide / 2.0)), int(round(float(k[1, 2]) + 0.5 - wide / 2.0))
+        if px <= x0 and py <= y0 and px + wide >= x0 + side and py + wide >= y0 + side:
+            x0, y0 = px, py
+        else:
+            x0, y0 = x0 - (wide - side) // 2, y0 - (wide - side) // 2
+        side = wide
+    return x0, y0, side
+
+
+def cropped_observation(rgb: np.ndarray | None, depth: np.ndarray, mask: np.ndarray, intrinsics: torch.Tensor,
+                        world_to_camera: np.ndarray, metres_per_unit: float, window: tuple[int, int, int] | None,
+                        size: int | None) -> tuple[Observation, dict | None]:
+    """The observation of a cleaned, segmented frame, in template units, cropped to ``window``
+    (``(x0, y0, side)``, resized to ``size`` x ``size``; None: the full image), and the crop's
+    record (None without one).
+
+    Args:
+        rgb: (H, W, 3) uint8 or None (depth only). depth: (H, W) metres, 0 = invalid.
+        mask: (H, W) bool, the cloth. intrinsics: (3, 3) of the full image.
+        world_to_camera: (4, 4) metres, the table frame.
+
+    Raises:
+        InputError: no cloth pixel left in the crop.
+    """
+    colour = rgb is not None
+    mpu = float(metres_per_unit)
+    rgb = np.where(mask[..., None], rgb, 0).astype(np.uint8) if colour else np.zeros((*mask.shape, 3), np.uint8)
+    d = np.where(mask, depth, 0.0).astype(np.float32) / mpu
+    k = intrinsics.double().clone()
+    crop = None
+    if window is not None:
+        x0, y0, side = window
+        f = size / side
+        rgb = _crop(rgb, x0, y0, side, size, cv2.INTER_AREA)
+        d, mask = _crop_depth_and_mask(d, mask, x0, y0, side, size)
+        rgb = np.where(mask[..., None], rgb, 0).astype(np.uint8)  # area averaging bled colour over the edge
+        # cv2.resize maps pixel centres: x' = (x - x0 + 0.5) f - 0.5.
+        k[0, 0], k[1, 1] = k[0, 0] * f, k[1, 1] * f
+        k[0, 2], k[1, 2] = (k[0, 2] - x0 + 0.5) * f - 0.5, (k[1, 2] - y0 + 0.5) * f - 0.5
+        width = height = size
+        crop = {"x0": x0, "y0": y0, "side": side, "size": size}
+    else:
+        height, width = d.shape
+    w2c = torch.from_numpy(np.array(world_to_camera, dtype=np.float64))
+    w2c[:3, 3] /= mpu
+    camera = Camera(k.float(), w2c.float(), width=width, height=height)
+    depth_t = torch.from_numpy(np.ascontiguousarray(d))[None]
+    rgb_t = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / 255.0
+    mask_t = torch.from_numpy(mask)[None]
+    if not mask_t.any():
+        raise InputError("the cloth mask is empty after cropping")
+    normals = normals_from_depth(depth_t[None], camera)[0]
+    obs = Observation(rgb=rgb_t, depth=depth_t, normals=normals, mask=mask_t, camera=camera, has_rgb=colour)
+    return obs, crop
+
+
 def prepare_rgbd(
     frame: RGBD,
     template: Template,
@@ -145,46 +213,14 @@ def prepare_rgbd(
     if fit_scale:
         metres_per_unit = math.sqrt(scene.visible_area / template_area(template))
     mpu = float(metres_per_unit)
-    mask = scene.mask
-    rgb = np.where(mask[..., None], frame.rgb, 0).astype(np.uint8) if colour else np.zeros((*mask.shape, 3), np.uint8)
-    d = np.where(mask, depth, 0.0).astype(np.float32) / mpu
     k = frame.camera.intrinsics[0].double().clone()
     info = {"metres_per_unit": mpu, "scale_fitted": bool(fit_scale), "cleaned": bool(clean), "registration": registration,
             "scene": scene.info, "colour": colour}
-    if working_size is not None:
-        size = int(working_size)
-        x0, y0, side = crop_square(mask)
-        fov = training_fov_deg() if match_fov_deg is None else float(match_fov_deg)
-        wide = int(round(2.0 * float(k[0, 0]) * math.tan(math.radians(fov) / 2.0)))
-        if wide > side:  # the cloth fits in the training field of view: keep its apparent size
-            # Centred on the principal point, as the training cameras are, when the cloth stays inside.
-            px, py = int(round(float(k[0, 2]) + 0.5 - wide / 2.0)), int(round(float(k[1, 2]) + 0.5 - wide / 2.0))
-            if px <= x0 and py <= y0 and px + wide >= x0 + side and py + wide >= y0 + side:
-                x0, y0 = px, py
-            else:
-                x0, y0 = x0 - (wide - side) // 2, y0 - (wide - side) // 2
-            side = wide
-        f = size / side
-        rgb = _crop(rgb, x0, y0, side, size, cv2.INTER_AREA)
-        d, mask = _crop_depth_and_mask(d, mask, x0, y0, side, size)
-        rgb = np.where(mask[..., None], rgb, 0).astype(np.uint8)  # area averaging bled colour over the edge
-        # cv2.resize maps pixel centres: x' = (x - x0 + 0.5) f - 0.5.
-        k[0, 0], k[1, 1] = k[0, 0] * f, k[1, 1] * f
-        k[0, 2], k[1, 2] = (k[0, 2] - x0 + 0.5) * f - 0.5, (k[1, 2] - y0 + 0.5) * f - 0.5
-        width = height = size
-        info["crop"] = {"x0": x0, "y0": y0, "side": side, "size": size}
-    else:
-        height, width = d.shape
-    w2c = torch.from_numpy(scene.world_to_camera.copy())
-    w2c[:3, 3] /= mpu
-    camera = Camera(k.float(), w2c.float(), width=width, height=height)
-    depth_t = torch.from_numpy(np.ascontiguousarray(d))[None]
-    rgb_t = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / 255.0
-    mask_t = torch.from_numpy(mask)[None]
-    if not mask_t.any():
-        raise InputError("the cloth mask is empty after cropping")
-    normals = normals_from_depth(depth_t[None], camera)[0]
-    obs = Observation(rgb=rgb_t, depth=depth_t, normals=normals, mask=mask_t, camera=camera, has_rgb=colour)
+    window = None if working_size is None else crop_window(scene.mask, k, match_fov_deg)
+    obs, crop = cropped_observation(frame.rgb, depth, scene.mask, k, scene.world_to_camera, mpu, window,
+                                    None if working_size is None else int(working_size))
+    if crop is not None:
+        info["crop"] = crop
     # The focal length is checked against the texture's metric distances; that needs the scale
     # and the colour image (the texture matches).
     if calibrate_focal and not fit_scale and not colour:

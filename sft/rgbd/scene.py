@@ -224,6 +224,7 @@ def analyse_scene(
     texture_threshold: float = 0.6,
     seed: int = 0,
     plane: np.ndarray | None = None,
+    grabcut_within: np.ndarray | None = None,
 ) -> Scene:
     """Table plane, cloth mask and world frame of one registered RGB-D frame (steps 1-5 of the module notes).
 
@@ -241,6 +242,10 @@ def analyse_scene(
         plane: (4,) the table plane in the camera frame when it is known (``n . p + d = 0``, unit
             ``n`` towards the camera: a posed frame's z = 0, :mod:`sft.rgbd.posed`); None: found by
             RANSAC.
+        grabcut_within: (H, W) bool, where the cloth can be (a sequence's previous mask, grown
+            by its motion): GrabCut runs only on the bounding box of it and of the pixels standing
+            above the table, and no pixel outside is cloth (faster where the cloth covers a small
+            part of the image); None: the whole image.
 
     Raises:
         InputError: no valid depth, no table plane, no cloth found, several cloths in view; for a
@@ -267,7 +272,7 @@ def analyse_scene(
     else:
         seeds = _cloth_seeds(clusters, texture_threshold, valid.shape)
         mask = _grow_seeds(rgb, valid, near_table, valid & (heights < -3 * plane_distance * z_med), seeds, clusters, tex_hist,
-                           seed=seed)
+                           seed=seed, within=grabcut_within)
     info["clusters"] = [{k: v for k, v in c.items() if k != "mask"} for c in clusters]
     mask, info["pieces"] = _one_cloth(mask, valid)
     mask, info["holes_filled"] = _fill_depthless_holes(mask, valid)
@@ -376,7 +381,7 @@ def _depth_only_mask(clusters: list[dict], threshold_m: float) -> tuple[np.ndarr
 
 
 def _grow_seeds(rgb: np.ndarray, valid: np.ndarray, near_table: np.ndarray, below: np.ndarray, seeds: np.ndarray,
-                clusters: list[dict], tex_hist: np.ndarray, *, seed: int = 0) -> np.ndarray:
+                clusters: list[dict], tex_hist: np.ndarray, *, seed: int = 0, within: np.ndarray | None = None) -> np.ndarray:
     """Step 3: the (H, W) bool cloth mask.
 
     The pixels ``near_table`` whose colours are at least twice as likely on the cloth as on the
@@ -387,7 +392,9 @@ def _grow_seeds(rgb: np.ndarray, valid: np.ndarray, near_table: np.ndarray, belo
     ``enclosed`` in place): a small ridge of the cloth has too few pixels for its histogram to
     match the texture, and GrabCut's colour models decide it. The mask is GrabCut's cloth together
     with the probable pixels (GrabCut's smoothness cuts corners and strips of a many-coloured
-    cloth lying flat, where its colour models are weakest), opened by a 3 x 3 ellipse.
+    cloth lying flat, where its colour models are weakest), opened by a 3 x 3 ellipse. With
+    ``within``, GrabCut sees only the bounding box of ``within`` and the seeds, and everything
+    outside it is background.
 
     Raises:
         InputError: no cloth pixel to start from, or no background pixel.
@@ -395,6 +402,14 @@ def _grow_seeds(rgb: np.ndarray, valid: np.ndarray, near_table: np.ndarray, belo
     h, w = valid.shape
     gc = np.full((h, w), cv2.GC_PR_BGD, np.uint8)
     likely = near_table & (cloth_table_likelihood(rgb, tex_hist, near_table, seeds) > np.log(2.0))
+    y0, y1, x0, x1 = 0, h, 0, w
+    if within is not None:
+        ys, xs = np.nonzero(within | seeds)
+        if len(ys):
+            y0, y1, x0, x1 = int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1
+        inside = np.zeros((h, w), bool)
+        inside[y0:y1, x0:x1] = True
+        likely &= inside
     gc[likely] = cv2.GC_PR_FGD
     gc[seeds] = cv2.GC_FGD
     for c in clusters:
@@ -412,7 +427,12 @@ def _grow_seeds(rgb: np.ndarray, valid: np.ndarray, near_table: np.ndarray, belo
     probable = (gc == cv2.GC_PR_FGD) | (gc == cv2.GC_FGD)
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     cv2.setRNGSeed(seed)
-    cv2.grabCut(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), gc, None, bgd, fgd, 4, cv2.GC_INIT_WITH_MASK)
+    box = gc[y0:y1, x0:x1].copy()
+    if ((box == cv2.GC_BGD) | (box == cv2.GC_PR_BGD)).any():
+        cv2.grabCut(cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2BGR), box, None, bgd, fgd, 4,
+                    cv2.GC_INIT_WITH_MASK)
+    gc[:] = cv2.GC_BGD
+    gc[y0:y1, x0:x1] = box
     mask = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD) | probable
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
     return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, kernel).astype(bool)

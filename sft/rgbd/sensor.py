@@ -104,6 +104,7 @@ def render_sensor_view(
     metres_per_unit: float = 0.1,
     table: bool = True,
     table_size: tuple[float, float] | None = None,
+    table_centre: tuple[float, float] | None = None,
     distractor: bool = True,
     distractor_size: tuple[float, float, float] | None = None,
     distractor_position: tuple[float, float] | None = None,
@@ -119,6 +120,9 @@ def render_sensor_view(
         metres_per_unit: metres per template unit, > 0 (0.1: the 4 x 6 template is a 0.4 x 0.6 m towel).
         table: put the table in the scene.
         table_size: (x, y) extent of the table in units; default 4 x the cloth's larger extent, square.
+        table_centre: (x, y) centre of the table in units; default the centre of the cloth's extent
+            (give it, with ``table_size`` and ``distractor_position``, to keep the scene still over
+            the frames of a sequence).
         distractor: put the box in the scene.
         distractor_size: (x, y, z) extent of the box in units; default (0.8, 0.8, 1.0).
         distractor_position: (x, y) centre of the box's footprint in units; default drawn from ``seed``
@@ -132,7 +136,7 @@ def render_sensor_view(
     verts_np = _check_inputs(template, verts, camera, sensor, seed)
     mpu = _positive(metres_per_unit, "metres_per_unit")
     lo, hi = verts_np.min(0), verts_np.max(0)
-    centre = 0.5 * (lo[:2] + hi[:2])
+    centre = 0.5 * (lo[:2] + hi[:2]) if table_centre is None else _finite(table_centre, 2, "table_centre")
     if table_size is None:
         side = TABLE_FACTOR * float(max(hi[0] - lo[0], hi[1] - lo[1], template.shorter_side))
         table_size = (side, side)

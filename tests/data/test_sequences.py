@@ -82,6 +82,61 @@ def test_deterministic_and_resumable(sequences, tmp_path, tiny_template):
         generate_split(again, split="test", template=tiny_template, sequence=(8, 10.0), **TINY)
 
 
+def test_export_sequence(sequences, tmp_path, tiny_template):
+    from sft.rgbd.sequence import raw_sequence_files
+    from sft.pipeline.track import sequence_folders
+
+    out = tmp_path / "exact"
+    res = CliRunner().invoke(cli, ["export-sample", str(sequences / "test"), "1", str(out), "--sequence"])
+    assert res.exit_code == 0, res.output
+    split = load_split(sequences / "test")
+    folders = sequence_folders(out)
+    assert [f.name for f in folders] == [f"frame_{k:04d}" for k in range(6)]
+    from sft import Observation, Template
+
+    obs = Observation.load(folders[3])
+    assert torch.equal(obs.mask, split.frame_observation(1, 3).mask)
+    assert torch.allclose(Template.load(folders[3] / "gt_mesh.obj").verts, split.frame_verts(1, 3), atol=1e-5)
+    res = CliRunner().invoke(cli, ["export-sample", str(sequences / "test"), "1", str(out), "--sequence"])
+    assert res.exit_code == 2 and "already holds frames" in res.output
+    # through the sensor: a camera's files, one camera, table and box for all frames, noise per frame
+    cam = tmp_path / "cam"
+    args = ["export-sample", str(sequences / "test"), "1", str(cam), "--sequence", "--sensor", "--width", "96",
+            "--height", "72"]
+    with pytest.warns(UserWarning, match="distractor"):  # a small image: the box barely fits in view
+        res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 0, res.output
+    files = raw_sequence_files(cam)
+    assert len(files) == 6 and all(f.rgb is not None for f in files)
+    truth = [json.loads((cam / f.name / "truth.json").read_text()) for f in files]
+    assert all(t["world_to_camera"] == truth[0]["world_to_camera"] for t in truth)
+    assert np.allclose(np.asarray(truth[5]["cloth_verts"]), split.frame_verts(1, 5).double().numpy() * 0.1)
+    import cv2
+
+    labels = [cv2.imread(str(cam / f.name / "labels.png"), cv2.IMREAD_UNCHANGED) for f in files]
+    assert (labels[0] == 2).any() and (labels[0] == 3).any()  # the table and the box
+    box = [lab == 3 for lab in labels]
+    assert all(np.array_equal(b, box[0]) or (b ^ box[0]).mean() < 0.02 for b in box)  # the box stays
+    depth = [cv2.imread(str(cam / f.name / "depth.png"), cv2.IMREAD_UNCHANGED) for f in files]
+    assert not np.array_equal(depth[4], depth[5])  # the sensor's noise is drawn anew for every frame
+    again = tmp_path / "again"
+    with pytest.warns(UserWarning, match="distractor"):
+        assert CliRunner().invoke(cli, args[:3] + [str(again)] + args[4:]).exit_code == 0
+    for f in files:
+        for name in ("rgb.png", "depth.png"):
+            assert (cam / f.name / name).read_bytes() == (again / f.name / name).read_bytes()
+    res = CliRunner().invoke(cli, ["export-sample", str(sequences / "test"), "1", str(tmp_path / "x"), "--sensor"])
+    assert res.exit_code == 2 and "--sensor goes with --sequence" in res.output
+
+
+def test_export_sequence_of_a_single_frame_split(tmp_path, tiny_template):
+    from sft.data import export_sequence
+
+    generate_split(tmp_path, split="test", template=tiny_template, **{**TINY, "count": 1})
+    with pytest.raises(InputError, match="not a split of sequences"):
+        export_sequence(tmp_path / "test", 0, tmp_path / "out")
+
+
 @pytest.mark.parametrize("sequence, match", [((1, 10.0), "2 to 1000 frames"), ((5, 0.0), "frame rate")])
 def test_bad_sequence_settings(tmp_path, tiny_template, sequence, match):
     with pytest.raises(InputError, match=match):

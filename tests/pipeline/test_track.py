@@ -225,3 +225,19 @@ def test_cli_track_settings():
     assert res.exit_code == 2 and "give SEQUENCE" in res.output
     res = CliRunner().invoke(cli, ["track", "--show-settings", "--set", "motion=teleport"])
     assert res.exit_code == 2 and "motion must be one of" in res.output
+
+
+def test_still_check_sees_through_sensor_noise(sheet):
+    from sft.pipeline.track import _unchanged
+
+    t, _, observe = sheet
+    a = observe(rigid(t, 1))
+    g = torch.Generator().manual_seed(0)
+    noisy = a.depth + 0.01 * torch.randn(a.depth.shape, generator=g) * a.mask  # per-pixel noise 5x the tolerance
+    b = sft.Observation(rgb=a.rgb, depth=noisy, normals=a.normals, mask=a.mask, camera=a.camera)
+    assert float((noisy - a.depth)[a.mask].abs().median()) > 0.002  # the per-pixel change alone would say "moved"
+    assert _unchanged(a, b, 0.002)
+    lifted = sft.Observation(rgb=a.rgb, depth=noisy - 0.006 * a.mask, normals=a.normals, mask=a.mask, camera=a.camera)
+    assert not _unchanged(a, lifted, 0.002)  # a coherent change of 3x the tolerance is motion
+    moved = observe(rigid(t, 2))
+    assert not _unchanged(a, moved, 0.002)
