@@ -388,7 +388,8 @@ def export_sequence(folder: str | os.PathLike, index: int, out: str | os.PathLik
             ``truth.json`` and ``labels.png``, :func:`sft.rgbd.sensor.save_sensor_view`), seen by
             one fixed camera at the sensor's resolution (the sample's pose,
             :func:`~sft.data.sensor.sensor_camera`), with one table and one box for the whole
-            sequence and the sensor's noise drawn anew for every frame.
+            sequence (the box clear of everywhere the cloth goes) and the sensor's noise drawn
+            anew for every frame.
 
     Raises:
         InputError: not a split of sequences, ``index`` out of range or not made yet, ``out``
@@ -396,7 +397,7 @@ def export_sequence(folder: str | os.PathLike, index: int, out: str | os.PathLik
     """
     from sft.data.sensor import SensorProtocol, sensor_camera
     from sft.rgbd.sensor import SensorModel, render_sensor_view, save_sensor_view
-    from sft.rgbd.sensor_scene import TABLE_FACTOR
+    from sft.rgbd.sensor_scene import DISTRACTOR_SIZE, TABLE_DEPTH, TABLE_FACTOR, place_distractor
 
     out = Path(out)
     if not overwrite and out.is_dir() and any(p.name.startswith("frame_") for p in out.iterdir()):
@@ -424,14 +425,17 @@ def export_sequence(folder: str | os.PathLike, index: int, out: str | os.PathLik
                                                            missing=0.0, rgb_noise=0.0)
     lo, hi = verts.reshape(-1, 3).min(0).values.numpy(), verts.reshape(-1, 3).max(0).values.numpy()
     side = TABLE_FACTOR * float(max(hi[0] - lo[0], hi[1] - lo[1], template.shorter_side))
-    scene = {"table_size": (side, side), "table_centre": tuple(0.5 * (lo[:2] + hi[:2]))}
+    centre = 0.5 * (lo[:2] + hi[:2])
+    scene = {"table_size": (side, side), "table_centre": tuple(centre)}
     position = None
+    if sensor.distractor:  # clear of where the cloth goes over the whole sequence
+        position = tuple(place_distractor(np.random.default_rng(index), lo, hi, centre, np.array([side, side]),
+                                          np.asarray(DISTRACTOR_SIZE, np.float64), -TABLE_DEPTH,
+                                          camera.intrinsics[0].double().numpy(), camera.world_to_camera[0].double().numpy(),
+                                          camera.width, camera.height))
     for k, frame in enumerate(frames):
         view = render_sensor_view(template, verts[k], camera, metres_per_unit=sensor.metres_per_unit, sensor=model,
                                   distractor=sensor.distractor, distractor_position=position,
                                   seed=index * 10007 + k, **scene)
-        if sensor.distractor and position is None:  # the box drawn for the first frame stays
-            box = view.distractor_box / sensor.metres_per_unit
-            position = tuple(0.5 * (box[0, :2] + box[1, :2]))
         save_sensor_view(view, frame, overwrite=True)
     return out

@@ -134,6 +134,8 @@ def track_folder(sequence: str | os.PathLike, out: str | os.PathLike, *, templat
         camera = SequenceCamera.from_dict(old["sequence_camera"]) if old.get("sequence_camera") else None
         source = RawSequence(raw, tmpl, prepare, camera=camera)
         frames = list(source)
+        if camera is not None:
+            _camera_record(record, camera)
     results = track(frames[done:], tmpl, settings, previous=previous, skip_bad_frames=skip_bad_frames,
                     progress=progress) if done < len(frames) else ()
     for result in results:
@@ -148,9 +150,7 @@ def track_folder(sequence: str | os.PathLike, out: str | os.PathLike, *, templat
         scale = 1.0
         if source is not None and source.camera is not None:
             scale = source.camera.metres_per_unit
-            record["sequence_camera"] = source.camera.to_dict()
-            record["metres_per_unit"], record["mesh_units"] = scale, "metres"
-            record["world_to_camera_metres"] = [list(r) for r in source.camera.world_to_camera]
+            _camera_record(record, source.camera)
             if result.success:
                 _raw_frame_outputs(out, raw[k], source, verts, entry)
         if result.success:
@@ -172,6 +172,12 @@ def track_folder(sequence: str | os.PathLike, out: str | os.PathLike, *, templat
     s = record["summary"]
     return (f"tracked {s['frames']} frames: {s['reinitialised']} re-initialised after the first, {s['skipped']} "
             f"skipped, median {s['ms_per_tracked_frame_median']:.0f} ms per tracked frame; wrote {out}")
+
+
+def _camera_record(record: dict, camera: SequenceCamera) -> None:
+    record["sequence_camera"] = camera.to_dict()
+    record["metres_per_unit"], record["mesh_units"] = camera.metres_per_unit, "metres"
+    record["world_to_camera_metres"] = [list(r) for r in camera.world_to_camera]
 
 
 def _raw_frame_outputs(out: Path, files, source: RawSequence, verts: torch.Tensor, entry: dict) -> None:

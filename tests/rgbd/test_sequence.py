@@ -217,6 +217,9 @@ def test_track_a_cameras_files(template, recording, tmp_path):
         assert np.array_equal(again["seconds"][:4], data["seconds"]) and len(again["seconds"]) == 5
         record = json.loads((out / "result.json").read_text())
         assert record["frames"][4]["truth"]["mean_vertex_error_m"] < 0.05 * 4 * MPU
+        # nothing new: the record keeps the sequence's camera
+        assert CliRunner().invoke(cli, args).exit_code == 0
+        assert json.loads((out / "result.json").read_text())["sequence_camera"] == record["sequence_camera"]
         # another preparation: refused
         res = CliRunner().invoke(cli, args + ["--no-clean"])
         assert res.exit_code == 2 and "holds a track of other frames" in res.output
