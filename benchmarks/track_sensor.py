@@ -16,13 +16,6 @@ from ``OUT/sequences.jsonl``; writes ``--json``.
 
     OMP_NUM_THREADS=1 python benchmarks/track_sensor.py --sequences 10 --out /tmp/track-sensor \\
         --json benchmarks/results/track_sensor_paper.json
-
-``--grabcut-timing`` instead times the later frames' preparation of the first ``--sequences``
-sequences with GrabCut at full and at half resolution (interleaved, in one run) and the masks'
-IoU with the sensor's true labels:
-
-    OMP_NUM_THREADS=1 python benchmarks/track_sensor.py --grabcut-timing --sequences 3 \\
-        --json benchmarks/results/track_sensor_grabcut.json
 """
 
 from __future__ import annotations
@@ -108,45 +101,6 @@ def summarise(records: list[dict]) -> dict:
             "exact_still_share": float(np.mean([r["exact"]["still_share"] for r in records]))}
 
 
-def grabcut_timing(split_dir: Path, sequences: int, work: Path) -> dict:
-    import cv2
-
-    import sft.rgbd.scene as scene
-    from sft.data import export_sequence, load_split
-    from sft.data.sensor import SensorProtocol
-    from sft.rgbd.sensor import LABELS
-    from sft.rgbd.sequence import PrepareSettings, RawSequence, raw_sequence_files
-
-    default = scene.HALF_RESOLUTION_PIXELS
-    out = {"full": {"seconds": [], "iou": []}, "half": {"seconds": [], "iou": []}}
-    try:
-        for index in range(sequences):
-            folder = work / f"grabcut{index}"
-            shutil.rmtree(folder, ignore_errors=True)
-            export_sequence(split_dir, index, folder, sensor=SensorProtocol(metres_per_unit=MPU))
-            files = raw_sequence_files(folder)
-            runs = {}
-            for name, limit in (("full", 10**12), ("half", default)):
-                scene.HALF_RESOLUTION_PIXELS = limit
-                runs[name] = RawSequence(files, load_split(split_dir).template_at(index), PrepareSettings(metres_per_unit=MPU))
-                runs[name].prepare(files[0])
-            for f in files[1:]:
-                truth = cv2.imread(str(folder / f.name / "labels.png"), cv2.IMREAD_UNCHANGED) == LABELS["cloth"]
-                for name, limit in (("full", 10**12), ("half", default)):
-                    scene.HALF_RESOLUTION_PIXELS = limit
-                    t0 = time.perf_counter()
-                    mask = runs[name].prepare(f).scene.mask
-                    out[name]["seconds"].append(time.perf_counter() - t0)
-                    out[name]["iou"].append(float((mask & truth).sum() / (mask | truth).sum()))
-            shutil.rmtree(folder, ignore_errors=True)
-    finally:
-        scene.HALF_RESOLUTION_PIXELS = default
-    summary = {name: {"median_ms": 1000 * float(np.median(v["seconds"])), "mean_iou": float(np.mean(v["iou"])),
-                      "min_iou": float(np.min(v["iou"])), "frames": len(v["seconds"])} for name, v in out.items()}
-    summary["speedup"] = summary["full"]["median_ms"] / summary["half"]["median_ms"]
-    return summary
-
-
 def main() -> None:
     import torch
 
@@ -159,19 +113,10 @@ def main() -> None:
     ap.add_argument("--sequences", type=int, default=10)
     ap.add_argument("--out", type=Path, default=Path("/tmp/track-sensor"))
     ap.add_argument("--json", type=Path, default=None)
-    ap.add_argument("--grabcut-timing", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     split_dir = protocol_data(get_protocol(args.protocol), limit=args.sequences)
     args.out.mkdir(parents=True, exist_ok=True)
-    if args.grabcut_timing:
-        summary = grabcut_timing(split_dir, args.sequences, args.out)
-        print(json.dumps(summary, indent=1))
-        if args.json is not None:
-            atomic_write_json(args.json, {"benchmark": "track_sensor_grabcut", "protocol": args.protocol,
-                                          "sequences": args.sequences, "threads": torch.get_num_threads(),
-                                          "machine": platform.machine(), "summary": summary})
-        return
     log = args.out / "sequences.jsonl"
     records = [json.loads(line) for line in log.read_text().splitlines()] if log.is_file() else []
     done = {r["index"] for r in records}
@@ -184,7 +129,12 @@ def main() -> None:
             f.write(json.dumps(rec) + "\n")
     records.sort(key=lambda r: r["index"])
     summary = summarise(records)
-    result = {"benchmark": "track_sensor", "protocol": args.protocol, "sensor": {"width": 640, "height": 480,
+    import subprocess
+    import sys
+
+    git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    result = {"benchmark": "track_sensor", "git": git, "command": " ".join(sys.argv), "protocol": args.protocol,
+              "sensor": {"width": 640, "height": 480,
               "metres_per_unit": MPU, "noise": True, "distractor": True},
               "threads": torch.get_num_threads(), "machine": platform.machine(), "versions": library_versions(),
               "summary": summary, "sequences": records}

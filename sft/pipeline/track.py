@@ -345,26 +345,12 @@ def sequence_folders(folder: str | os.PathLike) -> list[Path]:
         InputError: ``folder`` missing or without numbered subfolders, two folders with one
             number, or a gap in the numbering (naming the missing frame).
     """
-    import re
+    from sft.rgbd.sequence import consecutive_frames, numbered_paths
 
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"{folder}: not a folder; expected a folder of numbered observation folders (frame_0000, ...)")
-    numbered: dict[int, Path] = {}
-    for sub in sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")):
-        m = re.search(r"(\d+)$", sub.name)
-        if m is None:
-            continue
-        n = int(m.group(1))
-        if n in numbered:
-            raise InputError(f"{folder}: frames {numbered[n].name} and {sub.name} have the same number {n}")
-        numbered[n] = sub
+    numbered = numbered_paths(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith("."))
     if not numbered:
         raise InputError(f"{folder}: no frames: expected subfolders named with a frame number (frame_0000, frame_0001, ...)")
-    order = sorted(numbered)
-    for a, b in zip(order, order[1:]):
-        if b != a + 1:
-            missing = a + 1
-            raise InputError(f"{folder}: a gap in the frame numbering: frame {missing} is missing between "
-                             f"{numbered[a].name} and {numbered[b].name}")
-    return [numbered[n] for n in order]
+    return [numbered[n] for n in consecutive_frames(numbered, folder)]

@@ -380,10 +380,6 @@ def _depth_only_mask(clusters: list[dict], threshold_m: float) -> tuple[np.ndarr
     return mask, note
 
 
-# GrabCut within a sequence's region runs at half resolution on boxes larger than this.
-HALF_RESOLUTION_PIXELS = 40_000
-
-
 def _grow_seeds(rgb: np.ndarray, valid: np.ndarray, near_table: np.ndarray, below: np.ndarray, seeds: np.ndarray,
                 clusters: list[dict], tex_hist: np.ndarray, *, seed: int = 0, within: np.ndarray | None = None) -> np.ndarray:
     """Step 3: the (H, W) bool cloth mask.
@@ -432,21 +428,9 @@ def _grow_seeds(rgb: np.ndarray, valid: np.ndarray, near_table: np.ndarray, belo
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     cv2.setRNGSeed(seed)
     box = gc[y0:y1, x0:x1].copy()
-    image = cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2BGR)
-    # With ``within`` (a sequence's later frames) GrabCut runs at half resolution on a large box:
-    # the mask's edge moves by about a pixel, far below the working image's pixel.
-    half = within is not None and box.size > HALF_RESOLUTION_PIXELS
-    if half:
-        size = (max(1, (x1 - x0) // 2), max(1, (y1 - y0) // 2))
-        small = cv2.resize(box, size, interpolation=cv2.INTER_NEAREST)
-        keep = (box == cv2.GC_FGD) | (box == cv2.GC_BGD)  # the sure labels stay as they were
-        box_in, image = small, cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-    else:
-        box_in = box
-    if ((box_in == cv2.GC_BGD) | (box_in == cv2.GC_PR_BGD)).any():
-        cv2.grabCut(image, box_in, None, bgd, fgd, 4, cv2.GC_INIT_WITH_MASK)
-    if half:
-        box = np.where(keep, box, cv2.resize(box_in, (x1 - x0, y1 - y0), interpolation=cv2.INTER_NEAREST))
+    if ((box == cv2.GC_BGD) | (box == cv2.GC_PR_BGD)).any():
+        cv2.grabCut(cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2BGR), box, None, bgd, fgd, 4,
+                    cv2.GC_INIT_WITH_MASK)
     gc[:] = cv2.GC_BGD
     gc[y0:y1, x0:x1] = box
     mask = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD) | probable

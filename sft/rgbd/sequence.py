@@ -43,8 +43,8 @@ from sft.rgbd.scene import analyse_scene
 from sft.settings import Settings, check_bool, check_int, check_positive
 from sft.template import Template
 
-__all__ = ["PrepareSettings", "RawFrameFiles", "RawSequence", "SequenceCamera", "prepare_like", "raw_sequence_files",
-           "sequence_camera"]
+__all__ = ["PrepareSettings", "RawFrameFiles", "RawSequence", "SequenceCamera", "consecutive_frames", "numbered_paths",
+           "prepare_like", "raw_sequence_files", "sequence_camera"]
 
 # A later frame's cloth is looked for within this share of the image's size of the frame before's.
 GRABCUT_MARGIN = 0.05
@@ -259,12 +259,12 @@ def raw_sequence_files(folder: str | os.PathLike) -> list[RawFrameFiles] | None:
             what = (f"colour image {colours[only_c[0]].name} has no depth image" if only_c else
                     f"depth image {depths[only_d[0]].name} has no colour image")
             raise InputError(f"{folder}: frame {(only_c or only_d)[0]}: {what}")
-        order = _consecutive(depths, folder / "depth")
+        order = consecutive_frames(depths, folder / "depth")
         return [RawFrameFiles(depths[n].stem, None if colours is None else colours[n], depths[n], intrinsics) for n in order]
-    subs = _numbered(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith("."))
+    subs = numbered_paths(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith("."))
     if not subs:
         return None
-    order = _consecutive(subs, folder)
+    order = consecutive_frames(subs, folder)
     frames = [(subs[n], _camera_files(subs[n])) for n in order]
     if all(f is None for _, f in frames):
         return None
@@ -296,7 +296,13 @@ def _camera_files(folder: Path) -> tuple[Path | None, Path, Path] | None:
     return (folder / "rgb.png" if (folder / "rgb.png").is_file() else None), depth, intrinsics
 
 
-def _numbered(paths) -> dict[int, Path]:
+def numbered_paths(paths) -> dict[int, Path]:
+    """``{frame number: path}`` of the ``paths`` whose names (files: without the suffix) end in a
+    number; the others are left out.
+
+    Raises:
+        InputError: two paths of one number.
+    """
     out: dict[int, Path] = {}
     for p in sorted(paths):
         m = re.search(r"(\d+)$", p.stem if p.is_file() else p.name)
@@ -304,19 +310,24 @@ def _numbered(paths) -> dict[int, Path]:
             continue
         n = int(m.group(1))
         if n in out:
-            raise InputError(f"{p.parent}: {out[n].name} and {p.name} have the same frame number {n}")
+            raise InputError(f"{p.parent}: frames {out[n].name} and {p.name} have the same number {n}")
         out[n] = p
     return out
 
 
 def _numbered_files(folder: Path, suffixes: tuple[str, ...]) -> dict[int, Path]:
-    files = _numbered(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
+    files = numbered_paths(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
     if not files:
         raise InputError(f"{folder}: no numbered images ({', '.join(suffixes)})")
     return files
 
 
-def _consecutive(numbered: dict[int, Path], folder: Path) -> list[int]:
+def consecutive_frames(numbered: dict[int, Path], folder: Path) -> list[int]:
+    """The frame numbers of ``numbered`` in order.
+
+    Raises:
+        InputError: a gap in the numbering (naming the first missing frame and its neighbours).
+    """
     order = sorted(numbered)
     for a, b in zip(order, order[1:]):
         if b != a + 1:
