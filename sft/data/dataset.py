@@ -359,6 +359,20 @@ class ClothDataset(torch.utils.data.Dataset):
         return item
 
 
+def _made_sample(folder: str | os.PathLike, index: int) -> SplitData:
+    """The split in ``folder``, checked to hold sample ``index`` (negative counts from the end) made.
+
+    Raises:
+        InputError: ``index`` out of range, or the sample not made yet.
+    """
+    split = load_split(folder, allow_incomplete=True)
+    if not -len(split) <= index < len(split):
+        raise InputError(f"{folder}: sample {index} out of range (the split has {len(split)})")
+    if not split[index]["done"]:
+        raise InputError(f"{folder}: sample {index} is not made yet")
+    return split
+
+
 def export_sample(folder: str | os.PathLike, index: int, out: str | os.PathLike, *, overwrite: bool = False) -> Path:
     """Write sample ``index`` of a split as an observation folder plus ``gt_mesh.obj``."""
     from sft.render.observe import OBSERVATION_FILES
@@ -366,11 +380,7 @@ def export_sample(folder: str | os.PathLike, index: int, out: str | os.PathLike,
     out = Path(out)
     if not overwrite and any((out / name).exists() for name in OBSERVATION_FILES + ("gt_mesh.obj",)):
         raise InputError(f"{out}: already holds an observation; pass --overwrite to replace it")
-    split = load_split(folder, allow_incomplete=True)
-    if not -len(split) <= index < len(split):
-        raise InputError(f"{folder}: sample {index} out of range (the split has {len(split)})")
-    if not split[index]["done"]:
-        raise InputError(f"{folder}: sample {index} is not made yet")
+    split = _made_sample(folder, index)
     split.observation(index).save(out)
     split.template_at(index).save(out / "gt_mesh.obj", verts=split.verts(index))
     return out
@@ -404,13 +414,9 @@ def export_sequence(folder: str | os.PathLike, index: int, out: str | os.PathLik
         raise InputError(f"{out}: already holds frames; pass --overwrite to replace them")
     if sensor is not None and not isinstance(sensor, SensorProtocol):
         raise InputError(f"sensor must be a SensorProtocol or None, got {type(sensor).__name__}")
-    split = load_split(folder, allow_incomplete=True)
+    split = _made_sample(folder, index)
     if not split.is_sequence:
         raise InputError(f"{folder}: not a split of sequences (made without --sequence)")
-    if not -len(split) <= index < len(split):
-        raise InputError(f"{folder}: sample {index} out of range (the split has {len(split)})")
-    if not split[index]["done"]:
-        raise InputError(f"{folder}: sample {index} is not made yet")
     index = index % len(split)
     template = split.template_at(index)
     verts = split.sequence_verts(index)

@@ -32,21 +32,11 @@ def raw_camera_files(folder: str | os.PathLike) -> tuple[Path | None, Path, Path
     """``(rgb, depth, intrinsics)`` when ``folder`` holds a camera's files rather than an observation
     (no camera pose: Open3D ``intrinsics.json``, or a ``camera.json`` without ``world_to_camera``);
     ``rgb`` is None when the folder has no ``rgb.png`` (a depth-only frame). None for an observation
-    folder (or anything else, which :meth:`Observation.load` then reports)."""
-    folder = Path(folder)
-    cam = folder / "camera.json"
-    if cam.is_file():
-        try:
-            if "world_to_camera" in json.loads(cam.read_text()):
-                return None
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            return None  # Observation.load reports it
-    elif (folder / "intrinsics.json").is_file():
-        cam = folder / "intrinsics.json"
-    else:
-        return None
-    depth = folder / "depth.png" if (folder / "depth.png").is_file() else folder / "depth.npy"
-    return folder / "rgb.png" if (folder / "rgb.png").exists() else None, depth, cam
+    folder (or anything else, which :meth:`Observation.load` then reports).
+    (:func:`sft.rgbd.io.camera_files`.)"""
+    from sft.rgbd.io import camera_files
+
+    return camera_files(folder)
 
 
 def is_fit_input(folder: str | os.PathLike) -> bool:

@@ -150,7 +150,8 @@ def track_folder(sequence: str | os.PathLike, out: str | os.PathLike, *, templat
         scale = 1.0
         if source is not None and source.camera is not None:
             scale = source.camera.metres_per_unit
-            _camera_record(record, source.camera)
+            if "sequence_camera" not in record:  # the first frame prepared has just set it
+                _camera_record(record, source.camera)
             if result.success:
                 _raw_frame_outputs(out, raw[k], source, verts, entry)
         if result.success:

@@ -10,6 +10,7 @@ millimetres, or the reverse).
 
 from __future__ import annotations
 
+import json
 import os
 import tokenize
 from dataclasses import dataclass
@@ -23,7 +24,8 @@ from sft.camera import Camera
 from sft.errors import InputError
 from sft.io import read_json
 
-__all__ = ["RGBD", "read_rgbd", "read_extrinsics", "register_depth", "camera_points", "check_depth_range", "PLAUSIBLE_DEPTH_M"]
+__all__ = ["RGBD", "read_rgbd", "read_extrinsics", "register_depth", "camera_points", "check_depth_range", "PLAUSIBLE_DEPTH_M",
+           "camera_files", "pose_free_camera_file"]
 
 # What an RGB-D camera at a table can see, in metres: closer than 5 cm or farther than 20 m means the
 # depth unit is wrong, not the scene.
@@ -243,3 +245,31 @@ def to_tensors(frame: RGBD) -> tuple[torch.Tensor | None, torch.Tensor]:
         return None, torch.from_numpy(frame.depth)[None]
     rgb = torch.from_numpy(frame.rgb).permute(2, 0, 1).float() / 255.0
     return rgb, torch.from_numpy(frame.depth)[None]
+
+
+def pose_free_camera_file(folder: str | os.PathLike) -> Path | None:
+    """A camera's intrinsics file in ``folder`` when it holds no camera pose: a ``camera.json``
+    without ``world_to_camera``, else an Open3D ``intrinsics.json``; None when ``camera.json``
+    has a pose (an observation folder), cannot be parsed (:meth:`sft.Observation.load` reports
+    it), or neither file is there."""
+    folder = Path(folder)
+    cam = folder / "camera.json"
+    if cam.is_file():
+        try:
+            return None if "world_to_camera" in json.loads(cam.read_text()) else cam
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            return None
+    return folder / "intrinsics.json" if (folder / "intrinsics.json").is_file() else None
+
+
+def camera_files(folder: str | os.PathLike) -> tuple[Path | None, Path, Path] | None:
+    """``(rgb, depth, intrinsics)`` when ``folder`` holds a camera's files rather than an
+    observation (:func:`pose_free_camera_file`); ``rgb`` is None when the folder has no
+    ``rgb.png`` (a depth-only frame), ``depth`` is ``depth.png`` or else ``depth.npy``. None for
+    an observation folder (or anything else)."""
+    folder = Path(folder)
+    cam = pose_free_camera_file(folder)
+    if cam is None:
+        return None
+    depth = folder / "depth.png" if (folder / "depth.png").is_file() else folder / "depth.npy"
+    return folder / "rgb.png" if (folder / "rgb.png").exists() else None, depth, cam

@@ -24,7 +24,6 @@ Layouts (:func:`raw_sequence_files`):
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from dataclasses import dataclass
@@ -37,7 +36,7 @@ import torch
 from sft.camera import Camera
 from sft.errors import InputError
 from sft.rgbd.clean import clean_depth, fill_small_holes
-from sft.rgbd.io import RGBD, read_rgbd, register_depth
+from sft.rgbd.io import RGBD, camera_files, pose_free_camera_file, read_rgbd, register_depth
 from sft.rgbd.prepare import Prepared, cropped_observation, prepare_rgbd
 from sft.rgbd.scene import analyse_scene
 from sft.settings import Settings, check_bool, check_int, check_positive
@@ -249,7 +248,7 @@ def raw_sequence_files(folder: str | os.PathLike) -> list[RawFrameFiles] | None:
         return None
     colour_dir = next((folder / n for n in ("color", "colour", "rgb") if (folder / n).is_dir()), None)
     if (folder / "depth").is_dir():
-        intrinsics = _intrinsics_file(folder)
+        intrinsics = pose_free_camera_file(folder)
         if intrinsics is None:
             raise InputError(f"{folder}: a depth/ folder but no intrinsics.json (or camera.json without a pose) beside it")
         depths = _numbered_files(folder / "depth", _IMAGE_SUFFIXES + (".npy",))
@@ -265,7 +264,7 @@ def raw_sequence_files(folder: str | os.PathLike) -> list[RawFrameFiles] | None:
     if not subs:
         return None
     order = consecutive_frames(subs, folder)
-    frames = [(subs[n], _camera_files(subs[n])) for n in order]
+    frames = [(subs[n], camera_files(subs[n])) for n in order]
     if all(f is None for _, f in frames):
         return None
     bad = next((sub for sub, f in frames if f is None), None)
@@ -273,27 +272,6 @@ def raw_sequence_files(folder: str | os.PathLike) -> list[RawFrameFiles] | None:
         raise InputError(f"{folder}: frame {bad.name} holds no camera files (rgb.png, depth.png, intrinsics.json) "
                          "while other frames do")
     return [RawFrameFiles(sub.name, *files) for sub, files in frames]
-
-
-def _intrinsics_file(folder: Path) -> Path | None:
-    if (folder / "intrinsics.json").is_file():
-        return folder / "intrinsics.json"
-    cam = folder / "camera.json"
-    if cam.is_file():
-        try:
-            if "world_to_camera" not in json.loads(cam.read_text()):
-                return cam
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            return cam  # reading it reports the error
-    return None
-
-
-def _camera_files(folder: Path) -> tuple[Path | None, Path, Path] | None:
-    intrinsics = _intrinsics_file(folder)
-    if intrinsics is None:
-        return None
-    depth = folder / "depth.png" if (folder / "depth.png").is_file() else folder / "depth.npy"
-    return (folder / "rgb.png" if (folder / "rgb.png").is_file() else None), depth, intrinsics
 
 
 def numbered_paths(paths) -> dict[int, Path]:
@@ -386,16 +364,15 @@ class RawSequence:
         start = time.perf_counter()
         s = self.settings
         frame = read_rgbd(files.rgb, files.depth, files.intrinsics, depth_scale=s.depth_scale)
-        seed = 0
         if self.camera is None:
             prepared = prepare_rgbd(frame, self.template, metres_per_unit=s.metres_per_unit, fit_scale=s.fit_scale,
                                     clean=s.clean, align=s.align, calibrate_focal=s.calibrate_focal,
-                                    working_size=s.working_size, seed=seed)
+                                    working_size=s.working_size)
             self.camera = sequence_camera(prepared, frame)
             prepared.info["outside_crop"] = 0.0
             prepared.info["first"] = True
         else:
-            prepared = prepare_like(frame, self.template, self.camera, previous=self._mask, seed=seed)
+            prepared = prepare_like(frame, self.template, self.camera, previous=self._mask)
         self._mask = prepared.scene.mask
         prepared.info["seconds"] = time.perf_counter() - start
         self.info[files.name] = prepared.info
