@@ -18,7 +18,9 @@ world frame, crop, the focal-length check) with the scale known (0.1 m per unit)
 - ``distractor``: a 8 x 8 x 10 cm box beside the cloth.
 - ``unmasked``: a posed observation folder's worth without ``mask.png`` (the sample's own
   128 x 128 camera and pose, the default sensor model, the table and the box in view), as
-  ``sft fit OBS_DIR`` fits it: the cloth found on the table plane (:mod:`sft.rgbd.posed`).
+  ``sft fit OBS_DIR`` fits it: the depth cleaned, the cloth found on the table plane
+  (:mod:`sft.rgbd.posed`);
+- ``unmasked_uncleaned``: the same with ``sft fit OBS_DIR --no-clean`` (the depth as the sensor gave it).
 
 Errors are in template units (the report's 4 x 6 cloth), compared in the camera frame. Resumes
 from ``OUT/records.jsonl``.
@@ -41,7 +43,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 import torch
 
-CONDITIONS = ("exact", "clean", "noise", "missing", "intrinsics", "extrinsics", "distractor", "unmasked")
+CONDITIONS = ("exact", "clean", "noise", "missing", "intrinsics", "extrinsics", "distractor", "unmasked",
+              "unmasked_uncleaned")
 MPU = 0.1
 SIZE = 256
 
@@ -93,9 +96,10 @@ def make_frame(split, index: int, condition: str):
 _STATE: dict = {}
 
 
-def unmasked_observation(split, index: int):
+def unmasked_observation(split, index: int, clean: bool = True):
     """(observation without a mask, its true vertices in its world frame): the sample's camera and
-    pose, seen by the default sensor with the table and the box, the cloth then found on the table."""
+    pose, seen by the default sensor with the table and the box, the cloth then found on the table
+    (the depth cleaned first when ``clean``)."""
     from sft.observation import Observation
     from sft.rgbd.posed import masked_posed_observation
     from sft.rgbd.sensor import SensorModel, render_sensor_view
@@ -105,7 +109,7 @@ def unmasked_observation(split, index: int):
                               distractor=True, seed=index)
     depth = torch.from_numpy(view.depth.astype(np.float32) / view.depth_scale / MPU)[None]
     rgb = torch.from_numpy(view.rgb).permute(2, 0, 1).float() / 255.0
-    obs, _ = masked_posed_observation(Observation.from_images(rgb, depth, cam), split.template)
+    obs, _ = masked_posed_observation(Observation.from_images(rgb, depth, cam), split.template, clean=clean)
     return obs, split.verts(index).double()
 
 
@@ -132,8 +136,8 @@ def run_one(job) -> dict:
     if _STATE.get("assignments"):
         settings = settings.override(_STATE["assignments"])
     try:
-        if condition == "unmasked":
-            obs, truth = unmasked_observation(split, index)
+        if condition in ("unmasked", "unmasked_uncleaned"):
+            obs, truth = unmasked_observation(split, index, clean=condition == "unmasked")
             result = fit(obs, split.template, method=method, settings=settings)
             err = float((result.vertices.detach().double() - truth).norm(dim=-1).mean())
         elif condition == "exact":

@@ -26,7 +26,8 @@ _PATH = click.Path(path_type=Path)
 @click.option("--depth-to-color", default=None, type=_PATH, help="4 x 4 depth-to-colour extrinsics JSON (metres), with --depth-intrinsics.")
 @click.option("--scale", "metres_per_unit", default=None, type=float, help="Metres per template unit (default 1: a metric template).")
 @click.option("--fit-scale", is_flag=True, help="Estimate the template's scale from the cloth's visible area.")
-@click.option("--no-clean", is_flag=True, help="Skip depth cleaning (flying pixels, holes, bilateral smoothing).")
+@click.option("--no-clean", is_flag=True, help="Skip depth cleaning (flying pixels, holes, bilateral smoothing) of a camera's "
+              "frame (raw files, or an OBS_DIR without mask.png whose depth runs to the image's edges).")
 @click.option("--no-align", is_flag=True, help="Trust the depth-to-colour registration as given (no check against the cloth).")
 @click.option("--no-focal-check", is_flag=True, help="Trust the focal length as given (no check against the texture's distances).")
 @click.option("--mask-from-depth", is_flag=True, help="An OBS_DIR without mask.png: take every pixel of valid depth as "
@@ -113,7 +114,7 @@ def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_in
                            calibrate_focal=not no_focal_check, settings=settings)
     else:
         summary = fit_folder(folder, out, template=template_path, method=method, overwrite=overwrite, settings=settings,
-                             mask_from_depth=mask_from_depth)
+                             mask_from_depth=mask_from_depth, clean=not no_clean)
     # The results are written either way (the comparison shows what went wrong); a method that
     # could not produce an estimate must still fail the command, so scripts notice.
     if json.loads((Path(out) / "result.json").read_text()).get("success") is False:

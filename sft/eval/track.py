@@ -69,6 +69,7 @@ class _SequenceRunner:
             rows.append({"frame": k, "error": err, "symmetric_error": sym, "seconds": result.info["seconds"],
                          "reinitialised": bool(result.info["reinitialised"]), "evaluations": result.info["evaluations"],
                          "still": bool(result.info.get("still")), "prediction_iou": result.info.get("prediction_iou"),
+                         "damping": result.info.get("damping"),
                          "reasons": result.info["reasons"], "silhouette_iou": result.info["quality"]["silhouette_iou"]})
             estimates.append(result.vertices)
         track_seconds = time.perf_counter() - start
@@ -114,6 +115,12 @@ def _stats(values) -> dict | None:
             "max": float(a.max()), "count": int(a.size)}
 
 
+def _shares(values) -> dict[str, float]:
+    """``{value: share}`` of the values that are not None (the motion model's chosen dampings)."""
+    values = [v for v in values if v is not None]
+    return {f"{v:g}": values.count(v) / len(values) for v in sorted(set(values))} if values else {}
+
+
 def summarize_sequences(records: list[dict], single_methods: list[str], headline: str = "error") -> dict:
     """The summary of :func:`run_track_bench`'s per-sequence records (see the module notes)."""
     frames = [f for r in records for f in r["frames"]]
@@ -130,6 +137,7 @@ def summarize_sequences(records: list[dict], single_methods: list[str], headline
             "reinitialised_share": (sum(f["reinitialised"] and f["frame"] > 0 for f in frames)
                                     / max(1, sum(f["frame"] > 0 for f in frames))),
             "evaluations_per_frame": _stats(f["evaluations"] for f in tracked),
+            "damping_share": _shares(f.get("damping") for f in tracked if not f.get("still")),
             "jitter_ratio": _stats(r["jitter"] / max(r["jitter_truth"], 1e-12) for r in records),
             "jitter": _stats(r["jitter"] for r in records),
             "jitter_truth": _stats(r["jitter_truth"] for r in records),

@@ -103,7 +103,7 @@ def _fit_one(job: tuple) -> dict:
             fit_rgbd(*raw, out, template=template, method=method, settings=settings, overwrite=True, **camera_options)
         else:
             fit_folder(folder, out, template=template, method=method, settings=settings, overwrite=True,
-                       mask_from_depth=mask_from_depth)
+                       mask_from_depth=mask_from_depth, clean=camera_options.get("clean", True))
         return _record(frame, folder, out)
     except InputError as exc:
         row.update(status="input error", success=False, message=str(exc))

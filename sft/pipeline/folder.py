@@ -44,6 +44,7 @@ def fit_folder(
     settings=None,
     overwrite: bool = False,
     mask_from_depth: bool = False,
+    clean: bool = True,
 ) -> str:
     """Load ``folder``, fit it with ``method`` (its ``settings``: an object, a mapping, or None for
     the defaults) and write the results to ``out``; returns a summary line.
@@ -52,7 +53,9 @@ def fit_folder(
     by RANSAC) has its cloth segmented (:func:`sft.rgbd.posed.find_cloth_mask`); otherwise, and
     always with ``mask_from_depth``, every pixel of valid depth is cloth. ``result.json``'s
     ``inputs_used.mask`` says which, and ``warnings`` (also in the summary line) when the valid
-    depth covers the whole image and no table was found.
+    depth covers the whole image and no table was found. Such a folder whose depth is a camera's
+    frame (it reaches the image's edges) has its depth cleaned first, as the real-camera path
+    cleans one (``clean=False``: as given); ``segmentation.cleaned`` says whether it was.
 
     Raises:
         InputError: an unusable folder, template or settings, or ``out`` already holding results
@@ -74,7 +77,7 @@ def fit_folder(
         if not mask_from_depth:
             from sft.rgbd.posed import masked_posed_observation
 
-            obs, found = masked_posed_observation(obs, tmpl, normals_from_depth=not has_normals)
+            obs, found = masked_posed_observation(obs, tmpl, normals_from_depth=not has_normals, clean=clean)
             mask_source, segmentation = found.source, found.info
             warnings += [found.warning] if found.warning else []
     result = fit(obs, tmpl, method=method, settings=settings)

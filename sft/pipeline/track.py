@@ -1,9 +1,10 @@
 """Tracking a manipulated cloth over a sequence of frames: :func:`track`.
 
 The first frame is fitted by a single-frame method (``hybrid``). Every later frame starts from a
-prediction of the motion model (the previous estimate moved on by a damped share of its last
-velocity), is refined briefly against the frame (:func:`sft.refine.refine`, 20 L-BFGS iterations
-of ``hybrid``'s objective with a ``temporal`` term that ties it to the prediction), and is scored
+prediction of the motion model (the previous estimate moved on by a share of its last step: of
+the shares tried, the one whose prediction's silhouette overlaps the frame's mask most), is
+refined briefly against the frame (:func:`sft.refine.refine`, 20 L-BFGS iterations of
+``hybrid``'s objective with a ``temporal`` term that ties it to the prediction), and is scored
 on the frame (:func:`sft.pipeline.quality.fit_quality`: silhouette IoU, depth residual, stretch).
 A frame that shows no motion keeps the last estimate (the first such frame refines the resting
 cloth once). A frame the prediction overlaps too little, or whose tracked estimate scores poorly,
@@ -54,6 +55,12 @@ class TrackSettings(Settings):
         motion: ``'constant-velocity'``: the prediction is the last estimate plus ``damping`` times
             its last step; ``'static'``: the last estimate.
         damping: the share of the last step carried into the prediction, in [0, 1].
+        dampings: other shares tried beside ``damping`` (each in [0, 1]): of the predictions they
+            make, the one whose exact render's silhouette overlaps the frame's observed mask most
+            is refined (``info['damping']`` says which; ``damping`` wins a tie). A cloth that moves
+            on steadily is followed further, one that stops or turns is not thrown past where it
+            is; each costs one exact render a frame. Empty: ``damping`` alone. The default tries
+            0.4, 0.7 and 1.0.
         min_prediction_iou: a frame whose observed mask the prediction's silhouette overlaps by
             less than this IoU is re-initialised without being tracked: the cloth moved further
             than a refinement follows, or the frame shows something else (in (0, 1]; the
@@ -79,6 +86,7 @@ class TrackSettings(Settings):
                                             wide_until=0.6)
     motion: str = "constant-velocity"
     damping: float = 0.7
+    dampings: tuple[float, ...] = (0.4, 1.0)
     min_prediction_iou: float = 0.6
     still: float = 0.0005
     settle: bool = True
@@ -88,6 +96,10 @@ class TrackSettings(Settings):
     def _check(self) -> None:
         check_choice("motion", self.motion, MOTION_MODELS)
         check_range("damping", self.damping, 0.0, 1.0)
+        if not isinstance(self.dampings, (tuple, list)):
+            raise InputError(f"dampings must be a tuple of shares in [0, 1], got {self.dampings!r}")
+        for d in self.dampings:
+            check_range("dampings", d, 0.0, 1.0)
         check_range("min_prediction_iou", self.min_prediction_iou, 0.0, 1.0)
         check_range("still", self.still, 0.0, 1.0)
         check_bool("settle", self.settle)
@@ -171,7 +183,8 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
         one :class:`~sft.result.FitResult` per frame, ``method='track'``: ``vertices`` (V, 3);
         ``info``: ``frame`` (its index), ``reinitialised`` (the single-frame method fitted it),
         ``reasons`` (why: the first frame, a prediction that overlaps the observed mask too little,
-        or the tracked estimate's failed scores), ``prediction_iou`` (that overlap),
+        or the tracked estimate's failed scores), ``prediction_iou`` (that overlap), ``damping``
+        (the share of the last step in the prediction refined, :attr:`TrackSettings.dampings`),
         ``still`` (the frame showed no motion: the last estimate kept, see ``TrackSettings.still``),
         ``settled`` (the resting cloth refined once, ``TrackSettings.settle``),
         ``quality`` (the kept estimate's :func:`~sft.pipeline.quality.fit_quality`), ``tracked_quality``
@@ -229,7 +242,7 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
             continue
         first_obs = obs if first_obs is None else first_obs
         info: dict = {"frame": index, "skipped": None, "tracked_quality": None, "evaluations": 0,
-                      "prediction_iou": None, "still": False, "settled": False}
+                      "prediction_iou": None, "damping": None, "still": False, "settled": False}
         restart = prediction is None  # no velocity across a (re)start
         if last is not None and last_obs is not None and s.still > 0 and _unchanged(last_obs, obs, s.still * template.shorter_side):
             # nothing moved: the last estimate stands (and the cloth is at rest: no velocity)
@@ -244,7 +257,8 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
             yield FitResult(vertices=last.clone(), method="track", message=message, info=info)
             continue
         if prediction is not None:
-            info["prediction_iou"] = overlap = _silhouette_iou(obs, template, prediction)
+            prediction, info["damping"], overlap = _choose_prediction(obs, template, last, before, s)
+            info["prediction_iou"] = overlap
             if s.reinit and overlap < s.min_prediction_iou:
                 prediction = None
         if prediction is None:
@@ -310,11 +324,26 @@ def _silhouette_iou(obs: Observation, template: Template, verts: torch.Tensor) -
     return mask_iou(drawn, obs.mask[0].cpu())
 
 
-def _predict(last: torch.Tensor, before: torch.Tensor | None, s: TrackSettings) -> torch.Tensor:
-    """(V, 3) the motion model's prediction for the next frame."""
+def _predict(last: torch.Tensor, before: torch.Tensor | None, s: TrackSettings, damping: float | None = None) -> torch.Tensor:
+    """(V, 3) the motion model's prediction for the next frame (with ``damping``, else ``s.damping``)."""
     if before is None or s.motion == "static":
         return last.clone()
-    return last + s.damping * (last - before)
+    return last + (s.damping if damping is None else damping) * (last - before)
+
+
+def _choose_prediction(obs: Observation, template: Template, last: torch.Tensor, before: torch.Tensor | None,
+                       s: TrackSettings) -> tuple[torch.Tensor, float | None, float]:
+    """The prediction to refine, its damping (None without a velocity) and its silhouette IoU with
+    the frame's mask: of ``s.damping`` and ``s.dampings``, the best overlapping (the first of a tie)."""
+    moving = before is not None and s.motion == "constant-velocity"
+    shares = [s.damping, *s.dampings] if moving else [None]
+    best = None
+    for share in dict.fromkeys(shares):  # each share once, in order
+        candidate = _predict(last, before, s, share)
+        overlap = _silhouette_iou(obs, template, candidate)
+        if best is None or overlap > best[2]:
+            best = (candidate, share, overlap)
+    return best
 
 
 def _settle(obs: Observation, template: Template, verts: torch.Tensor, s: TrackSettings) -> tuple[torch.Tensor, int]:

@@ -9,7 +9,9 @@ the valid depth (the table: the camera pose's z = 0 when
 the pose puts it there, else the dominant plane by RANSAC), the cloth is segmented as the
 real-camera path does (:func:`sft.rgbd.scene.analyse_scene`: what stands above the plane, grown
 over the parts lying flat by colour); otherwise the valid depth stays the mask, with a warning
-when it covers the whole image (nothing then says where the cloth ends).
+when it covers the whole image (nothing then says where the cloth ends). A camera's frame is first
+cleaned as the real-camera path cleans one (:func:`sft.rgbd.clean.clean_depth`: flying pixels out,
+small holes filled, edge-preserving smoothing): its depth has a sensor's noise, not a renderer's.
 
 Lengths are the observation's (template units); thresholds are relative to the median depth.
 """
@@ -27,7 +29,7 @@ from sft.rgbd.io import camera_points
 from sft.rgbd.scene import analyse_scene, fit_table_plane, grid_sample
 from sft.template import Template
 
-__all__ = ["PosedMask", "find_cloth_mask", "masked_posed_observation", "pose_table_plane", "with_mask"]
+__all__ = ["PosedMask", "cleaned", "find_cloth_mask", "is_camera_frame", "masked_posed_observation", "pose_table_plane", "with_mask"]
 
 # The share of the valid depth a plane must hold to be the table (as fit_table_plane's default).
 MIN_TABLE_FRACTION = 0.15
@@ -69,6 +71,15 @@ def pose_table_plane(world_to_camera: torch.Tensor | np.ndarray) -> np.ndarray:
     return np.array([*n, d])
 
 
+def is_camera_frame(depth: np.ndarray) -> bool:
+    """Whether an (H, W) depth image (0 = invalid) is a camera's frame: at least 100 pixels of
+    valid depth, reaching at least half of the image's border pixels (a depth image cut to the
+    cloth leaves the edges empty; a camera's view of a table runs out of the image)."""
+    valid = depth > 0
+    border = np.concatenate([valid[0], valid[-1], valid[:, 0], valid[:, -1]])
+    return bool(valid.sum() >= 100 and border.mean() >= FRAME_BORDER)
+
+
 def find_cloth_mask(obs: Observation, template: Template, *, plane_distance: float = 0.01, seed: int = 0) -> PosedMask:
     """The cloth's mask in ``obs`` (one view, no ``mask.png``), found from its depth and colour.
 
@@ -95,7 +106,7 @@ def find_cloth_mask(obs: Observation, template: Template, *, plane_distance: flo
     info: dict = {"valid_depth_fraction": coverage}
     border = np.concatenate([valid[0], valid[-1], valid[:, 0], valid[:, -1]])
     info["border_valid_fraction"] = float(border.mean())
-    if valid.sum() < 100 or border.mean() < FRAME_BORDER:
+    if not is_camera_frame(depth):
         return PosedMask(None, "from valid depth (cut to the cloth: it does not reach the image's edges)", None,
                          {**info, "plane": None})
     pts = camera_points(depth, camera)
@@ -149,16 +160,39 @@ def with_mask(obs: Observation, mask: torch.Tensor, *, normals_from_depth: bool 
                                    depth_scale=obs.depth_scale)
 
 
+def cleaned(obs: Observation, *, normals_from_depth: bool = True) -> Observation:
+    """``obs`` with its depth cleaned (:func:`sft.rgbd.clean.clean_depth`) and, when they came from
+    the depth, its normals recomputed from the cleaned depth."""
+    from sft.rgbd.clean import clean_depth
+
+    depth = clean_depth(obs.depth[0].detach().cpu().numpy())
+    depth_t = torch.from_numpy(depth).to(obs.depth)[None]
+    return Observation.from_images(obs.rgb if obs.has_rgb else None, depth_t, obs.camera,
+                                   normals=None if normals_from_depth else obs.normals, depth_scale=obs.depth_scale)
+
+
 def masked_posed_observation(obs: Observation, template: Template, *, normals_from_depth: bool = True,
-                             seed: int = 0) -> tuple[Observation, PosedMask]:
+                             clean: bool = True, seed: int = 0) -> tuple[Observation, PosedMask]:
     """``obs`` (a posed view given without a mask) with the cloth's mask :func:`find_cloth_mask`
     found applied (:func:`with_mask`), or as it was when it keeps the valid depth; and what was found.
 
     Args:
         normals_from_depth: the normals came from the depth (no ``normals.png``): recompute them
             from the cleared depth.
+        clean: a camera's frame (:func:`is_camera_frame`) is cleaned (:func:`cleaned`), as the
+            real-camera path cleans one, and the cloth found on the cleaned frame; when no table
+            is found there, the frame is kept as given. ``info['cleaned']`` says which.
     """
+    if clean and is_camera_frame(obs.depth[0].detach().cpu().numpy()):
+        tidy = cleaned(obs, normals_from_depth=normals_from_depth)
+        found = find_cloth_mask(tidy, template, seed=seed)
+        if found.mask is not None:
+            found.info["cleaned"] = True
+            found.source += "; depth cleaned"
+            return with_mask(tidy, found.mask, normals_from_depth=normals_from_depth), found
+    # no table to segment the cloth on: the valid depth as given is the mask
     found = find_cloth_mask(obs, template, seed=seed)
-    if found.mask is not None:
-        obs = with_mask(obs, found.mask, normals_from_depth=normals_from_depth)
-    return obs, found
+    found.info["cleaned"] = False
+    if found.mask is None:
+        return obs, found
+    return with_mask(obs, found.mask, normals_from_depth=normals_from_depth), found

@@ -165,11 +165,12 @@ def test_jitter_against_its_formula():
 def test_summary_of_records():
     from sft.eval.track import summarize_sequences
 
-    def frame(k, err, secs, reinit=False, still=False):
+    def frame(k, err, secs, reinit=False, still=False, damping=None):
         return {"frame": k, "error": err, "symmetric_error": err, "seconds": secs, "reinitialised": reinit,
-                "evaluations": 3, "still": still}
+                "evaluations": 3, "still": still, "damping": damping}
 
-    records = [{"sequence": 0, "frames": [frame(0, 0.1, 5.0, True), frame(1, 0.2, 0.1), frame(2, 0.3, 0.2, still=True)],
+    records = [{"sequence": 0, "frames": [frame(0, 0.1, 5.0, True), frame(1, 0.2, 0.1, damping=0.7),
+                                          frame(2, 0.3, 0.2, still=True)],
                 "single": {"hybrid": [{"frame": 1, "error": 0.4, "symmetric_error": 0.4, "seconds": 2.0}]},
                 "jitter": 0.2, "jitter_truth": 0.1, "p95_over_median": 1.4}]
     s = summarize_sequences(records, ["hybrid"])
@@ -180,6 +181,7 @@ def test_summary_of_records():
     assert s["single"]["hybrid"]["track_error_same_frames"] == pytest.approx(0.2)
     assert s["single"]["hybrid"]["track_over_single"] == pytest.approx(0.5)
     assert s["track"]["error_by_frame"] == pytest.approx([0.1, 0.2, 0.3])
+    assert s["track"]["damping_share"] == {"0.7": 1.0}  # of the refined frames with a velocity
 
 
 @pytest.mark.slow

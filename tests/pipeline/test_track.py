@@ -73,6 +73,29 @@ def test_tracks_an_analytic_sequence(sheet, motion):
     assert all(r.method == "track" and r.info["evaluations"] > 0 for r in results)
 
 
+def test_the_best_overlapping_damping_is_refined(sheet):
+    """With ``dampings``, the prediction whose silhouette overlaps the frame most is refined: the
+    sheet sliding steadily is followed by the full last step, against a default of none."""
+    from sft.pipeline.track import _choose_prediction
+
+    t, _, observe = sheet
+    truth = [rigid(t, 3 * k) for k in range(3)]
+    obs = observe(truth[2])
+    s = QUICK.replace(damping=0.0, dampings=(0.5, 1.0))
+    prediction, share, overlap = _choose_prediction(obs, t, truth[1], truth[0], s)
+    assert share == 1.0 and torch.allclose(prediction, 2 * truth[1] - truth[0]) and overlap > 0.95
+    # a sheet that stopped: the default's (no step) wins
+    _, share, _ = _choose_prediction(observe(truth[1]), t, truth[1], truth[0], s)
+    assert share == 0.0
+    # no velocity yet: the last estimate, no share
+    prediction, share, _ = _choose_prediction(obs, t, truth[1], None, s)
+    assert share is None and torch.equal(prediction, truth[1])
+    results = list(track([observe(v) for v in truth[1:]], t, s, previous=[truth[0]]))
+    assert results[1].info["damping"] == 1.0
+    with pytest.raises(sft.InputError, match="dampings"):
+        QUICK.replace(dampings=(1.5,))
+
+
 def test_warm_start_needs_fewer_steps_than_cold(sheet):
     t, _, observe = sheet
     truth = [rolling(t, k) for k in (4, 5)]

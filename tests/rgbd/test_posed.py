@@ -13,7 +13,8 @@ import sft
 from sft.camera import Camera
 from sft.examples._make import rolled_towel
 from sft.observation import Observation
-from sft.rgbd.posed import find_cloth_mask, masked_posed_observation, pose_table_plane, with_mask
+from sft.rgbd.clean import remove_flying_pixels
+from sft.rgbd.posed import cleaned, find_cloth_mask, is_camera_frame, masked_posed_observation, pose_table_plane, with_mask
 from sft.rgbd.sensor import render_sensor_view
 
 MPU = 0.1
@@ -82,11 +83,37 @@ def test_depth_cut_to_the_cloth_is_kept(template, scene):
     assert same is cut and again.mask is None
 
 
-def test_masked_posed_observation_applies_the_mask(template, scene):
+def test_masked_posed_observation_cleans_a_camera_frame(template, scene):
+    """A camera's frame is cleaned as the real-camera path cleans one, and the cloth found on the
+    cleaned depth; ``clean=False`` segments the depth as given."""
     obs = _posed(scene)
+    assert is_camera_frame(obs.depth[0].numpy())
+    raw_depth = obs.depth[0].numpy()
+    assert (remove_flying_pixels(raw_depth) != raw_depth).any()  # the sensor left flying pixels
     masked, found = masked_posed_observation(obs, template)
     assert found.mask is not None and masked.mask.equal(found.mask)
-    assert masked.depth.equal(with_mask(obs, found.mask, normals_from_depth=True).depth)
+    assert found.info["cleaned"] and found.source.endswith("; depth cleaned")
+    tidy = cleaned(obs)
+    assert masked.depth.equal(with_mask(tidy, found.mask, normals_from_depth=True).depth)
+    # the cleaned cloth lies nearer the true surface than the sensor's depth (exact render of the truth)
+    from sft.render.raycast import render_template
+
+    truth = torch.from_numpy(scene.cloth_verts / MPU).float()
+    exact = render_template(template, obs.camera, truth).depth[0, 0].numpy()
+    depth = masked.depth[0].numpy()
+    both = found.mask[0].numpy() & (exact > 0) & (raw_depth > 0) & (depth > 0)
+    assert np.abs(depth - exact)[both].mean() < 0.8 * np.abs(raw_depth - exact)[both].mean()
+    valid = obs.depth[0].numpy() > 0
+    assert _iou(found.mask[0].numpy() & valid, scene.cloth_mask & valid) >= 0.95
+    as_given, plain = masked_posed_observation(obs, template, clean=False)
+    assert not plain.info["cleaned"] and "cleaned" not in plain.source
+    assert as_given.depth.equal(with_mask(obs, plain.mask, normals_from_depth=True).depth)
+
+
+def test_cleaned_keeps_given_normals(template, scene):
+    obs = _posed(scene)
+    assert cleaned(obs, normals_from_depth=False).normals.equal(obs.normals)
+    assert not cleaned(obs).normals.equal(obs.normals)  # recomputed from the cleaned depth
 
 
 def test_full_depth_without_a_plane_warns(template):
