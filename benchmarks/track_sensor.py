@@ -129,11 +129,11 @@ def main() -> None:
             f.write(json.dumps(rec) + "\n")
     records.sort(key=lambda r: r["index"])
     summary = summarise(records)
-    import subprocess
     import sys
 
-    git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    result = {"benchmark": "track_sensor", "git": git, "command": " ".join(sys.argv), "protocol": args.protocol,
+    from sft.eval.bench import _git_revision
+
+    result = {"benchmark": "track_sensor", "git": _git_revision(), "command": " ".join(sys.argv), "protocol": args.protocol,
               "sensor": {"width": 640, "height": 480,
               "metres_per_unit": MPU, "noise": True, "distractor": True},
               "threads": torch.get_num_threads(), "machine": platform.machine(), "versions": library_versions(),

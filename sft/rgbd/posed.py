@@ -76,8 +76,12 @@ def is_camera_frame(depth: np.ndarray) -> bool:
     valid depth, reaching at least half of the image's border pixels (a depth image cut to the
     cloth leaves the edges empty; a camera's view of a table runs out of the image)."""
     valid = depth > 0
-    border = np.concatenate([valid[0], valid[-1], valid[:, 0], valid[:, -1]])
-    return bool(valid.sum() >= 100 and border.mean() >= FRAME_BORDER)
+    return bool(valid.sum() >= 100 and _border_fraction(valid) >= FRAME_BORDER)
+
+
+def _border_fraction(valid: np.ndarray) -> float:
+    """The share of an (H, W) bool image's border pixels that are True."""
+    return float(np.concatenate([valid[0], valid[-1], valid[:, 0], valid[:, -1]]).mean())
 
 
 def find_cloth_mask(obs: Observation, template: Template, *, plane_distance: float = 0.01, seed: int = 0) -> PosedMask:
@@ -104,8 +108,7 @@ def find_cloth_mask(obs: Observation, template: Template, *, plane_distance: flo
     camera = obs.camera
     coverage = float(valid.mean())
     info: dict = {"valid_depth_fraction": coverage}
-    border = np.concatenate([valid[0], valid[-1], valid[:, 0], valid[:, -1]])
-    info["border_valid_fraction"] = float(border.mean())
+    info["border_valid_fraction"] = _border_fraction(valid)
     if not is_camera_frame(depth):
         return PosedMask(None, "from valid depth (cut to the cloth: it does not reach the image's edges)", None,
                          {**info, "plane": None})
