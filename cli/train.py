@@ -33,9 +33,12 @@ __all__ = ["train_command"]
 @click.option("--channels-last", is_flag=True)
 @click.option("--threads", default=None, type=int, help="torch threads (default: leave torch's choice).")
 @click.option("--seed", default=0, show_default=True)
+@click.option("--depth-normals", default=0.0, show_default=True, type=float,
+              help="Share of training pairs whose normals input is computed from their depth (what a camera gives) "
+                   "instead of the renderer's exact face normals; the validation then also reports that error.")
 @click.option("--init", "init", default=None, type=click.Path(path_type=Path), help="Start from this checkpoint's weights (fine-tune).")
 def train_command(data, sensor_data, out, epochs, encoder, modalities, batch_size, lr, loss_preset, no_fourier, val_data, max_samples,
-                  device, bf16, channels_last, threads, seed, init) -> None:
+                  device, bf16, channels_last, threads, seed, depth_normals, init) -> None:
     """Train DeformNet; re-running the same command resumes from OUT/last.pt.
 
     Splits made with `sft generate --family` train the family model (one network for every grid
@@ -80,7 +83,7 @@ def train_command(data, sensor_data, out, epochs, encoder, modalities, batch_siz
     # A bad value raises InputError: the group prints it as one line and exits with 2.
     config = TrainConfig(epochs=epochs, encoder=encoder, modalities=tuple(m.strip() for m in modalities.split(",")),
                          batch_size=batch_size, lr=lr, weights=presets[loss_preset], use_fourier=not no_fourier,
-                         max_samples=max_samples, bf16=bf16, seed=seed)
+                         max_samples=max_samples, bf16=bf16, seed=seed, depth_normals=depth_normals)
     if threads:
         torch.set_num_threads(threads)
     result = train_deformnet(list(data), out, config, val_data=val_data, init=init, device=device,

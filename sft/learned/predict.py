@@ -5,14 +5,14 @@ from __future__ import annotations
 
 import functools
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
 
 from sft.errors import InputError
 from sft.result import FitResult
-from sft.observation import Observation, fill_depth_holes
+from sft.observation import Observation, fill_depth_holes, normals_from_depth
 from sft.settings import Settings
 from sft.template import Template
 
@@ -128,21 +128,36 @@ def network_for(template: Template, checkpoint: str | os.PathLike | None = None)
     raise InputError("no DeformNet fits this template: " + "; ".join(reasons))
 
 
-def predict(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None) -> torch.Tensor:
+NORMALS_INPUTS = ("given", "depth")
+
+
+def predict(obs: Observation, template: Template, *, checkpoint: str | os.PathLike | None = None,
+            normals: str = "given") -> torch.Tensor:
     """(V, 3) vertices predicted by DeformNet from one observation.
 
     Depth holes inside the mask are filled first (:func:`sft.observation.fill_depth_holes`).
+    ``normals`` is the network's normals input: ``"given"``, the observation's own (a renderer's
+    exact face normals, or those computed from a camera's depth); ``"depth"``, computed from its
+    depth (:func:`sft.observation.normals_from_depth`) whatever it holds, as a camera's would be.
     A depth-only observation (``obs.has_rgb`` False) given to a model that takes RGB gets a flat
     grey cloth (0.5 inside the mask, 0 outside) as its colour image; and since no colour tells the
     two half-turns of the placement apart, the prediction is made from both and the one whose
     render agrees best with the observed silhouette and depth is kept
     (:func:`sft.classical.rigid.render_score`). CHANGELOG.md has the measured effect of both.
     """
-    return _predict_with(obs, template, *network_for(template, checkpoint))
+    _check_normals_input(normals, "normals")
+    return _predict_with(obs, template, *network_for(template, checkpoint), normals=normals)
 
 
-def _predict_with(obs: Observation, template: Template, kind: str, path: Path) -> torch.Tensor:
+def _check_normals_input(value, name: str) -> None:
+    if value not in NORMALS_INPUTS:
+        raise InputError(f"{name} must be one of {NORMALS_INPUTS}, got {value!r}")
+
+
+def _predict_with(obs: Observation, template: Template, kind: str, path: Path, *, normals: str = "given") -> torch.Tensor:
     """:func:`predict` with the network :func:`network_for` chose."""
+    if normals == "depth":
+        obs = replace(obs, normals=normals_from_depth(obs.depth[None], obs.camera)[0])
     obs = fill_depth_holes(obs)  # the networks were trained on renders without holes
     if kind == "family":
         from sft.learned.general import predict_family
@@ -170,13 +185,17 @@ def _predict_with(obs: Observation, template: Template, kind: str, path: Path) -
 
 @dataclass(frozen=True)
 class DeformNetSettings(Settings):
-    """Attributes: ``checkpoint``, the weights' file (None: the shipped ones)."""
+    """Attributes: ``checkpoint``, the weights' file (None: the shipped ones); ``normals``, the
+    network's normals input (:func:`predict`): ``"given"`` (the observation's) or ``"depth"``
+    (computed from its depth)."""
 
     checkpoint: str | None = None
+    normals: str = "given"
 
     def _check(self) -> None:
         if self.checkpoint is not None and not isinstance(self.checkpoint, (str, os.PathLike)):
             raise InputError(f"network.checkpoint must be a file path or null, got {self.checkpoint!r}")
+        _check_normals_input(self.normals, "network.normals")
 
 
 def estimate_deformnet(obs: Observation, template: Template, settings: DeformNetSettings | None = None) -> FitResult:
@@ -184,10 +203,10 @@ def estimate_deformnet(obs: Observation, template: Template, settings: DeformNet
 
     A missing checkpoint, or one made for another template or image size, gives a failed result
     that says why."""
-    checkpoint = None if settings is None else settings.checkpoint
+    settings = DeformNetSettings() if settings is None else settings
     try:
-        kind, path = network_for(template, checkpoint)
-        verts = _predict_with(obs, template, kind, path)
+        kind, path = network_for(template, settings.checkpoint)
+        verts = _predict_with(obs, template, kind, path, normals=settings.normals)
     except ValueError as exc:  # no weights, another template, another image size
         return FitResult(vertices=template.verts.clone(), method="deformnet", success=False, message=str(exc))
     note = "" if obs.has_rgb else " (depth only: a grey cloth as its colour input, the placement's half turn chosen by depth)"

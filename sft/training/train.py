@@ -29,12 +29,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sft.camera import Camera
 from sft.data.dataset import SplitData
 from sft.errors import InputError
 from sft.io import atomic_write_json
 from sft.learned.checkpoint import load_checkpoint, save_checkpoint, template_signature
 from sft.learned.losses import PAPER_DEFORM_WEIGHTS, DeformLossWeights, deformnet_losses
 from sft.learned.model import ENCODERS, MODALITIES, DeformNet, DeformNetConfig
+from sft.observation import normals_from_depth
 from sft.settings import Settings
 
 __all__ = ["TrainConfig", "train_deformnet", "depth_stats"]
@@ -132,6 +134,12 @@ class TrainConfig(Settings):
         relative_to: {'placement', 'rest'}, what the predicted displacements start from
             (:class:`~sft.learned.model.DeformNetConfig`).
         bf16: bfloat16 autocast for the forward pass (the loss and the optimizer step stay float32).
+        depth_normals: in [0, 1], the share of training pairs (drawn anew per pair and step) whose
+            normals input is computed from their depth (:func:`sft.observation.normals_from_depth`,
+            what a camera's observation gives) instead of the renderer's exact face normals. Above
+            0, each epoch's validation also measures the error with normals from depth
+            (``val_vertex_error_depth_normals``), and the best epoch is the one with the lowest
+            ``val_score``: the two errors weighted by this share.
 
     Raises:
         InputError: a value of the wrong type or outside its range, or an unknown choice.
@@ -149,6 +157,7 @@ class TrainConfig(Settings):
     seed: int = 0
     relative_to: str = "placement"
     bf16: bool = False
+    depth_normals: float = 0.0
 
     def _check(self) -> None:
         for name, low in (("epochs", 1), ("batch_size", 1), ("seed", 0)):
@@ -163,6 +172,10 @@ class TrainConfig(Settings):
         if not 0 <= fraction < 1:
             raise InputError(f"TrainConfig.val_fraction must be a number in [0, 1), got {self.val_fraction!r}")
         object.__setattr__(self, "val_fraction", fraction)
+        share = _real(self.depth_normals, "depth_normals")
+        if not 0 <= share <= 1:
+            raise InputError(f"TrainConfig.depth_normals must be a number in [0, 1], got {self.depth_normals!r}")
+        object.__setattr__(self, "depth_normals", share)
         for name in ("use_fourier", "bf16"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"TrainConfig.{name} must be True or False, got {getattr(self, name)!r}")
@@ -229,7 +242,8 @@ def train_deformnet(
         progress: progress bars and one line per epoch (rank 0 only).
 
     Returns:
-        ``{"history": [one dict per epoch], "best_val_vertex_error": float, "out": str}``.
+        ``{"history": [one dict per epoch], "best_val_vertex_error": float, "out": str}``; the best
+        error is the best epoch's ``val_score`` when ``config.depth_normals`` is above 0.
 
     Raises:
         InputError: no split, splits with other templates or image sizes, too few finished samples,
@@ -258,7 +272,7 @@ def train_deformnet(
     start_epoch, history, best = 0, [], math.inf
     if last.exists():
         model, opt, sched, start_epoch, history = _resume(last, model.config, config, template, dev)
-        best = min((h["val_vertex_error"] for h in history), default=math.inf)
+        best = min((h.get("val_score", h["val_vertex_error"]) for h in history), default=math.inf)
     else:
         opt, sched = _optimizer(model, config)
     if channels_last:  # after a resume too: the model is rebuilt there
@@ -274,6 +288,14 @@ def train_deformnet(
     def forward(batch: dict) -> torch.Tensor:
         return _predict(net, batch, dev, channels_last=channels_last, bf16=config.bf16)
 
+    draws = torch.Generator().manual_seed(config.seed + 1)
+
+    def train_forward(batch: dict) -> torch.Tensor:
+        return forward(_with_depth_normals(batch, config.depth_normals, draws))
+
+    def depth_forward(batch: dict) -> torch.Tensor:
+        return forward(_with_depth_normals(batch, 1.0, draws))
+
     def loader(dataset, shuffle: bool, epoch: int):
         return _loader(dataset, batch_size=config.batch_size, shuffle=shuffle, sampler=sampler, generator=gen,
                        world=world, epoch=epoch)
@@ -282,16 +304,22 @@ def train_deformnet(
         t0 = time.perf_counter()
         bar = tqdm(loader(train_set, True, epoch), desc=f"epoch {epoch + 1}/{config.epochs}",
                    disable=not progress or rank != 0, unit="batch")
-        train_losses, _ = _train_epoch(net, bar, opt, forward, faces, uvs, rest, config.weights,
+        train_losses, _ = _train_epoch(net, bar, opt, train_forward, faces, uvs, rest, config.weights,
                                        report=lambda loss: bar.set_postfix(loss=f"{loss:.4g}"))
         sched.step()
         val_err = _evaluate(net, loader(val_set, False, epoch), forward)
         record = {"epoch": epoch + 1, **{f"train_{k}": v for k, v in train_losses.items()},
-                  "val_vertex_error": val_err, "seconds": time.perf_counter() - t0, "lr": opt.param_groups[0]["lr"]}
+                  "val_vertex_error": val_err}
+        score = val_err
+        if config.depth_normals > 0:
+            record["val_vertex_error_depth_normals"] = _evaluate(net, loader(val_set, False, epoch), depth_forward)
+            score = (1.0 - config.depth_normals) * val_err + config.depth_normals * record["val_vertex_error_depth_normals"]
+            record["val_score"] = score
+        record.update(seconds=time.perf_counter() - t0, lr=opt.param_groups[0]["lr"])
         history.append(record)
         if rank == 0:
-            improved = val_err < best
-            best = min(best, val_err)
+            improved = score < best
+            best = min(best, score)
             _save_epoch(out, model, template, history, opt, sched, config, best=improved)
             if progress:
                 print(f"epoch {epoch + 1}: train loss {record['train_total']:.4g}, val vertex error {val_err:.4f} ({record['seconds']:.0f} s)")
@@ -466,6 +494,26 @@ def _predict(net: torch.nn.Module, batch: dict, device: torch.device, *, channel
     return batch["placed"].to(device) + torch.einsum("bij,bvj->bvi", batch["rot"].to(device), disp.float())
 
 
+def _with_depth_normals(batch: dict, share: float, generator: torch.Generator) -> dict:
+    """``batch`` with the normals of each pair replaced, with probability ``share`` (drawn from
+    ``generator``), by normals computed from its depth and intrinsics
+    (:func:`sft.observation.normals_from_depth`); ``batch`` itself when none is drawn.
+
+    Args:
+        batch: ``depth`` (B, 1, H, W), ``normals`` (B, 3, H, W), ``intrinsics`` (B, 3, 3), ...
+    """
+    if share <= 0:
+        return batch
+    pick = torch.rand(len(batch["depth"]), generator=generator) < share
+    if not bool(pick.any()):
+        return batch
+    h, w = batch["depth"].shape[-2:]
+    camera = Camera(batch["intrinsics"][pick].float(), None, width=w, height=h)
+    normals = batch["normals"].clone()
+    normals[pick] = normals_from_depth(batch["depth"][pick].float(), camera).to(normals.dtype)
+    return {**batch, "normals": normals}
+
+
 # --------------------------------------------------------------------------- epochs
 def _train_epoch(net: torch.nn.Module, batches, opt: torch.optim.Optimizer, forward, faces: torch.Tensor,
                  uvs: torch.Tensor, rest: torch.Tensor, weights: DeformLossWeights, *, report=None) -> tuple[dict[str, float], int]:
@@ -526,7 +574,11 @@ def _loss_curve(history: list[dict], path: Path) -> None:
     e = [h["epoch"] for h in history]
     ax[0].semilogy(e, [h["train_total"] for h in history], "o-")
     ax[0].set(xlabel="epoch", ylabel="train loss", title="training loss")
-    ax[1].plot(e, [h["val_vertex_error"] for h in history], "o-", color="C1")
+    ax[1].plot(e, [h["val_vertex_error"] for h in history], "o-", color="C1", label="given normals")
+    if any("val_vertex_error_depth_normals" in h for h in history):
+        ax[1].plot(e, [h.get("val_vertex_error_depth_normals", math.nan) for h in history], "s-", color="C2",
+                   label="normals from depth")
+        ax[1].legend()
     ax[1].set(xlabel="epoch", ylabel="mean vertex error", title="validation")
     fig.tight_layout()
     save_png(fig, path, dpi=100)

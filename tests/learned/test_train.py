@@ -26,6 +26,7 @@ from sft.training.train import (
     _predict,
     _save_epoch,
     _train_epoch,
+    _with_depth_normals,
     train_deformnet,
 )
 
@@ -204,7 +205,7 @@ def test_channels_last_holds_after_a_resume(tiny_split, tmp_path, monkeypatch):
 def test_train_config_round_trip():
     config = TrainConfig(epochs=3, encoder="resnet18-half", modalities=["depth", "normals"], batch_size=5, lr=2e-4,
                          weights=DeformLossWeights(1.0, 0.5, 10.0, 0.0), use_fourier=False, val_fraction=0.2,
-                         max_samples=7, seed=4, relative_to="rest", bf16=True)
+                         max_samples=7, seed=4, relative_to="rest", bf16=True, depth_normals=0.25)
     text = json.dumps(config.to_dict())
     back = TrainConfig.from_dict(json.loads(text))
     assert back == config and json.dumps(back.to_dict()) == text
@@ -239,6 +240,9 @@ def test_train_config_unknown_key():
     ({"weights": {"displacement": 1.0}}, "weights must be a DeformLossWeights, got dict"),
     ({"weights": DeformLossWeights(1.0, -0.3, 1000.0, 0.0)}, "weights.normal must be a finite number >= 0, got -0.3"),
     ({"bf16": "yes"}, "bf16 must be True or False, got 'yes'"),
+    ({"depth_normals": 1.5}, r"depth_normals must be a number in \[0, 1\], got 1.5"),
+    ({"depth_normals": -0.1}, r"depth_normals must be a number in \[0, 1\], got -0.1"),
+    ({"depth_normals": "half"}, "depth_normals must be a finite number, got 'half'"),
 ])
 def test_train_config_bad_values(change, message):
     with pytest.raises(InputError, match="TrainConfig." + message):
@@ -363,3 +367,62 @@ def test_save_epoch_writes_what_a_resume_needs(tiny_split, tmp_path):
     assert TrainConfig.from_dict(best["train_config"]) == config == TrainConfig.from_dict(last["train_config"])
     assert json.loads((tmp_path / "history.json").read_text()) == history
     assert (tmp_path / "loss_curve.png").is_file()
+
+
+# --------------------------------------------------------------------------- normals from depth
+def test_with_depth_normals_replaces_the_drawn_pairs(tiny_split, tmp_path):
+    from sft.camera import Camera
+    from sft.observation import normals_from_depth
+
+    _, train_set, _ = _sets(tiny_split, tmp_path)
+    batch = next(iter(_loader(train_set, batch_size=4, shuffle=False, sampler=None, generator=torch.Generator(),
+                              world=1, epoch=0)))
+    h, w = batch["depth"].shape[-2:]
+    from_depth = normals_from_depth(batch["depth"], Camera(batch["intrinsics"].float(), None, width=w, height=h))
+    # the renderer's face normals are not what the depth gives (else the option would change nothing)
+    assert not torch.allclose(from_depth, batch["normals"], atol=1e-3)
+    assert _with_depth_normals(batch, 0.0, torch.Generator()) is batch
+    every = _with_depth_normals(batch, 1.0, torch.Generator())
+    assert torch.allclose(every["normals"], from_depth, atol=1e-6) and every["depth"] is batch["depth"]
+    assert torch.equal(batch["normals"], next(iter(_loader(train_set, batch_size=4, shuffle=False, sampler=None,
+                                                           generator=torch.Generator(), world=1, epoch=0)))["normals"])
+    draws = torch.rand(4, generator=torch.Generator().manual_seed(5)) < 0.5
+    some = _with_depth_normals(batch, 0.5, torch.Generator().manual_seed(5))
+    if not draws.any():
+        assert some is batch
+    for k in range(4):  # each pair drawn has normals from depth, the others keep theirs
+        want = from_depth[k] if draws[k] else batch["normals"][k]
+        assert torch.allclose(some["normals"][k], want, atol=1e-6)
+
+
+def test_training_with_depth_normals_validates_both(tiny_split, tmp_path):
+    config = TrainConfig(epochs=2, batch_size=4, depth_normals=0.5)
+    result = train_deformnet(tiny_split, tmp_path, config, progress=False)
+    for h in result["history"]:
+        assert h["val_score"] == pytest.approx(0.5 * h["val_vertex_error"] + 0.5 * h["val_vertex_error_depth_normals"])
+        assert h["val_vertex_error_depth_normals"] != h["val_vertex_error"]
+    assert result["best_val_vertex_error"] == min(h["val_score"] for h in result["history"])
+    assert load_checkpoint(tmp_path / "best.pt")["train_config"]["depth_normals"] == 0.5
+    plain = train_deformnet(tiny_split, tmp_path / "plain", TrainConfig(epochs=1, batch_size=4), progress=False)
+    assert "val_score" not in plain["history"][0] and "val_vertex_error_depth_normals" not in plain["history"][0]
+
+
+def test_predict_with_normals_from_depth(tiny_split, tmp_path):
+    from dataclasses import replace
+
+    from sft.learned.predict import DeformNetSettings, estimate_deformnet, predict
+    from sft.observation import normals_from_depth
+
+    train_deformnet(tiny_split, tmp_path, TrainConfig(epochs=1, batch_size=6), progress=False)
+    split = load_split(tiny_split)
+    obs, ckpt = split.observation(0), tmp_path / "best.pt"
+    recomputed = replace(obs, normals=normals_from_depth(obs.depth[None], obs.camera)[0])
+    got = predict(obs, split.template, checkpoint=ckpt, normals="depth")
+    assert torch.allclose(got, predict(recomputed, split.template, checkpoint=ckpt), atol=1e-6)
+    assert not torch.equal(got, predict(obs, split.template, checkpoint=ckpt))  # the input changed
+    fit = estimate_deformnet(obs, split.template, DeformNetSettings(checkpoint=str(ckpt), normals="depth"))
+    assert torch.allclose(fit.vertices, got, atol=1e-6)
+    with pytest.raises(InputError, match=r"network.normals must be one of \('given', 'depth'\), got 'exact'"):
+        DeformNetSettings(normals="exact")
+    with pytest.raises(InputError, match=r"normals must be one of \('given', 'depth'\), got 'face'"):
+        predict(obs, split.template, checkpoint=ckpt, normals="face")
