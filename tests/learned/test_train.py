@@ -388,8 +388,7 @@ def test_with_depth_normals_replaces_the_drawn_pairs(tiny_split, tmp_path):
                                                            generator=torch.Generator(), world=1, epoch=0)))["normals"])
     draws = torch.rand(4, generator=torch.Generator().manual_seed(5)) < 0.5
     some = _with_depth_normals(batch, 0.5, torch.Generator().manual_seed(5))
-    if not draws.any():
-        assert some is batch
+    assert draws.any() and not draws.all()  # the seed draws some pairs and not others
     for k in range(4):  # each pair drawn has normals from depth, the others keep theirs
         want = from_depth[k] if draws[k] else batch["normals"][k]
         assert torch.allclose(some["normals"][k], want, atol=1e-6)
