@@ -18,7 +18,8 @@ the back of a fold fades out within :math:`\tau` (template units). Colour, depth
 the weighted means of the contributions; colour is the texture at the sample's UV shaded by
 :func:`sft.render.shading.lambert` (the exact renderer's model), normals are the face normals in the
 camera frame turned towards the camera. Everything is differentiable with respect to the vertices
-(and the texture).
+(and the texture). The splatting itself (kernel, soft z, accumulation) is one autograd node with a
+hand-written backward pass, checked against the same formulas written plainly in the tests.
 """
 
 from __future__ import annotations
@@ -115,8 +116,18 @@ def splat(
     b = verts.shape[0]
     if len(camera) not in (1, b):
         raise ValueError(f"need 1 or {b} cameras, got {len(camera)}")
+    rgb, depth, nrm, silhouette, coverage = _Raster.apply(*_samples(verts, faces, camera, uvs, texture, settings, light, ambient),
+                                                          camera.height, camera.width, settings.sigma, settings.radius,
+                                                          settings.tau)
+    return SplatOutput(rgb=rgb, depth=depth, normals=nrm, silhouette=silhouette, weight=coverage)
+
+
+def _samples(verts, faces, camera, uvs, texture, settings, light, ambient) -> tuple[torch.Tensor, ...]:
+    """The splat samples of :func:`splat`'s (checked) arguments, flattened over faces and samples:
+    pixel positions (B, N, 2), camera depth (B, N), weight (B, N), shaded colour (B, N, 3) and
+    camera-facing normals (B, N, 3), N = F S."""
+    b = verts.shape[0]
     dtype, device = verts.dtype, verts.device
-    h, w = camera.height, camera.width
     faces = faces.to(device)
     cam = camera.to(device=device, dtype=dtype)
     k = cam.intrinsics.expand(b, 3, 3)
@@ -140,54 +151,143 @@ def splat(
     n = n / n.norm(dim=-1, keepdim=True).clamp(min=1e-12)
     centre = tri_c.mean(2)
     n = torch.where(((n * centre).sum(-1, keepdim=True) > 0), -n, n)  # (B, F, 3)
-    normals = n[:, :, None].expand(-1, -1, s, -1)
+    # Colour: the texture at each sample's UV, shaded with its face's normal.
     if texture is not None:
         uv = torch.einsum("sk,fkc->fsc", bary, uvs.to(device=device, dtype=dtype)[faces]).reshape(1, -1, 2)
         albedo = sample_texture(texture.to(device=device, dtype=dtype), uv.expand(b, -1, -1)).reshape(b, -1, s, 3)
     else:
         albedo = torch.full_like(pts, 0.8)
-    colour = lambert(albedo, normals, light=light, ambient=ambient)
+    colour = lambert(albedo, n[:, :, None].expand_as(albedo), light=light, ambient=ambient)
+    normals = n[:, :, None].expand(-1, -1, s, -1)
 
-    # 3 x 3 window around each sample's nearest pixel centre.
-    base = pix.detach().round()
-    offsets = torch.tensor([(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], dtype=dtype, device=device)
-    target = base[..., None, :] + offsets  # (B, F, S, 9, 2)
-    d2 = ((target - pix[..., None, :]) ** 2).sum(-1)
-    r2 = settings.radius**2
-    kern = torch.exp(-d2 / (2 * settings.sigma**2)) * (1.0 - d2 / r2).clamp(min=0) ** 2
-    kern = kern / kern.sum(-1, keepdim=True).clamp(min=1e-12)
-    inside = (target[..., 0] >= 0) & (target[..., 0] <= w - 1) & (target[..., 1] >= 0) & (target[..., 1] <= h - 1)
-    inside = inside & (z[..., None] > 1e-6)
-    contrib = weight[..., None] * kern * inside  # (B, F, S, 9)
-    flat_idx = (target[..., 1].clamp(0, h - 1) * w + target[..., 0].clamp(0, w - 1)).long()  # (B, F, S, 9)
-    batch_off = (torch.arange(b, device=device) * (h * w)).view(b, 1, 1, 1)
-    idx = (flat_idx + batch_off).reshape(-1)
+    return pix.reshape(b, -1, 2), z.reshape(b, -1), weight.reshape(b, -1), colour.reshape(b, -1, 3), normals.reshape(b, -1, 3)
 
-    # Soft z: contributions behind the pixel's nearest one fade within tau.
-    zc = z[..., None].expand_as(contrib).reshape(-1)
-    big = torch.finfo(dtype).max
-    zmin = torch.full((b * h * w,), big, dtype=dtype, device=device)
-    zmin = zmin.scatter_reduce(0, idx, torch.where(inside.reshape(-1), zc.detach(), torch.full_like(zc, big)), reduce="amin")
-    fade = torch.exp(-(zc - zmin[idx]).clamp(min=0) / settings.tau)
-    cw = contrib.reshape(-1) * fade
 
-    # One scatter for every channel: colour (3), depth (1), normals (3) and the weight itself (1).
-    values = torch.cat([colour, z[..., None], normals, torch.ones_like(z[..., None])], dim=-1)  # (B, F, S, 8)
-    values = values[..., None, :].expand(-1, -1, -1, 9, -1).reshape(-1, 8)
-    acc = torch.zeros(b * h * w, 8, dtype=dtype, device=device).index_add(0, idx, values * cw[:, None])
-    total = acc[:, 7]
-    coverage = torch.zeros(b * h * w, dtype=dtype, device=device).index_add(0, idx, contrib.reshape(-1))
-    denom = total.clamp(min=1e-8)[:, None]
-    rgb = acc[:, 0:3] / denom
-    depth = acc[:, 3:4] / denom
-    nrm = acc[:, 4:7]
-    nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp(min=1e-8)
-    has = (total > 1e-8)[:, None]
+# The 3 x 3 window around a sample's nearest pixel centre, (dx, dy) row by row.
+_WINDOW = tuple((dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1))
 
-    def image(x: torch.Tensor) -> torch.Tensor:
-        return (x * has).reshape(b, h, w, -1).permute(0, 3, 1, 2).contiguous()
 
-    return SplatOutput(
-        rgb=image(rgb), depth=image(depth), normals=image(nrm),
-        silhouette=coverage.clamp(0.0, 1.0).reshape(b, 1, h, w), weight=coverage.reshape(b, 1, h, w),
-    )
+class _Raster(torch.autograd.Function):
+    r"""The splats' images from their samples, with a hand-written backward pass.
+
+    One node in the autograd graph in place of the sixty-odd of the same formulas written with
+    tensor operations: it keeps what the backward pass needs and nothing else, and never builds the
+    (contributions x channels) products twice. ``tests/render/test_splat.py`` checks it against the
+    formulas written plainly (values and float64 gradients).
+
+    Forward inputs, N samples per batch element: ``pix`` (B, N, 2) projected positions (pixels),
+    ``z`` (B, N) camera depth, ``weight`` (B, N) the pixel area each sample hands out, ``colour``
+    (B, N, 3), ``normals`` (B, N, 3); then the image size and the settings' sigma, radius and tau.
+    Outputs: rgb (B, 3, H, W), depth (B, 1, H, W), normals (B, 3, H, W), silhouette and the summed
+    weight (B, 1, H, W).
+
+    Per sample i and window pixel k, with :math:`\delta = t_k - p_i` and :math:`d^2 = |\delta|^2`:
+    :math:`g = e^{-d^2/2\sigma^2} q^2`, :math:`q = \max(0, 1 - d^2/r^2)`, :math:`\hat k = g / \sum_k g`,
+    contribution :math:`c = w_i \hat k [\text{inside}]`, fade :math:`f = e^{-\max(0, z_i - z_{min})/\tau}`,
+    :math:`A_p = \sum c f v_i` over the channels :math:`v = (\text{colour}, z, n, 1)`, coverage
+    :math:`\sum c`. The outputs are :math:`A / A_7` (the normals renormalised) where :math:`A_7 > 10^{-8}`.
+    """
+
+    @staticmethod
+    def forward(ctx, pix, z, weight, colour, normals, height: int, width: int, sigma: float, radius: float, tau: float):
+        b, n = z.shape
+        dtype, device = z.dtype, z.device
+        p = height * width
+        ox = torch.tensor([o[0] for o in _WINDOW], dtype=dtype, device=device)
+        oy = torch.tensor([o[1] for o in _WINDOW], dtype=dtype, device=device)
+        px, py = pix[..., 0], pix[..., 1]
+        tx = px.round()[..., None] + ox  # (B, N, 9): the window's pixel centres
+        ty = py.round()[..., None] + oy
+        dx, dy = tx - px[..., None], ty - py[..., None]
+        d2 = dx * dx + dy * dy
+        e = torch.exp(-d2 / (2 * sigma**2))
+        q = (1.0 - d2 / radius**2).clamp(min=0)
+        g = e * q * q
+        total_g = g.sum(-1, keepdim=True).clamp(min=1e-12)
+        khat = g / total_g
+        inside = (tx >= 0) & (tx <= width - 1) & (ty >= 0) & (ty <= height - 1) & (z[..., None] > 1e-6)
+        insidef = inside.to(dtype)
+        contrib = weight[..., None] * khat * insidef
+        flat = ty.clamp(0, height - 1) * width + tx.clamp(0, width - 1)
+        idx = (flat.long() + (torch.arange(b, device=device) * p).view(b, 1, 1)).reshape(-1)  # (B N 9)
+
+        # Soft z against each pixel's nearest contribution (a constant of the pass: not differentiated).
+        zc = z[..., None].expand(-1, -1, 9).reshape(-1)
+        big = torch.finfo(dtype).max
+        zmin = torch.full((b * p,), big, dtype=dtype, device=device)
+        zmin = zmin.scatter_reduce(0, idx, torch.where(inside.reshape(-1), zc, torch.full_like(zc, big)), reduce="amin")
+        dz = zc - zmin[idx]
+        fade = torch.exp(-dz.clamp(min=0) / tau).view(b, n, 9)
+        cw = contrib * fade
+
+        # Channels first: colour (3), depth (1), normals (3), the weight itself (1).
+        values = torch.cat([colour, z[..., None], normals, torch.ones_like(z[..., None])], dim=-1)  # (B, N, 8)
+        vt = values.permute(2, 0, 1).reshape(8, b * n)
+        acc = torch.zeros(8, b * p, dtype=dtype, device=device)
+        products = torch.empty(8, b * n, 9, dtype=dtype, device=device)
+        torch.mul(vt[:, :, None], cw.reshape(1, b * n, 9), out=products)
+        acc.index_add_(1, idx, products.view(8, -1))
+        coverage = torch.zeros(b * p, dtype=dtype, device=device).index_add_(0, idx, contrib.reshape(-1))
+        total = acc[7]
+        has = total > 1e-8
+        denom = total.clamp(min=1e-8)
+        hasf = has.to(dtype)
+        rgb = acc[0:3] / denom * hasf
+        depth = acc[3:4] / denom * hasf
+        u = acc[4:7]
+        norm = (u * u).sum(0).sqrt()
+        m = norm.clamp(min=1e-8)
+        nrm = u / m * hasf
+
+        ctx.save_for_backward(dx, dy, e, q, total_g, khat, insidef, contrib, fade, (dz >= 0).view(b, n, 9), cw, idx, vt,
+                              weight, acc, denom, hasf, norm, m, coverage)
+        ctx.constants = (b, n, height, width, sigma, radius, tau)
+
+        def image(x: torch.Tensor) -> torch.Tensor:  # (C, B P) -> (B, C, H, W)
+            return x.reshape(-1, b, height, width).transpose(0, 1).contiguous()
+
+        return (image(rgb), image(depth), image(nrm), image(coverage.clamp(0.0, 1.0)[None]), image(coverage[None]))
+
+    @staticmethod
+    def backward(ctx, g_rgb, g_depth, g_nrm, g_sil, g_weight):
+        (dx, dy, e, q, total_g, khat, insidef, contrib, fade, front, cw, idx, vt, weight, acc, denom, hasf, norm, m,
+         coverage) = ctx.saved_tensors
+        b, n, height, width, sigma, radius, tau = ctx.constants
+
+        def flat(x: torch.Tensor) -> torch.Tensor:  # (B, C, H, W) -> (C, B P)
+            return x.transpose(0, 1).reshape(x.shape[1], -1)
+
+        g_rgb, g_depth, g_nrm = flat(g_rgb), flat(g_depth), flat(g_nrm)
+        # Through the images to the accumulated channels A and the coverage.
+        g_acc = torch.empty_like(acc)
+        scale = hasf / denom
+        g_acc[0:3] = g_rgb * scale
+        g_acc[3:4] = g_depth * scale
+        g_total = -((g_rgb * acc[0:3]).sum(0) + g_depth[0] * acc[3]) * scale / denom
+        g_acc[7] = g_total
+        u = acc[4:7]
+        gu = (g_nrm * u).sum(0)
+        radial = torch.where(norm >= 1e-8, gu / (m * m * norm.clamp(min=1e-8)), torch.zeros_like(gu))
+        g_acc[4:7] = hasf * (g_nrm / m - u * radial)
+        sil_live = ((coverage >= 0) & (coverage <= 1)).to(coverage.dtype)
+        g_cov = flat(g_sil)[0] * sil_live + flat(g_weight)[0]
+
+        # Through the scatter to the samples' channels and the contributions.
+        picked = g_acc.index_select(1, idx).view(8, b * n, 9)
+        cw_flat = cw.reshape(1, b * n, 9)
+        g_values = (picked * cw_flat).sum(-1)  # (8, B N)
+        g_cw = (picked * vt[:, :, None]).sum(0).view(b, n, 9)
+        g_contrib = g_cw * fade + g_cov[idx].view(b, n, 9)
+        g_fade = g_cw * contrib
+        g_z = g_values[3].view(b, n) - (g_fade * fade * front.to(fade.dtype)).sum(-1) / tau
+
+        # Through the contribution c = w khat inside to the weight and the kernel.
+        g_weight_in = (g_contrib * khat * insidef).sum(-1)
+        g_khat = g_contrib * weight[..., None] * insidef
+        g_g = (g_khat - (g_khat * khat).sum(-1, keepdim=True)) / total_g
+        g_d2 = -g_g * e * q * (q / (2 * sigma**2) + 2.0 / radius**2)
+        g_pix = torch.stack([(g_d2 * dx).sum(-1), (g_d2 * dy).sum(-1)], dim=-1) * -2.0
+
+        g_colour = g_values[0:3].t().reshape(b, n, 3)
+        g_normals = g_values[4:7].t().reshape(b, n, 3)
+        return g_pix, g_z, g_weight_in, g_colour, g_normals, None, None, None, None, None

@@ -107,3 +107,70 @@ def test_exception(top_camera):
         SplatSettings(subdivision=0)
     with pytest.raises(ValueError, match="need 1 or 1 cameras, got 2"):
         splat(t.verts[None], t.faces, sft.Camera.stack([top_camera, top_camera]))
+
+
+def _plain_raster(pix, z, weight, colour, normals, h, w, sigma, radius, tau):
+    """The splats' images written with plain tensor operations (autograd differentiates them): the
+    slow, obvious reference for the renderer's hand-written backward pass."""
+    b = z.shape[0]
+    offsets = torch.tensor([(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], dtype=z.dtype)
+    target = pix.detach().round()[..., None, :] + offsets  # (B, N, 9, 2)
+    d2 = ((target - pix[..., None, :]) ** 2).sum(-1)
+    kern = torch.exp(-d2 / (2 * sigma**2)) * (1.0 - d2 / radius**2).clamp(min=0) ** 2
+    kern = kern / kern.sum(-1, keepdim=True).clamp(min=1e-12)
+    inside = (target[..., 0] >= 0) & (target[..., 0] <= w - 1) & (target[..., 1] >= 0) & (target[..., 1] <= h - 1)
+    inside = inside & (z[..., None] > 1e-6)
+    contrib = weight[..., None] * kern * inside
+    flat = (target[..., 1].clamp(0, h - 1) * w + target[..., 0].clamp(0, w - 1)).long()
+    idx = (flat + (torch.arange(b) * (h * w)).view(b, 1, 1)).reshape(-1)
+    zc = z[..., None].expand_as(contrib).reshape(-1)
+    big = torch.finfo(z.dtype).max
+    zmin = torch.full((b * h * w,), big, dtype=z.dtype).scatter_reduce(
+        0, idx, torch.where(inside.reshape(-1), zc.detach(), torch.full_like(zc, big)), reduce="amin")
+    cw = contrib.reshape(-1) * torch.exp(-(zc - zmin[idx]).clamp(min=0) / tau)
+    values = torch.cat([colour, z[..., None], normals, torch.ones_like(z[..., None])], dim=-1)
+    values = values[..., None, :].expand(-1, -1, 9, -1).reshape(-1, 8)
+    acc = torch.zeros(b * h * w, 8, dtype=z.dtype).index_add(0, idx, values * cw[:, None])
+    coverage = torch.zeros(b * h * w, dtype=z.dtype).index_add(0, idx, contrib.reshape(-1))
+    total = acc[:, 7]
+    denom = total.clamp(min=1e-8)[:, None]
+    nrm = acc[:, 4:7] / acc[:, 4:7].norm(dim=-1, keepdim=True).clamp(min=1e-8)
+    has = (total > 1e-8)[:, None]
+
+    def image(x):
+        return (x * has).reshape(b, h, w, -1).permute(0, 3, 1, 2)
+
+    return (image(acc[:, 0:3] / denom), image(acc[:, 3:4] / denom), image(nrm),
+            coverage.clamp(0.0, 1.0).reshape(b, 1, h, w), coverage.reshape(b, 1, h, w))
+
+
+def test_raster_matches_the_plain_formulas():
+    # A folded sheet (two layers: the soft z matters) seen by two cameras as a batch of two, part
+    # of it outside the image; values and float64 gradients against the plain formulas.
+    from sft.render.shading import DEFAULT_AMBIENT, DEFAULT_LIGHT
+    from sft.render.splat import _Raster, _samples
+
+    t = sft.Template.grid(4.0, 6.0, 9, 13, texture_px_per_unit=8)
+    verts = rolled_towel(t).double()
+    cams = sft.Camera.stack([
+        sft.Camera.look_at(eye=(0.8, -6.5, 8.0), target=(0.0, 0.3, 0.5), width=40, height=32, fov_deg=48.0),
+        sft.Camera.look_at(eye=(2.0, 1.0, 5.0), target=(1.5, 1.0, 0.0), width=40, height=32, fov_deg=40.0),
+    ]).to(dtype=torch.float64)
+    samples = _samples(verts[None].expand(2, -1, -1), t.faces, cams, t.uvs.double(), t.texture_tensor(dtype=torch.float64),
+                       SplatSettings(), DEFAULT_LIGHT, DEFAULT_AMBIENT)
+    tensors = [x.detach().clone().requires_grad_() for x in samples]
+    constants = (cams.height, cams.width, 0.6, 1.5, 0.1)
+    gen = torch.Generator().manual_seed(0)
+    fast = _Raster.apply(*tensors, *constants)
+    weights = [torch.rand(x.shape, generator=gen, dtype=torch.float64) - 0.5 for x in fast]
+    plain = _plain_raster(*tensors, *constants)
+    drawn = plain[4].detach()
+    assert float(drawn.amax()) > 0.5 and float((drawn == 0).double().mean()) > 0.05  # drawn, not everywhere
+    for a, b in zip(fast, plain):
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    grads_fast = torch.autograd.grad(sum((x * w).sum() for x, w in zip(fast, weights)), tensors)
+    grads_plain = torch.autograd.grad(sum((x * w).sum() for x, w in zip(plain, weights)), tensors)
+    for a, b in zip(grads_fast, grads_plain):
+        assert float(b.abs().max()) > 0
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
