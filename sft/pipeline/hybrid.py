@@ -28,13 +28,14 @@ __all__ = ["HybridSettings", "SPEED_PRESETS", "STARTS", "estimate_hybrid"]
 
 STARTS = ("auto", "all", "network")
 
-# ``sft fit --speed``: the changes each preset makes to the defaults (L-BFGS, 45 iterations, short
-# runs of 25 in the start search). ``'accurate'`` is the earlier default: Adam's 200 steps, 60 in
-# the start search.
+# ``sft fit --speed``: the changes each preset makes to the defaults (L-BFGS in the smoothing metric,
+# 30 iterations, short runs of 25 in the start search). ``'accurate'`` is an earlier default: Adam's
+# 200 steps on the vertices themselves, 60 in the start search.
 SPEED_PRESETS = {
     "fast": {"refine.iterations": 20, "refine.flow_every": 5, "search.iterations": 15},
     "default": {},
-    "accurate": {"refine.optimizer": "adam", "refine.iterations": 200, "refine.flow_every": 40, "search.iterations": 60},
+    "accurate": {"refine.optimizer": "adam", "refine.precondition": 0.0, "refine.iterations": 200, "refine.flow_every": 40,
+                 "search.iterations": 60},
 }
 
 
@@ -44,9 +45,10 @@ class HybridSettings(Settings):
 
     Attributes:
         network: the DeformNet checkpoint (the shipped one by default).
-        refine: the final refinement's settings (45 L-BFGS iterations, the ``'wide'`` weights with
-            the flow term recomputed every 10 iterations and both wide-reach terms faded out by 60%
-            of the run). The short runs of the start search use them too, without the fade.
+        refine: the final refinement's settings (30 L-BFGS iterations in the smoothing metric
+            ``precondition=0.5``, the ``'wide'`` weights with the flow term recomputed every 10
+            iterations and both wide-reach terms faded out by 60% of the run). The short runs of
+            the start search use them too, without the fade.
         landmarks: tie the refinement to the texture matches
             (:func:`sft.classical.matching.texture_matches`, the ``landmarks`` term); they say which
             part of the cloth is where, which the pixel and Chamfer terms cannot.
@@ -69,8 +71,8 @@ class HybridSettings(Settings):
     """
 
     network: DeformNetSettings = DeformNetSettings()
-    refine: RefineSettings = RefineSettings(optimizer="lbfgs", iterations=45, weights="wide", flow_every=10,
-                                            wide_until=0.6)
+    refine: RefineSettings = RefineSettings(optimizer="lbfgs", iterations=30, weights="wide", flow_every=10,
+                                            wide_until=0.6, precondition=0.5)
     landmarks: bool = True
     starts: str = "auto"
     agreement: float = 0.6

@@ -93,7 +93,7 @@ def best_start(obs: Observation, template: Template, starts: Sequence[torch.Tens
     # The first step's score comes before any update, so the terms it leaves out need not be
     # computed when they are the flow term (a render and two optical flows per start).
     # One Adam iteration records the objective at the start before its update, whatever the optimiser.
-    first_settings = short_settings.replace(iterations=1, optimizer="adam",
+    first_settings = short_settings.replace(iterations=1, optimizer="adam", precondition=0.0,
                                             flow_every=0 if "flow" in search.left_out else short_settings.flow_every)
     initial = [start_score(refine(obs, template, s, first_settings, matches=matches).history[0], short_settings, search)
                for s in starts]

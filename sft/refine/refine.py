@@ -28,7 +28,7 @@ from sft.settings import (Settings, check_bool, check_choice, check_device, chec
                           resolve_device)
 from sft.template import Template
 
-__all__ = ["OPTIMIZERS", "RefineResult", "RefineSettings", "WEIGHT_PRESETS", "refine", "resolve_weights"]
+__all__ = ["OPTIMIZERS", "RefineResult", "RefineSettings", "WEIGHT_PRESETS", "refine", "resolve_weights", "smoothing_basis"]
 
 OPTIMIZERS = ("adam", "lbfgs")
 
@@ -92,6 +92,11 @@ class RefineSettings(Settings):
         edge_band: the pixel terms' weight rises from a quarter at the observed mask's edge to 1 at
             this many pixels inside it (the segmentation's least certain pixels, where a camera's
             depth mixes cloth and table); 0: every pixel weighs 1.
+        precondition: L-BFGS only: the weight ``c`` of a smoothing metric. The optimiser then works
+            on ``z`` with the vertices ``x = x0 + M z``, ``M M^T = (I + c L)^-1`` (``L`` the
+            template's graph Laplacian, :func:`smoothing_basis`), so that its steps move
+            neighbouring vertices together and its curvature pairs need fewer iterations to reach
+            the stiff edge terms' scale; 0: the vertices themselves.
         device: where the refinement runs (``'cpu'``, ``'cuda'``, ``'cuda:1'``): the renders, the
             terms, the Chamfer search and the optimiser. The observation and template stay where
             they are and are copied there once; only the optical flow (OpenCV, every
@@ -118,6 +123,7 @@ class RefineSettings(Settings):
     robust: RobustSettings = RobustSettings()
     neutral_holes: bool = False
     edge_band: float = 0.0
+    precondition: float = 0.0
     device: str = "cpu"
 
     def _check(self) -> None:
@@ -145,6 +151,10 @@ class RefineSettings(Settings):
             raise InputError(f"refine.robust must be a RobustSettings, got {type(self.robust).__name__}")
         check_bool("refine.neutral_holes", self.neutral_holes)
         check_positive("refine.edge_band", self.edge_band, allow_zero=True)
+        check_positive("refine.precondition", self.precondition, allow_zero=True)
+        if self.precondition > 0 and self.optimizer != "lbfgs":
+            raise InputError(f"refine.precondition ({self.precondition:g}) sets L-BFGS's metric; it needs "
+                             f"refine.optimizer='lbfgs', got {self.optimizer!r} (set refine.precondition=0 for Adam)")
         check_device("refine.device", self.device)
 
     @property
@@ -246,6 +256,27 @@ def _prepare(obs: Observation, template: Template, settings: RefineSettings, mat
                     holes)
 
 
+def smoothing_basis(template: Template, weight: float, *, device=None, dtype=torch.float32) -> torch.Tensor:
+    """(V, V) the matrix ``M = C^-T`` of the Cholesky factor ``C C^T = I + weight L``, ``L`` the
+    template's uniform graph Laplacian (degree minus adjacency over its edges): ``M M^T = (I + weight
+    L)^-1``. Gradient steps in ``z`` with ``x = x0 + M z`` are steps in ``x`` smoothed by that inverse.
+
+    Raises:
+        ValueError: ``weight`` <= 0.
+    """
+    if not weight > 0:
+        raise ValueError(f"weight must be > 0, got {weight}")
+    v = template.num_verts
+    edges = template.edges.long()
+    lap = torch.zeros(v, v, dtype=torch.float64)
+    lap[edges[:, 0], edges[:, 1]] = -1.0
+    lap[edges[:, 1], edges[:, 0]] = -1.0
+    lap.diagonal().copy_(-lap.sum(1))
+    chol = torch.linalg.cholesky(torch.eye(v, dtype=torch.float64) + weight * lap)
+    basis = torch.linalg.solve_triangular(chol.T, torch.eye(v, dtype=torch.float64), upper=True)
+    return basis.to(device=device, dtype=dtype)
+
+
 class _Plateau:
     """Keeps the best iterate once the objective is fixed, and says when to stop."""
 
@@ -308,7 +339,19 @@ def refine(
     texture = template.texture_tensor(device=device)
     faces, uvs = template.faces.to(device), template.uvs.to(device)
     edges, rest = template.edges.to(device), template.rest_edge_lengths.to(device)
-    verts = init.clone().to(device)[None].requires_grad_()
+    if s.precondition > 0:
+        # L-BFGS over z with verts = init + M z, M M^T = (I + c L)^-1: its metric is the smoothing one.
+        basis = smoothing_basis(template, s.precondition, device=device)
+        origin = init.clone().to(device)[None]
+        param = torch.zeros_like(origin).requires_grad_()
+
+        def current() -> torch.Tensor:
+            return origin + basis @ param
+    else:
+        param = init.clone().to(device)[None].requires_grad_()
+
+        def current() -> torch.Tensor:
+            return param
     if prior is not None:
         prior = torch.as_tensor(prior, dtype=torch.float32)
         if prior.shape != init.shape:
@@ -319,9 +362,9 @@ def refine(
 
     def new_optimizer():
         if lbfgs:
-            return torch.optim.LBFGS([verts], lr=1.0, max_iter=s.lbfgs_phase, history_size=20,
+            return torch.optim.LBFGS([param], lr=1.0, max_iter=s.lbfgs_phase, history_size=20,
                                      max_eval=s.lbfgs_evaluations * s.lbfgs_phase, line_search_fn="strong_wolfe")
-        return torch.optim.Adam([verts], lr=lr)
+        return torch.optim.Adam([param], lr=lr)
 
     def fade_at(it: int) -> float:
         # The faded terms guide the first part only; the end is the other terms' fit (and once
@@ -332,6 +375,7 @@ def refine(
         """The weighted total and the terms at ``verts`` under iteration ``it``'s schedule."""
         # Coarse to fine: the first iterations at half resolution (wider basins, cheaper steps).
         camera, images = problem.levels[2] if 2 in problem.levels and it < problem.switch else problem.levels[1]
+        verts = current()
         rendered = splat(verts, faces, camera, uvs=uvs, texture=texture, settings=s.splat)
         surface = torch.einsum("sk,bfkc->bfsc", bary, verts[:, faces]).reshape(1, -1, 3)
         progress_share = min(1.0, it / problem.anneal_steps)
@@ -365,12 +409,12 @@ def refine(
         elif s.flow_every > 0 and w["flow"] > 0 and it // s.flow_every != flow_round:
             flow_round = it // s.flow_every
             # OpenCV's flow runs on the host: the estimate's (V, 3) vertices go there, the matches come back.
-            flow = tuple(x.to(device) for x in _as_landmarks(flow_matches(obs, template, verts.detach()[0].cpu()),
+            flow = tuple(x.to(device) for x in _as_landmarks(flow_matches(obs, template, current().detach()[0].cpu()),
                                                              template))
         if lbfgs:
             if 2 in problem.levels and problem.switch <= it < problem.switch + stride:
                 opt = new_optimizer()  # the fine level is another function: the curvature pairs no longer hold
-            here = verts.detach().clone()
+            here = current().detach().clone()
             group = opt.param_groups[0]
             group["max_iter"] = min(stride, s.iterations - it)  # the last phase ends at the cap
             group["max_eval"] = s.lbfgs_evaluations * group["max_iter"]
@@ -381,7 +425,7 @@ def refine(
             total.backward()
             opt.step()
             sched.step()
-            here, n = verts, 1
+            here, n = current(), 1
         evaluations += n
         entry = _history_entry(total, terms)  # one copy to the host per iteration
         value = entry["total"]
@@ -397,7 +441,7 @@ def refine(
         entry = _history_entry(total, terms)
         value = entry["total"]
         history.append(entry)
-        plateau.update(done - 1, value, verts, 0)
+        plateau.update(done - 1, value, current(), 0)
     return RefineResult(vertices=plateau.best_verts.cpu(), history=history, iterations=done, evaluations=evaluations,
                         converged=stop, used_depth=problem.has_depth, used_colour=obs.has_rgb)
 

@@ -83,3 +83,46 @@ def test_lbfgs_coarse_to_fine_and_depth_only(setup):
     result = refine(depth_only, t, start, RefineSettings(optimizer="lbfgs", iterations=20))
     assert not result.used_colour and result.history[-1]["rgb"] == 0.0
     assert _error(result.vertices, truth) < 0.5 * _error(start, truth)
+
+
+def test_smoothing_basis_against_the_laplacian():
+    from sft.refine.refine import smoothing_basis
+
+    t = sft.Template.grid(2.0, 3.0, 4, 5)
+    m = smoothing_basis(t, 0.7, dtype=torch.float64)
+    # the graph Laplacian written out edge by edge
+    lap = torch.zeros(t.num_verts, t.num_verts, dtype=torch.float64)
+    for i, j in t.edges.tolist():
+        lap[i, i] += 1
+        lap[j, j] += 1
+        lap[i, j] -= 1
+        lap[j, i] -= 1
+    eye = torch.eye(t.num_verts, dtype=torch.float64)
+    torch.testing.assert_close(m @ m.T @ (eye + 0.7 * lap), eye, rtol=0, atol=1e-12)
+    # a constant offset is not smoothed away: (I + c L) 1 = 1, so M M^T 1 = 1
+    ones = torch.ones(t.num_verts, dtype=torch.float64)
+    torch.testing.assert_close(m @ (m.T @ ones), ones, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="weight must be > 0"):
+        smoothing_basis(t, 0.0)
+
+
+def test_preconditioned_lbfgs(setup):
+    """The smoothing metric starts from the same objective (z = 0 is the start), improves on the
+    start, and reaches at least the plain L-BFGS fit's loss in the same iterations from a flat
+    sheet; it needs L-BFGS."""
+    t, truth, obs = setup
+    start = t.verts + torch.tensor([0.0, 0.0, 0.25])
+    plain = refine(obs, t, start, RefineSettings(optimizer="lbfgs", iterations=15, patience=10**6))
+    smooth = refine(obs, t, start, RefineSettings(optimizer="lbfgs", iterations=15, patience=10**6, precondition=0.5))
+    assert smooth.history[0] == pytest.approx(plain.history[0], rel=1e-6, abs=1e-9)
+    assert smooth.history[-1]["total"] < 0.5 * smooth.history[0]["total"]
+    assert smooth.history[-1]["total"] <= plain.history[-1]["total"]
+    assert _error(smooth.vertices, truth) < 0.5 * _error(start, truth)
+    assert not torch.equal(smooth.vertices, plain.vertices)
+    with pytest.raises(sft.InputError, match=r"refine.precondition \(0.5\) sets L-BFGS's metric; it needs "
+                                             r"refine.optimizer='lbfgs', got 'adam' \(set refine.precondition=0 for Adam\)"):
+        RefineSettings(precondition=0.5)
+    with pytest.raises(sft.InputError, match="refine.precondition must be"):
+        RefineSettings(optimizer="lbfgs", precondition=-1.0)
+    s = RefineSettings(optimizer="lbfgs", precondition=0.5)
+    assert RefineSettings.from_dict(s.to_dict()) == s
