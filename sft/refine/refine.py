@@ -10,7 +10,9 @@ L-BFGS (``torch.optim.LBFGS`` with a strong-Wolfe line search), whose curvature 
 the stiff terms (edge lengths, normals) that hold Adam's steps small, so that it gets as far in
 a fraction of the renders. L-BFGS runs in phases of ``lbfgs_phase`` iterations within which the
 objective is held fixed (its landmark scale, fades and flow correspondences change between phases
-only), since the line search compares values of one function.
+only), since the line search compares values of one function. With ``precondition`` > 0 it runs in
+a smoothing metric: over ``z`` with the vertices ``x0 + M z``, ``M M^T = (I + c L)^-1``
+(:func:`smoothing_basis`), which is L-BFGS whose initial inverse Hessian is that smoothing operator.
 """
 
 from __future__ import annotations
