@@ -15,7 +15,6 @@ resumes them).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import subprocess
@@ -39,8 +38,9 @@ run_bench(sys.argv[2], methods=[sys.argv[5]], out=sys.argv[3], limit=int(sys.arg
 
 
 def _rows(folder: Path, method: str) -> dict[int, dict]:
-    with open(folder / "samples.jsonl") as f:
-        return {r["index"]: r for r in map(json.loads, f) if r["method"] == method}
+    from sft.eval.bench import read_records
+
+    return {r["index"]: r for r in read_records(folder / "samples.jsonl") if r["method"] == method}
 
 
 def _side(errors: np.ndarray, seconds: np.ndarray) -> dict:

@@ -17,6 +17,7 @@ a smoothing metric: over ``z`` with the vertices ``x0 + M z``, ``M M^T = (I + c 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field, replace
 
 import torch
@@ -262,21 +263,28 @@ def smoothing_basis(template: Template, weight: float, *, device=None, dtype=tor
     """(V, V) the matrix ``M = C^-T`` of the Cholesky factor ``C C^T = I + weight L``, ``L`` the
     template's uniform graph Laplacian (degree minus adjacency over its edges): ``M M^T = (I + weight
     L)^-1``. Gradient steps in ``z`` with ``x = x0 + M z`` are steps in ``x`` smoothed by that inverse.
+    Factored once per topology and weight (a few recent ones are kept), a new tensor each call.
 
     Raises:
         ValueError: ``weight`` <= 0.
     """
     if not weight > 0:
         raise ValueError(f"weight must be > 0, got {weight}")
-    v = template.num_verts
-    edges = template.edges.long()
+    edges = template.edges.long().contiguous()
+    basis = _smoothing_basis(template.num_verts, edges.numpy().tobytes(), float(weight))
+    return basis.to(device=device, dtype=dtype, copy=True)
+
+
+@functools.lru_cache(maxsize=8)
+def _smoothing_basis(v: int, edge_bytes: bytes, weight: float) -> torch.Tensor:
+    """:func:`smoothing_basis` in float64 on the CPU, for ``v`` vertices and the (E, 2) int64 edges' bytes."""
+    edges = torch.frombuffer(bytearray(edge_bytes), dtype=torch.int64).reshape(-1, 2)
     lap = torch.zeros(v, v, dtype=torch.float64)
     lap[edges[:, 0], edges[:, 1]] = -1.0
     lap[edges[:, 1], edges[:, 0]] = -1.0
     lap.diagonal().copy_(-lap.sum(1))
     chol = torch.linalg.cholesky(torch.eye(v, dtype=torch.float64) + weight * lap)
-    basis = torch.linalg.solve_triangular(chol.T, torch.eye(v, dtype=torch.float64), upper=True)
-    return basis.to(device=device, dtype=dtype)
+    return torch.linalg.solve_triangular(chol.T, torch.eye(v, dtype=torch.float64), upper=True)
 
 
 class _Plateau:

@@ -158,6 +158,7 @@ def _samples(verts, faces, camera, uvs, texture, settings, light, ambient) -> tu
     else:
         albedo = torch.full_like(pts, 0.8)
     colour = lambert(albedo, n[:, :, None].expand_as(albedo), light=light, ambient=ambient)
+    # A view of its own: sharing the colour's would sum the gradients in another float order.
     normals = n[:, :, None].expand(-1, -1, s, -1)
 
     return pix.reshape(b, -1, 2), z.reshape(b, -1), weight.reshape(b, -1), colour.reshape(b, -1, 3), normals.reshape(b, -1, 3)
@@ -240,7 +241,7 @@ class _Raster(torch.autograd.Function):
         nrm = u / m * hasf
 
         ctx.save_for_backward(dx, dy, e, q, total_g, khat, insidef, contrib, fade, (dz >= 0).view(b, n, 9), cw, idx, vt,
-                              weight, acc, denom, hasf, norm, m, coverage)
+                              weight, acc, norm, coverage)
         ctx.constants = (b, n, height, width, sigma, radius, tau)
 
         def image(x: torch.Tensor) -> torch.Tensor:  # (C, B P) -> (B, C, H, W)
@@ -250,9 +251,10 @@ class _Raster(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g_rgb, g_depth, g_nrm, g_sil, g_weight):
-        (dx, dy, e, q, total_g, khat, insidef, contrib, fade, front, cw, idx, vt, weight, acc, denom, hasf, norm, m,
-         coverage) = ctx.saved_tensors
+        dx, dy, e, q, total_g, khat, insidef, contrib, fade, front, cw, idx, vt, weight, acc, norm, coverage = ctx.saved_tensors
         b, n, height, width, sigma, radius, tau = ctx.constants
+        total = acc[7]
+        denom, hasf, m = total.clamp(min=1e-8), (total > 1e-8).to(acc.dtype), norm.clamp(min=1e-8)
 
         def flat(x: torch.Tensor) -> torch.Tensor:  # (B, C, H, W) -> (C, B P)
             return x.transpose(0, 1).reshape(x.shape[1], -1)
