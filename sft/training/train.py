@@ -293,7 +293,7 @@ def train_deformnet(
     def train_forward(batch: dict) -> torch.Tensor:
         return forward(_with_depth_normals(batch, config.depth_normals, draws))
 
-    def depth_forward(batch: dict) -> torch.Tensor:
+    def depth_forward(batch: dict) -> torch.Tensor:  # every pair: the training pairs' draws stay untouched
         return forward(_with_depth_normals(batch, 1.0, draws))
 
     def loader(dataset, shuffle: bool, epoch: int):
@@ -496,15 +496,16 @@ def _predict(net: torch.nn.Module, batch: dict, device: torch.device, *, channel
 
 def _with_depth_normals(batch: dict, share: float, generator: torch.Generator) -> dict:
     """``batch`` with the normals of each pair replaced, with probability ``share`` (drawn from
-    ``generator``), by normals computed from its depth and intrinsics
-    (:func:`sft.observation.normals_from_depth`); ``batch`` itself when none is drawn.
+    ``generator``; a share of 1 replaces all without drawing), by normals computed from its depth
+    and intrinsics (:func:`sft.observation.normals_from_depth`); ``batch`` itself when none is drawn.
 
     Args:
         batch: ``depth`` (B, 1, H, W), ``normals`` (B, 3, H, W), ``intrinsics`` (B, 3, 3), ...
     """
     if share <= 0:
         return batch
-    pick = torch.rand(len(batch["depth"]), generator=generator) < share
+    n = len(batch["depth"])
+    pick = torch.ones(n, dtype=torch.bool) if share >= 1 else torch.rand(n, generator=generator) < share
     if not bool(pick.any()):
         return batch
     h, w = batch["depth"].shape[-2:]
