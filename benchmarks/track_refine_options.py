@@ -5,7 +5,7 @@ motion model would predict from the two true shapes before it (``v[t-1] + 0.7 (v
 and the tracker's refinement (:attr:`sft.pipeline.track.TrackSettings.refine`, with that start as
 the temporal term's prior) runs from it under each variant: the default, and the changes that
 could make a refined frame cheaper (fewer splat samples per face, half the image resolution,
-fewer iterations, two torch threads). Every variant sees the same starts, so the errors compare
+fewer iterations, two torch threads, L-BFGS in the smoothing metric with fewer iterations). Every variant sees the same starts, so the errors compare
 the settings alone, not the drift of a track. Errors are mean vertex errors in template units;
 the seconds are wall time per frame in this process (one at a time, the variants interleaved
 frame by frame so that a change in the machine's load falls on all of them alike; one untimed
@@ -35,6 +35,11 @@ VARIANTS = {
     "10 iterations": {"iterations": 10},
     "subdivision 2, 15 iterations": {"splat.subdivision": 2, "iterations": 15},
     "default, two threads": {"threads": 2},
+    "smoothing metric, 12 iterations": {"precondition": 0.5, "iterations": 12},
+    "smoothing metric, 8 iterations": {"precondition": 0.5, "iterations": 8},
+    "smoothing metric, 6 iterations": {"precondition": 0.5, "iterations": 6},
+    "smoothing metric, 6 iterations, subdivision 2": {"precondition": 0.5, "iterations": 6, "splat.subdivision": 2},
+    "smoothing metric, 4 iterations": {"precondition": 0.5, "iterations": 4},
 }
 
 
@@ -44,6 +49,8 @@ def main() -> None:
     parser.add_argument("--sequences", type=int, default=3)
     parser.add_argument("--frames", default="6,12,18,24", help="comma-separated frame indices (each at least 2)")
     parser.add_argument("--data", default=None, help="root of the protocol's data (made if missing)")
+    parser.add_argument("--variants", default=None,
+                        help="comma-separated names of VARIANTS to run besides 'default' (all when omitted)")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
 
@@ -60,12 +67,17 @@ def main() -> None:
     frames = [int(x) for x in args.frames.split(",")]
     if min(frames) < 2:
         parser.error("--frames: every frame needs two before it")
+    names = [n.strip() for n in (args.variants or "").split(",") if n.strip()]
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        parser.error(f"--variants: unknown {unknown}; choose from {list(VARIANTS)}")
+    chosen = VARIANTS if args.variants is None else {"default": {}} | {name: VARIANTS[name] for name in names}
     root = protocol_data(get_protocol(args.protocol), args.data, limit=args.sequences, workers=1)
     split = load_split(str(root), allow_incomplete=True)
     base = TrackSettings().refine
     settings = {name: base.override({k: v for k, v in change.items() if k != "threads"})
-                for name, change in VARIANTS.items()}
-    rows = {name: {"start_error": [], "error": [], "seconds": [], "evaluations": []} for name in VARIANTS}
+                for name, change in chosen.items()}
+    rows = {name: {"start_error": [], "error": [], "seconds": [], "evaluations": []} for name in chosen}
     cases = [(q, t) for q in range(args.sequences) for t in frames]
     # one untimed refinement first: the imports and caches of a first call fall on none of the variants
     warm = split.sequence_verts(0)
@@ -73,7 +85,7 @@ def main() -> None:
     for q, t in tqdm(cases, unit="frame"):
         obs, template, truth = split.sequence(q)[t], split.template_at(q), split.sequence_verts(q)
         start = truth[t - 1] + 0.7 * (truth[t - 1] - truth[t - 2])
-        for name, change in VARIANTS.items():
+        for name, change in chosen.items():
             torch.set_num_threads(change.get("threads", 1))
             t0 = time.perf_counter()
             result = refine(obs, template, start, settings[name], prior=start)
@@ -88,7 +100,7 @@ def main() -> None:
                       "error_over_default": float(np.mean(r["error"]) / np.mean(rows["default"]["error"])),
                       "seconds_median": float(np.median(r["seconds"])),
                       "speedup_over_default": float(np.median(rows["default"]["seconds"]) / np.median(r["seconds"])),
-                      "evaluations_mean": float(np.mean(r["evaluations"])), "settings": VARIANTS[name]}
+                      "evaluations_mean": float(np.mean(r["evaluations"])), "settings": chosen[name]}
                for name, r in rows.items()}
     report = {"what": __doc__.split("\n\n")[0], "protocol": args.protocol, "sequences": args.sequences,
               "frames": frames, "cases": len(cases), "variants": summary, "per_frame": rows,

@@ -27,6 +27,7 @@ from __future__ import annotations
 import hashlib
 import zipfile
 from collections import OrderedDict
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -57,11 +58,8 @@ def uv_to_surface(template: Template, uv: np.ndarray) -> tuple[np.ndarray, np.nd
     faces = template.faces.numpy()
     tri_uv = template.uvs.double().numpy()[faces]  # (F, 3, 2)
     h, w = (int(x) for x in template.texture.shape[:2])
-    to_px = lambda q: np.stack([q[..., 0] * w, (1.0 - q[..., 1]) * h], -1)  # noqa: E731
-    face_map = np.full((h, w), -1, np.int32)
-    for f, corners in enumerate(to_px(tri_uv)):
-        cv2.fillConvexPoly(face_map, np.round(corners * 16).astype(np.int32), int(f), lineType=cv2.LINE_8, shift=4)
-    px = np.clip(np.floor(to_px(uv)).astype(np.int64), 0, [w - 1, h - 1])
+    face_map = _face_map(tri_uv.tobytes(), len(faces), h, w)
+    px = np.clip(np.floor(_uv_to_pixels(uv, h, w)).astype(np.int64), 0, [w - 1, h - 1])
     face = face_map[px[:, 1], px[:, 0]].astype(np.int64)
     bary = np.zeros((len(uv), 3))
     ok = face >= 0
@@ -79,6 +77,26 @@ def uv_to_surface(template: Template, uv: np.ndarray) -> tuple[np.ndarray, np.nd
     bary = np.clip(bary, 0.0, None)
     bary /= bary.sum(1, keepdims=True).clip(min=1e-12)
     return face, bary
+
+
+def _uv_to_pixels(uv: np.ndarray, h: int, w: int) -> np.ndarray:
+    """(..., 2) texture pixel coordinates (x right, y down) of UV points (..., 2) (``v`` up)."""
+    return np.stack([uv[..., 0] * w, (1.0 - uv[..., 1]) * h], -1)
+
+
+@lru_cache(maxsize=8)
+def _face_map(tri_uv_bytes: bytes, num_faces: int, h: int, w: int) -> np.ndarray:
+    """(h, w) int32 read-only map of the face whose UV triangle covers each texel (-1: none).
+
+    Rasterised once per UV layout and texture size (the key is the layout's bytes): every fit of
+    one cloth looks its matches up in the same map.
+    """
+    tri_uv = np.frombuffer(tri_uv_bytes, dtype=np.float64).reshape(num_faces, 3, 2)
+    face_map = np.full((h, w), -1, np.int32)
+    for f, corners in enumerate(_uv_to_pixels(tri_uv, h, w)):
+        cv2.fillConvexPoly(face_map, np.round(corners * 16).astype(np.int32), int(f), lineType=cv2.LINE_8, shift=4)
+    face_map.setflags(write=False)
+    return face_map
 
 
 def _barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
@@ -207,25 +225,53 @@ def _write_features(path, xy: np.ndarray, desc: np.ndarray) -> None:
 
 
 def _ratio_matches(d_img, d_tex, uv_tex, ratio: float, distinct_uv: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Best texture match per image descriptor passing the ratio test against a distinct second best."""
+    """Best texture match per image descriptor passing the ratio test against a distinct second best.
+
+    ``d_img`` (N, D) and ``d_tex`` (M, D) descriptors, ``uv_tex`` (M, 2) the texture features' UV.
+    A match (i, j) is kept when j is i's nearest texture descriptor, i is j's nearest image
+    descriptor (mutual), and i's distance to j is below ``ratio`` times its distance to the
+    nearest of its 8 nearest whose UV lies more than ``distinct_uv`` from j's (when one does).
+    Returns the image indices (K,), texture indices (K,) and distances (K,).
+
+    The candidates come from one (N, M) matrix of squared distances, |a|^2 + |b|^2 - 2 a.b (one
+    BLAS product, read by the forward and the mutual search alike, where a brute-force matcher
+    computes each pair twice); the distances that decide (each row's 8 nearest, each column's 2)
+    are then computed again from the differences, as a brute-force matcher computes them, since
+    the expansion loses the digits of small distances.
+    """
     if len(d_img) == 0 or len(d_tex) < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
-    k = min(8, len(d_tex))
-    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d_img, d_tex, k=k)
-    # Mutual check: the texture feature's own best match in the image must be the same descriptor.
-    back = {m[0].queryIdx: m[0].trainIdx for m in cv2.BFMatcher(cv2.NORM_L2).knnMatch(d_tex, d_img, k=1) if m}
-    qi, ti, dist = [], [], []
-    for row in knn:
-        if not row:
-            continue
-        best = row[0]
-        second = next((m for m in row[1:] if np.linalg.norm(uv_tex[m.trainIdx] - uv_tex[best.trainIdx]) > distinct_uv), None)
-        mutual = back.get(best.trainIdx) == best.queryIdx
-        if mutual and (second is None or best.distance < ratio * second.distance):
-            qi.append(best.queryIdx)
-            ti.append(best.trainIdx)
-            dist.append(best.distance)
-    return np.array(qi, np.int64), np.array(ti, np.int64), np.array(dist)
+    a, b = np.asarray(d_img, np.float32), np.asarray(d_tex, np.float32)
+    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
+    k = min(8, len(b))
+    near = _nearest(d2, k)  # (N, k) candidate texture features of each image descriptor
+    dist = _distances(a, b[near])
+    order = dist.argsort(1, kind="stable")
+    near, dist = np.take_along_axis(near, order, 1), np.take_along_axis(dist, order, 1)
+    rows = np.arange(len(a))
+    best = near[:, 0]
+    back = _nearest(d2.T, min(2, len(a)))  # (M, 2) candidate image descriptors of each texture feature
+    back_dist = _distances(b, a[back])
+    nearest_image = np.take_along_axis(back, back_dist.argmin(1)[:, None], 1)[:, 0]  # ties: the lower index
+    mutual = nearest_image[best] == rows
+    elsewhere = np.linalg.norm(uv_tex[near[:, 1:]] - uv_tex[best][:, None], axis=-1) > distinct_uv  # (N, k - 1)
+    has_second = elsewhere.any(1)
+    second = dist[rows, 1 + elsewhere.argmax(1)]
+    keep = mutual & (~has_second | (dist[:, 0] < ratio * second))
+    return rows[keep], best[keep].astype(np.int64), dist[keep, 0]
+
+
+def _distances(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(N, k) Euclidean distances of each x (N, D) to its k candidates y (N, k, D)."""
+    diff = x[:, None, :] - y
+    return np.sqrt(np.einsum("nkd,nkd->nk", diff, diff)).astype(np.float64)
+
+
+def _nearest(d2: np.ndarray, k: int) -> np.ndarray:
+    """(N, k) column indices of the k smallest entries of each row of ``d2`` (N, M), in increasing order."""
+    if k >= d2.shape[1]:
+        return np.broadcast_to(np.arange(d2.shape[1]), d2.shape).copy()
+    return np.sort(np.argpartition(d2, k - 1, axis=1)[:, :k], axis=1)  # by index: a stable sort then breaks ties by it
 
 
 def texture_matches(

@@ -26,6 +26,7 @@ from sft.errors import InputError
 from sft.observation import Observation
 from sft.refine.losses import (COLOUR_TERMS, DEFAULT_WEIGHTS, PAPER_WEIGHTS, TERMS, WIDE_WEIGHTS, LossWeights,
                                RobustSettings, TermInputs, evaluate_terms)
+from sft.render.raycast import template_texture
 from sft.render.splat import SplatSettings, face_samples, splat
 from sft.settings import (Settings, check_bool, check_choice, check_device, check_int, check_positive, check_range,
                           resolve_device)
@@ -346,7 +347,7 @@ def refine(
     lr = 0.005 * scale if s.lr is None else s.lr
     sigma0, sigma1 = s.landmark_sigma
     bary = face_samples(1, device=device)  # one surface point per face (its centroid) for the Chamfer term
-    texture = template.texture_tensor(device=device)
+    texture = template_texture(template, device=device)
     faces, uvs = template.faces.to(device), template.uvs.to(device)
     edges, rest = template.edges.to(device), template.rest_edge_lengths.to(device)
     if s.precondition > 0:

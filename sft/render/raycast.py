@@ -12,6 +12,7 @@ double-sided), a mask and the id of the face hit (-1 for none).
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,7 +23,7 @@ from sft.camera import Camera
 from sft.render.shading import DEFAULT_AMBIENT, DEFAULT_LIGHT, lambert
 from sft.texture import sample_texture
 
-__all__ = ["RenderOutput", "raycast", "render_template", "camera_rays", "facing_normals", "hit_uvs"]
+__all__ = ["RenderOutput", "raycast", "render_template", "camera_rays", "facing_normals", "hit_uvs", "template_texture"]
 
 
 @dataclass(frozen=True)
@@ -172,6 +173,21 @@ def render_template(template, camera: Camera, verts: torch.Tensor | None = None,
         template.faces,
         camera,
         uvs=template.uvs,
-        texture=template.texture_tensor(),
+        texture=template_texture(template),
         **options,
     )
+
+
+# Each template's texture as floats, by template object (a Template is frozen), device and dtype.
+_TEXTURES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def template_texture(template, *, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """(3, Ht, Wt) ``template.texture_tensor(device=device, dtype=dtype)``, converted once per template
+    object, device and dtype and then shared by every render of that template (a tracked sequence
+    renders one template several times a frame): treat it as read-only."""
+    key = (str(torch.device("cpu") if device is None else torch.device(device)), dtype)
+    cached = _TEXTURES.setdefault(template, {})
+    if key not in cached:
+        cached[key] = template.texture_tensor(device=device, dtype=dtype)
+    return cached[key]

@@ -193,3 +193,54 @@ def test_texture_features_are_cached_on_disk(textured, camera, observe, monkeypa
         monkeypatch.setattr(matching, "_TEXTURE_FEATURES", type(matching._TEXTURE_FEATURES)())
         np.testing.assert_array_equal(texture_matches(obs, textured).pixels, first.pixels)
     assert sft.io.cache_dir("x") is None
+
+
+def _ratio_matches_reference(d_img, d_tex, uv_tex, ratio, distinct_uv):
+    """Slow reference: OpenCV's brute-force k-NN both ways, then the ratio test row by row."""
+    import cv2
+
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d_img, d_tex, k=min(8, len(d_tex)))
+    back = {m[0].queryIdx: m[0].trainIdx for m in cv2.BFMatcher(cv2.NORM_L2).knnMatch(d_tex, d_img, k=1) if m}
+    kept = []
+    for row in knn:
+        best = row[0]
+        second = next((m for m in row[1:] if np.linalg.norm(uv_tex[m.trainIdx] - uv_tex[best.trainIdx]) > distinct_uv), None)
+        if back.get(best.trainIdx) == best.queryIdx and (second is None or best.distance < ratio * second.distance):
+            kept.append((best.queryIdx, best.trainIdx, best.distance))
+    return kept
+
+
+@pytest.mark.parametrize("texture_count", [3, 300])
+def test_ratio_matches_against_brute_force(texture_count):
+    """One distance matrix gives what OpenCV's brute-force matcher and the row-by-row ratio test
+    give: the mutual check, the ratio test, a second best that lies elsewhere in UV (duplicates of a
+    feature close in UV do not veto it), and fewer than 8 texture features."""
+    from sft.classical.matching import _ratio_matches
+
+    rng = np.random.default_rng(3)
+
+    def unit(x):
+        return (x / np.linalg.norm(x, axis=-1, keepdims=True)).reshape(len(x), -1).astype(np.float32)
+
+    d_tex = unit(rng.random((texture_count, 3, 128)))
+    uv = rng.random((texture_count, 2))
+    # The first (up to) ten texture features again, slightly changed and a hair away in UV (one feature
+    # found at two scales), so that the second best must be looked for further down the list.
+    dup = min(10, texture_count)
+    d_tex = np.concatenate([d_tex, unit(d_tex[:dup].reshape(-1, 3, 128) + 0.01 * rng.random((dup, 3, 128)))])
+    uv = np.concatenate([uv, uv[:dup] + 0.001])
+    # Image descriptors: noisy copies of some texture features (clear matches), ambiguous mixtures of
+    # two, and unrelated ones.
+    picks = rng.choice(len(d_tex), 40)
+    d_img = np.concatenate([
+        unit(d_tex[picks].reshape(-1, 3, 128) + 0.05 * rng.random((40, 3, 128))),
+        unit(d_tex[picks[:20]].reshape(-1, 3, 128) + rng.uniform(0.5, 1.5, (20, 1, 1)) * d_tex[picks[20:]].reshape(-1, 3, 128)),
+        unit(rng.random((30, 3, 128))),
+    ])
+    qi, ti, dist = _ratio_matches(d_img, d_tex, uv, 0.8, 0.03)
+    expected = _ratio_matches_reference(d_img, d_tex, uv, 0.8, 0.03)
+    assert 0 < len(expected) < len(d_img)  # the case holds matches, and rejected ones
+    assert [(int(q), int(t)) for q, t in zip(qi, ti)] == [(q, t) for q, t, _ in expected]
+    np.testing.assert_allclose(dist, [d for _, _, d in expected], rtol=1e-4)
+    empty = _ratio_matches(d_img[:0], d_tex, uv, 0.8, 0.03)
+    assert all(len(x) == 0 for x in empty)

@@ -175,3 +175,16 @@ class TestBatch:
             raycast(small_template.verts.expand(3, -1, -1), small_template.faces, sft.Camera.stack([top_camera, top_camera]))
         with pytest.raises(ValueError, match="finite"):
             raycast(torch.full_like(small_template.verts, float("inf")), small_template.faces, top_camera)
+
+
+def test_template_texture_is_converted_once_per_template():
+    from sft.render.raycast import template_texture
+
+    template = sft.Template.grid(2.0, 3.0, 5, 7, texture_px_per_unit=16)
+    first = template_texture(template)
+    torch.testing.assert_close(first, template.texture_tensor(), rtol=0, atol=0)
+    assert template_texture(template) is first
+    assert template_texture(template, dtype=torch.float64).dtype == torch.float64
+    other = sft.Template.grid(2.0, 3.0, 5, 7, texture_px_per_unit=16, texture="plain")
+    assert template_texture(other) is not first
+    torch.testing.assert_close(template_texture(other), other.texture_tensor(), rtol=0, atol=0)
