@@ -258,6 +258,8 @@ def train_family(data: str | os.PathLike | Sequence[str | os.PathLike], out: str
     train_set = torch.utils.data.ConcatDataset(train_sets)
     val_set = torch.utils.data.ConcatDataset(val_sets)
     gen = torch.Generator().manual_seed(config.seed)
+    if state is not None and "generator" in state:  # a resumed run goes on drawing where the stopped one was
+        gen.set_state(state["generator"])
     best = min((h["val_error"] for h in history), default=math.inf)
 
     for epoch in range(len(history), config.epochs):
@@ -284,7 +286,7 @@ def train_family(data: str | os.PathLike | Sequence[str | os.PathLike], out: str
         history.append(record)
         improved = val["val_error"] < best
         best = min(best, val["val_error"])
-        _save(out, model, opt, sched, history, config, improved)
+        _save(out, model, opt, sched, history, config, improved, gen)
         if progress:
             print(f"epoch {epoch + 1}: train {record['train_loss']:.4g}, val error {val['val_error']:.4f} "
                   f"(without colour {val['val_error_no_rgb']:.4f}; flat placement {val['val_placement_error']:.4f}) "
@@ -312,14 +314,18 @@ def _validate(model: FamilyDeformNet, val_set) -> dict:
     return out
 
 
-def _save(out: Path, model, opt, sched, history, config: FamilyTrainConfig, best: bool) -> None:
+def _save(out: Path, model, opt, sched, history, config: FamilyTrainConfig, best: bool,
+          generator: torch.Generator | None = None) -> None:
+    """Write ``last.pt`` (what a resume needs: the optimiser, schedule and, with ``generator``, the
+    shuffling's random state), ``best.pt`` when ``best``, ``history.json`` and ``loss_curve.png``."""
     state = family_state(model, history=history, train_config=config.to_dict())
     if best:
         buf = io.BytesIO()
         torch.save(state, buf)
         atomic_write_bytes(out / "best.pt", buf.getvalue())
     buf = io.BytesIO()
-    torch.save({**state, "optimizer": opt.state_dict(), "scheduler": sched.state_dict()}, buf)
+    extra = {} if generator is None else {"generator": generator.get_state()}
+    torch.save({**state, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), **extra}, buf)
     atomic_write_bytes(out / "last.pt", buf.getvalue())
     atomic_write_json(out / "history.json", history)
     from sft.plotting import new_figure, save_png

@@ -269,9 +269,9 @@ def train_deformnet(
     last = out / "last.pt"
     model = _initial_model(_model_config(datas, splits, train_parts, config), template, dev,
                            init=None if last.exists() else init)
-    start_epoch, history, best = 0, [], math.inf
+    start_epoch, history, best, generator_states = 0, [], math.inf, None
     if last.exists():
-        model, opt, sched, start_epoch, history = _resume(last, model.config, config, template, dev)
+        model, opt, sched, start_epoch, history, generator_states = _resume(last, model.config, config, template, dev)
         best = min((h.get("val_score", h["val_vertex_error"]) for h in history), default=math.inf)
     else:
         opt, sched = _optimizer(model, config)
@@ -289,6 +289,9 @@ def train_deformnet(
         return _predict(net, batch, dev, channels_last=channels_last, bf16=config.bf16)
 
     draws = torch.Generator().manual_seed(config.seed + 1)
+    if generator_states is not None:  # a resumed run goes on drawing where the stopped one was
+        gen.set_state(generator_states["shuffle"])
+        draws.set_state(generator_states["draws"])
 
     def train_forward(batch: dict) -> torch.Tensor:
         return forward(_with_depth_normals(batch, config.depth_normals, draws))
@@ -320,7 +323,8 @@ def train_deformnet(
         if rank == 0:
             improved = score < best
             best = min(best, score)
-            _save_epoch(out, model, template, history, opt, sched, config, best=improved)
+            _save_epoch(out, model, template, history, opt, sched, config, best=improved,
+                        generators={"shuffle": gen.get_state(), "draws": draws.get_state()})
             if progress:
                 print(f"epoch {epoch + 1}: train loss {record['train_total']:.4g}, val vertex error {val_err:.4f} ({record['seconds']:.0f} s)")
     return {"history": history, "best_val_vertex_error": best, "out": str(out)}
@@ -466,7 +470,9 @@ def _optimizer(model: torch.nn.Module, config: TrainConfig):
 
 
 def _resume(last: Path, model_config: DeformNetConfig, config: TrainConfig, template, device: torch.device):
-    """The model, optimizer, schedule, epochs done and history of the run in ``last``.
+    """The model, optimizer, schedule, epochs done, history and random generators' states (the
+    shuffling's and the normals-from-depth draws'; None from a checkpoint written before they were
+    saved) of the run in ``last``.
 
     Raises:
         InputError: ``last`` holds a run of another vertex count or encoder.
@@ -479,7 +485,7 @@ def _resume(last: Path, model_config: DeformNetConfig, config: TrainConfig, temp
     opt, sched = _optimizer(model, config)
     opt.load_state_dict(state["optimizer"])
     sched.load_state_dict(state["scheduler"])
-    return model, opt, sched, int(state["epoch"]), list(state["history"])
+    return model, opt, sched, int(state["epoch"]), list(state["history"]), state.get("generators")
 
 
 def _predict(net: torch.nn.Module, batch: dict, device: torch.device, *, channels_last: bool = False,
@@ -556,14 +562,16 @@ def _evaluate(net: torch.nn.Module, batches, forward) -> float:
 
 
 def _save_epoch(out: Path, model: DeformNet, template, history: list[dict], opt, sched, config: TrainConfig, *,
-                best: bool) -> None:
-    """Write ``last.pt`` (what a resume needs), ``best.pt`` when ``best``, ``history.json`` and
-    ``loss_curve.png`` after an epoch; both checkpoints carry ``train_config``."""
+                best: bool, generators: dict[str, torch.Tensor] | None = None) -> None:
+    """Write ``last.pt`` (what a resume needs: with ``generators``, the random generators' states),
+    ``best.pt`` when ``best``, ``history.json`` and ``loss_curve.png`` after an epoch; both
+    checkpoints carry ``train_config``."""
     epoch = history[-1]["epoch"]
     if best:
         save_checkpoint(out / "best.pt", model, template, epoch=epoch, history=history, train_config=config.to_dict())
+    extra = {} if generators is None else {"generators": generators}
     save_checkpoint(out / "last.pt", model, template, epoch=epoch, history=history, optimizer=opt.state_dict(),
-                    scheduler=sched.state_dict(), train_config=config.to_dict())
+                    scheduler=sched.state_dict(), train_config=config.to_dict(), **extra)
     atomic_write_json(out / "history.json", history)
     _loss_curve(history, out / "loss_curve.png")
 

@@ -202,3 +202,32 @@ class TestNetworkChoice:
         monkeypatch.setattr(predict_module, "DEFAULT_FAMILY_CHECKPOINT", tmp_path / "none.pt")
         with pytest.raises(InputError, match="no family model"):
             predict_module.network_for(square)
+
+
+@pytest.mark.slow
+def test_a_resumed_family_run_trains_as_an_uninterrupted_one(tmp_path, monkeypatch):
+    """Stopped in its second epoch and resumed, a run makes the weights of one never stopped: the
+    shuffling's and the colour dropout's random state is restored with the model."""
+    import sft.training.family as family_module
+
+    generate_split(tmp_path / "data", split="train", count=6, image_size=(32, 32), progress=False, workers=1, family=FAMILY,
+                   camera_sampling=CAMERA_SAMPLINGS["varied"], seed=0)
+    config = FamilyTrainConfig(epochs=3, batch_size=2, val_fraction=0.2, rgb_dropout=0.5)
+    whole = train_family(tmp_path / "data" / "train", tmp_path / "whole", config, net=SMALL_NET, progress=False)
+    validate = family_module._validate
+    calls = []
+
+    def stops_in_the_second(*args):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return validate(*args)
+
+    monkeypatch.setattr(family_module, "_validate", stops_in_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        train_family(tmp_path / "data" / "train", tmp_path / "parts", config, net=SMALL_NET, progress=False)
+    monkeypatch.setattr(family_module, "_validate", validate)
+    parts = train_family(tmp_path / "data" / "train", tmp_path / "parts", config, net=SMALL_NET, progress=False)
+    assert [h["train_loss"] for h in parts["history"]] == [h["train_loss"] for h in whole["history"]]
+    a, b = (torch.load(tmp_path / d / "last.pt", weights_only=True)["state_dict"] for d in ("whole", "parts"))
+    assert all(torch.equal(a[k], b[k]) for k in a)

@@ -65,6 +65,33 @@ def test_resume_continues_where_it_stopped(tiny_split, tmp_path):
         train_deformnet(tiny_split, tmp_path, TrainConfig(epochs=4, encoder="resnet18-half"), progress=False)
 
 
+def test_a_resumed_run_trains_as_an_uninterrupted_one(tiny_split, tmp_path, monkeypatch):
+    """Stopped during its second epoch and resumed, a run makes the weights of one never stopped:
+    the shuffling's and the normals-from-depth draws' random states are restored with the model."""
+    import sft.training.train as train_module
+
+    config = TrainConfig(epochs=3, batch_size=2, depth_normals=0.5)
+    whole = train_deformnet(tiny_split, tmp_path / "whole", config, progress=False)
+    epoch = train_module._train_epoch
+    calls = []
+
+    def stops_in_the_second(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return epoch(*args, **kwargs)
+
+    monkeypatch.setattr(train_module, "_train_epoch", stops_in_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        train_deformnet(tiny_split, tmp_path / "parts", config, progress=False)
+    monkeypatch.setattr(train_module, "_train_epoch", epoch)
+    assert load_checkpoint(tmp_path / "parts" / "last.pt")["epoch"] == 1
+    parts = train_deformnet(tiny_split, tmp_path / "parts", config, progress=False)
+    assert [h["train_total"] for h in parts["history"]] == [h["train_total"] for h in whole["history"]]
+    a, b = (load_checkpoint(tmp_path / d / "last.pt")["state_dict"] for d in ("whole", "parts"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_checkpoint_round_trip_and_template_check(tiny_split, tmp_path):
     template = load_split(tiny_split).template
     net = DeformNet(DeformNetConfig(num_verts=template.num_verts, image_size=(32, 32)), template.uvs)
