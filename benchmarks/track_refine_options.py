@@ -5,7 +5,8 @@ motion model would predict from the two true shapes before it (``v[t-1] + 0.7 (v
 and the tracker's refinement (:attr:`sft.pipeline.track.TrackSettings.refine`, with that start as
 the temporal term's prior) runs from it under each variant: the default, and the changes that
 could make a refined frame cheaper (fewer splat samples per face, half the image resolution,
-fewer iterations, two torch threads, L-BFGS in the smoothing metric with fewer iterations). Every variant sees the same starts, so the errors compare
+fewer iterations, two torch threads; and the plain L-BFGS of 20 iterations that was the default
+before the smoothing metric). Every variant sees the same starts, so the errors compare
 the settings alone, not the drift of a track. Errors are mean vertex errors in template units;
 the seconds are wall time per frame in this process (one at a time, the variants interleaved
 frame by frame so that a change in the machine's load falls on all of them alike; one untimed
@@ -35,11 +36,11 @@ VARIANTS = {
     "10 iterations": {"iterations": 10},
     "subdivision 2, 15 iterations": {"splat.subdivision": 2, "iterations": 15},
     "default, two threads": {"threads": 2},
-    "smoothing metric, 12 iterations": {"precondition": 0.5, "iterations": 12},
-    "smoothing metric, 8 iterations": {"precondition": 0.5, "iterations": 8},
-    "smoothing metric, 6 iterations": {"precondition": 0.5, "iterations": 6},
-    "smoothing metric, 6 iterations, subdivision 2": {"precondition": 0.5, "iterations": 6, "splat.subdivision": 2},
-    "smoothing metric, 4 iterations": {"precondition": 0.5, "iterations": 4},
+    "plain L-BFGS, 20 iterations": {"precondition": 0.0, "iterations": 20},
+    "8 iterations": {"iterations": 8},
+    "6 iterations": {"iterations": 6},
+    "6 iterations, subdivision 2": {"iterations": 6, "splat.subdivision": 2},
+    "4 iterations": {"iterations": 4},
 }
 
 
@@ -50,7 +51,7 @@ def main() -> None:
     parser.add_argument("--frames", default="6,12,18,24", help="comma-separated frame indices (each at least 2)")
     parser.add_argument("--data", default=None, help="root of the protocol's data (made if missing)")
     parser.add_argument("--variants", default=None,
-                        help="comma-separated names of VARIANTS to run besides 'default' (all when omitted)")
+                        help="names of VARIANTS to run besides 'default', separated by ';' (all when omitted)")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
 
@@ -67,7 +68,7 @@ def main() -> None:
     frames = [int(x) for x in args.frames.split(",")]
     if min(frames) < 2:
         parser.error("--frames: every frame needs two before it")
-    names = [n.strip() for n in (args.variants or "").split(",") if n.strip()]
+    names = [n.strip() for n in (args.variants or "").split(";") if n.strip()]
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
         parser.error(f"--variants: unknown {unknown}; choose from {list(VARIANTS)}")

@@ -3,8 +3,9 @@
 The first frame is fitted by a single-frame method (``hybrid``). Every later frame starts from a
 prediction of the motion model (the previous estimate moved on by a share of its last step: of
 the shares tried, the one whose prediction's silhouette overlaps the frame's mask most), is
-refined briefly against the frame (:func:`sft.refine.refine`, 20 L-BFGS iterations of
-``hybrid``'s objective with a ``temporal`` term that ties it to the prediction), and is scored
+refined briefly against the frame (:func:`sft.refine.refine`, 12 L-BFGS iterations of
+``hybrid``'s objective in its smoothing metric, with a ``temporal`` term that ties it to the
+prediction), and is scored
 on the frame (:func:`sft.pipeline.quality.fit_quality`: silhouette IoU, depth residual, stretch).
 A frame that shows no motion keeps the last estimate (the first such frame refines the resting
 cloth once). A frame the prediction overlaps too little, or whose tracked estimate scores poorly,
@@ -48,10 +49,11 @@ class TrackSettings(Settings):
 
     Attributes:
         first: the single-frame method (``hybrid``) for the first frame and the re-initialisations.
-        refine: each frame's refinement from the prediction: 20 L-BFGS iterations of hybrid's
-            objective (the ``wide`` terms, flow correspondences every 5 iterations, the wide-reach
-            terms faded out by 60%) without landmarks, plus the ``temporal`` term (weight
-            ``weights.temporal``) towards the prediction.
+        refine: each frame's refinement from the prediction: 12 L-BFGS iterations of hybrid's
+            objective in its smoothing metric (``precondition=0.5``; the ``wide`` terms, flow
+            correspondences every 5 iterations, the wide-reach terms faded out by 60%) without
+            landmarks, plus the ``temporal`` term (weight ``weights.temporal``) towards the
+            prediction.
         motion: ``'constant-velocity'``: the prediction is the last estimate plus ``damping`` times
             its last step; ``'static'``: the last estimate.
         damping: the share of the last step carried into the prediction, in [0, 1].
@@ -82,8 +84,8 @@ class TrackSettings(Settings):
     """
 
     first: HybridSettings = HybridSettings()
-    refine: RefineSettings = RefineSettings(optimizer="lbfgs", iterations=20, weights=TRACK_WEIGHTS, flow_every=5,
-                                            wide_until=0.6)
+    refine: RefineSettings = RefineSettings(optimizer="lbfgs", iterations=12, weights=TRACK_WEIGHTS, flow_every=5,
+                                            wide_until=0.6, precondition=0.5)
     motion: str = "constant-velocity"
     damping: float = 0.7
     dampings: tuple[float, ...] = (0.4, 1.0)
