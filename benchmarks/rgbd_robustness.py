@@ -176,10 +176,11 @@ def figure(summary: dict, methods: list[str], path: Path) -> None:
         means = [summary[m][c]["mean"] for c in conditions]
         ax.bar(np.arange(len(conditions)) + j * width, means, width, label=m)
         ax.axhline(1.5 * summary[m]["exact"]["mean"], color=f"C{j}", linestyle="--", linewidth=0.8)
-    ax.set_xticks(np.arange(len(conditions)) + width * (len(methods) - 1) / 2, conditions)
+    ax.set_xticks(np.arange(len(conditions)) + width * (len(methods) - 1) / 2, conditions, rotation=25, ha="right")
     ax.set_ylabel("mean vertex error (template units)")
     ax.set_title("Raw RGB-D pipeline under perturbations (dashed: 1.5 x exact)")
     ax.legend()
+    fig.tight_layout()
     save_figure(fig, path)
 
 
