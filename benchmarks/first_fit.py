@@ -43,7 +43,7 @@ print(json.dumps({"import_sft": t1 - t0, "first_fit": t3 - t2, "second_fit": t4 
 """
 
 _COMPILER = """
-import sys, time
+import time
 import torch
 t0 = time.perf_counter()
 import torch._dynamo
