@@ -7,8 +7,15 @@ import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
-# Caches (texture features) in a folder of the test run's own, not the user's ~/.cache/sft.
-os.environ.setdefault("SFT_CACHE", __import__("tempfile").mkdtemp(prefix="sft-test-cache-"))
+# Caches (texture features) in a folder of the test run's own, not the user's ~/.cache/sft,
+# removed when the run ends (a folder given in SFT_CACHE is the caller's and stays).
+if "SFT_CACHE" not in os.environ:
+    import atexit
+    import shutil
+    import tempfile
+
+    os.environ["SFT_CACHE"] = tempfile.mkdtemp(prefix="sft-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["SFT_CACHE"], ignore_errors=True)
 
 import pytest
 import torch

@@ -62,6 +62,16 @@ class TestCamera:
         assert len(cams) == 3 and len(cams[1]) == 1 and len(cams[-1]) == 1 and len(cams[0:2]) == 2
         assert cams.pinhole.batch_size == 3
 
+    def test_to(self, oblique_camera):
+        # Nothing to change: the same cameras (a loop calling it pays no copy nor check); a dtype
+        # change: new matrices, the same cameras.
+        assert oblique_camera.to() is oblique_camera
+        assert oblique_camera.to(device="cpu", dtype=torch.float32) is oblique_camera
+        wide = oblique_camera.to(dtype=torch.float64)
+        assert wide is not oblique_camera and wide.intrinsics.dtype == torch.float64
+        torch.testing.assert_close(wide.intrinsics.float(), oblique_camera.intrinsics)
+        assert (wide.width, wide.height) == (oblique_camera.width, oblique_camera.height)
+
     def test_exception(self):
         k = torch.eye(3)
         with pytest.raises(ValueError, match=r"intrinsics must have shape \(B, 3, 3\)"):

@@ -27,7 +27,7 @@ from sft.observation import Observation
 from sft.refine.losses import (COLOUR_TERMS, DEFAULT_WEIGHTS, PAPER_WEIGHTS, TERMS, WIDE_WEIGHTS, LossWeights,
                                RobustSettings, TermInputs, evaluate_terms)
 from sft.render.raycast import template_texture
-from sft.render.splat import SplatSettings, face_samples, splat
+from sft.render.splat import SplatSettings, face_samples, sample_albedo, splat
 from sft.settings import (Settings, check_bool, check_choice, check_device, check_int, check_positive, check_range,
                           resolve_device)
 from sft.template import Template
@@ -347,17 +347,19 @@ def refine(
     lr = 0.005 * scale if s.lr is None else s.lr
     sigma0, sigma1 = s.landmark_sigma
     bary = face_samples(1, device=device)  # one surface point per face (its centroid) for the Chamfer term
-    texture = template_texture(template, device=device)
     faces, uvs = template.faces.to(device), template.uvs.to(device)
+    # The samples' texture colours are fixed: looked up once, not at every render.
+    albedo = sample_albedo(faces, uvs, template_texture(template, device=device), s.splat.subdivision)
     edges, rest = template.edges.to(device), template.rest_edge_lengths.to(device)
     if s.precondition > 0:
         # L-BFGS over z with verts = init + M z, M M^T = (I + c L)^-1: its metric is the smoothing one.
-        basis = smoothing_basis(template, s.precondition, device=device)
+        basis_t = smoothing_basis(template, s.precondition, device=device).t().contiguous()
         origin = init.clone().to(device)[None]
         param = torch.zeros_like(origin).requires_grad_()
 
         def current() -> torch.Tensor:
-            return origin + basis @ param
+            # M z as (z^T M^T)^T: a (3, V) x (V, V) product is several times faster than (V, V) x (V, 3)
+            return origin + (param[0].t() @ basis_t).t()[None]
     else:
         param = init.clone().to(device)[None].requires_grad_()
 
@@ -387,7 +389,7 @@ def refine(
         # Coarse to fine: the first iterations at half resolution (wider basins, cheaper steps).
         camera, images = problem.levels[2] if 2 in problem.levels and it < problem.switch else problem.levels[1]
         verts = current()
-        rendered = splat(verts, faces, camera, uvs=uvs, texture=texture, settings=s.splat)
+        rendered = splat(verts, faces, camera, settings=s.splat, albedo=albedo)
         surface = torch.einsum("sk,bfkc->bfsc", bary, verts[:, faces]).reshape(1, -1, 3)
         progress_share = min(1.0, it / problem.anneal_steps)
         inputs = TermInputs(verts, rendered, images, problem.observed, surface, faces, edges, rest, scale,

@@ -34,7 +34,7 @@ from sft.render.shading import DEFAULT_AMBIENT, DEFAULT_LIGHT, lambert
 from sft.settings import Settings, check_int, check_positive, check_range
 from sft.texture import sample_texture
 
-__all__ = ["SplatOutput", "SplatSettings", "splat", "face_samples"]
+__all__ = ["SplatOutput", "SplatSettings", "splat", "face_samples", "sample_albedo"]
 
 
 @dataclass(frozen=True)
@@ -93,6 +93,7 @@ def splat(
     settings: SplatSettings = SplatSettings(),
     light=DEFAULT_LIGHT,
     ambient: float = DEFAULT_AMBIENT,
+    albedo: torch.Tensor | None = None,
 ) -> SplatOutput:
     """Render meshes differentiably.
 
@@ -103,9 +104,16 @@ def splat(
         uvs: (V, 2) and texture (3, Ht, Wt) in [0, 1]: with both, RGB is the shaded texture;
             without, a uniform 0.8 grey albedo.
         settings: :class:`SplatSettings`.
+        albedo: (1, F S, 3) the samples' texture colours, :func:`sample_albedo` of the same faces,
+            UVs, texture and subdivision, in place of ``uvs`` and ``texture``: a loop that renders
+            one mesh many times looks the texture up once.
 
     Returns:
         :class:`SplatOutput` in the dtype and on the device of ``verts``.
+
+    Raises:
+        ValueError: shapes that do not fit, ``uvs`` without ``texture`` (or the reverse), or
+            ``albedo`` together with them.
     """
     if verts.ndim != 3 or verts.shape[-1] != 3:
         raise ValueError(f"verts must have shape (B, V, 3), got {tuple(verts.shape)}")
@@ -113,16 +121,35 @@ def splat(
         raise ValueError(f"faces must have shape (F, 3), got {tuple(faces.shape)}")
     if (uvs is None) != (texture is None):
         raise ValueError("uvs and texture must be given together")
+    if albedo is not None and texture is not None:
+        raise ValueError("give albedo or uvs and texture, not both")
+    if albedo is not None and tuple(albedo.shape) != (1, faces.shape[0] * settings.subdivision**2, 3):
+        raise ValueError(f"albedo must have shape (1, F S, 3) = (1, {faces.shape[0] * settings.subdivision**2}, 3) "
+                         f"for {faces.shape[0]} faces at subdivision {settings.subdivision}, got {tuple(albedo.shape)}")
     b = verts.shape[0]
     if len(camera) not in (1, b):
         raise ValueError(f"need 1 or {b} cameras, got {len(camera)}")
-    rgb, depth, nrm, silhouette, coverage = _Raster.apply(*_samples(verts, faces, camera, uvs, texture, settings, light, ambient),
+    rgb, depth, nrm, silhouette, coverage = _Raster.apply(*_samples(verts, faces, camera, uvs, texture, settings, light, ambient, albedo),
                                                           camera.height, camera.width, settings.sigma, settings.radius,
                                                           settings.tau)
     return SplatOutput(rgb=rgb, depth=depth, normals=nrm, silhouette=silhouette, weight=coverage)
 
 
-def _samples(verts, faces, camera, uvs, texture, settings, light, ambient) -> tuple[torch.Tensor, ...]:
+def sample_albedo(faces: torch.Tensor, uvs: torch.Tensor, texture: torch.Tensor, subdivision: int) -> torch.Tensor:
+    """(1, F S, 3) the texture's colour at each splat sample of :func:`splat` (face by face, ``S =
+    subdivision^2`` samples each), in the texture's dtype and on its device; differentiable with
+    respect to the texture.
+
+    Args:
+        faces: (F, 3) int64. uvs: (V, 2). texture: (3, Ht, Wt) in [0, 1].
+    """
+    device, dtype = texture.device, texture.dtype
+    bary = face_samples(subdivision, dtype=dtype, device=device)
+    uv = torch.einsum("sk,fkc->fsc", bary, uvs.to(device=device, dtype=dtype)[faces.to(device)]).reshape(1, -1, 2)
+    return sample_texture(texture, uv)
+
+
+def _samples(verts, faces, camera, uvs, texture, settings, light, ambient, albedo=None) -> tuple[torch.Tensor, ...]:
     """The splat samples of :func:`splat`'s (checked) arguments, flattened over faces and samples:
     pixel positions (B, N, 2), camera depth (B, N), weight (B, N), shaded colour (B, N, 3) and
     camera-facing normals (B, N, 3), N = F S."""
@@ -152,9 +179,11 @@ def _samples(verts, faces, camera, uvs, texture, settings, light, ambient) -> tu
     centre = tri_c.mean(2)
     n = torch.where(((n * centre).sum(-1, keepdim=True) > 0), -n, n)  # (B, F, 3)
     # Colour: the texture at each sample's UV, shaded with its face's normal.
-    if texture is not None:
-        uv = torch.einsum("sk,fkc->fsc", bary, uvs.to(device=device, dtype=dtype)[faces]).reshape(1, -1, 2)
-        albedo = sample_texture(texture.to(device=device, dtype=dtype), uv.expand(b, -1, -1)).reshape(b, -1, s, 3)
+    if albedo is not None:
+        albedo = albedo.to(device=device, dtype=dtype).reshape(1, -1, s, 3).expand(b, -1, -1, -1)
+    elif texture is not None:
+        albedo = sample_albedo(faces, uvs, texture.to(device=device, dtype=dtype), settings.subdivision)
+        albedo = albedo.reshape(1, -1, s, 3).expand(b, -1, -1, -1)
     else:
         albedo = torch.full_like(pts, 0.8)
     colour = lambert(albedo, n[:, :, None].expand_as(albedo), light=light, ambient=ambient)

@@ -174,3 +174,29 @@ def test_raster_matches_the_plain_formulas():
     for a, b in zip(grads_fast, grads_plain):
         assert float(b.abs().max()) > 0
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
+
+
+def test_albedo_once_renders_as_the_texture_lookup(top_camera):
+    # The per-sample colours looked up once (as the refinement does) render exactly what the
+    # lookup inside every render gives, with the same gradients; a batch shares them.
+    from sft.render.splat import sample_albedo
+
+    t = sft.Template.grid(2.0, 3.0, 5, 7, texture_px_per_unit=16)
+    v = torch.stack([t.verts, t.verts + torch.tensor([0.1, 0.0, 0.3])]).double().requires_grad_()
+    tex = t.texture_tensor(dtype=torch.float64)
+    settings = SplatSettings(subdivision=2)
+    cam = top_camera.to(dtype=torch.float64)
+    looked_up = splat(v, t.faces, cam, uvs=t.uvs, texture=tex, settings=settings)
+    albedo = sample_albedo(t.faces, t.uvs, tex, settings.subdivision)
+    assert albedo.shape == (1, t.faces.shape[0] * 4, 3) and albedo.dtype == torch.float64
+    once = splat(v, t.faces, cam, settings=settings, albedo=albedo)
+    assert float(looked_up.rgb.std()) > 0.01  # textured, not flat
+    for a, b in zip((looked_up.rgb, looked_up.depth, looked_up.normals), (once.rgb, once.depth, once.normals)):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    g1 = torch.autograd.grad(looked_up.rgb.sum(), v)[0]
+    g2 = torch.autograd.grad(once.rgb.sum(), v)[0]
+    torch.testing.assert_close(g1, g2, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="give albedo or uvs and texture, not both"):
+        splat(v, t.faces, cam, uvs=t.uvs, texture=tex, settings=settings, albedo=albedo)
+    with pytest.raises(ValueError, match=r"albedo must have shape \(1, F S, 3\) = \(1, 432, 3\) for 48 faces at subdivision 3"):
+        splat(v, t.faces, cam, albedo=albedo)
