@@ -269,8 +269,8 @@ class _Raster(torch.autograd.Function):
         m = norm.clamp(min=1e-8)
         nrm = u / m * hasf
 
-        ctx.save_for_backward(dx, dy, e, q, total_g, khat, insidef, contrib, fade, (dz >= 0).view(b, n, 9), cw, idx, vt,
-                              weight, acc, norm, coverage)
+        ctx.save_for_backward(dx, dy, e, q, total_g, khat, insidef, contrib, fade, (dz >= 0).view(b, n, 9), cw, idx,
+                              values.reshape(b * n, 8), weight, acc, norm, coverage)
         ctx.constants = (b, n, height, width, sigma, radius, tau)
 
         def image(x: torch.Tensor) -> torch.Tensor:  # (C, B P) -> (B, C, H, W)
@@ -280,7 +280,7 @@ class _Raster(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g_rgb, g_depth, g_nrm, g_sil, g_weight):
-        dx, dy, e, q, total_g, khat, insidef, contrib, fade, front, cw, idx, vt, weight, acc, norm, coverage = ctx.saved_tensors
+        dx, dy, e, q, total_g, khat, insidef, contrib, fade, front, cw, idx, values, weight, acc, norm, coverage = ctx.saved_tensors
         b, n, height, width, sigma, radius, tau = ctx.constants
         total = acc[7]
         denom, hasf, m = total.clamp(min=1e-8), (total > 1e-8).to(acc.dtype), norm.clamp(min=1e-8)
@@ -304,13 +304,14 @@ class _Raster(torch.autograd.Function):
         g_cov = flat(g_sil)[0] * sil_live + flat(g_weight)[0]
 
         # Through the scatter to the samples' channels and the contributions.
-        picked = g_acc.index_select(1, idx).view(8, b * n, 9)
-        cw_flat = cw.reshape(1, b * n, 9)
-        g_values = (picked * cw_flat).sum(-1)  # (8, B N)
-        g_cw = (picked * vt[:, :, None]).sum(0).view(b, n, 9)
+        # Pixels' channels last, so that each contribution gathers one contiguous row of 8; the
+        # window and channel sums as batched (1 x 9)(9 x 8) and (9 x 8)(8 x 1) products.
+        picked = g_acc.t().contiguous().index_select(0, idx).view(b * n, 9, 8)
+        g_values = torch.bmm(cw.reshape(b * n, 1, 9), picked).view(b * n, 8)
+        g_cw = torch.bmm(picked, values.view(b * n, 8, 1)).view(b, n, 9)
         g_contrib = g_cw * fade + g_cov[idx].view(b, n, 9)
         g_fade = g_cw * contrib
-        g_z = g_values[3].view(b, n) - (g_fade * fade * front.to(fade.dtype)).sum(-1) / tau
+        g_z = g_values[:, 3].view(b, n) - (g_fade * fade * front.to(fade.dtype)).sum(-1) / tau
 
         # Through the contribution c = w khat inside to the weight and the kernel.
         g_weight_in = (g_contrib * khat * insidef).sum(-1)
@@ -319,6 +320,6 @@ class _Raster(torch.autograd.Function):
         g_d2 = -g_g * e * q * (q / (2 * sigma**2) + 2.0 / radius**2)
         g_pix = torch.stack([(g_d2 * dx).sum(-1), (g_d2 * dy).sum(-1)], dim=-1) * -2.0
 
-        g_colour = g_values[0:3].t().reshape(b, n, 3)
-        g_normals = g_values[4:7].t().reshape(b, n, 3)
+        g_colour = g_values[:, 0:3].reshape(b, n, 3)
+        g_normals = g_values[:, 4:7].reshape(b, n, 3)
         return g_pix, g_z, g_weight_in, g_colour, g_normals, None, None, None, None, None
