@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from sft.camera import Camera
-from sft.rgbd.io import camera_points, register_depth
+from sft.rgbd.io import camera_points, rotate_depth
 from sft.rgbd.scene import colour_likelihood, fit_table_plane, grid_sample
 from sft.template import Template
 
@@ -176,16 +176,15 @@ def align_depth_to_colour(rgb: np.ndarray, depth: np.ndarray, camera: Camera, te
     there is no evidence), and what was found (``info["rotation_deg"]``: the correction's angle;
     ``info["rotation"]``: its (3, 3) rotation as nested lists, the identity without evidence).
 
-    Pixels that the re-registration leaves without depth are 0 (fill them with
-    :func:`sft.rgbd.clean.fill_small_holes`).
+    The depth is resampled by the rotation's homography (:func:`sft.rgbd.io.rotate_depth`); pixels
+    that it leaves without depth are 0 (fill them with :func:`sft.rgbd.clean.fill_small_holes`).
     """
     info = estimate_depth_shift(rgb, depth, camera, template, seed=seed, **kwargs)
     info["rotation_deg"] = 0.0
     info["rotation"] = np.eye(3).tolist()
     if not info["evidence"]:
         return depth, info
-    transform = np.eye(4)
-    transform[:3, :3] = shift_rotation(info["shift_px"], camera, at=info.get("at_px"))
-    info["rotation_deg"] = math.degrees(math.acos(np.clip((np.trace(transform[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
-    info["rotation"] = transform[:3, :3].tolist()
-    return register_depth(depth, camera, camera, transform), info
+    rotation = shift_rotation(info["shift_px"], camera, at=info.get("at_px"))
+    info["rotation_deg"] = math.degrees(math.acos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0)))
+    info["rotation"] = rotation.tolist()
+    return rotate_depth(depth, camera, rotation), info

@@ -24,7 +24,7 @@ from sft.camera import Camera
 from sft.errors import InputError
 from sft.io import read_json
 
-__all__ = ["RGBD", "read_rgbd", "read_extrinsics", "register_depth", "camera_points", "check_depth_range", "PLAUSIBLE_DEPTH_M",
+__all__ = ["RGBD", "read_rgbd", "read_extrinsics", "register_depth", "rotate_depth", "camera_points", "check_depth_range", "PLAUSIBLE_DEPTH_M",
            "camera_files", "pose_free_camera_file"]
 
 # What an RGB-D camera at a table can see, in metres: closer than 5 cm or farther than 20 m means the
@@ -144,6 +144,43 @@ def register_depth(depth: np.ndarray, depth_camera: Camera, color_camera: Camera
     np.minimum.at(out, vc[inside] * w + uc[inside], pts[inside, 2])
     out[~np.isfinite(out)] = 0.0
     return out.reshape(h, w).astype(np.float32)
+
+
+def rotate_depth(depth: np.ndarray, camera: Camera, rotation: np.ndarray, *, edge: float = 0.01) -> np.ndarray:
+    """Z-depth (H, W) that ``camera`` would see turned about its centre by ``rotation`` (3 x 3:
+    camera-frame points ``X -> R X``), resampled from ``depth`` (H, W, metres, 0 = invalid).
+
+    A rotation about the centre maps pixels by the homography ``K R K^-1`` whatever the depth, so
+    each new pixel's depth is interpolated (bilinearly, OpenCV's ``warpPerspective``) at the exact
+    point it came from, and scaled by ``(R X)_z / X_z``, a function of that point's ray alone.
+    :func:`register_depth`, which handles any transform, rounds every point to its nearest pixel
+    instead: on a tilted surface that costs up to half a pixel's worth of the depth's slope.
+    Interpolating across a depth edge (a fold's rim over the table) would invent depths between the
+    two surfaces: pixels that sample within a pixel of such an edge (where the depth's 4-neighbour
+    Laplacian exceeds ``edge`` of the depth) take the nearest pixel's value instead.
+    Pixels whose interpolation would mix in invalid depth (or fall outside the image) are 0.
+    """
+    h, w = depth.shape
+    k = camera.intrinsics[0].double().numpy()
+    rot = np.asarray(rotation, dtype=np.float64)
+    homography = k @ rot @ np.linalg.inv(k)  # source pixel -> new pixel
+    us, vs = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    # (R X)_z / X_z = r_3 . K^-1 (u, v, 1) at the source pixel
+    factor = rot[2, 0] * (us - k[0, 2]) / k[0, 0] + rot[2, 1] * (vs - k[1, 2]) / k[1, 1] + rot[2, 2]
+    valid = (depth > 0).astype(np.float32)
+    moved = (depth * factor * valid).astype(np.float32)
+    # A rim bends the depth where a surface, even a steep one, is nearly linear: the 4-neighbour
+    # Laplacian's magnitude against ``edge`` of the depth, spread to the pixels next to it.
+    bend = np.abs(cv2.Laplacian(moved, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REPLICATE))
+    rim = cv2.dilate(((valid > 0) & (bend > edge * moved)).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+
+    def warp(image: np.ndarray, flags: int) -> np.ndarray:
+        return cv2.warpPerspective(image, homography, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+
+    z, weight = warp(moved, cv2.INTER_LINEAR), warp(valid, cv2.INTER_LINEAR)
+    smooth = np.where(weight > 1.0 - 1e-4, z / np.maximum(weight, 1e-6), 0.0)
+    near_rim = warp(rim.astype(np.float32), cv2.INTER_LINEAR) > 0
+    return np.where(near_rim, warp(moved, cv2.INTER_NEAREST), smooth).astype(np.float32)
 
 
 def read_rgbd(

@@ -12,7 +12,7 @@ import torch
 from sft.camera import Camera
 from sft.errors import InputError
 from sft.rgbd.clean import clean_depth, fill_small_holes, remove_flying_pixels, smooth_depth
-from sft.rgbd.io import read_extrinsics, read_rgbd, register_depth
+from sft.rgbd.io import read_extrinsics, read_rgbd, register_depth, rotate_depth
 
 
 def _write_frame(folder, depth_m, *, scale=1000.0, fx=100.0, cx=None, cy=None, rgb_size=None):
@@ -91,6 +91,41 @@ def test_register_depth_against_reprojection():
     depth2[10, 20], depth2[10, 21] = 2.0, 1.0
     squeeze = Camera(torch.tensor([[1.0, 0, 39.5], [0, 1.0, 29.5], [0, 0, 1]]), width=80, height=60)
     assert register_depth(depth2, dcam, squeeze, np.eye(4)).max() == pytest.approx(1.0)
+
+
+def _plane_depth(k: np.ndarray, normal: np.ndarray, offset: float, h: int, w: int) -> np.ndarray:
+    """Exact z-depth of the plane n . X = offset (camera frame) at every pixel centre."""
+    us, vs = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = np.stack([(us - k[0, 2]) / k[0, 0], (vs - k[1, 2]) / k[1, 1], np.ones_like(us)], -1)
+    return offset / (rays @ normal)
+
+
+def test_rotate_depth_against_a_tilted_plane():
+    # A table 1 m away tilted 30 degrees, seen by a camera then turned 2 degrees about its centre:
+    # the plane's depth in the turned camera is known exactly (the plane n . X = d becomes
+    # (R n) . X = d). Resampling by the homography is exact up to the bilinear interpolation of a
+    # smooth depth; rounding each point to its nearest pixel (register_depth) is not.
+    k = np.array([[120.0, 0, 39.5], [0, 120.0, 29.5], [0, 0, 1]])
+    camera = Camera(torch.tensor(k, dtype=torch.float32), width=80, height=60)
+    normal = np.array([0.0, -np.sin(np.radians(30)), np.cos(np.radians(30))])
+    depth = _plane_depth(k, normal, 1.0, 60, 80).astype(np.float32)
+    rot = cv2.Rodrigues(np.array([0.02, -0.025, 0.0]) / np.linalg.norm([0.02, -0.025]) * np.radians(2.0))[0]
+    truth = _plane_depth(k, rot @ normal, 1.0, 60, 80)
+    out = rotate_depth(depth, camera, rot)
+    inner = out > 0
+    assert inner.mean() > 0.8  # only a border the turn brings in from outside the image is empty
+    assert np.abs(out - truth)[inner].max() < 2e-4  # metres, at 1 m
+    t = np.eye(4)
+    t[:3, :3] = rot
+    rounded = register_depth(depth, camera, camera, t)
+    both = inner & (rounded > 0)
+    assert np.abs(rounded - truth)[both].mean() > 10 * np.abs(out - truth)[both].mean()
+    # No turn: the same depth; invalid pixels stay invalid and do not bleed into their neighbours.
+    holed = depth.copy()
+    holed[20:25, 30:40] = 0.0
+    same = rotate_depth(holed, camera, np.eye(3))
+    np.testing.assert_allclose(same[same > 0], holed[same > 0], rtol=1e-6)
+    assert (same[20:25, 30:40] == 0).all() and (same > 0).sum() == (holed > 0).sum()
 
 
 def test_read_extrinsics_forms(tmp_path):
