@@ -154,8 +154,8 @@ class Camera:
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Camera:
         """The cameras with their matrices on ``device`` in ``dtype`` (None: unchanged); ``self``
         when both already are (as ``torch.Tensor.to``), so that a loop calling it pays nothing."""
-        same_device = device is None or torch.device(device) == self.intrinsics.device or (
-            torch.device(device).index is None and torch.device(device).type == self.intrinsics.device.type)
+        target = None if device is None else torch.device(device)
+        same_device = target is None or (target.type == self.device.type and target.index in (None, self.device.index))
         if same_device and (dtype is None or dtype == self.intrinsics.dtype):
             return self
         return Camera(

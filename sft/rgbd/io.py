@@ -164,11 +164,8 @@ def rotate_depth(depth: np.ndarray, camera: Camera, rotation: np.ndarray, *, edg
     k = camera.intrinsics[0].double().numpy()
     rot = np.asarray(rotation, dtype=np.float64)
     homography = k @ rot @ np.linalg.inv(k)  # source pixel -> new pixel
-    us, vs = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    # (R X)_z / X_z = r_3 . K^-1 (u, v, 1) at the source pixel
-    factor = rot[2, 0] * (us - k[0, 2]) / k[0, 0] + rot[2, 1] * (vs - k[1, 2]) / k[1, 1] + rot[2, 2]
     valid = (depth > 0).astype(np.float32)
-    moved = (depth * factor * valid).astype(np.float32)
+    moved = (camera_points(depth, camera) @ rot[2]).astype(np.float32)  # (R X)_z at each source pixel, 0 where invalid
     # A rim bends the depth where a surface, even a steep one, is nearly linear: the 4-neighbour
     # Laplacian's magnitude against ``edge`` of the depth, spread to the pixels next to it.
     bend = np.abs(cv2.Laplacian(moved, cv2.CV_32F, ksize=1, borderType=cv2.BORDER_REPLICATE))
