@@ -271,7 +271,9 @@ def _nearest(d2: np.ndarray, k: int) -> np.ndarray:
     """(N, k) column indices of the k smallest entries of each row of ``d2`` (N, M), in increasing order."""
     if k >= d2.shape[1]:
         return np.broadcast_to(np.arange(d2.shape[1]), d2.shape).copy()
-    return np.sort(np.argpartition(d2, k - 1, axis=1)[:, :k], axis=1)  # by index: a stable sort then breaks ties by it
+    # torch's top-k selection: several times faster here than NumPy's argpartition over the rows.
+    near = torch.topk(torch.from_numpy(d2), k, dim=1, largest=False, sorted=False).indices
+    return np.sort(near.numpy(), axis=1)  # by index: a stable sort then breaks ties by it
 
 
 def texture_matches(

@@ -244,3 +244,19 @@ def test_ratio_matches_against_brute_force(texture_count):
     np.testing.assert_allclose(dist, [d for _, _, d in expected], rtol=1e-4)
     empty = _ratio_matches(d_img[:0], d_tex, uv, 0.8, 0.03)
     assert all(len(x) == 0 for x in empty)
+
+
+@pytest.mark.parametrize("k", [1, 2, 8, 40])
+def test_nearest_against_full_sort(k):
+    """Each row's k smallest entries, by column index, as a full sort of the row gives them (a
+    (N, M) matrix with distinct entries; k >= M returns every column)."""
+    from sft.classical.matching import _nearest
+
+    rng = np.random.default_rng(k)
+    d2 = rng.permutation(30 * 25).reshape(30, 25).astype(np.float32)
+    got = _nearest(d2, k)
+    want = np.sort(np.argsort(d2, axis=1, kind="stable")[:, :k], axis=1)
+    assert got.shape == (30, min(k, 25)) and got.dtype.kind == "i"
+    np.testing.assert_array_equal(got, want)
+    # the transposed view, as the mutual check passes it
+    np.testing.assert_array_equal(_nearest(d2.T, 2), np.sort(np.argsort(d2.T, axis=1)[:, :2], axis=1))
