@@ -231,12 +231,16 @@ def _work(index: int):
 
 
 # ------------------------------------------------------------------------- a split
-def _versions() -> dict[str, str]:
+def _mujoco_version() -> str:
     import mujoco
 
+    return mujoco.__version__
+
+
+def _versions() -> dict[str, str]:
     from sft.versions import library_versions
 
-    return {**library_versions(), "mujoco": mujoco.__version__, "platform": platform.platform()}
+    return {**library_versions(), "mujoco": _mujoco_version(), "platform": platform.platform()}
 
 
 def generate_split(
@@ -370,6 +374,12 @@ def generate_split(
     store = _open_or_create(folder, settings, spec, start, stop, template, overwrite)
 
     todo = [i for i in store.missing() if limit is None or i < limit]
+    made_with = (store.read_meta().get("versions") or {}).get("mujoco")
+    if todo and made_with is not None and made_with != _mujoco_version():
+        raise InputError(f"{folder}: its samples were made with MuJoCo {made_with}, and this is MuJoCo "
+                         f"{_mujoco_version()}, which simulates them differently: the {len(todo)} samples still to make "
+                         f"would not match the others. Install mujoco=={made_with} to finish it, or make it again "
+                         f"(`sft generate --overwrite`, or remove the folder)")
     maker_kwargs = dict(template=template, preset=preset, seed=int(seed), split=split, image_size=(height, width),
                         sim_settings=sim_settings, camera_sampling=camera_sampling, depth_scale=depth_scale,
                         family=None if family is None else family.to_dict(), max_verts=max_verts,

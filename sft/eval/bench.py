@@ -24,6 +24,7 @@ import os
 import subprocess
 import time
 import traceback
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -80,6 +81,22 @@ def read_records(path: Path) -> list[dict]:
             except json.JSONDecodeError:
                 continue
     return records
+
+
+def _check_simulator(data, meta: dict) -> None:
+    """Warn when the split was made with another MuJoCo than the one installed: the simulation
+    changes between versions, so its figures compare only with figures on data of its own version."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    made_with = (meta.get("versions") or {}).get("mujoco")
+    try:
+        installed = version("mujoco")
+    except PackageNotFoundError:
+        return
+    if made_with is not None and made_with != installed:
+        warnings.warn(f"{data} was made with MuJoCo {made_with} and this is MuJoCo {installed}: the same seeds give "
+                      f"other samples there, so its figures compare only with figures on data of MuJoCo {made_with}",
+                      stacklevel=3)
 
 
 def _drop_torn_line(path: Path) -> None:
@@ -274,6 +291,7 @@ def run_bench(
     out.mkdir(parents=True, exist_ok=True)
     jsonl = out / "samples.jsonl"
     run_info = {"data": str(Path(data).resolve()), "data_meta": {k: split.meta.get(k) for k in ("split", "count", "preset", "texture", "seed")}}
+    _check_simulator(data, split.meta)
     if depth_only:
         run_info["data_meta"]["depth_only"] = True
     if view["sensor"] is not None:
@@ -331,6 +349,7 @@ def run_bench(
     from sft.versions import library_versions
 
     summary["versions"] = library_versions()
+    summary["data_versions"] = split.meta.get("versions")  # what the split was made with (MuJoCo's among them)
     summary["schema_version"] = 1  # of sft/schemas/bench-results.schema.json
     atomic_write_json(out / "results.json", _clean(summary))
     _write_csv(out / "results.csv", summary, methods)

@@ -156,6 +156,18 @@ class TestBadInput:
             generate_split(out, split="test", template=tiny_template, workers=1, seed=8, **TINY)
         assert (out / "test" / "verts.npy").read_bytes() == before
 
+    def test_other_simulator_refused(self, tmp_path, tiny_template, monkeypatch):
+        """A split begun with another MuJoCo is not finished with this one (its new samples would
+        not match the others); a complete one is left as it is."""
+        generate_split(tmp_path, split="test", template=tiny_template, workers=1, seed=7, limit=2, **TINY)
+        before = (tmp_path / "test" / "verts.npy").read_bytes()
+        monkeypatch.setattr(generate_module, "_mujoco_version", lambda: "0.0.1")
+        with pytest.raises(InputError, match=r"made with MuJoCo \d.*this is MuJoCo 0\.0\.1.*the 2 samples still to make"):
+            generate_split(tmp_path, split="test", template=tiny_template, workers=1, seed=7, **TINY)
+        assert (tmp_path / "test" / "verts.npy").read_bytes() == before
+        meta = generate_split(tmp_path, split="test", template=tiny_template, workers=1, seed=7, limit=2, **TINY)
+        assert meta["quality"]["samples"] == 2  # nothing left to make below the limit: no refusal
+
     def test_non_grid_template(self, tmp_path, tiny_template):
         odd = sft.Template(tiny_template.verts, tiny_template.faces, tiny_template.uvs, tiny_template.texture, grid_shape=None)
         with pytest.raises(ValueError, match="not a regular grid"):

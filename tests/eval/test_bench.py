@@ -72,6 +72,25 @@ def test_estimates_are_saved(tiny_data, tmp_path):
     assert v.shape == (48, 3)
 
 
+def test_simulator_version(tiny_data, tmp_path, monkeypatch):
+    """The results say what the split was made with; data of another MuJoCo than the one
+    installed is benchmarked with a warning naming both."""
+    import importlib.metadata
+    import warnings
+
+    import mujoco
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the split's own version: no warning
+        summary = run_bench(tiny_data, methods=["template"], out=tmp_path / "a", limit=1, progress=False, hausdorff=False)
+    assert summary["data_versions"]["mujoco"] == mujoco.__version__
+    assert json.loads((tmp_path / "a" / "results.json").read_text())["data_versions"]["mujoco"] == mujoco.__version__
+    real = importlib.metadata.version
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.0.1" if name == "mujoco" else real(name))
+    with pytest.warns(UserWarning, match=rf"made with MuJoCo {mujoco.__version__} and this is MuJoCo 0\.0\.1"):
+        run_bench(tiny_data, methods=["template"], out=tmp_path / "b", limit=1, progress=False, hausdorff=False)
+
+
 def test_exception(tiny_data, tmp_path):
     with pytest.raises(ValueError, match=r"unknown method\(s\) \['magic'\]; available: .*rigid-icp"):
         run_bench(tiny_data, methods=["magic"], out=tmp_path / "x", progress=False)
