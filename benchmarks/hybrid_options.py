@@ -5,7 +5,8 @@ changed settings (``--set refine.weights=wide --set refine.flow_every=40``, as `
 beside the defaults on the first
 ``--limit`` samples of a protocol, each sample in a worker process of one thread, and writes
 per-sample errors, the start each run took and a summary. Resumes: samples already in the JSON
-are not run again.
+are not run again. With ``--interleave`` the two runs alternate sample by sample, so that their
+seconds see the same load and compare.
 
     OMP_NUM_THREADS=1 python benchmarks/hybrid_options.py --protocol folds --limit 50 --workers 2 \\
         --set refine.weights=wide --set refine.flow_every=40 --json benchmarks/results/hybrid_folds50_wide.json
@@ -41,13 +42,14 @@ def _run(job: tuple[str, int, dict]) -> dict:
     seconds = time.perf_counter() - t0
     error = float((result.vertices - truth).norm(dim=-1).mean())
     return {"index": index, "mean_vertex_error": error, "seconds": seconds, "start": result.info.get("start"),
-            "starts_tried": result.info.get("starts_tried", 1)}
+            "starts_tried": result.info.get("starts_tried", 1), "evaluations": result.info.get("evaluations")}
 
 
 def summary(rows: list[dict]) -> dict:
     e = np.array([r["mean_vertex_error"] for r in rows])
     return {"samples": len(rows), "mean_vertex_error": float(e.mean()), "median": float(np.median(e)),
             "under_0.12": float((e < 0.12).mean()), "seconds_mean": float(np.mean([r["seconds"] for r in rows])),
+            "seconds_median": float(np.median([r["seconds"] for r in rows])),
             "other_start_taken": int(sum(r["start"] != "network" for r in rows))}
 
 
@@ -60,6 +62,9 @@ def main() -> None:
     parser.add_argument("--set", "--option", dest="option", action="append", default=[],
                         help="KEY=VALUE: a setting of HybridSettings, as `sft fit --set` (repeatable)")
     parser.add_argument("--no-baseline", action="store_true", help="skip the run with the defaults")
+    parser.add_argument("--interleave", action="store_true",
+                        help="run the variants sample by sample (defaults, options, next sample), so that both see "
+                             "the same load and their times compare; without it, one variant after the other")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
 
@@ -79,21 +84,28 @@ def main() -> None:
     report.update(
         command="OMP_NUM_THREADS=1 python benchmarks/hybrid_options.py " + " ".join(
             [f"--protocol {args.protocol}", f"--limit {args.limit}", f"--workers {args.workers}"]
-            + (["--no-baseline"] if args.no_baseline else [])
+            + (["--no-baseline"] if args.no_baseline else []) + (["--interleave"] if args.interleave else [])
             + [f"--set {o}" for o in args.option] + [f"--json {args.json}"]),
         protocol=args.protocol, machine={"cpus": os.cpu_count(), "platform": platform.platform(),
                                          "torch_threads_per_worker": 1, "workers": args.workers},
         versions=library_versions(), runs=runs)
     from tqdm import tqdm
 
+    todo = {}
     for name, opts in variants.items():
         run = runs.setdefault(name, {"options": opts, "rows": []})
         if run["options"] != opts:
             raise SystemExit(f"{args.json} holds run {name!r} with options {run['options']}, not {opts}: use another --json")
         done = {r["index"] for r in run["rows"]}
-        jobs = [(root, i, opts) for i in range(args.limit) if i not in done]
+        todo[name] = [(name, (root, i, opts)) for i in range(args.limit) if i not in done]
+    batches = ([[job for i in range(args.limit) for jobs in todo.values() for job in jobs if job[1][1] == i]]
+               if args.interleave else list(todo.values()))
+    for batch in batches:
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
-            for row in tqdm(pool.map(_run, jobs), total=len(jobs), desc=name, unit="fit"):
+            desc = "variants" if args.interleave else (batch[0][0] if batch else "")
+            for (name, _), row in tqdm(zip(batch, pool.map(_run, [job for _, job in batch])), total=len(batch),
+                                       desc=desc, unit="fit"):
+                run = runs[name]
                 run["rows"].append(row)
                 run["rows"].sort(key=lambda r: r["index"])
                 run["summary"] = summary(run["rows"])

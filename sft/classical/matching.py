@@ -27,6 +27,7 @@ from __future__ import annotations
 import hashlib
 import zipfile
 from collections import OrderedDict
+from dataclasses import dataclass, fields
 from functools import lru_cache
 
 import cv2
@@ -34,13 +35,14 @@ import numpy as np
 import torch
 
 from sft.errors import InputError
+from sft.settings import Settings, check_bool, check_choice, check_int, check_positive, check_range
 from sft.geometry.correspondences import Matches
 from sft.io import atomic_save_npz, cache_dir
 from sft.observation import Observation
 from sft.template import Template
 from sft.texture import rgb_to_uint8
 
-__all__ = ["texture_matches", "uv_to_surface"]
+__all__ = ["MatchSettings", "texture_matches", "uv_to_surface"]
 
 
 def _empty(counts: dict) -> Matches:
@@ -276,24 +278,14 @@ def _nearest(d2: np.ndarray, k: int) -> np.ndarray:
     return np.sort(near.numpy(), axis=1)  # by index: a stable sort then breaks ties by it
 
 
-def texture_matches(
-    obs: Observation,
-    template: Template,
-    *,
-    ratio: float = 0.8,
-    upscale: int = 3,
-    texture_scales: tuple[float, ...] = (0.7, 1.0, 1.5),
-    mirrored: bool = True,
-    distinct_uv: float = 0.03,
-    stretch_tolerance: float = 0.05,
-    affine_tolerance_px: float = 2.0,
-    descriptor: str = "opponent",
-) -> Matches:
-    """SIFT matches between the template texture (and its mirror image) and the observed RGB.
+@dataclass(frozen=True)
+class MatchSettings(Settings):
+    """Settings of :func:`texture_matches`.
 
-    Args:
-        ratio: Lowe's ratio test threshold.
-        upscale: the observed image is enlarged this many times before detection.
+    Attributes:
+        ratio: Lowe's ratio test threshold, in (0, 1].
+        upscale: the observed image is enlarged this many times before detection (more keypoints
+            on a small view of the cloth, at about the square of the factor in time).
         texture_scales: texture detection scales, relative to the cloth's apparent size.
         mirrored: also match the mirrored texture (the back of the cloth).
         distinct_uv: two texture features closer than this in UV count as one for the ratio test.
@@ -301,18 +293,61 @@ def texture_matches(
         affine_tolerance_px: without depth, the residual allowed against the neighbours' affine map.
         descriptor: ``'opponent'`` (SIFT on the three opponent colour channels, 384 values) or
             ``'gray'`` (SIFT on the grey image, 128).
+    """
+
+    ratio: float = 0.8
+    upscale: int = 3
+    texture_scales: tuple[float, ...] = (0.7, 1.0, 1.5)
+    mirrored: bool = True
+    distinct_uv: float = 0.03
+    stretch_tolerance: float = 0.05
+    affine_tolerance_px: float = 2.0
+    descriptor: str = "opponent"
+
+    def _check(self) -> None:
+        check_range("matching.ratio", self.ratio, 0.0, 1.0, lo_open=True)
+        check_int("matching.upscale", self.upscale, minimum=1)
+        scales = self.texture_scales
+        if not (isinstance(scales, (tuple, list)) and scales
+                and all(isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in scales)):
+            raise InputError(f"matching.texture_scales must be one or more positive scales, got {scales!r}")
+        check_bool("matching.mirrored", self.mirrored)
+        check_positive("matching.distinct_uv", self.distinct_uv, allow_zero=True)
+        check_positive("matching.stretch_tolerance", self.stretch_tolerance, allow_zero=True)
+        check_positive("matching.affine_tolerance_px", self.affine_tolerance_px)
+        check_choice("matching.descriptor", self.descriptor, _DESCRIPTORS)
+
+
+def texture_matches(obs: Observation, template: Template, settings: MatchSettings | None = None, **options) -> Matches:
+    """SIFT matches between the template texture (and its mirror image) and the observed RGB.
+
+    Args:
+        settings: :class:`MatchSettings` (its defaults when None).
+        **options: instead of ``settings``, any of its fields (``upscale=2``).
 
     Returns:
         :class:`Matches`; empty (with ``counts`` saying where they were lost) on a plain texture,
         and on a depth-only observation (``obs.has_rgb`` False: ``counts["colour"]`` is 0), where
         there is no colour image to find the texture in.
+
+    Raises:
+        InputError: settings out of range (see :class:`MatchSettings`), or both ``settings`` and options.
     """
     if not isinstance(obs, Observation):
         raise TypeError(f"obs must be an sft.Observation, got {type(obs).__name__}")
-    if upscale < 1:
-        raise InputError(f"upscale must be >= 1, got {upscale}")
-    if descriptor not in _DESCRIPTORS:
-        raise InputError(f"descriptor must be one of {_DESCRIPTORS}, got {descriptor!r}")
+    if settings is not None and options:
+        raise InputError(f"give texture_matches a MatchSettings or options, not both (got {sorted(options)})")
+    if settings is None:
+        unknown = sorted(set(options) - {f.name for f in fields(MatchSettings)})
+        if unknown:
+            raise InputError(f"unknown texture_matches option(s) {unknown}; known: {[f.name for f in fields(MatchSettings)]}")
+        settings = MatchSettings(**options)
+    if not isinstance(settings, MatchSettings):
+        raise InputError(f"settings must be a MatchSettings, got {type(settings).__name__}")
+    s = settings
+    ratio, upscale, texture_scales, mirrored = s.ratio, s.upscale, tuple(s.texture_scales), s.mirrored
+    distinct_uv, stretch_tolerance, affine_tolerance_px, descriptor = (s.distinct_uv, s.stretch_tolerance,
+                                                                       s.affine_tolerance_px, s.descriptor)
     if not obs.has_rgb:  # depth-only: no texture to see (SIFT on a black image finds nothing anyway)
         return _empty({"colour": 0, "image_keypoints": 0, "texture_keypoints": 0, "ratio_test": 0, "on_surface": 0,
                        "geometric": 0})

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from sft.classical.arap import estimate_arap_icp
 from sft.classical.folds import fold_candidates, landmark_inliers
-from sft.classical.matching import texture_matches
+from sft.classical.matching import MatchSettings, texture_matches
 from sft.classical.rigid import estimate_rigid_icp, estimate_template
 from sft.errors import InputError
 from sft.learned.predict import DeformNetSettings, estimate_deformnet
@@ -29,13 +29,15 @@ __all__ = ["HybridSettings", "SPEED_PRESETS", "STARTS", "estimate_hybrid"]
 STARTS = ("auto", "all", "network")
 
 # ``sft fit --speed``: the changes each preset makes to the defaults (L-BFGS in the smoothing metric,
-# 30 iterations, short runs of 25 in the start search). ``'accurate'`` is an earlier default: Adam's
-# 200 steps on the vertices themselves, 60 in the start search.
+# 24 iterations, 700 observed points in the Chamfer term, texture matches on the image enlarged
+# twice, short runs of 25 in the start search). ``'accurate'`` is an earlier default: Adam's 200
+# steps on the vertices themselves, 1,500 observed points, the image enlarged three times for the
+# matches, 60 iterations in the start search.
 SPEED_PRESETS = {
     "fast": {"refine.iterations": 20, "refine.flow_every": 5, "search.iterations": 15},
     "default": {},
     "accurate": {"refine.optimizer": "adam", "refine.precondition": 0.0, "refine.iterations": 200, "refine.flow_every": 40,
-                 "search.iterations": 60},
+                 "refine.max_points": 1500, "matching.upscale": 3, "search.iterations": 60},
 }
 
 
@@ -45,13 +47,15 @@ class HybridSettings(Settings):
 
     Attributes:
         network: the DeformNet checkpoint (the shipped one by default).
-        refine: the final refinement's settings (30 L-BFGS iterations in the smoothing metric
+        refine: the final refinement's settings (24 L-BFGS iterations in the smoothing metric
             ``precondition=0.5``, the ``'wide'`` weights with the flow term recomputed every 10
-            iterations and both wide-reach terms faded out by 60% of the run). The short runs of
-            the start search use them too, without the fade.
+            iterations and both wide-reach terms faded out by 60% of the run, 700 observed points
+            in the Chamfer term). The short runs of the start search use them too, without the fade.
         landmarks: tie the refinement to the texture matches
             (:func:`sft.classical.matching.texture_matches`, the ``landmarks`` term); they say which
             part of the cloth is where, which the pixel and Chamfer terms cannot.
+        matching: the texture matches' settings (:class:`~sft.classical.matching.MatchSettings`;
+            the observed image enlarged twice before SIFT looks at it).
         starts: ``'auto'``: when fewer than ``agreement`` of the matches agree (within 5% of the
             shorter side) with the network's prediction, also try the starts of
             :func:`sft.classical.folds.fold_candidates` (the texture turned round, flat folds from
@@ -71,9 +75,10 @@ class HybridSettings(Settings):
     """
 
     network: DeformNetSettings = DeformNetSettings()
-    refine: RefineSettings = RefineSettings(optimizer="lbfgs", iterations=30, weights="wide", flow_every=10,
-                                            wide_until=0.6, precondition=0.5)
+    refine: RefineSettings = RefineSettings(optimizer="lbfgs", iterations=24, weights="wide", flow_every=10,
+                                            wide_until=0.6, precondition=0.5, max_points=700)
     landmarks: bool = True
+    matching: MatchSettings = MatchSettings(upscale=2)
     starts: str = "auto"
     agreement: float = 0.6
     search: StartSearch = StartSearch(iterations=25)
@@ -82,6 +87,8 @@ class HybridSettings(Settings):
     min_matches: int = 10
 
     def _check(self) -> None:
+        if not isinstance(self.matching, MatchSettings):
+            raise InputError(f"matching must be a MatchSettings, got {type(self.matching).__name__}")
         if self.classical_start not in (True, False, "auto"):
             raise InputError(f"classical_start must be true, false or 'auto', got {self.classical_start!r}")
         check_int("min_matches", self.min_matches, minimum=0)
@@ -133,7 +140,7 @@ def estimate_hybrid(obs: Observation, template: Template, settings: HybridSettin
     final = settings.refine
     matches = None
     if settings.landmarks:
-        matches = texture_matches(obs, template)
+        matches = texture_matches(obs, template, settings.matching)
         with_depth = int(matches.has_depth.sum())
         agree = landmark_inliers(init, matches, template, 0.05 * template.shorter_side)
         info.update(matches=with_depth, matches_agreeing=agree)

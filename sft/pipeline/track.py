@@ -353,7 +353,7 @@ def _settle(obs: Observation, template: Template, verts: torch.Tensor, s: TrackS
     matches when it uses them), and the renders it took."""
     from sft.classical.matching import texture_matches
 
-    matches = texture_matches(obs, template) if s.first.landmarks else None
+    matches = texture_matches(obs, template, s.first.matching) if s.first.landmarks else None
     result = refine(obs, template, verts, s.first.refine, matches=matches)
     return result.vertices, result.evaluations
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import sft
-from sft.classical.matching import texture_matches, uv_to_surface
+from sft.classical.matching import MatchSettings, texture_matches, uv_to_surface
 
 
 @pytest.fixture(scope="module")
@@ -88,8 +88,27 @@ def test_bad_input(textured, camera, observe):
     obs = observe(textured, textured.verts, camera)
     with pytest.raises(ValueError, match="descriptor must be one of"):
         texture_matches(obs, textured, descriptor="rgb")
-    with pytest.raises(ValueError, match="upscale must be >= 1"):
+    with pytest.raises(ValueError, match=r"upscale must be an integer >= 1, got 0"):
         texture_matches(obs, textured, upscale=0)
+    with pytest.raises(ValueError, match=r"unknown texture_matches option\(s\) \['upscael'\]; known: .*'upscale'"):
+        texture_matches(obs, textured, upscael=2)
+    with pytest.raises(ValueError, match="a MatchSettings or options, not both"):
+        texture_matches(obs, textured, MatchSettings(), upscale=2)
+    for bad, match in [({"ratio": 0.0}, r"ratio must lie in \(0.0, 1.0\]"), ({"texture_scales": ()}, "one or more positive"),
+                       ({"mirrored": 1}, "true or false"), ({"affine_tolerance_px": 0}, "positive number")]:
+        with pytest.raises(ValueError, match=match):
+            MatchSettings(**bad)
+
+
+def test_settings_and_options_agree(textured, camera, observe):
+    """The same matches from a MatchSettings and from its fields given as options; the settings
+    round-trip through JSON."""
+    obs = observe(textured, textured.verts, camera)
+    s = MatchSettings(upscale=2, mirrored=False)
+    assert MatchSettings.from_dict(s.to_dict()) == s
+    a, b = texture_matches(obs, textured, s), texture_matches(obs, textured, upscale=2, mirrored=False)
+    np.testing.assert_array_equal(a.pixels, b.pixels)
+    assert len(a) > 0 and a.counts == b.counts
 
 
 def test_opponent_channels_against_the_formula():

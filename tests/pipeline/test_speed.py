@@ -12,14 +12,16 @@ def test_hybrid_presets_resolve_to_the_documented_settings():
     fast, default, accurate = (method_settings("hybrid", speed=s) for s in SPEEDS)
     assert default == sft.get_method("hybrid").settings()
     assert (default.refine.optimizer, default.refine.precondition, default.refine.iterations, default.refine.flow_every,
-            default.search.iterations) == ("lbfgs", 0.5, 30, 10, 25)
+            default.refine.max_points, default.matching.upscale, default.search.iterations) == ("lbfgs", 0.5, 24, 10, 700, 2, 25)
     assert (fast.refine.optimizer, fast.refine.precondition, fast.refine.iterations, fast.refine.flow_every,
-            fast.search.iterations) == ("lbfgs", 0.5, 20, 5, 15)
+            fast.refine.max_points, fast.matching.upscale, fast.search.iterations) == ("lbfgs", 0.5, 20, 5, 700, 2, 15)
     assert (accurate.refine.optimizer, accurate.refine.precondition, accurate.refine.iterations,
-            accurate.refine.flow_every, accurate.search.iterations) == ("adam", 0.0, 200, 40, 60)
+            accurate.refine.flow_every, accurate.refine.max_points, accurate.matching.upscale,
+            accurate.search.iterations) == ("adam", 0.0, 200, 40, 1500, 3, 60)
     # everything else is the default's
-    assert accurate.replace(refine=default.refine, search=default.search) == default
-    assert fast.refine.replace(iterations=30, flow_every=10) == default.refine
+    assert accurate.replace(refine=default.refine, search=default.search, matching=default.matching) == default
+    assert accurate.matching == default.matching.replace(upscale=3)
+    assert fast.refine.replace(iterations=24, flow_every=10) == default.refine
     # --set applies on top of the preset
     assert method_settings("hybrid", None, ["refine.iterations=30"], speed="fast").refine.iterations == 30
 
