@@ -42,12 +42,14 @@ def _fit(obs, template, truth, method: str, speed: str = "default") -> dict:
 def summary(rows: list[dict], name: str, reference: str = "accurate") -> dict:
     e = np.array([r[name]["mean_vertex_error"] for r in rows])
     t = np.array([r[name]["seconds"] for r in rows])
-    ref = np.median([r[reference]["seconds"] for r in rows])
     icp = np.median([r["rigid-icp"]["seconds"] for r in rows])
-    return {"samples": len(rows), "mean_vertex_error": float(e.mean()), "median_vertex_error": float(np.median(e)),
-            "max_vertex_error": float(e.max()), "seconds_median": float(np.median(t)),
-            "seconds_p95": float(np.percentile(t, 95)), "seconds_mean": float(t.mean()),
-            f"time_ratio_to_{reference}": float(np.median(t) / ref), "time_ratio_to_rigid_icp": float(np.median(t) / icp),
+    out = {"samples": len(rows), "mean_vertex_error": float(e.mean()), "median_vertex_error": float(np.median(e)),
+           "max_vertex_error": float(e.max()), "seconds_median": float(np.median(t)),
+           "seconds_p95": float(np.percentile(t, 95)), "seconds_mean": float(t.mean()),
+           "time_ratio_to_rigid_icp": float(np.median(t) / icp)}
+    if all(reference in r for r in rows):  # the reference preset ran beside it
+        out[f"time_ratio_to_{reference}"] = float(np.median(t) / np.median([r[reference]["seconds"] for r in rows]))
+    return {**out,
             "other_start_taken": int(sum(r[name]["start"] not in (None, "network") for r in rows))}
 
 
@@ -57,8 +59,13 @@ def main() -> None:
     parser.add_argument("--data", default=None, help="where the protocol's data are kept (made if missing)")
     parser.add_argument("--limit", type=int, default=50)
     parser.add_argument("--threads", type=int, default=2, help="torch threads of the one process")
+    parser.add_argument("--presets", default=",".join(PRESETS),
+                        help="comma-separated presets to run (all three by default; `accurate` takes most of the time)")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
+    presets = tuple(p for p in PRESETS if p in args.presets.split(","))
+    if not presets or set(args.presets.split(",")) - set(PRESETS):
+        raise SystemExit(f"--presets must name some of {', '.join(PRESETS)}, got {args.presets!r}")
     os.environ["OMP_NUM_THREADS"] = str(args.threads)
     import torch
 
@@ -79,20 +86,20 @@ def main() -> None:
     done = {r["index"] for r in rows}
     report.update(
         command=f"python benchmarks/speed_presets.py --protocol {args.protocol} --limit {args.limit} "
-                f"--threads {args.threads} --json {args.json}",
+                f"--threads {args.threads} --presets {','.join(presets)} --json {args.json}",
         protocol=args.protocol, threads=args.threads,
         machine={"cpus": os.cpu_count(), "platform": platform.platform(), "processes": 1},
         versions=library_versions(), git_revision=_git_revision(),
-        presets={p: method_settings("hybrid", speed=p).to_dict() for p in PRESETS})
+        presets={p: method_settings("hybrid", speed=p).to_dict() for p in presets})
     for index in tqdm([i for i in range(args.limit) if i not in done], desc=args.protocol, unit="sample"):
         obs, truth, template = split.observation(index), split.verts(index), split.template_at(index)
         row = {"index": index, "rigid-icp": _fit(obs, template, truth, "rigid-icp")}
-        for preset in PRESETS:
+        for preset in presets:
             row[preset] = _fit(obs, template, truth, "hybrid", preset)
         rows.append(row)
         rows.sort(key=lambda r: r["index"])
         report["rows"] = rows
-        report["summary"] = {name: summary(rows, name) for name in PRESETS + ("rigid-icp",)}
+        report["summary"] = {name: summary(rows, name) for name in presets + ("rigid-icp",)}
         report["peak_rss_mb"] = max(report.get("peak_rss_mb", 0.0), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
         atomic_write_json(args.json, report)  # after every sample: a crash loses at most one
     print(json.dumps(report.get("summary"), indent=2))
