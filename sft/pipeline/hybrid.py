@@ -29,7 +29,7 @@ __all__ = ["HybridSettings", "SPEED_PRESETS", "STARTS", "estimate_hybrid"]
 STARTS = ("auto", "all", "network")
 
 # ``sft fit --speed``: the changes each preset makes to the defaults (L-BFGS in the smoothing metric,
-# 24 iterations, 700 observed points in the Chamfer term, texture matches on the image enlarged
+# 26 iterations, 700 observed points in the Chamfer term, texture matches on the image enlarged
 # twice, short runs of 25 in the start search). ``'accurate'`` is an earlier default: Adam's 200
 # steps on the vertices themselves, 1,500 observed points, the image enlarged three times for the
 # matches, 60 iterations in the start search.
@@ -47,7 +47,7 @@ class HybridSettings(Settings):
 
     Attributes:
         network: the DeformNet checkpoint (the shipped one by default).
-        refine: the final refinement's settings (24 L-BFGS iterations in the smoothing metric
+        refine: the final refinement's settings (26 L-BFGS iterations in the smoothing metric
             ``precondition=0.5``, the ``'wide'`` weights with the flow term recomputed every 10
             iterations and both wide-reach terms faded out by 60% of the run, 700 observed points
             in the Chamfer term). The short runs of the start search use them too, without the fade.
@@ -75,7 +75,7 @@ class HybridSettings(Settings):
     """
 
     network: DeformNetSettings = DeformNetSettings()
-    refine: RefineSettings = RefineSettings(optimizer="lbfgs", iterations=24, weights="wide", flow_every=10,
+    refine: RefineSettings = RefineSettings(optimizer="lbfgs", iterations=26, weights="wide", flow_every=10,
                                             wide_until=0.6, precondition=0.5, max_points=700)
     landmarks: bool = True
     matching: MatchSettings = MatchSettings(upscale=2)

@@ -12,7 +12,7 @@ def test_hybrid_presets_resolve_to_the_documented_settings():
     fast, default, accurate = (method_settings("hybrid", speed=s) for s in SPEEDS)
     assert default == sft.get_method("hybrid").settings()
     assert (default.refine.optimizer, default.refine.precondition, default.refine.iterations, default.refine.flow_every,
-            default.refine.max_points, default.matching.upscale, default.search.iterations) == ("lbfgs", 0.5, 24, 10, 700, 2, 25)
+            default.refine.max_points, default.matching.upscale, default.search.iterations) == ("lbfgs", 0.5, 26, 10, 700, 2, 25)
     assert (fast.refine.optimizer, fast.refine.precondition, fast.refine.iterations, fast.refine.flow_every,
             fast.refine.max_points, fast.matching.upscale, fast.search.iterations) == ("lbfgs", 0.5, 20, 5, 700, 2, 15)
     assert (accurate.refine.optimizer, accurate.refine.precondition, accurate.refine.iterations,
@@ -21,7 +21,7 @@ def test_hybrid_presets_resolve_to_the_documented_settings():
     # everything else is the default's
     assert accurate.replace(refine=default.refine, search=default.search, matching=default.matching) == default
     assert accurate.matching == default.matching.replace(upscale=3)
-    assert fast.refine.replace(iterations=24, flow_every=10) == default.refine
+    assert fast.refine.replace(iterations=26, flow_every=10) == default.refine
     # --set applies on top of the preset
     assert method_settings("hybrid", None, ["refine.iterations=30"], speed="fast").refine.iterations == 30
 
@@ -60,3 +60,31 @@ def test_cli_speed_and_show_settings():
     assert shown["refine"]["iterations"] == 20 and shown["refine"]["optimizer"] == "lbfgs"
     res = CliRunner().invoke(cli, ["fit", "--method", "hybrid", "--speed", "turbo", "--show-settings"])
     assert res.exit_code != 0 and "turbo" in res.output
+
+
+# The default before its speed changes (30 iterations, 1,500 observed points, matches on the image
+# enlarged three times): the reference the faster default is held to.
+_BEFORE = ["refine.iterations=30", "refine.max_points=1500", "matching.upscale=3"]
+
+
+@pytest.mark.slow
+def test_default_keeps_the_accuracy_on_paper_samples(tmp_path):
+    """On the first 5 `paper` test samples the default's mean vertex error is within 10% of the
+    default's before its speed changes, fitted in the same run."""
+    import torch
+
+    from sft.data import load_split
+    from sft.eval.protocols import get_protocol, protocol_data
+
+    split = load_split(protocol_data(get_protocol("paper"), tmp_path, limit=5, workers=1, progress=False),
+                       allow_incomplete=True)
+    before = method_settings("hybrid", overrides=_BEFORE)
+    errors = {"default": [], "before": []}
+    for i in range(5):
+        obs, truth, template = split.observation(i), split.verts(i), split.template_at(i)
+        for name, settings in (("default", None), ("before", before)):
+            result = sft.fit(obs, template, method="hybrid", settings=settings)
+            assert result, result.message
+            errors[name].append(float((result.vertices - truth).norm(dim=-1).mean()))
+    mean = {k: torch.tensor(v).mean().item() for k, v in errors.items()}
+    assert mean["default"] <= 1.10 * mean["before"], errors
