@@ -1,7 +1,9 @@
-"""Texture matches with grey SIFT against opponent-colour SIFT descriptors, on benchmark samples.
+"""Texture matches with grey SIFT against opponent-colour SIFT descriptors, and with the observed
+image enlarged by other factors, on benchmark samples.
 
 For the first ``--limit`` test samples of each protocol, :func:`sft.classical.matching.texture_matches`
-runs with each descriptor; a match counts as correct when its observed 3D point lies within
+runs with each descriptor and each ``--upscales`` factor (a variant is named by its descriptor,
+with ``-x2`` for a factor other than the default 3); a match counts as correct when its observed 3D point lies within
 ``--tolerance`` (template units) of the true surface point it names. Prints and writes per protocol
 the mean number of matches, of correct ones, the share correct, the samples with no correct match,
 and the seconds per call in one process of one thread: cold (the texture's features computed in the
@@ -9,6 +11,8 @@ call) and warm (taken from the cache that keeps them, as in a run of several fit
 
     OMP_NUM_THREADS=1 SFT_DATA=/tmp/sft-data python benchmarks/texture_descriptors.py \\
         --protocols paper,folds --limit 50 --json benchmarks/results/texture_descriptors.json
+    OMP_NUM_THREADS=1 SFT_DATA=/tmp/sft-data python benchmarks/texture_descriptors.py --descriptors opponent \\
+        --upscales 2,3 --protocols paper,folds --limit 50 --json benchmarks/results/texture_match_upscale.json
 """
 
 from __future__ import annotations
@@ -26,7 +30,14 @@ import numpy as np
 DESCRIPTORS = ("gray", "opponent")
 
 
-def measure(protocol: str, limit: int, tolerance: float, data: str | None) -> dict:
+def _variants(descriptors: list[str], upscales: list[int]) -> dict:
+    from sft.classical.matching import MatchSettings
+
+    return {(d if u == MatchSettings().upscale else f"{d}-x{u}"): MatchSettings(descriptor=d, upscale=u)
+            for d in descriptors for u in upscales}
+
+
+def measure(protocol: str, limit: int, tolerance: float, data: str | None, variants: dict) -> dict:
     from tqdm import tqdm
 
     from sft.classical.matching import _TEXTURE_FEATURES, texture_matches
@@ -39,13 +50,13 @@ def measure(protocol: str, limit: int, tolerance: float, data: str | None) -> di
     for i in tqdm(range(limit), desc=protocol, unit="sample"):
         obs, truth = split.observation(i), split.verts(i).numpy()
         row = {"index": i}
-        for name in DESCRIPTORS:
+        for name, settings in variants.items():
             _TEXTURE_FEATURES.clear()  # cold: the texture's features computed in the call
             t0 = time.perf_counter()
-            m = texture_matches(obs, split.template, descriptor=name)
+            m = texture_matches(obs, split.template, settings)
             cold = time.perf_counter() - t0
             t0 = time.perf_counter()
-            texture_matches(obs, split.template, descriptor=name)  # warm: taken from the cache
+            texture_matches(obs, split.template, settings)  # warm: taken from the cache
             warm = time.perf_counter() - t0
             ok = m.has_depth
             dist = np.linalg.norm(m.surface_points(truth, faces) - m.points, axis=1)[ok]
@@ -53,7 +64,7 @@ def measure(protocol: str, limit: int, tolerance: float, data: str | None) -> di
                          "seconds_warm": warm}
         rows.append(row)
     summary = {}
-    for name in DESCRIPTORS:
+    for name in variants:
         n = np.array([r[name]["matches"] for r in rows])
         c = np.array([r[name]["correct"] for r in rows])
         summary[name] = {"matches_mean": float(n.mean()), "correct_mean": float(c.mean()),
@@ -68,6 +79,8 @@ def measure(protocol: str, limit: int, tolerance: float, data: str | None) -> di
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--protocols", default="paper,folds")
+    parser.add_argument("--descriptors", default=",".join(DESCRIPTORS))
+    parser.add_argument("--upscales", default="3", help="comma-separated factors the observed image is enlarged by")
     parser.add_argument("--limit", type=int, default=50)
     parser.add_argument("--tolerance", type=float, default=0.2, help="a correct match's distance to the truth")
     parser.add_argument("--data", default=None, help="where the protocols' data are kept (made if missing)")
@@ -84,12 +97,14 @@ def main() -> None:
     torch.set_num_threads(1)
     report = {
         "command": "OMP_NUM_THREADS=1 python benchmarks/texture_descriptors.py "
+                   f"--descriptors {args.descriptors} --upscales {args.upscales} "
                    f"--protocols {args.protocols} --limit {args.limit} --tolerance {args.tolerance} --json {args.json}",
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "torch_threads": 1},
         "versions": library_versions(), "tolerance": args.tolerance, "protocols": {},
     }
     for protocol in args.protocols.split(","):
-        report["protocols"][protocol] = measure(protocol, args.limit, args.tolerance, args.data)
+        variants = _variants(args.descriptors.split(","), [int(u) for u in args.upscales.split(",")])
+        report["protocols"][protocol] = measure(protocol, args.limit, args.tolerance, args.data, variants)
         atomic_write_json(args.json, report)
         print(protocol, json.dumps(report["protocols"][protocol]["summary"], indent=2), flush=True)
 
