@@ -8,7 +8,8 @@ Choices made for small views of the cloth (a few thousand pixels):
   R + G + B, at keypoints found in grey): the textured cloth's colours tell apart features that
   look alike in grey, so more of the matches are right and more survive; ``'gray'`` keeps the
   plain SIFT descriptor;
-- the observed image is upscaled 3x before detection (more raw matches than at its own size);
+- the observed image is enlarged before detection (``MatchSettings.upscale``, 3x by default: more raw
+  matches than at its own size);
 - the texture is detected at a few scales around the cloth's apparent size (the mask area against
   the texture area, rounded to an eighth of an octave), since its fine grain is invisible in the
   observation; its features at each scale are kept for the next call (most of a call's time);
