@@ -98,7 +98,8 @@ def main() -> None:
             raise SystemExit(f"{args.json} holds run {name!r} with options {run['options']}, not {opts}: use another --json")
         done = {r["index"] for r in run["rows"]}
         todo[name] = [(name, (root, i, opts)) for i in range(args.limit) if i not in done]
-    batches = ([[job for i in range(args.limit) for jobs in todo.values() for job in jobs if job[1][1] == i]]
+    # Interleaved: one batch by sample index (a stable sort keeps the variants' order within a sample).
+    batches = ([sorted((job for jobs in todo.values() for job in jobs), key=lambda job: job[1][1])]
                if args.interleave else list(todo.values()))
     for batch in batches:
         with ProcessPoolExecutor(max_workers=args.workers) as pool:

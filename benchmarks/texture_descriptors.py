@@ -102,8 +102,8 @@ def main() -> None:
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "torch_threads": 1},
         "versions": library_versions(), "tolerance": args.tolerance, "protocols": {},
     }
+    variants = _variants(args.descriptors.split(","), [int(u) for u in args.upscales.split(",")])
     for protocol in args.protocols.split(","):
-        variants = _variants(args.descriptors.split(","), [int(u) for u in args.upscales.split(",")])
         report["protocols"][protocol] = measure(protocol, args.limit, args.tolerance, args.data, variants)
         atomic_write_json(args.json, report)
         print(protocol, json.dumps(report["protocols"][protocol]["summary"], indent=2), flush=True)

@@ -28,7 +28,7 @@ from __future__ import annotations
 import hashlib
 import zipfile
 from collections import OrderedDict
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import lru_cache
 
 import cv2
@@ -36,10 +36,10 @@ import numpy as np
 import torch
 
 from sft.errors import InputError
-from sft.settings import Settings, check_bool, check_choice, check_int, check_positive, check_range
 from sft.geometry.correspondences import Matches
 from sft.io import atomic_save_npz, cache_dir
 from sft.observation import Observation
+from sft.settings import Settings, check_bool, check_choice, check_int, check_positive, check_range
 from sft.template import Template
 from sft.texture import rgb_to_uint8
 
@@ -339,10 +339,7 @@ def texture_matches(obs: Observation, template: Template, settings: MatchSetting
     if settings is not None and options:
         raise InputError(f"give texture_matches a MatchSettings or options, not both (got {sorted(options)})")
     if settings is None:
-        unknown = sorted(set(options) - {f.name for f in fields(MatchSettings)})
-        if unknown:
-            raise InputError(f"unknown texture_matches option(s) {unknown}; known: {[f.name for f in fields(MatchSettings)]}")
-        settings = MatchSettings(**options)
+        settings = MatchSettings.from_dict(options)  # refuses an unknown option, naming the valid ones
     if not isinstance(settings, MatchSettings):
         raise InputError(f"settings must be a MatchSettings, got {type(settings).__name__}")
     s = settings

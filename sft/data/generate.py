@@ -374,10 +374,10 @@ def generate_split(
     store = _open_or_create(folder, settings, spec, start, stop, template, overwrite)
 
     todo = [i for i in store.missing() if limit is None or i < limit]
-    made_with = (store.read_meta().get("versions") or {}).get("mujoco")
-    if todo and made_with is not None and made_with != _mujoco_version():
+    made_with, installed = (store.read_meta().get("versions") or {}).get("mujoco"), _mujoco_version()
+    if todo and made_with is not None and made_with != installed:
         raise InputError(f"{folder}: its samples were made with MuJoCo {made_with}, and this is MuJoCo "
-                         f"{_mujoco_version()}, which simulates them differently: the {len(todo)} samples still to make "
+                         f"{installed}, which simulates them differently: the {len(todo)} samples still to make "
                          f"would not match the others. Install mujoco=={made_with} to finish it, or make it again "
                          f"(`sft generate --overwrite`, or remove the folder)")
     maker_kwargs = dict(template=template, preset=preset, seed=int(seed), split=split, image_size=(height, width),

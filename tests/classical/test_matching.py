@@ -90,7 +90,7 @@ def test_bad_input(textured, camera, observe):
         texture_matches(obs, textured, descriptor="rgb")
     with pytest.raises(ValueError, match=r"upscale must be an integer >= 1, got 0"):
         texture_matches(obs, textured, upscale=0)
-    with pytest.raises(ValueError, match=r"unknown texture_matches option\(s\) \['upscael'\]; known: .*'upscale'"):
+    with pytest.raises(ValueError, match=r"unknown setting\(s\) upscael for MatchSettings; valid: .*\bupscale\b"):
         texture_matches(obs, textured, upscael=2)
     with pytest.raises(ValueError, match="a MatchSettings or options, not both"):
         texture_matches(obs, textured, MatchSettings(), upscale=2)
