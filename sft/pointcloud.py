@@ -8,6 +8,7 @@ the refinement's Chamfer term.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,7 +43,28 @@ def observed_points(
     """Back-project the observation's valid depth (inside its mask) to world points.
 
     Returns an empty (0, 3) cloud when no pixel has valid depth; callers decide what that means.
+    Computed once per observation object and options (the placement and the refinement of one fit
+    both ask): treat an observation's tensors as read-only once fitted. Each call returns tensors
+    of its own.
     """
+    key = (use_mask, remove_outliers, nb_neighbors, float(std_ratio), normals)
+    cached = _CACHE.setdefault(obs, {})
+    if key not in cached:
+        if len(cached) >= 4:  # a few option sets per observation at most
+            cached.clear()
+        cached[key] = _observed_points(obs, use_mask=use_mask, remove_outliers=remove_outliers,
+                                       nb_neighbors=nb_neighbors, std_ratio=std_ratio, normals=normals)
+    found = cached[key]
+    return ObservedPoints(found.points.clone(), found.normals.clone())
+
+
+# Each observation's points, by observation object (frozen, compared by identity) and options.
+_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _observed_points(obs: Observation, *, use_mask: bool, remove_outliers: bool, nb_neighbors: int, std_ratio: float,
+                     normals: bool) -> ObservedPoints:
+    """:func:`observed_points`, computed."""
     depth = obs.depth[0].detach().cpu().float()
     if use_mask:
         depth = depth * obs.mask[0].cpu()

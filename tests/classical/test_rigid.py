@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -93,5 +94,26 @@ def test_observed_points_canonical_order(camera, observe, monkeypatch):
         return pc.o3d.t.geometry.PointCloud(pc.o3d.core.Tensor(pos))
 
     monkeypatch.setattr(pc.o3d.t.geometry.PointCloud, "create_from_depth_image", shuffled)
-    again = observed_points(obs)
+    again = observed_points(dataclasses.replace(obs))  # another observation object: computed again
     assert torch.equal(again.points, first.points) and torch.equal(again.normals, first.normals)
+
+
+def test_observed_points_once_per_observation(camera, observe, monkeypatch):
+    # The placement and the refinement of one fit both ask for the points: they are computed once
+    # per observation object and options, and each caller gets tensors of its own.
+    import sft.pointcloud as pc
+
+    template = sft.Template.grid(2.0, 3.0, 5, 7, texture_px_per_unit=16)
+    obs = observe(template, template.verts + torch.tensor([0.0, 0.0, 0.25]), camera)
+    calls = []
+    real = pc._observed_points
+    monkeypatch.setattr(pc, "_observed_points", lambda *a, **k: calls.append(k) or real(*a, **k))
+    first = observed_points(obs, normals=False)
+    first.points.add_(100.0)  # a caller's change does not reach the next caller
+    second = observed_points(obs, normals=False)
+    assert len(calls) == 1
+    assert torch.equal(second.points, real(obs, **calls[0]).points)
+    observed_points(obs)  # other options: computed
+    other = observed_points(dataclasses.replace(obs), normals=False)  # another observation: computed
+    assert len(calls) == 3
+    assert torch.equal(other.points, second.points)

@@ -14,14 +14,16 @@ def test_hybrid_presets_resolve_to_the_documented_settings():
     assert (default.refine.optimizer, default.refine.precondition, default.refine.iterations, default.refine.flow_every,
             default.refine.max_points, default.matching.upscale, default.search.iterations) == ("lbfgs", 0.5, 26, 10, 700, 2, 25)
     assert (fast.refine.optimizer, fast.refine.precondition, fast.refine.iterations, fast.refine.flow_every,
-            fast.refine.max_points, fast.matching.upscale, fast.search.iterations) == ("lbfgs", 0.5, 20, 5, 700, 2, 15)
+            fast.refine.splat.subdivision, fast.refine.max_points, fast.matching.upscale,
+            fast.search.iterations) == ("lbfgs", 0.5, 8, 4, 2, 400, 2, 10)
     assert (accurate.refine.optimizer, accurate.refine.precondition, accurate.refine.iterations,
             accurate.refine.flow_every, accurate.refine.max_points, accurate.matching.upscale,
             accurate.search.iterations) == ("adam", 0.0, 200, 40, 1500, 3, 60)
     # everything else is the default's
     assert accurate.replace(refine=default.refine, search=default.search, matching=default.matching) == default
     assert accurate.matching == default.matching.replace(upscale=3)
-    assert fast.refine.replace(iterations=26, flow_every=10) == default.refine
+    assert fast.refine.replace(iterations=26, flow_every=10, splat=default.refine.splat, max_points=700) == default.refine
+    assert fast.refine.splat == default.refine.splat.replace(subdivision=2)
     # --set applies on top of the preset
     assert method_settings("hybrid", None, ["refine.iterations=30"], speed="fast").refine.iterations == 30
 
@@ -57,7 +59,8 @@ def test_cli_speed_and_show_settings():
     res = CliRunner().invoke(cli, ["fit", "--method", "hybrid", "--speed", "fast", "--show-settings"])
     assert res.exit_code == 0, res.output
     shown = json.loads(res.output)
-    assert shown["refine"]["iterations"] == 20 and shown["refine"]["optimizer"] == "lbfgs"
+    assert shown["refine"]["iterations"] == 8 and shown["refine"]["optimizer"] == "lbfgs"
+    assert shown["refine"]["splat"]["subdivision"] == 2
     res = CliRunner().invoke(cli, ["fit", "--method", "hybrid", "--speed", "turbo", "--show-settings"])
     assert res.exit_code != 0 and "turbo" in res.output
 
