@@ -41,6 +41,11 @@ VARIANTS = {
     "6 iterations": {"iterations": 6},
     "6 iterations, subdivision 2": {"iterations": 6, "splat.subdivision": 2},
     "4 iterations": {"iterations": 4},
+    "700 points": {"max_points": 700},
+    "8 iterations, 700 points": {"iterations": 8, "max_points": 700},
+    "8 iterations, subdivision 2, 700 points": {"iterations": 8, "splat.subdivision": 2, "max_points": 700},
+    "8 iterations, subdivision 2, 400 points": {"iterations": 8, "splat.subdivision": 2, "max_points": 400},
+    "6 iterations, subdivision 2, 400 points": {"iterations": 6, "splat.subdivision": 2, "max_points": 400},
 }
 
 

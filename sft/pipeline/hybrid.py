@@ -30,13 +30,13 @@ STARTS = ("auto", "all", "network")
 
 # ``sft fit --speed``: the changes each preset makes to the defaults (L-BFGS in the smoothing metric,
 # 26 iterations, 700 observed points in the Chamfer term, texture matches on the image enlarged
-# twice, short runs of 25 in the start search). ``'fast'``: 8 iterations with the flow term
-# recomputed every 4, 4 splat samples per face (subdivision 2) instead of 9, 400 observed points,
+# twice, short runs of 25 in the start search). ``'fast'``: 10 iterations with the flow term
+# recomputed every 5, 4 splat samples per face (subdivision 2) instead of 9, 400 observed points,
 # short runs of 10. ``'accurate'`` is an earlier default: Adam's 200 steps on the vertices
 # themselves, 1,500 observed points, the image enlarged three times for the matches, 60 iterations
 # in the start search.
 SPEED_PRESETS = {
-    "fast": {"refine.iterations": 8, "refine.flow_every": 4, "refine.splat.subdivision": 2, "refine.max_points": 400,
+    "fast": {"refine.iterations": 10, "refine.flow_every": 5, "refine.splat.subdivision": 2, "refine.max_points": 400,
              "search.iterations": 10},
     "default": {},
     "accurate": {"refine.optimizer": "adam", "refine.precondition": 0.0, "refine.iterations": 200, "refine.flow_every": 40,

@@ -15,7 +15,7 @@ def test_hybrid_presets_resolve_to_the_documented_settings():
             default.refine.max_points, default.matching.upscale, default.search.iterations) == ("lbfgs", 0.5, 26, 10, 700, 2, 25)
     assert (fast.refine.optimizer, fast.refine.precondition, fast.refine.iterations, fast.refine.flow_every,
             fast.refine.splat.subdivision, fast.refine.max_points, fast.matching.upscale,
-            fast.search.iterations) == ("lbfgs", 0.5, 8, 4, 2, 400, 2, 10)
+            fast.search.iterations) == ("lbfgs", 0.5, 10, 5, 2, 400, 2, 10)
     assert (accurate.refine.optimizer, accurate.refine.precondition, accurate.refine.iterations,
             accurate.refine.flow_every, accurate.refine.max_points, accurate.matching.upscale,
             accurate.search.iterations) == ("adam", 0.0, 200, 40, 1500, 3, 60)
@@ -59,7 +59,7 @@ def test_cli_speed_and_show_settings():
     res = CliRunner().invoke(cli, ["fit", "--method", "hybrid", "--speed", "fast", "--show-settings"])
     assert res.exit_code == 0, res.output
     shown = json.loads(res.output)
-    assert shown["refine"]["iterations"] == 8 and shown["refine"]["optimizer"] == "lbfgs"
+    assert shown["refine"]["iterations"] == 10 and shown["refine"]["optimizer"] == "lbfgs"
     assert shown["refine"]["splat"]["subdivision"] == 2
     res = CliRunner().invoke(cli, ["fit", "--method", "hybrid", "--speed", "turbo", "--show-settings"])
     assert res.exit_code != 0 and "turbo" in res.output
