@@ -88,7 +88,7 @@ def fit_quality(obs: Observation, template: Template, vertices: torch.Tensor,
     verts = vertices.detach().cpu().float()
     if verts.shape != template.verts.shape:
         raise InputError(f"vertices must have the template's shape {tuple(template.verts.shape)}, got {tuple(verts.shape)}")
-    rendered = render_template(template, obs.camera, verts)
+    rendered = render_template(template, obs.camera, verts, shade=False)  # the geometry alone is compared
     obs_mask, est_mask = obs.mask[0].cpu(), rendered.mask[0, 0]
     iou = mask_iou(obs_mask, est_mask)
     obs_depth = obs.depth[0].cpu()

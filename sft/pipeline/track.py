@@ -322,7 +322,7 @@ def _silhouette_iou(obs: Observation, template: Template, verts: torch.Tensor) -
     """IoU of the exact render's silhouette of ``verts`` (V, 3) and the observed mask."""
     from sft.render.raycast import render_template
 
-    drawn = render_template(template, obs.camera, verts.detach().cpu().float()).mask[0, 0]
+    drawn = render_template(template, obs.camera, verts.detach().cpu().float(), shade=False).mask[0, 0]
     return mask_iou(drawn, obs.mask[0].cpu())
 
 

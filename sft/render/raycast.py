@@ -92,6 +92,7 @@ def raycast(
     texture: torch.Tensor | None = None,
     light: tuple[float, float, float] = DEFAULT_LIGHT,
     ambient: float = DEFAULT_AMBIENT,
+    shade: bool = True,
 ) -> RenderOutput:
     """Render meshes exactly.
 
@@ -103,6 +104,8 @@ def raycast(
         texture: (3, Ht, Wt) float texture in [0, 1]; without it, the albedo is a uniform 0.8 grey.
         light: direction towards the light in the camera frame.
         ambient: ambient fraction of the shading, in [0, 1].
+        shade: False: ``rgb`` is left 0 (no texture lookup, no shading), for callers that need
+            only the geometry (mask, depth, normals, face ids, barycentrics), which is the same.
 
     Returns:
         :class:`RenderOutput` with float32 images on the device of ``verts``.
@@ -148,13 +151,16 @@ def raycast(
         bary = np.where(mask[:, None], np.concatenate([1.0 - uv_prim.sum(1, keepdims=True), uv_prim], 1), 0.0)
 
         normals_t = torch.from_numpy(n_cam).float()
-        if texture is not None:
-            tri = faces_np[np.where(mask, fid, 0)].astype(np.int64)
-            uv_hit = hit_uvs(uv_prim, tri, uvs.detach().cpu().double().numpy())
-            albedo = sample_texture(texture.detach().cpu().float(), torch.from_numpy(uv_hit).float()[None])[0]
+        if not shade:
+            rgb = torch.zeros(h * w, 3)
         else:
-            albedo = torch.full((h * w, 3), 0.8)
-        rgb = lambert(albedo, normals_t, light=light, ambient=ambient) * torch.from_numpy(mask)[:, None]
+            if texture is not None:
+                tri = faces_np[np.where(mask, fid, 0)].astype(np.int64)
+                uv_hit = hit_uvs(uv_prim, tri, uvs.detach().cpu().double().numpy())
+                albedo = sample_texture(texture.detach().cpu().float(), torch.from_numpy(uv_hit).float()[None])[0]
+            else:
+                albedo = torch.full((h * w, 3), 0.8)
+            rgb = lambert(albedo, normals_t, light=light, ambient=ambient) * torch.from_numpy(mask)[:, None]
 
         out["rgb"].append(rgb.T.reshape(3, h, w))
         out["depth"].append(torch.from_numpy(depth).float().reshape(1, h, w))

@@ -166,6 +166,15 @@ class TestBatch:
         assert (out.bary[0][:, ~out.mask[0, 0]] == 0).all()
         assert out[0].bary.shape == out.bary.shape
 
+    def test_unshaded_render_has_the_same_geometry(self, small_template, oblique_camera):
+        v = small_template.verts.clone()
+        v[:, 2] = 0.2 * torch.sin(1.5 * v[:, 0])
+        shaded = render_template(small_template, oblique_camera, v)
+        bare = render_template(small_template, oblique_camera, v, shade=False)
+        for name in ("depth", "normals", "mask", "face_ids", "bary"):
+            assert torch.equal(getattr(bare, name), getattr(shaded, name)), name
+        assert shaded.rgb.abs().sum() > 0 and (bare.rgb == 0).all()
+
     def test_exception(self, small_template, top_camera):
         with pytest.raises(ValueError, match=r"verts must have shape \(B, V, 3\)"):
             raycast(torch.zeros(3, 2), small_template.faces, top_camera)
