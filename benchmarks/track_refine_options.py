@@ -46,6 +46,9 @@ VARIANTS = {
     "8 iterations, subdivision 2, 700 points": {"iterations": 8, "splat.subdivision": 2, "max_points": 700},
     "8 iterations, subdivision 2, 400 points": {"iterations": 8, "splat.subdivision": 2, "max_points": 400},
     "6 iterations, subdivision 2, 400 points": {"iterations": 6, "splat.subdivision": 2, "max_points": 400},
+    "subdivision 2, 700 points": {"splat.subdivision": 2, "max_points": 700},
+    "subdivision 2, 400 points": {"splat.subdivision": 2, "max_points": 400},
+    "10 iterations, subdivision 2, 700 points": {"iterations": 10, "splat.subdivision": 2, "max_points": 700},
 }
 
 
