@@ -30,6 +30,7 @@ from sft.pipeline.hybrid import HybridSettings, estimate_hybrid
 from sft.pipeline.quality import QualitySettings, fit_quality, mask_iou
 from sft.refine.losses import WIDE_WEIGHTS
 from sft.refine.refine import RefineSettings, refine
+from sft.render.splat import SplatSettings
 from sft.result import FitResult
 from sft.settings import Settings, check_bool, check_choice, check_range
 from sft.template import Template
@@ -53,7 +54,8 @@ class TrackSettings(Settings):
             objective in its smoothing metric (``precondition=0.5``; the ``wide`` terms, flow
             correspondences every 5 iterations, the wide-reach terms faded out by 60%) without
             landmarks, plus the ``temporal`` term (weight ``weights.temporal``) towards the
-            prediction.
+            prediction; 4 splat samples per face (``splat.subdivision=2``) and 400 observed points
+            in the Chamfer term (a frame starts near its answer).
         motion: ``'constant-velocity'``: the prediction is the last estimate plus ``damping`` times
             its last step; ``'static'``: the last estimate.
         damping: the share of the last step carried into the prediction, in [0, 1].
@@ -85,7 +87,8 @@ class TrackSettings(Settings):
 
     first: HybridSettings = HybridSettings()
     refine: RefineSettings = RefineSettings(optimizer="lbfgs", iterations=12, weights=TRACK_WEIGHTS, flow_every=5,
-                                            wide_until=0.6, precondition=0.5)
+                                            wide_until=0.6, precondition=0.5, splat=SplatSettings(subdivision=2),
+                                            max_points=400)
     motion: str = "constant-velocity"
     damping: float = 0.7
     dampings: tuple[float, ...] = (0.4, 1.0)
