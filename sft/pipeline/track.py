@@ -41,7 +41,7 @@ MOTION_MODELS = ("constant-velocity", "static")
 
 # hybrid's weights (the wide-reach terms included) with the temporal term; no landmarks (no
 # texture matches per frame: the flow correspondences from the prediction's render take their place).
-TRACK_WEIGHTS = replace(WIDE_WEIGHTS, landmarks=0.0, temporal=1.0)
+TRACK_WEIGHTS = replace(WIDE_WEIGHTS, landmarks=0.0, temporal=2.0)
 
 
 @dataclass(frozen=True)

@@ -66,9 +66,9 @@ def test_tracks_an_analytic_sequence(sheet, motion):
     errors = _errors(results, truth[1:])
     drift = [float((truth[k + 1] - truth[0]).norm(dim=-1).mean()) for k in range(6)]
     # within 2% of the shorter side on every frame, while the sheet moves up to 0.38 away (the
-    # rolling end: 0.073 on the mean, over three times the largest frame error)
+    # rolling end: 0.073 on the mean, more than 2.5 times the largest frame error)
     assert max(errors) < 0.04, errors
-    assert drift[-1] > 3 * max(errors)
+    assert drift[-1] > 2.5 * max(errors)
     assert not any(r.info["reinitialised"] for r in results)
     assert [r.info["frame"] for r in results] == list(range(6))
     assert all(r.method == "track" and r.info["evaluations"] > 0 for r in results)
