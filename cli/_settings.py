@@ -1,4 +1,5 @@
-"""The ``--speed``, ``--device``, ``--set KEY=VALUE`` and ``--settings FILE`` options that `sft fit` and `sft bench` share."""
+"""The ``--speed``, ``--device``, ``--set KEY=VALUE`` and ``--settings FILE`` options that `sft fit` and `sft bench` share,
+and ``--threads`` of `sft fit` and `sft track`."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ from pathlib import Path
 
 import click
 
-__all__ = ["settings_options", "method_settings_from_cli", "bench_settings_from_cli"]
+__all__ = ["settings_options", "threads_option", "apply_threads", "method_settings_from_cli", "bench_settings_from_cli"]
 
 
 def settings_options(fn):
@@ -24,6 +25,22 @@ def settings_options(fn):
     fn = click.option("--set", "assignments", multiple=True, metavar="KEY=VALUE",
                       help="Change one setting, e.g. --set refine.iterations=300 (repeatable; values as JSON).")(fn)
     return fn
+
+
+def threads_option(fn):
+    """Add ``--threads N`` (torch's intra-op threads for the work done in this process)."""
+    return click.option("--threads", default=None, type=click.IntRange(min=1), metavar="N",
+                        help="torch threads for the fits in this process (default: torch's choice, one per core). "
+                             "A fit of a few hundred vertices gains little from more than one; on a small "
+                             "machine one is often the fastest.")(fn)
+
+
+def apply_threads(threads: int | None) -> None:
+    """Set torch's thread count when ``--threads`` was given."""
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
 
 
 def _read(path: Path | None) -> dict | None:

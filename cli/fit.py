@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from sft_cli._settings import method_settings_from_cli, settings_options
+from sft_cli._settings import apply_threads, method_settings_from_cli, settings_options, threads_option
 
 __all__ = ["fit_command"]
 
@@ -37,13 +37,14 @@ _PATH = click.Path(path_type=Path)
 @click.option("--out", default=Path("sft-fit"), show_default=True, type=_PATH, help="Output folder.")
 @click.option("--overwrite", is_flag=True, help="Replace results already in OUT (in a batch: fit every frame again).")
 @click.option("--workers", default=1, show_default=True, type=int, help="Batch fits: processes, one torch thread each.")
+@threads_option
 @click.option("--list-methods", is_flag=True, help="List the available methods and exit.")
 @click.option("--list-examples", is_flag=True, help="List the bundled examples and exit.")
 @click.option("--show-settings", is_flag=True, help="Print the method's settings (after --settings and --set) as JSON and exit.")
 @settings_options
 def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_intrinsics, depth_to_color, metres_per_unit,
                 fit_scale, no_clean, no_align, no_focal_check, mask_from_depth, template_path, method, out, overwrite, workers, list_methods,
-                list_examples, show_settings, speed, device, assignments, settings_file) -> None:
+                list_examples, show_settings, threads, speed, device, assignments, settings_file) -> None:
     """Fit the template to an observation and write mesh.obj, result.json and comparison.png.
 
     OBS_DIR is an observation folder (rgb.png, depth.png, camera.json with the pose, mask.png; without
@@ -69,6 +70,7 @@ def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_in
       sft fit obs/ --settings fit-out/result.json --out fit-again
       sft fit --method hybrid --show-settings
       sft fit frames/* --out fits --workers 2
+      sft fit obs/ --threads 1 --out fit-out
     """
     import sft
     from sft.pipeline.batch import fit_inputs, raw_camera_files
@@ -85,6 +87,7 @@ def fit_command(obs_dirs, example, rgb, depth, intrinsics, depth_scale, depth_in
             click.echo(f"{name:13s} {desc}")
         return
     settings = method_settings_from_cli(method, settings_file, assignments, speed, device)
+    apply_threads(threads)
     if show_settings:
         click.echo(settings.to_json())
         return

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import click
 
+from sft_cli._settings import apply_threads, threads_option
+
 __all__ = ["track_command"]
 
 _PATH = click.Path(path_type=Path)
@@ -32,8 +34,10 @@ _PATH = click.Path(path_type=Path)
 @click.option("--no-clean", is_flag=True, help="A camera's files: skip depth cleaning.")
 @click.option("--no-align", is_flag=True, help="A camera's files: trust the depth-to-colour registration as given.")
 @click.option("--no-focal-check", is_flag=True, help="A camera's files: trust the focal length as given.")
+@threads_option
 def track_command(sequence, template_path, out, skip_bad_frames, overwrite, no_overlay, assignments, settings_file,
-                  show_settings, device, depth_scale, metres_per_unit, fit_scale, no_clean, no_align, no_focal_check) -> None:
+                  show_settings, device, depth_scale, metres_per_unit, fit_scale, no_clean, no_align, no_focal_check,
+                  threads) -> None:
     """Track the cloth over SEQUENCE, seen by one fixed camera: a folder of observation folders
     numbered in time order (frame_0000, frame_0001, ...; each as `sft fit` takes it), or a
     camera's RGB-D files: color/ and depth/ folders of numbered images beside intrinsics.json
@@ -54,6 +58,7 @@ def track_command(sequence, template_path, out, skip_bad_frames, overwrite, no_o
       sft track frames/ --template towel.obj --skip-bad-frames --out track-out
       sft track recording/ --template towel.obj --out track-out     (recording/color, recording/depth, intrinsics.json)
       sft track frames/ --set refine.iterations=10 --set settle=false --out track-fast
+      sft track frames/ --threads 1 --out track-out
       sft track --show-settings
     """
     from sft.io import read_json
@@ -73,6 +78,7 @@ def track_command(sequence, template_path, out, skip_bad_frames, overwrite, no_o
         return
     if sequence is None:
         raise click.UsageError("give SEQUENCE, a folder of numbered observation folders or of a camera's files")
+    apply_threads(threads)
     prepare = PrepareSettings(depth_scale=depth_scale, metres_per_unit=metres_per_unit, fit_scale=fit_scale,
                               clean=not no_clean, align=not no_align, calibrate_focal=not no_focal_check)
     summary = track_folder(sequence, out, template=template_path, settings=settings, prepare=prepare,

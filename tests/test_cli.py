@@ -192,3 +192,23 @@ def test_the_first_example_is_typical(tmp_path):
     record = json.loads((tmp_path / "typical" / "result.json").read_text())
     assert record["mean_vertex_error"] < 0.03 and record["quality"]["quality"] == "good"
     assert (tmp_path / "typical" / "view.html").is_file() and (tmp_path / "typical" / "mesh.png").is_file()
+
+
+@pytest.fixture
+def keep_threads():
+    n = torch.get_num_threads()
+    yield
+    torch.set_num_threads(n)
+
+
+def test_threads_option(tmp_path, keep_threads):
+    """--threads sets torch's threads for the fit and result.json records them; 0 is refused."""
+    want = 2 if torch.get_num_threads() == 1 else 1
+    res = CliRunner().invoke(cli, ["fit", "--example", "towel-fold", "--method", "template", "--threads", str(want),
+                                   "--out", str(tmp_path / "a")])
+    assert res.exit_code == 0, res.output
+    assert torch.get_num_threads() == want
+    assert json.loads((tmp_path / "a" / "result.json").read_text())["threads"] == want
+    res = CliRunner().invoke(cli, ["fit", "--example", "towel-fold", "--method", "template", "--threads", "0",
+                                   "--out", str(tmp_path / "b")])
+    assert res.exit_code == 2 and "--threads" in res.output and not (tmp_path / "b").exists()

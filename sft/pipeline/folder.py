@@ -235,6 +235,7 @@ def write_results(out: str | os.PathLike, obs: Observation, tmpl: Template, resu
         "template": tmpl.name,
         "num_verts": tmpl.num_verts,
         "versions": library_versions(),
+        "threads": torch.get_num_threads(),  # the torch threads its seconds were taken with
         "schema_version": 1,  # of sft/schemas/result.schema.json
         "inputs_used": _inputs_used(obs),
         **(record or {}),

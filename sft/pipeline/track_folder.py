@@ -126,7 +126,7 @@ def track_folder(sequence: str | os.PathLike, out: str | os.PathLike, *, templat
     record = {"sequence": str(Path(sequence).resolve()), "input": "observation folders" if raw is None else "camera files",
               "settings": settings.to_dict(), "preparation": preparation,
               "template": {"name": tmpl.name, "num_verts": tmpl.num_verts, "digest": template_digest(tmpl)},
-              "versions": library_versions(), "frames": entries}
+              "versions": library_versions(), "threads": torch.get_num_threads(), "frames": entries}
     source = None
     if raw is None:
         frames: list = folders

@@ -200,6 +200,7 @@ def test_cli_track_writes_and_resumes(sheet, tmp_path):
     assert (out / "overlay.gif").stat().st_size > 0
     record = json.loads((out / "result.json").read_text())
     assert [f["name"] for f in record["frames"]] == list(data["frames"]) and record["summary"]["frames"] == 3
+    assert record["threads"] == torch.get_num_threads()
     # a fourth frame arrives: the run goes on from the third, which it does not fit again
     observe(rigid(t, 3)).save(seq / "frame_0003")
     res = CliRunner().invoke(cli, args + ["--no-overlay"])
@@ -249,6 +250,8 @@ def test_cli_track_settings():
     assert res.exit_code == 2 and "give SEQUENCE" in res.output
     res = CliRunner().invoke(cli, ["track", "--show-settings", "--set", "motion=teleport"])
     assert res.exit_code == 2 and "motion must be one of" in res.output
+    res = CliRunner().invoke(cli, ["track", "--threads", "0", "--show-settings"])
+    assert res.exit_code == 2 and "--threads" in res.output and "0 is not in the range" in res.output
 
 
 def test_still_check_sees_through_sensor_noise(sheet):
