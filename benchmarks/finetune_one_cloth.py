@@ -17,7 +17,7 @@ Resumable: a finished fine-tune is not run again.
     sft generate --out /tmp/towel --split val --count 60 --template /tmp/towel.obj \\
         --preset crumple --texture plain --cameras top-down --seed 8 --workers 1
     OMP_NUM_THREADS=1 python benchmarks/finetune_one_cloth.py --train /tmp/towel/train --val /tmp/towel/val \\
-        --protocol square --counts 300,1200 --out /tmp/towel-runs \\
+        --protocol square --counts 150,300,600,1200 --limit 100 --hybrid-limit 40 --out /tmp/towel-runs \\
         --json benchmarks/results/finetune_one_cloth_square.json
 """
 
