@@ -65,13 +65,13 @@ def train_command(data, sensor_data, out, epochs, encoder, modalities, batch_siz
 
     if not data and not sensor_data:
         raise click.UsageError("give --data or --sensor-data (or both)")
+    if threads:  # both trainers below run with them
+        torch.set_num_threads(threads)
     first = load_split((data or sensor_data)[0], allow_incomplete=True)
     data = list(data) + [load_split(p, allow_incomplete=True).sensor_split() for p in sensor_data]
     if first.is_family or (init is not None and is_family_checkpoint(Path(init))):
         from sft.training.family import FamilyTrainConfig, train_family
 
-        if threads:
-            torch.set_num_threads(threads)
         config = FamilyTrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, max_samples=max_samples, seed=seed)
         result = train_family(list(data), out, config, val_data=val_data, init=init)
         click.echo(f"best validation symmetric vertex error {result['best_val_error']:.4f} shorter sides; checkpoints in {out}")
@@ -84,8 +84,6 @@ def train_command(data, sensor_data, out, epochs, encoder, modalities, batch_siz
     config = TrainConfig(epochs=epochs, encoder=encoder, modalities=tuple(m.strip() for m in modalities.split(",")),
                          batch_size=batch_size, lr=lr, weights=presets[loss_preset], use_fourier=not no_fourier,
                          max_samples=max_samples, bf16=bf16, seed=seed, depth_normals=depth_normals)
-    if threads:
-        torch.set_num_threads(threads)
     result = train_deformnet(list(data), out, config, val_data=val_data, init=init, device=device,
                              channels_last=channels_last)
     if int(os.environ.get("RANK", "0")) == 0:  # one line per run, not per process
