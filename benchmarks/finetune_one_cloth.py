@@ -34,16 +34,13 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 def _errors(split, indices, depth_only, estimate):
     """Symmetric mean vertex errors of ``estimate(obs, template)`` on ``indices``, and the seconds each."""
-    import numpy as np
-    import torch
-
     from sft.eval.metrics import symmetric_vertex_errors
 
     errors, seconds = [], []
     for i in indices:
         obs, template = split.observation(i), split.template_at(i)
         obs = obs.without_rgb() if depth_only else obs
-        truth = torch.as_tensor(np.asarray(split.verts(i)), dtype=torch.float32)
+        truth = split.verts(i)
         t0 = time.perf_counter()
         verts = estimate(obs, template)
         seconds.append(time.perf_counter() - t0)
@@ -114,7 +111,8 @@ def main() -> None:
               f"hybrid {hybrid[name]['mean']:.4f} ({100 * hybrid[name]['mean_fraction_of_side']:.1f}%)")
     report = {"what": __doc__.split("\n\n")[0], "protocol": proto.to_dict(), "train": args.train, "val": args.val,
               "test_samples": {"network": args.limit, "hybrid": args.hybrid_limit}, "fine_tunes": training,
-              "network": network, "hybrid": hybrid, "threads": {"torch": 1, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")},
+              "network": network, "hybrid": hybrid, "threads": {"torch": torch.get_num_threads(),
+                                                                  "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")},
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform()}, "versions": library_versions(),
               "command": "OMP_NUM_THREADS=1 python benchmarks/finetune_one_cloth.py " + " ".join(
                   f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None)}
