@@ -17,7 +17,7 @@ import torch
 from sft.errors import InputError
 from sft.observation import Observation
 from sft.refine.losses import term_names
-from sft.refine.refine import RefineSettings, refine
+from sft.refine.refine import RefineSettings, refine, refine_batch
 from sft.settings import Settings, check_bool, check_int, check_positive
 from sft.template import Template
 
@@ -38,6 +38,10 @@ class StartSearch(Settings):
             render finds, so a wrong start whose flow finds little to agree on would score low on it.
         half_resolution: score and refine every start on the half-resolution images (the
             refinement's coarse level): faster, and coarser.
+        batch: score the starts, and run the short refinements, as one batch
+            (:func:`~sft.refine.refine.refine_batch`: one render of every start per evaluation,
+            each start with its own optimiser state); False: one start after another, the same
+            choice at more cost.
     """
 
     keep: int = 6
@@ -45,6 +49,7 @@ class StartSearch(Settings):
     texture_weight: float = 1.0
     left_out: tuple[str, ...] = ("flow",)
     half_resolution: bool = False
+    batch: bool = True
 
     def _check(self) -> None:
         check_int("search.keep", self.keep, minimum=1)
@@ -54,6 +59,7 @@ class StartSearch(Settings):
         if unknown:
             raise InputError(f"search.left_out: unknown term(s) {unknown}; terms: {', '.join(term_names())}")
         check_bool("search.half_resolution", self.half_resolution)
+        check_bool("search.batch", self.batch)
 
 
 def start_score(step: dict, refine_settings: RefineSettings, search: StartSearch) -> float:
@@ -95,11 +101,17 @@ def best_start(obs: Observation, template: Template, starts: Sequence[torch.Tens
     # One Adam iteration records the objective at the start before its update, whatever the optimiser.
     first_settings = short_settings.replace(iterations=1, optimizer="adam", precondition=0.0,
                                             flow_every=0 if "flow" in search.left_out else short_settings.flow_every)
-    initial = [start_score(refine(obs, template, s, first_settings, matches=matches).history[0], short_settings, search)
-               for s in starts]
+    initial = [start_score(r.history[0], short_settings, search)
+               for r in _refine_each(obs, template, starts, first_settings, matches, search.batch)]
     chosen = [0] + [int(k) for k in np.argsort(initial[1:], kind="stable")[: search.keep - 1] + 1]
-    short = {}
-    for k in chosen:
-        result = refine(obs, template, starts[k], short_settings, matches=matches)
-        short[k] = start_score(result.history[-1], short_settings, search)
+    results = _refine_each(obs, template, [starts[k] for k in chosen], short_settings, matches, search.batch)
+    short = {k: start_score(r.history[-1], short_settings, search) for k, r in zip(chosen, results)}
     return min(short, key=short.get), initial, short
+
+
+def _refine_each(obs: Observation, template: Template, starts: Sequence[torch.Tensor], settings: RefineSettings,
+                 matches, batch: bool) -> list:
+    """:func:`refine` of each start, as one batch or one after another."""
+    if batch:
+        return refine_batch(obs, template, starts, settings, matches=matches)
+    return [refine(obs, template, s, settings, matches=matches) for s in starts]

@@ -18,7 +18,7 @@ a smoothing metric: over ``z`` with the vertices ``x0 + M z``, ``M M^T = (I + c 
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import torch
 
@@ -27,12 +27,12 @@ from sft.observation import Observation
 from sft.refine.losses import (COLOUR_TERMS, DEFAULT_WEIGHTS, PAPER_WEIGHTS, TERMS, WIDE_WEIGHTS, LossWeights,
                                RobustSettings, TermInputs, evaluate_terms)
 from sft.render.raycast import template_texture
-from sft.render.splat import SplatSettings, face_samples, sample_albedo, splat
+from sft.render.splat import SplatOutput, SplatSettings, face_samples, sample_albedo, splat
 from sft.settings import (Settings, check_bool, check_choice, check_device, check_int, check_positive, check_range,
                           resolve_device)
 from sft.template import Template
 
-__all__ = ["OPTIMIZERS", "RefineResult", "RefineSettings", "WEIGHT_PRESETS", "refine", "resolve_weights", "smoothing_basis"]
+__all__ = ["OPTIMIZERS", "RefineResult", "RefineSettings", "WEIGHT_PRESETS", "refine", "refine_batch", "resolve_weights", "smoothing_basis"]
 
 OPTIMIZERS = ("adam", "lbfgs")
 
@@ -332,15 +332,90 @@ def refine(
     Raises:
         InputError: ``init_vertices`` of another shape than the template's, or an empty mask.
     """
+    s = _check_settings(settings)
+    init = _check_inputs(obs, template, init_vertices)
+    return _refine_runs(obs, template, init[None], s, matches, prior, progress)[0]
+
+
+def refine_batch(
+    obs: Observation,
+    template: Template,
+    init_vertices,
+    settings: RefineSettings | None = None,
+    *,
+    matches=None,
+    prior: torch.Tensor | None = None,
+) -> list[RefineResult]:
+    """Refine several starts of one observation at once: the result of :func:`refine` on each,
+    with every objective evaluation rendering the starts still running as one batch.
+
+    Each start keeps its own optimiser state: its own Adam moments, or its own L-BFGS history and
+    line search (the starts' line searches run in lockstep, each its own step length, and a start
+    whose search has ended waits for the others), and its own plateau stop. Results can differ from
+    :func:`refine`'s in the last digits only, from the order of floating-point sums in a batched
+    render.
+
+    Args:
+        init_vertices: (B, V, 3) the starts, or a sequence of B (V, 3) ones.
+        settings, matches, prior: as in :func:`refine`, the same for every start.
+
+    Returns:
+        B :class:`RefineResult`, in the order of the starts.
+
+    Raises:
+        InputError: no start, a start of another shape than the template's, or an empty mask.
+    """
+    s = _check_settings(settings)
+    if isinstance(init_vertices, torch.Tensor) and init_vertices.ndim != 3:
+        raise InputError(f"init_vertices must have shape (B, V, 3) or be a sequence of (V, 3) starts, "
+                         f"got shape {tuple(init_vertices.shape)}")
+    if len(init_vertices) == 0:
+        raise InputError("refine_batch needs at least one start, got none")
+    inits = torch.stack([_check_inputs(obs, template, v) for v in init_vertices])
+    return _refine_runs(obs, template, inits, s, matches, prior, False)
+
+
+def _check_settings(settings) -> RefineSettings:
+    s = RefineSettings() if settings is None else settings
+    if not isinstance(s, RefineSettings):
+        raise InputError(f"settings must be a RefineSettings, got {type(s).__name__}")
+    return s
+
+
+@dataclass(eq=False)
+class _Run:
+    """One start's optimisation: its parameter (the vertices, or ``z`` of the smoothing metric
+    with the vertices ``origin + M z``), optimiser, plateau and history."""
+
+    param: torch.Tensor
+    origin: torch.Tensor | None
+    plateau: _Plateau
+    opt: object = None
+    sched: object = None
+    history: list = field(default_factory=list)
+    record: list = field(default_factory=list)
+    flow: tuple | None = None
+    flow_round: int = -1
+    evaluations: int = 0
+    done: int | None = None
+    converged: bool = False
+
+    def vertices(self, basis_t: torch.Tensor | None) -> torch.Tensor:
+        """(1, V, 3) the current vertices."""
+        if basis_t is None:
+            return self.param
+        # M z as (z^T M^T)^T: a (3, V) x (V, V) product is several times faster than (V, V) x (V, 3)
+        return self.origin + (self.param[0].t() @ basis_t).t()[None]
+
+
+def _refine_runs(obs: Observation, template: Template, inits: torch.Tensor, s: RefineSettings, matches, prior,
+                 progress: bool) -> list[RefineResult]:
+    """:func:`refine` of each of the (B, V, 3) checked starts ``inits``, evaluated together."""
     from tqdm import tqdm
 
     from sft.refine.flow import flow_matches
 
-    s = RefineSettings() if settings is None else settings
-    if not isinstance(s, RefineSettings):
-        raise InputError(f"settings must be a RefineSettings, got {type(s).__name__}")
     device = resolve_device("refine.device", s.device)
-    init = _check_inputs(obs, template, init_vertices)
     problem = _prepare(obs, template, s, matches).to(device)
     w = problem.weights
     scale = template.shorter_side
@@ -351,29 +426,25 @@ def refine(
     # The samples' texture colours are fixed: looked up once, not at every render.
     albedo = sample_albedo(faces, uvs, template_texture(template, device=device), s.splat.subdivision)
     edges, rest = template.edges.to(device), template.rest_edge_lengths.to(device)
-    if s.precondition > 0:
-        # L-BFGS over z with verts = init + M z, M M^T = (I + c L)^-1: its metric is the smoothing one.
-        basis_t = smoothing_basis(template, s.precondition, device=device).t().contiguous()
-        origin = init.clone().to(device)[None]
-        param = torch.zeros_like(origin).requires_grad_()
-
-        def current() -> torch.Tensor:
-            # M z as (z^T M^T)^T: a (3, V) x (V, V) product is several times faster than (V, V) x (V, 3)
-            return origin + (param[0].t() @ basis_t).t()[None]
-    else:
-        param = init.clone().to(device)[None].requires_grad_()
-
-        def current() -> torch.Tensor:
-            return param
+    # L-BFGS over z with verts = init + M z, M M^T = (I + c L)^-1: its metric is the smoothing one.
+    basis_t = smoothing_basis(template, s.precondition, device=device).t().contiguous() if s.precondition > 0 else None
+    runs = []
+    for init in inits:
+        if basis_t is None:
+            param, origin = init.clone().to(device)[None].requires_grad_(), None
+        else:
+            origin = init.clone().to(device)[None]
+            param = torch.zeros_like(origin).requires_grad_()
+        runs.append(_Run(param, origin, _Plateau(init, problem.fixed_from, s.patience, s.min_improvement)))
     if prior is not None:
         prior = torch.as_tensor(prior, dtype=torch.float32)
-        if prior.shape != init.shape:
-            raise InputError(f"prior must have shape {tuple(init.shape)}, got {tuple(prior.shape)}")
+        if prior.shape != inits.shape[1:]:
+            raise InputError(f"prior must have shape {tuple(inits.shape[1:])}, got {tuple(prior.shape)}")
         prior = prior.to(device)[None]
     lbfgs = s.optimizer == "lbfgs"
     stride = s.lbfgs_phase if lbfgs else 1
 
-    def new_optimizer():
+    def new_optimizer(param):
         if lbfgs:
             return torch.optim.LBFGS([param], lr=1.0, max_iter=s.lbfgs_phase, history_size=20,
                                      max_eval=s.lbfgs_evaluations * s.lbfgs_phase, line_search_fn="strong_wolfe")
@@ -384,79 +455,98 @@ def refine(
         # faded out they are not computed).
         return max(0.0, 1.0 - it / max(1.0, s.wide_until * s.iterations)) if s.wide_until < 1.0 else 1.0
 
-    def objective(it: int, flow) -> tuple[torch.Tensor, dict]:
-        """The weighted total and the terms at ``verts`` under iteration ``it``'s schedule."""
+    def objective(batch: list[_Run], it: int) -> list[tuple[torch.Tensor, dict]]:
+        """Each run's weighted total and terms at its current vertices under iteration ``it``'s
+        schedule, from one render of them all."""
         # Coarse to fine: the first iterations at half resolution (wider basins, cheaper steps).
         camera, images = problem.levels[2] if 2 in problem.levels and it < problem.switch else problem.levels[1]
-        verts = current()
+        verts = batch[0].vertices(basis_t) if len(batch) == 1 else torch.cat([r.vertices(basis_t) for r in batch])
         rendered = splat(verts, faces, camera, settings=s.splat, albedo=albedo)
-        surface = torch.einsum("sk,bfkc->bfsc", bary, verts[:, faces]).reshape(1, -1, 3)
+        surfaces = torch.einsum("sk,bfkc->bfsc", bary, verts[:, faces]).reshape(len(batch), -1, 3)
         progress_share = min(1.0, it / problem.anneal_steps)
-        inputs = TermInputs(verts, rendered, images, problem.observed, surface, faces, edges, rest, scale,
-                            landmarks=problem.landmarks,
-                            landmark_sigma=sigma0 * (sigma1 / sigma0) ** progress_share,
-                            coarse_sigma=s.rgb_sigma, flow=flow, flow_sigma=s.flow_sigma,
-                            robust=s.robust if s.robust.kind != "none" else None,
-                            robust_factor=s.robust.anneal ** (1.0 - progress_share) if s.robust.kind == "geman-mcclure" else 1.0,
-                            surface_weights=None if problem.holes is None else _off_holes(surface.detach(), problem.levels[1][0],
-                                                                                          problem.holes),
-                            prior=prior)
         fade = fade_at(it)
         factor = {k: fade if _SCHEDULE[k] == "fade" else 1.0 for k in w}
-        terms = evaluate_terms(inputs, {k: w[k] * factor[k] for k in w}, off=problem.off)
-        return sum(w[k] * factor[k] * v for k, v in terms.items()), terms
+        out = []
+        for i, run in enumerate(batch):
+            one = rendered if len(batch) == 1 else SplatOutput(*(getattr(rendered, f.name)[i:i + 1]
+                                                                  for f in fields(SplatOutput)))
+            surface = surfaces[i:i + 1]
+            inputs = TermInputs(verts[i:i + 1], one, images, problem.observed, surface, faces, edges, rest, scale,
+                                landmarks=problem.landmarks,
+                                landmark_sigma=sigma0 * (sigma1 / sigma0) ** progress_share,
+                                coarse_sigma=s.rgb_sigma, flow=run.flow, flow_sigma=s.flow_sigma,
+                                robust=s.robust if s.robust.kind != "none" else None,
+                                robust_factor=s.robust.anneal ** (1.0 - progress_share)
+                                if s.robust.kind == "geman-mcclure" else 1.0,
+                                surface_weights=None if problem.holes is None else
+                                _off_holes(surface.detach(), problem.levels[1][0], problem.holes),
+                                prior=prior)
+            terms = evaluate_terms(inputs, {k: w[k] * factor[k] for k in w}, off=problem.off)
+            out.append((sum(w[k] * factor[k] * v for k, v in terms.items()), terms))
+        return out
 
-    opt = new_optimizer()
-    # Adam: cosine decay to a tenth of the step, large moves first, then settle into the details.
-    sched = None if lbfgs else torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, s.iterations),
-                                                                          eta_min=0.1 * lr)
-    plateau = _Plateau(init, problem.fixed_from, s.patience, s.min_improvement)
-    history, flow, flow_round, stop, evaluations = [], None, -1, False, 0
+    for run in runs:
+        run.opt = new_optimizer(run.param)
+        # Adam: cosine decay to a tenth of the step, large moves first, then settle into the details.
+        run.sched = None if lbfgs else torch.optim.lr_scheduler.CosineAnnealingLR(
+            run.opt, T_max=max(1, s.iterations), eta_min=0.1 * lr)
     bar = tqdm(range(s.iterations), disable=not progress, unit="it")
-    it = 0
     for it in bar:
+        live = [r for r in runs if r.done is None]
+        if not live:
+            break
         if it % stride:
             continue
-        if fade_at(it) == 0.0:
-            flow = None
-        elif s.flow_every > 0 and w["flow"] > 0 and it // s.flow_every != flow_round:
-            flow_round = it // s.flow_every
-            # OpenCV's flow runs on the host: the estimate's (V, 3) vertices go there, the matches come back.
-            flow = tuple(x.to(device) for x in _as_landmarks(flow_matches(obs, template, current().detach()[0].cpu()),
-                                                             template))
+        for run in live:
+            if fade_at(it) == 0.0:
+                run.flow = None
+            elif s.flow_every > 0 and w["flow"] > 0 and it // s.flow_every != run.flow_round:
+                run.flow_round = it // s.flow_every
+                # OpenCV's flow runs on the host: the estimate's (V, 3) vertices go there, the matches come back.
+                found = flow_matches(obs, template, run.vertices(basis_t).detach()[0].cpu())
+                run.flow = tuple(x.to(device) for x in _as_landmarks(found, template))
         if lbfgs:
-            if 2 in problem.levels and problem.switch <= it < problem.switch + stride:
-                opt = new_optimizer()  # the fine level is another function: the curvature pairs no longer hold
-            here = current().detach().clone()
-            group = opt.param_groups[0]
-            group["max_iter"] = min(stride, s.iterations - it)  # the last phase ends at the cap
-            group["max_eval"] = s.lbfgs_evaluations * group["max_iter"]
-            total, terms, n = _lbfgs_phase(opt, lambda: objective(it, flow))
+            heres = []
+            for run in live:
+                if 2 in problem.levels and problem.switch <= it < problem.switch + stride:
+                    run.opt = new_optimizer(run.param)  # the fine level is another function: the curvature pairs no longer hold
+                heres.append(run.vertices(basis_t).detach().clone())
+                group = run.opt.param_groups[0]
+                group["max_iter"] = min(stride, s.iterations - it)  # the last phase ends at the cap
+                group["max_eval"] = s.lbfgs_evaluations * group["max_iter"]
+                run.record = []
+            _lbfgs_phases(live, lambda batch: objective(batch, it))
+            steps = [(run.record[0][0], run.record[0][1], len(run.record)) for run in live]
         else:
-            opt.zero_grad()
-            total, terms = objective(it, flow)
-            total.backward()
-            opt.step()
-            sched.step()
-            here, n = current(), 1
-        evaluations += n
-        entry = _history_entry(total, terms)  # one copy to the host per iteration
-        value = entry["total"]
-        history.append(entry)
-        stop = plateau.update(it, value, here, stride)
-        if stop:
-            break
-        bar.set_postfix(loss=f"{value:.4g}")
-    done = min(s.iterations, it + stride) if lbfgs and not stop else it + 1
-    if lbfgs and not stop:  # the value where the last phase ended
+            for run in live:
+                run.opt.zero_grad()
+            values = objective(live, it)
+            sum(total for total, _ in values).backward()
+            for run in live:
+                run.opt.step()
+                run.sched.step()
+            heres = [run.vertices(basis_t) for run in live]
+            steps = [(total, terms, 1) for total, terms in values]
+        for run, here, (total, terms, n) in zip(live, heres, steps):
+            run.evaluations += n
+            entry = _history_entry(total, terms)  # one copy to the host per iteration
+            run.history.append(entry)
+            if run.plateau.update(it, entry["total"], here, stride):
+                run.done, run.converged = it + 1, True
+        bar.set_postfix(loss=f"{runs[0].history[-1]['total']:.4g}")
+    ended = [r for r in runs if r.done is None]
+    for run in ended:
+        run.done = s.iterations
+    if lbfgs and ended:  # the value where the last phase ended
         with torch.no_grad():
-            total, terms = objective(done - 1, flow)
-        entry = _history_entry(total, terms)
-        value = entry["total"]
-        history.append(entry)
-        plateau.update(done - 1, value, current(), 0)
-    return RefineResult(vertices=plateau.best_verts.cpu(), history=history, iterations=done, evaluations=evaluations,
-                        converged=stop, used_depth=problem.has_depth, used_colour=obs.has_rgb)
+            values = objective(ended, s.iterations - 1)
+        for run, (total, terms) in zip(ended, values):
+            entry = _history_entry(total, terms)
+            run.history.append(entry)
+            run.plateau.update(s.iterations - 1, entry["total"], run.vertices(basis_t), 0)
+    return [RefineResult(vertices=r.plateau.best_verts.cpu(), history=r.history, iterations=r.done,
+                         evaluations=r.evaluations, converged=r.converged,
+                         used_depth=problem.has_depth, used_colour=obs.has_rgb) for r in runs]
 
 
 def _history_entry(total: torch.Tensor, terms: dict) -> dict[str, float]:
@@ -465,20 +555,82 @@ def _history_entry(total: torch.Tensor, terms: dict) -> dict[str, float]:
     return dict(zip(["total", *terms], values.tolist()))
 
 
-def _lbfgs_phase(opt, evaluate) -> tuple[torch.Tensor, dict, int]:
-    """One ``opt.step`` of L-BFGS over ``evaluate() -> (total, terms)``: the total and the terms at
-    the phase's start, and how many evaluations it made."""
-    record = []
+def _lbfgs_phases(runs: list[_Run], evaluate) -> None:
+    """One ``opt.step`` of each run's L-BFGS over ``evaluate(runs) -> [(total, terms)]``; each
+    run's ``record`` gets ``(total, terms)`` of every evaluation its step made, the first at the
+    phase's start.
 
-    def closure():
-        opt.zero_grad()
-        total, terms = evaluate()
-        total.backward()
-        record.append((total.detach(), {k: v.detach() for k, v in terms.items()}))
-        return total
+    One run steps here. Several step each in its own thread, in lockstep: a run's objective call
+    waits until every run still stepping has made one, and all of them are evaluated as one batch
+    (in this thread, where autograd records them). Each run's line search thus follows only its
+    own values, as it would alone; a run whose step has ended drops out of the batches.
+    """
+    import threading
 
-    opt.step(closure)
-    return record[0][0], record[0][1], len(record)
+    def answer(batch: list[_Run]) -> list[torch.Tensor]:
+        values = evaluate(batch)
+        sum(total for total, _ in values).backward()
+        for run, (total, terms) in zip(batch, values):
+            run.record.append((total.detach(), {k: v.detach() for k, v in terms.items()}))
+        return [total.detach() for total, _ in values]
+
+    if len(runs) == 1:
+        run = runs[0]
+
+        def closure():
+            run.opt.zero_grad()
+            return answer([run])[0]
+
+        run.opt.step(closure)
+        return
+    lock = threading.Condition()
+    waiting: dict[int, None] = {}
+    answers: dict[int, torch.Tensor | BaseException] = {}
+    stepping = set(range(len(runs)))
+    errors: list[BaseException] = []
+
+    def step(i: int) -> None:
+        def closure():
+            runs[i].opt.zero_grad()
+            with lock:
+                waiting[i] = None
+                lock.notify_all()
+                lock.wait_for(lambda: i in answers)
+                value = answers.pop(i)
+            if isinstance(value, BaseException):
+                raise value
+            return value
+
+        try:
+            runs[i].opt.step(closure)
+        except BaseException as error:  # handed to the caller below
+            errors.append(error)
+        finally:
+            with lock:
+                stepping.discard(i)
+                lock.notify_all()
+
+    threads = [threading.Thread(target=step, args=(i,), daemon=True) for i in range(len(runs))]
+    for thread in threads:
+        thread.start()
+    while True:
+        with lock:
+            lock.wait_for(lambda: len(waiting) == len(stepping))
+            if not stepping:
+                break
+            batch = sorted(waiting)
+            waiting.clear()
+        try:
+            values = answer([runs[i] for i in batch])
+        except BaseException as error:  # every waiting run ends with it, then it is raised here
+            values = [error] * len(batch)
+        with lock:
+            answers.update(zip(batch, values))
+            lock.notify_all()
+    for thread in threads:
+        thread.join()
+    if errors:
+        raise errors[0]
 
 
 def _edge_weight(mask: torch.Tensor, band: float) -> torch.Tensor:

@@ -1,0 +1,106 @@
+"""``refine_batch``: several starts at once, each as :func:`refine` would refine it alone."""
+
+from __future__ import annotations
+
+import importlib
+import threading
+
+import pytest
+import torch
+
+import sft
+from sft.refine import RefineSettings, refine, refine_batch
+
+refine_module = importlib.import_module("sft.refine.refine")  # the module, which its function's name hides
+
+
+def _starts(t, truth, seeds=(0, 1, 2)):
+    """The truth shifted, bent the other way, and randomly disturbed (seeded)."""
+    from sft.classical.folds import symmetric_relabelings
+
+    out = [truth + torch.tensor([0.05, -0.04, 0.02]), symmetric_relabelings(truth, t)[0]]
+    for seed in seeds:
+        noise = torch.randn(truth.shape, generator=torch.Generator().manual_seed(seed))
+        out.append(truth + 0.04 * noise)
+    flat = t.verts.clone()
+    flat[:, 2] = 0.3
+    return out + [flat]
+
+
+@pytest.mark.parametrize("settings", [
+    RefineSettings(iterations=12),
+    RefineSettings(optimizer="lbfgs", iterations=17, precondition=0.5, coarse_fraction=0.3),
+    RefineSettings(optimizer="lbfgs", iterations=40, patience=5, min_improvement=0.05),
+], ids=["adam", "lbfgs-smoothing-coarse", "lbfgs-plateau"])
+def test_each_start_as_alone(setup, settings):
+    t, truth, obs = setup
+    starts = _starts(t, truth)
+    batch = refine_batch(obs, t, starts, settings)
+    assert len(batch) == len(starts)
+    for start, together in zip(starts, batch):
+        alone = refine(obs, t, start, settings)
+        assert together.iterations == alone.iterations and together.evaluations == alone.evaluations
+        assert together.converged == alone.converged and len(together.history) == len(alone.history)
+        torch.testing.assert_close(together.vertices, alone.vertices, atol=1e-5, rtol=0)
+        assert together.history[-1]["total"] == pytest.approx(alone.history[-1]["total"], rel=1e-5, abs=1e-9)
+    if settings.optimizer == "lbfgs":
+        # The starts' line searches took different numbers of evaluations: the lockstep was uneven.
+        assert len({r.evaluations for r in batch}) > 1
+    if settings.patience == 5:
+        assert len({r.iterations for r in batch}) > 1  # and some stopped before others
+
+
+def test_one_start_in_a_batch_is_refine(setup):
+    t, truth, obs = setup
+    start = _starts(t, truth)[0]
+    s = RefineSettings(optimizer="lbfgs", iterations=10)
+    (together,) = refine_batch(obs, t, start[None], s)
+    assert torch.equal(together.vertices, refine(obs, t, start, s).vertices)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_batched_start_search_chooses_as_sequential(setup, seed):
+    from sft.pipeline.hybrid import HybridSettings
+    from sft.pipeline.starts import StartSearch, best_start
+
+    t, truth, obs = setup
+    starts = _starts(t, truth, seeds=(seed, seed + 10, seed + 20))
+    starts = [starts[-1 - seed]] + [s for i, s in enumerate(starts) if i != len(starts) - 1 - seed]
+    refine_settings = HybridSettings().refine.replace(max_points=300)
+    search = StartSearch(keep=4, iterations=10)
+    k_seq, initial_seq, short_seq = best_start(obs, t, starts, refine_settings=refine_settings,
+                                               search=search.replace(batch=False))
+    k_bat, initial_bat, short_bat = best_start(obs, t, starts, refine_settings=refine_settings, search=search)
+    assert k_bat == k_seq
+    assert initial_bat == pytest.approx(initial_seq, rel=1e-5)
+    assert set(short_bat) == set(short_seq) and len(short_bat) == 4
+    assert [short_bat[k] for k in short_seq] == pytest.approx(list(short_seq.values()), rel=1e-4)
+
+
+def test_bad_input(setup):
+    t, truth, obs = setup
+    with pytest.raises(sft.InputError, match="at least one start, got none"):
+        refine_batch(obs, t, [])
+    with pytest.raises(sft.InputError, match=r"must have shape \(B, V, 3\).*got shape \(117, 3\)"):
+        refine_batch(obs, t, truth)
+    with pytest.raises(sft.InputError, match=r"init_vertices must have shape \(117, 3\), got \(5, 3\)"):
+        refine_batch(obs, t, [truth, truth[:5]])
+    with pytest.raises(sft.InputError, match="settings must be a RefineSettings"):
+        refine_batch(obs, t, [truth], {"iterations": 3})
+
+
+def test_an_error_mid_line_search_is_raised_and_no_thread_is_left(setup, monkeypatch):
+    t, truth, obs = setup
+    real, calls = refine_module.splat, []
+
+    def failing(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 4:
+            raise RuntimeError("render failed")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(refine_module, "splat", failing)
+    before = threading.active_count()
+    with pytest.raises(RuntimeError, match="render failed"):
+        refine_batch(obs, t, _starts(t, truth)[:3], RefineSettings(optimizer="lbfgs", iterations=10))
+    assert len(calls) == 4 and threading.active_count() == before
