@@ -5,7 +5,8 @@ functions that make up each stage is read from the profile:
 
 - network: ``estimate_deformnet`` (DeformNet's forward pass and its placement);
 - matches: ``texture_matches``; fold starts: ``fold_candidates``; start search: ``best_start``;
-- refinement: ``refine`` (the final one and the start search's short ones), split into the splat
+- refinement: ``_refine_runs``, what ``refine`` and ``refine_batch`` run (the final refinement and
+  the start search's batched short ones), split into the splat
   renderer's forward pass (``splat``), the loss terms (``evaluate_terms``, of which ``chamfer_distance``
   and ``_coarse_rgb``), the backward pass (``Tensor.backward``), the flow correspondences
   (``flow_matches``) and Adam's optimiser step (``Adam.step``; L-BFGS's step calls the renders itself,
@@ -40,7 +41,7 @@ STAGES = {
     "matches": [("sft/classical/matching.py", "texture_matches")],
     "fold_starts": [("sft/classical/folds.py", "fold_candidates")],
     "start_search": [("sft/pipeline/starts.py", "best_start")],
-    "refine_all": [("sft/refine/refine.py", "refine")],
+    "refine_all": [("sft/refine/refine.py", "_refine_runs")],
     "splat_forward": [("sft/render/splat.py", "splat")],
     "losses": [("sft/refine/losses.py", "evaluate_terms")],
     "chamfer": [("sft/geometry/chamfer.py", "chamfer_distance")],

@@ -25,6 +25,30 @@ from pathlib import Path
 import numpy as np
 
 
+def summary(rows: list[dict]) -> dict:
+    """Agreement of the two searches and their times over ``rows``."""
+    def worst(key: str) -> float:
+        out = 0.0
+        for r in rows:
+            b, s = r["batched"][key], r["sequential"][key]
+            pairs = zip(b, s) if key == "initial" else ((b[n], s[n]) for n in s if n in b)
+            out = max([out] + [abs(x - y) / max(abs(y), 1e-12) for x, y in pairs])
+        return out
+
+    return {
+        "samples": len(rows),
+        "same_choice": sum(r["same_choice"] for r in rows),
+        "same_scores": sum(r["same_scores"] for r in rows),
+        "initial_scores_max_relative_difference": worst("initial"),
+        "short_scores_max_relative_difference": worst("short"),
+        "batched_seconds_median": float(np.median([r["batched"]["seconds"] for r in rows])),
+        "sequential_seconds_median": float(np.median([r["sequential"]["seconds"] for r in rows])),
+        "ratio_median": float(np.median([r["ratio"] for r in rows])),
+        "ratio_of_totals": sum(r["batched"]["seconds"] for r in rows) / sum(r["sequential"]["seconds"] for r in rows),
+        "samples_where_hybrid_searches": sum(r["hybrid_searches"] for r in rows),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--protocol", default="folds")
@@ -88,18 +112,11 @@ def main() -> None:
         rows.append(row)
         rows.sort(key=lambda r: r["index"])
         report["rows"] = rows
-        report["summary"] = {
-            "samples": len(rows),
-            "same_choice": sum(r["same_choice"] for r in rows),
-            "same_scores": sum(r["same_scores"] for r in rows),
-            "batched_seconds_median": float(np.median([r["batched"]["seconds"] for r in rows])),
-            "sequential_seconds_median": float(np.median([r["sequential"]["seconds"] for r in rows])),
-            "ratio_median": float(np.median([r["ratio"] for r in rows])),
-            "ratio_of_totals": sum(r["batched"]["seconds"] for r in rows) / sum(r["sequential"]["seconds"] for r in rows),
-            "samples_where_hybrid_searches": sum(r["hybrid_searches"] for r in rows),
-        }
+        report["summary"] = summary(rows)
         atomic_write_json(args.json, report)  # after every sample: a crash loses at most one
-    print(json.dumps(report.get("summary"), indent=2))
+    report["summary"] = summary(rows)  # also when every sample was there already
+    atomic_write_json(args.json, report)
+    print(json.dumps(report["summary"], indent=2))
 
 
 if __name__ == "__main__":
