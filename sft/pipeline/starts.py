@@ -38,7 +38,7 @@ class StartSearch(Settings):
             render finds, so a wrong start whose flow finds little to agree on would score low on it.
         half_resolution: score and refine every start on the half-resolution images (the
             refinement's coarse level): faster, and coarser.
-        batch: score the starts, and run the short refinements, as one batch
+        batch: score the starts (``keep`` at a time), and run the short refinements, as one batch
             (:func:`~sft.refine.refine.refine_batch`: one render of every start per evaluation,
             each start with its own optimiser state); False: one start after another, the same
             choice at more cost.
@@ -101,17 +101,20 @@ def best_start(obs: Observation, template: Template, starts: Sequence[torch.Tens
     # One Adam iteration records the objective at the start before its update, whatever the optimiser.
     first_settings = short_settings.replace(iterations=1, optimizer="adam", precondition=0.0,
                                             flow_every=0 if "flow" in search.left_out else short_settings.flow_every)
+    # At most ``keep`` starts in one batch: a batch's renders and their autograd graphs are held at once.
+    batch = search.keep if search.batch else 0
     initial = [start_score(r.history[0], short_settings, search)
-               for r in _refine_each(obs, template, starts, first_settings, matches, search.batch)]
+               for r in _refine_each(obs, template, starts, first_settings, matches, batch)]
     chosen = [0] + [int(k) for k in np.argsort(initial[1:], kind="stable")[: search.keep - 1] + 1]
-    results = _refine_each(obs, template, [starts[k] for k in chosen], short_settings, matches, search.batch)
+    results = _refine_each(obs, template, [starts[k] for k in chosen], short_settings, matches, batch)
     short = {k: start_score(r.history[-1], short_settings, search) for k, r in zip(chosen, results)}
     return min(short, key=short.get), initial, short
 
 
 def _refine_each(obs: Observation, template: Template, starts: Sequence[torch.Tensor], settings: RefineSettings,
-                 matches, batch: bool) -> list:
-    """:func:`refine` of each start, as one batch or one after another."""
+                 matches, batch: int) -> list:
+    """:func:`refine` of each start: in batches of at most ``batch`` starts (0: one after another)."""
     if batch:
-        return refine_batch(obs, template, starts, settings, matches=matches)
+        return [r for k in range(0, len(starts), batch)
+                for r in refine_batch(obs, template, starts[k:k + batch], settings, matches=matches)]
     return [refine(obs, template, s, settings, matches=matches) for s in starts]
