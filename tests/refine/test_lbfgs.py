@@ -126,3 +126,76 @@ def test_preconditioned_lbfgs(setup):
         RefineSettings(optimizer="lbfgs", precondition=-1.0)
     s = RefineSettings(optimizer="lbfgs", precondition=0.5)
     assert RefineSettings.from_dict(s.to_dict()) == s
+
+
+def _inverse_hessian(pairs, gamma: float, n: int) -> torch.Tensor:
+    """The L-BFGS inverse Hessian of curvature pairs ``[(s, y)]`` (oldest first) from ``gamma I``, by
+    the BFGS update written out densely (the slow obvious reference of the two-loop recursion)."""
+    h = gamma * torch.eye(n, dtype=torch.float64)
+    for s, y in pairs:
+        rho = 1.0 / float(y @ s)
+        v = torch.eye(n, dtype=torch.float64) - rho * torch.outer(s, y)
+        h = v @ h @ v.T + rho * torch.outer(s, s)  # (I - rho s y^T) H (I - rho y s^T) + rho s s^T
+    return h
+
+
+def test_loaded_memory_gives_the_quasi_newton_step():
+    """An optimiser started from saved curvature pairs takes the step -H g of their L-BFGS inverse
+    Hessian (checked against the dense BFGS updates) and adds no pair from the loading."""
+    import importlib
+
+    refine_module = importlib.import_module("sft.refine.refine")
+    g = torch.Generator().manual_seed(3)
+    q = torch.randn(6, 6, generator=g, dtype=torch.float64)
+    a, b = q @ q.T + 0.5 * torch.eye(6, dtype=torch.float64), torch.randn(6, generator=g, dtype=torch.float64)
+    f = lambda x: 0.5 * x @ a @ x - b @ x  # noqa: E731
+    x = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([x], lr=1.0, max_iter=4, history_size=20, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = f(x)
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    memory = refine_module._memory(opt)
+    assert len(memory["old_dirs"]) >= 2
+    start = torch.randn(6, generator=g, dtype=torch.float64)
+    y = start.clone().requires_grad_()
+    warm = torch.optim.LBFGS([y], lr=1.0, max_iter=1, history_size=20, line_search_fn=None)
+    refine_module._load_memory(warm, memory, "cpu")
+
+    def closure_y():
+        warm.zero_grad()
+        loss = f(y)
+        loss.backward()
+        return loss
+
+    warm.step(closure_y)
+    pairs = list(zip(memory["old_stps"], memory["old_dirs"]))
+    h = _inverse_hessian(pairs, memory["H_diag"], 6)
+    expected = start - h @ (a @ start - b)
+    torch.testing.assert_close(y.detach(), expected, rtol=1e-9, atol=1e-9)
+    assert len(warm.state[y]["old_dirs"]) == len(pairs)  # the zero step added no pair
+
+
+def test_refine_from_memory(setup):
+    """Warm L-BFGS from an earlier refinement's curvature pairs gets further in 3 iterations than
+    a cold start; the memory's checks."""
+    t, truth, obs = setup
+    s = RefineSettings(optimizer="lbfgs", iterations=10, precondition=0.5, lbfgs_phase=10)
+    earlier = refine(obs, t, truth + torch.tensor([0.06, -0.04, 0.03]), s)
+    assert earlier.lbfgs_memory is not None and len(earlier.lbfgs_memory["old_dirs"]) >= 3
+    start = truth + torch.tensor([-0.05, 0.05, 0.02])
+    short = s.replace(iterations=3, lbfgs_phase=3)
+    cold = refine(obs, t, start, short)
+    warm = refine(obs, t, start, short, lbfgs_memory=earlier.lbfgs_memory)
+    assert warm.history[0] == cold.history[0]  # the same start
+    assert warm.history[-1]["total"] < 0.95 * cold.history[-1]["total"]
+    assert refine(obs, t, start, RefineSettings(iterations=2)).lbfgs_memory is None  # Adam keeps none
+    with pytest.raises(sft.InputError, match="lbfgs_memory needs refine.optimizer='lbfgs', got 'adam'"):
+        refine(obs, t, start, RefineSettings(iterations=2), lbfgs_memory=earlier.lbfgs_memory)
+    wrong = dict(earlier.lbfgs_memory, old_dirs=[torch.zeros(5)])
+    with pytest.raises(sft.InputError, match=r"lbfgs_memory must be .* \(351 parameters\)"):
+        refine(obs, t, start, short, lbfgs_memory=wrong)
