@@ -83,10 +83,6 @@ class TrackSettings(Settings):
             (:class:`~sft.pipeline.quality.QualitySettings`).
         reinit: re-initialise poorly scored frames (False: never; each frame's score is still
             recorded).
-        warm_lbfgs: start each frame's L-BFGS from the curvature pairs where the last tracked
-            frame's ended (:func:`sft.refine.refine`'s ``lbfgs_memory``; not across a
-            re-initialisation): consecutive frames' objectives are alike, so the first steps are
-            quasi-Newton steps instead of scaled gradient steps.
     """
 
     first: HybridSettings = HybridSettings()
@@ -101,7 +97,6 @@ class TrackSettings(Settings):
     settle: bool = True
     quality: QualitySettings = QualitySettings()
     reinit: bool = True
-    warm_lbfgs: bool = False
 
     def _check(self) -> None:
         check_choice("motion", self.motion, MOTION_MODELS)
@@ -114,7 +109,6 @@ class TrackSettings(Settings):
         check_range("still", self.still, 0.0, 1.0)
         check_bool("settle", self.settle)
         check_bool("reinit", self.reinit)
-        check_bool("warm_lbfgs", self.warm_lbfgs)
         for name, cls in (("first", HybridSettings), ("refine", RefineSettings), ("quality", QualitySettings)):
             if not isinstance(getattr(self, name), cls):
                 raise InputError(f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
@@ -230,7 +224,6 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
     last = previous[-1] if previous else None
     before = previous[-2] if len(previous) == 2 else None
     last_obs, last_quality, settled = None, None, False
-    memory = None  # the last tracked frame's L-BFGS curvature pairs (with ``s.warm_lbfgs``)
     count = 0
     for index, frame in enumerate(tqdm(frames, disable=not progress, unit="frame")):
         count += 1
@@ -280,9 +273,8 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
                         "cloth moved further than the tracker follows, or the frame shows another scene"])
             info["reinitialised"], restart = True, True
         else:
-            warm = memory if s.warm_lbfgs and s.refine.optimizer == "lbfgs" else None
-            result = refine(obs, template, prediction, s.refine, prior=prediction, lbfgs_memory=warm)
-            vertices, info["evaluations"], memory = result.vertices, result.evaluations, result.lbfgs_memory
+            result = refine(obs, template, prediction, s.refine, prior=prediction)
+            vertices, info["evaluations"] = result.vertices, result.evaluations
             quality = fit_quality(obs, template, vertices, s.quality)
             info["tracked_quality"], reasons = quality, list(quality["reasons"])
             info["reinitialised"] = False
@@ -298,7 +290,6 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
             quality = fit_quality(obs, template, vertices, s.quality)
         info.update(reasons=reasons, quality=quality, seconds=time.perf_counter() - start)
         before, last = (None if restart else last), vertices
-        memory = None if restart else memory
         last_obs, last_quality = obs, quality
         settled = bool(info["reinitialised"])  # a frame fitted by the single-frame method needs no settling
         message = ("re-initialised: " + "; ".join(reasons)) if info["reinitialised"] else "tracked"

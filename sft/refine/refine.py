@@ -173,8 +173,7 @@ class RefineResult:
     with gradients), whether it ``converged`` (plateau) before the cap, ``used_depth``
     (False when the observation had no valid depth: RGB and silhouette terms only) and
     ``used_colour`` (False for a depth-only observation: the :data:`~sft.refine.losses.COLOUR_TERMS`
-    and the landmarks were off); ``lbfgs_memory``: L-BFGS's curvature pairs where it ended (None
-    for Adam), which :func:`refine` can start another refinement with."""
+    and the landmarks were off)."""
 
     vertices: torch.Tensor
     history: list[dict] = field(default_factory=list)
@@ -183,7 +182,6 @@ class RefineResult:
     converged: bool = False
     used_depth: bool = True
     used_colour: bool = True
-    lbfgs_memory: dict | None = None
 
 
 @dataclass
@@ -317,7 +315,6 @@ def refine(
     *,
     matches=None,
     prior: torch.Tensor | None = None,
-    lbfgs_memory: dict | None = None,
     progress: bool = False,
 ) -> RefineResult:
     """Refine ``init_vertices`` (V, 3) to explain ``obs``.
@@ -330,26 +327,14 @@ def refine(
             (:data:`~sft.refine.losses.COLOUR_TERMS`: weights 0, never computed) and the landmarks.
         prior: (V, 3) the shape the ``temporal`` term ties the estimate to (a tracker's
             prediction for this frame); None: no temporal term.
-        lbfgs_memory: L-BFGS only: the curvature pairs of an earlier refinement of the same
-            template with the same settings (its ``RefineResult.lbfgs_memory``; a tracker's last
-            frame): the first step is a quasi-Newton step in their metric instead of a scaled
-            gradient step. None: L-BFGS starts without curvature pairs.
         progress: show a progress bar.
 
     Raises:
-        InputError: ``init_vertices`` of another shape than the template's, an empty mask, or
-            ``lbfgs_memory`` with Adam or of another size.
+        InputError: ``init_vertices`` of another shape than the template's, or an empty mask.
     """
     s = _check_settings(settings)
     init = _check_inputs(obs, template, init_vertices)
-    if lbfgs_memory is not None:
-        if s.optimizer != "lbfgs":
-            raise InputError(f"lbfgs_memory needs refine.optimizer='lbfgs', got {s.optimizer!r}")
-        sizes = {int(x.numel()) for x in (*lbfgs_memory.get("old_dirs", ()), *lbfgs_memory.get("old_stps", ()))}
-        if not sizes <= {init.numel()} or set(lbfgs_memory) != {"old_dirs", "old_stps", "ro", "H_diag"}:
-            raise InputError(f"lbfgs_memory must be a RefineResult.lbfgs_memory of a refinement of this template "
-                             f"({init.numel()} parameters), got keys {sorted(lbfgs_memory)} and sizes {sorted(sizes)}")
-    return _refine_runs(obs, template, init[None], s, matches, prior, progress, lbfgs_memory)[0]
+    return _refine_runs(obs, template, init[None], s, matches, prior, progress)[0]
 
 
 def refine_batch(
@@ -424,7 +409,7 @@ class _Run:
 
 
 def _refine_runs(obs: Observation, template: Template, inits: torch.Tensor, s: RefineSettings, matches, prior,
-                 progress: bool, memory: dict | None = None) -> list[RefineResult]:
+                 progress: bool) -> list[RefineResult]:
     """:func:`refine` of each of the (B, V, 3) checked starts ``inits``, evaluated together."""
     from tqdm import tqdm
 
@@ -502,8 +487,6 @@ def _refine_runs(obs: Observation, template: Template, inits: torch.Tensor, s: R
 
     for run in runs:
         run.opt = new_optimizer(run.param)
-        if memory is not None:
-            _load_memory(run.opt, memory, device)
         # Adam: cosine decay to a tenth of the step, large moves first, then settle into the details.
         run.sched = None if lbfgs else torch.optim.lr_scheduler.CosineAnnealingLR(
             run.opt, T_max=max(1, s.iterations), eta_min=0.1 * lr)
@@ -563,33 +546,7 @@ def _refine_runs(obs: Observation, template: Template, inits: torch.Tensor, s: R
             run.plateau.update(s.iterations - 1, entry["total"], run.vertices(basis_t), 0)
     return [RefineResult(vertices=r.plateau.best_verts.cpu(), history=r.history, iterations=r.done,
                          evaluations=r.evaluations, converged=r.converged,
-                         used_depth=problem.has_depth, used_colour=obs.has_rgb,
-                         lbfgs_memory=_memory(r.opt) if lbfgs else None) for r in runs]
-
-
-def _memory(opt) -> dict | None:
-    """An L-BFGS optimiser's curvature pairs and initial Hessian scale (copies), or None before any."""
-    state = opt.state[opt.param_groups[0]["params"][0]]
-    if not state.get("old_dirs"):
-        return None
-    h = state["H_diag"]
-    return {"old_dirs": [x.detach().clone() for x in state["old_dirs"]],
-            "old_stps": [x.detach().clone() for x in state["old_stps"]],
-            "ro": [float(x) for x in state["ro"]], "H_diag": float(h)}
-
-
-def _load_memory(opt, memory: dict, device) -> None:
-    """Start ``opt`` (a fresh ``torch.optim.LBFGS``) from ``memory``'s curvature pairs: its state as
-    after an iteration whose step was zero, so that its first iteration adds no pair from the
-    earlier objective's last gradient and goes straight to the two-loop recursion over them."""
-    param = opt.param_groups[0]["params"][0]
-    zero = torch.zeros(param.numel(), dtype=param.dtype, device=param.device)
-    opt.state[param].update(
-        func_evals=0, n_iter=1, d=zero.clone(), t=0.0, prev_flat_grad=zero.clone(), prev_loss=None,
-        old_dirs=[x.to(device=device, dtype=param.dtype).reshape(-1).clone() for x in memory["old_dirs"]],
-        old_stps=[x.to(device=device, dtype=param.dtype).reshape(-1).clone() for x in memory["old_stps"]],
-        ro=[torch.tensor(float(x), dtype=param.dtype, device=device) for x in memory["ro"]],
-        H_diag=torch.tensor(float(memory["H_diag"]), dtype=param.dtype, device=device))
+                         used_depth=problem.has_depth, used_colour=obs.has_rgb) for r in runs]
 
 
 def _history_entry(total: torch.Tensor, terms: dict) -> dict[str, float]:
