@@ -588,6 +588,7 @@ def _lbfgs_phases(runs: list[_Run], evaluate) -> None:
     answers: dict[int, torch.Tensor | BaseException] = {}
     stepping = set(range(len(runs)))
     errors: list[BaseException] = []
+    cancelled: list[BaseException] = []  # what stopped this thread while it waited (an interrupt)
 
     def step(i: int) -> None:
         def closure():
@@ -595,8 +596,8 @@ def _lbfgs_phases(runs: list[_Run], evaluate) -> None:
             with lock:
                 waiting[i] = None
                 lock.notify_all()
-                lock.wait_for(lambda: i in answers)
-                value = answers.pop(i)
+                lock.wait_for(lambda: i in answers or cancelled)
+                value = answers.pop(i) if i in answers else cancelled[0]
             if isinstance(value, BaseException):
                 raise value
             return value
@@ -613,22 +614,29 @@ def _lbfgs_phases(runs: list[_Run], evaluate) -> None:
     threads = [threading.Thread(target=step, args=(i,), daemon=True) for i in range(len(runs))]
     for thread in threads:
         thread.start()
-    while True:
+    try:
+        while True:
+            with lock:
+                lock.wait_for(lambda: len(waiting) == len(stepping))
+                if not stepping:
+                    break
+                batch = sorted(waiting)
+                waiting.clear()
+            try:
+                values = answer([runs[i] for i in batch])
+            except Exception as error:  # every waiting run ends with it, then it is raised here
+                values = [error] * len(batch)
+            with lock:
+                answers.update(zip(batch, values))
+                lock.notify_all()
+    except BaseException as error:  # an interrupt: end every run's step before it goes on up
         with lock:
-            lock.wait_for(lambda: len(waiting) == len(stepping))
-            if not stepping:
-                break
-            batch = sorted(waiting)
-            waiting.clear()
-        try:
-            values = answer([runs[i] for i in batch])
-        except BaseException as error:  # every waiting run ends with it, then it is raised here
-            values = [error] * len(batch)
-        with lock:
-            answers.update(zip(batch, values))
+            cancelled.append(error)
             lock.notify_all()
-    for thread in threads:
-        thread.join()
+        raise
+    finally:
+        for thread in threads:
+            thread.join()
     if errors:
         raise errors[0]
 

@@ -104,3 +104,20 @@ def test_an_error_mid_line_search_is_raised_and_no_thread_is_left(setup, monkeyp
     with pytest.raises(RuntimeError, match="render failed"):
         refine_batch(obs, t, _starts(t, truth)[:3], RefineSettings(optimizer="lbfgs", iterations=10))
     assert len(calls) == 4 and threading.active_count() == before
+
+
+def test_an_interrupt_mid_line_search_ends_every_thread(setup, monkeypatch):
+    t, truth, obs = setup
+    real, calls = refine_module.splat, []
+
+    def interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(refine_module, "splat", interrupted)
+    before = threading.active_count()
+    with pytest.raises(KeyboardInterrupt):
+        refine_batch(obs, t, _starts(t, truth)[:3], RefineSettings(optimizer="lbfgs", iterations=10))
+    assert threading.active_count() == before
