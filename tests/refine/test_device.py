@@ -103,3 +103,18 @@ def test_hybrid_on_the_gpu():
     gpu = sft.fit(obs, method="hybrid", device="cuda")
     assert gpu.info["device"] == "cuda" and gpu.vertices.device.type == "cpu"
     assert torch.allclose(gpu.vertices, cpu.vertices, atol=0.02)
+
+
+@cuda
+def test_refine_batch_on_the_gpu_matches_alone(setup):
+    """The batched starts' L-BFGS threads step CUDA tensors; each start ends as it does alone on the GPU."""
+    from sft.refine import refine_batch
+
+    t, truth, obs = setup
+    starts = [truth + torch.tensor([0.05, -0.04, 0.02]), t.verts + torch.tensor([0.0, 0.0, 0.25])]
+    s = RefineSettings(iterations=12, optimizer="lbfgs", precondition=0.5, device="cuda")
+    batch = refine_batch(obs, t, starts, s)
+    for start, together in zip(starts, batch):
+        alone = refine(obs, t, start, s)
+        assert together.vertices.device.type == "cpu"
+        assert torch.allclose(together.vertices, alone.vertices, atol=1e-3)
