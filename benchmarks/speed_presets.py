@@ -17,12 +17,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import time
 from pathlib import Path
 
 import numpy as np
+from _report import open_report
 
 PRESETS = ("fast", "default", "accurate")
 
@@ -73,23 +73,16 @@ def main() -> None:
     from tqdm import tqdm
 
     from sft.data import load_split
-    from sft.eval.bench import _git_revision
     from sft.eval.protocols import get_protocol, protocol_data
     from sft.io import atomic_write_json
     from sft.pipeline.registry import method_settings
-    from sft.versions import library_versions
 
     root = protocol_data(get_protocol(args.protocol), args.data, limit=args.limit, progress=False)
     split = load_split(root, allow_incomplete=True)
-    report = json.loads(args.json.read_text()) if args.json.is_file() else {}
-    rows = report.get("rows", [])
-    done = {r["index"] for r in rows}
-    report.update(
-        command=f"python benchmarks/speed_presets.py --protocol {args.protocol} --limit {args.limit} "
-                f"--threads {args.threads} --presets {','.join(presets)} --json {args.json}",
+    report, rows, done = open_report(
+        args.json, f"python benchmarks/speed_presets.py --protocol {args.protocol} --limit {args.limit} "
+                   f"--threads {args.threads} --presets {','.join(presets)} --json {args.json}",
         protocol=args.protocol, threads=args.threads,
-        machine={"cpus": os.cpu_count(), "platform": platform.platform(), "processes": 1},
-        versions=library_versions(), git_revision=_git_revision(),
         presets={p: method_settings("hybrid", speed=p).to_dict() for p in presets})
     for index in tqdm([i for i in range(args.limit) if i not in done], desc=args.protocol, unit="sample"):
         obs, truth, template = split.observation(index), split.verts(index), split.template_at(index)

@@ -18,11 +18,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
+from _report import open_report
 
 
 def summary(rows: list[dict]) -> dict:
@@ -66,25 +66,18 @@ def main() -> None:
     from sft.classical.folds import landmark_inliers
     from sft.classical.matching import texture_matches
     from sft.data import load_split
-    from sft.eval.bench import _git_revision
     from sft.eval.protocols import get_protocol, protocol_data
     from sft.io import atomic_write_json
     from sft.pipeline.hybrid import HybridSettings, _network_start, _other_starts
     from sft.pipeline.starts import best_start
-    from sft.versions import library_versions
 
     settings = HybridSettings()
     root = protocol_data(get_protocol(args.protocol), args.data, limit=args.limit, progress=False)
     split = load_split(root, allow_incomplete=True)
-    report = json.loads(args.json.read_text()) if args.json.is_file() else {}
-    rows = report.get("rows", [])
-    done = {r["index"] for r in rows}
-    report.update(
-        command=f"python benchmarks/start_search_batch.py --protocol {args.protocol} --limit {args.limit} "
-                f"--threads {args.threads} --json {args.json}",
+    report, rows, done = open_report(
+        args.json, f"python benchmarks/start_search_batch.py --protocol {args.protocol} --limit {args.limit} "
+                   f"--threads {args.threads} --json {args.json}",
         protocol=args.protocol, threads=args.threads,
-        machine={"cpus": os.cpu_count(), "platform": platform.platform(), "processes": 1},
-        versions=library_versions(), git_revision=_git_revision(),
         settings={"refine": settings.refine.to_dict(), "search": settings.search.to_dict()})
     for index in tqdm([i for i in range(args.limit) if i not in done], desc=args.protocol, unit="sample"):
         obs, template = split.observation(index), split.template_at(index)
