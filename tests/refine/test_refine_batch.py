@@ -89,35 +89,25 @@ def test_bad_input(setup):
         refine_batch(obs, t, [truth], {"iterations": 3})
 
 
-def test_an_error_mid_line_search_is_raised_and_no_thread_is_left(setup, monkeypatch):
-    t, truth, obs = setup
+def _fail_at(monkeypatch, call: int, error: BaseException) -> list:
+    """Make the refinement's ``call``-th render raise ``error``; the list counts the renders."""
     real, calls = refine_module.splat, []
 
     def failing(*args, **kwargs):
         calls.append(1)
-        if len(calls) == 4:
-            raise RuntimeError("render failed")
+        if len(calls) == call:
+            raise error
         return real(*args, **kwargs)
 
     monkeypatch.setattr(refine_module, "splat", failing)
+    return calls
+
+
+@pytest.mark.parametrize("error", [RuntimeError("render failed"), KeyboardInterrupt()], ids=["error", "interrupt"])
+def test_a_failure_mid_line_search_is_raised_and_no_thread_is_left(setup, monkeypatch, error):
+    t, truth, obs = setup
+    calls = _fail_at(monkeypatch, 4, error)
     before = threading.active_count()
-    with pytest.raises(RuntimeError, match="render failed"):
+    with pytest.raises(type(error)):
         refine_batch(obs, t, _starts(t, truth)[:3], RefineSettings(optimizer="lbfgs", iterations=10))
     assert len(calls) == 4 and threading.active_count() == before
-
-
-def test_an_interrupt_mid_line_search_ends_every_thread(setup, monkeypatch):
-    t, truth, obs = setup
-    real, calls = refine_module.splat, []
-
-    def interrupted(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(refine_module, "splat", interrupted)
-    before = threading.active_count()
-    with pytest.raises(KeyboardInterrupt):
-        refine_batch(obs, t, _starts(t, truth)[:3], RefineSettings(optimizer="lbfgs", iterations=10))
-    assert threading.active_count() == before
