@@ -148,26 +148,29 @@ WIDE_WEIGHTS = replace(DEFAULT_WEIGHTS, rgb_coarse=10.0, flow=300.0)
 
 @dataclass
 class TermInputs:
-    """What every term sees at one step of the refinement.
+    """What every term sees at one step of the refinement: B estimates of one observation (B is 1
+    but in a batch of starts, :func:`sft.refine.refine.refine_batch`); each term gives one value per
+    estimate.
 
     Attributes:
-        verts: (1, V, 3) the estimate.
-        rendered: its :class:`~sft.render.splat.SplatOutput`.
+        verts: (B, V, 3) the estimates.
+        rendered: their :class:`~sft.render.splat.SplatOutput`.
         images: the observation's ``rgb`` (1, 3, H, W), ``depth`` (1, 1, H, W), ``normals``
             (1, 3, H, W) and ``mask`` (1, 1, H, W) bool.
         observed_points: (1, P, 3) back-projected observed depth, or None (no depth).
-        surface_points: (1, Q, 3) points on the estimate's surface, or None.
+        surface_points: (B, Q, 3) points on the estimates' surfaces, or None.
         faces, edges, rest_lengths: the template's topology and rest edge lengths.
         scale: the template's shorter side.
         landmarks: ``(corners, bary, points)``: (M, 3) vertex ids of each matched face, (M, 3) its
             barycentric coordinates, (1, M, 3) the observed world points; None: no landmark term.
         landmark_sigma: the landmarks' Geman-McClure scale now, in shorter sides.
         coarse_sigma: the ``rgb_coarse`` term's Gaussian window, in pixels.
-        flow: ``(corners, bary, points)`` of the optical-flow correspondences, or None.
+        flow: ``(corners, bary, points)`` of the optical-flow correspondences, or None; or a list
+            of B of them, each estimate's own.
         flow_sigma: the flow term's Geman-McClure scale, in shorter sides.
         robust: the pixel and Chamfer terms' :class:`RobustSettings` (None: squared residuals).
         robust_factor: the factor on its scales now (Geman-McClure's anneal; 1 at the end).
-        surface_weights: (1, Q) weights of the surface points in the Chamfer term's surface-to-
+        surface_weights: (B, Q) weights of the surface points in the Chamfer term's surface-to-
             observation direction (0: a point over a depth hole, which neither pulls nor pushes);
             None: all 1.
         prior: (1, V, 3) the shape the ``temporal`` term ties the estimate to, or None (no term).
@@ -200,7 +203,7 @@ class TermInputs:
 
     @cached_property
     def compared(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(weight (1, 1, H, W), count)``: the pixels where the observation has valid depth inside
+        """``(weight (B, 1, H, W), count (B,))``: the pixels where the observation has valid depth inside
         its mask and the estimate is drawn, and how many there are (at least 1); with
         ``images["edge_weight"]`` (the refinement's ``edge_band``) each pixel counts that much."""
         valid = (self.images["mask"] & (self.images["depth"] > 0)).to(self.verts.dtype)
@@ -208,7 +211,7 @@ class TermInputs:
         both = valid * seen.to(self.verts.dtype)
         if "edge_weight" in self.images:
             both = both * self.images["edge_weight"].to(both.dtype)
-        return both, both.sum().clamp(min=1.0)
+        return both, both.flatten(1).sum(1).clamp(min=1.0)
 
 
 @dataclass(frozen=True)
@@ -217,7 +220,7 @@ class LossTerm:
 
     Attributes:
         name: its key in :class:`LossWeights` and in the refinement's history.
-        fn: ``fn(inputs: TermInputs) -> scalar tensor``, unweighted.
+        fn: ``fn(inputs: TermInputs) -> (B,) tensor``, unweighted, one value per estimate.
         schedule: ``'constant'``; ``'anneal'``: its robust scale falls over the first part of the
             run (the landmarks); ``'fade'``: its weight falls linearly to 0 at the refinement's
             ``wide_until`` (a wide basin first, the other terms' fit at the end).
@@ -236,7 +239,7 @@ class LossTerm:
 
 def _masked_mean(diff2: torch.Tensor, inputs: TermInputs) -> torch.Tensor:
     both, count = inputs.compared
-    return (diff2 * both).sum() / count
+    return (diff2 * both).flatten(1).sum(1) / count
 
 
 def _rgb(x: TermInputs) -> torch.Tensor:
@@ -252,19 +255,19 @@ def _normals(x: TermInputs) -> torch.Tensor:
 
 
 def _silhouette(x: TermInputs) -> torch.Tensor:
-    return ((x.rendered.silhouette - x.images["mask"].to(x.verts.dtype)) ** 2).mean()
+    return ((x.rendered.silhouette - x.images["mask"].to(x.verts.dtype)) ** 2).flatten(1).mean(1)
 
 
 def _smooth(x: TermInputs) -> torch.Tensor:
-    return laplacian_smoothing(x.verts, x.faces, method="uniform", edges=x.edges).mean() / x.scale
+    return laplacian_smoothing(x.verts, x.faces, method="uniform", edges=x.edges) / x.scale
 
 
 def _edge(x: TermInputs) -> torch.Tensor:
-    return ((edge_lengths(x.verts, x.edges) / x.rest_lengths - 1.0) ** 2).mean()
+    return ((edge_lengths(x.verts, x.edges) / x.rest_lengths - 1.0) ** 2).mean(-1)
 
 
 def _table(x: TermInputs) -> torch.Tensor:
-    return (torch.relu(-x.verts[..., 2] / x.scale) ** 2).mean()
+    return (torch.relu(-x.verts[..., 2] / x.scale) ** 2).mean(-1)
 
 
 def _rgb_coarse(x: TermInputs) -> torch.Tensor:
@@ -274,17 +277,18 @@ def _rgb_coarse(x: TermInputs) -> torch.Tensor:
 
 def _chamfer(x: TermInputs) -> torch.Tensor:
     if x.observed_points is None or x.surface_points is None or x.observed_points.shape[1] == 0:
-        return x.verts.new_zeros(())
-    obs, surf = x.observed_points / x.scale, x.surface_points / x.scale
+        return x.verts.new_zeros(x.verts.shape[0])
+    surf = x.surface_points / x.scale
+    obs = (x.observed_points / x.scale).expand(surf.shape[0], -1, -1)  # one observation for every mesh
     robust = x.robust is not None and x.robust.kind != "none"
     if not robust:
-        return chamfer_distance(obs, surf, y_weights=x.surface_weights).distance.mean()
+        return chamfer_distance(obs, surf, y_weights=x.surface_weights, reduction="none").distance
     res = chamfer_distance(obs, surf)  # the neighbours; the costs from them, robustly
-    to_surface = ((obs - surf[0, res.x_nn[0]][None]) ** 2).sum(-1)
-    to_obs = ((surf - obs[0, res.y_nn[0]][None]) ** 2).sum(-1)
+    to_surface = ((obs - torch.gather(surf, 1, res.x_nn[..., None].expand(-1, -1, 3))) ** 2).sum(-1)
+    to_obs = ((surf - torch.gather(obs, 1, res.y_nn[..., None].expand(-1, -1, 3))) ** 2).sum(-1)
     w = torch.ones_like(to_obs) if x.surface_weights is None else x.surface_weights.to(to_obs.dtype)
-    back = (x.penalty(to_obs, "chamfer") * w).sum() / w.sum().clamp(min=1e-12)
-    return x.penalty(to_surface, "chamfer").mean() + back
+    back = (x.penalty(to_obs, "chamfer") * w).sum(-1) / w.sum(-1).clamp(min=1e-12)
+    return x.penalty(to_surface, "chamfer").mean(-1) + back
 
 
 def _landmarks(x: TermInputs) -> torch.Tensor:
@@ -292,13 +296,15 @@ def _landmarks(x: TermInputs) -> torch.Tensor:
 
 
 def _flow(x: TermInputs) -> torch.Tensor:
+    if isinstance(x.flow, list):  # each mesh its own correspondences (a batch of starts)
+        return torch.cat([_landmark_cost(x.verts[i:i + 1], f, x.flow_sigma, x.scale) for i, f in enumerate(x.flow)])
     return _landmark_cost(x.verts, x.flow, x.flow_sigma, x.scale)
 
 
 def _temporal(x: TermInputs) -> torch.Tensor:
     if x.prior is None:
-        return x.verts.new_zeros(())
-    return (((x.verts - x.prior.to(x.verts.dtype)) / x.scale) ** 2).sum(-1).mean()
+        return x.verts.new_zeros(x.verts.shape[0])
+    return (((x.verts - x.prior.to(x.verts.dtype)) / x.scale) ** 2).sum(-1).mean(-1)
 
 
 # Every term, in the order the refinement computes and sums them. Adding a term: its function
@@ -325,13 +331,13 @@ def term_names() -> tuple[str, ...]:
 
 
 def evaluate_terms(inputs: TermInputs, factors: dict[str, float], *, off: tuple[str, ...] = ()) -> dict[str, torch.Tensor]:
-    """Each term's unweighted value; a lazy term whose ``factors[name]`` (weight x schedule) is 0,
+    """Each term's unweighted values (B,); a lazy term whose ``factors[name]`` (weight x schedule) is 0,
     and every term named in ``off`` (the :data:`COLOUR_TERMS` of a depth-only observation), reads 0
     without being computed."""
     out = {}
     for term in TERMS:
         if term.name in off or (term.lazy and factors.get(term.name, 0.0) <= 0.0):
-            out[term.name] = inputs.verts.new_zeros(())
+            out[term.name] = inputs.verts.new_zeros(inputs.verts.shape[0])
         else:
             out[term.name] = term.fn(inputs)
     return out
@@ -354,27 +360,30 @@ def refinement_losses(
     flow: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
     flow_sigma: float = 0.1,
 ) -> dict[str, torch.Tensor]:
-    """Every term of :data:`TERMS`, unweighted, each a scalar (the arguments are the fields of
-    :class:`TermInputs`). ``coarse_sigma=None`` leaves the ``rgb_coarse`` term out (it reads 0);
+    """Every term of :data:`TERMS`, unweighted, each a scalar for one mesh (B = 1), else (B,) (the
+    arguments are the fields of :class:`TermInputs`). ``coarse_sigma=None`` leaves the ``rgb_coarse`` term out (it reads 0);
     ``landmarks`` or ``flow`` None (or with M = 0) make their terms 0."""
     inputs = TermInputs(verts, rendered, obs_images, observed_points, surface_points, faces, edges, rest_lengths, scale,
                         landmarks, landmark_sigma, 4.0 if coarse_sigma is None else coarse_sigma, flow, flow_sigma)
-    return evaluate_terms(inputs, {"rgb_coarse": 0.0 if coarse_sigma is None else 1.0, "landmarks": 1.0, "flow": 1.0})
+    terms = evaluate_terms(inputs, {"rgb_coarse": 0.0 if coarse_sigma is None else 1.0, "landmarks": 1.0, "flow": 1.0})
+    return {k: v[0] if len(v) == 1 else v for k, v in terms.items()}
 
 
 def _landmark_cost(verts, landmarks, sigma: float, scale: float) -> torch.Tensor:
-    """Mean Geman-McClure cost of the distances (/ ``scale``) between surface points and their targets."""
+    """(B,) mean Geman-McClure cost of the distances (/ ``scale``) between each mesh's surface points
+    and their targets."""
     if landmarks is None or landmarks[0].shape[0] == 0:
-        return verts.new_zeros(())
+        return verts.new_zeros(verts.shape[0])
     corners, bary, points = landmarks
     surface = torch.einsum("mk,bmkc->bmc", bary.to(verts.dtype), verts[:, corners])
     r2 = ((surface - points.to(verts.dtype)) ** 2).sum(-1) / scale**2
-    return (r2 * sigma**2 / (r2 + sigma**2)).mean()
+    return (r2 * sigma**2 / (r2 + sigma**2)).mean(-1)
 
 
 def _coarse_rgb(rendered: torch.Tensor, observed: torch.Tensor, weight: torch.Tensor, sigma: float) -> torch.Tensor:
     """Squared difference of the two images' colours averaged over a Gaussian window of ``sigma``
-    pixels inside ``weight`` (normalised convolution), summed over the pixels in ``weight``: the
+    pixels inside ``weight`` (normalised convolution), summed over the pixels in ``weight``, per
+    image (B,): the
     cloth's slowly varying base colours say which part of it lies where over a wider reach than
     the texture's fine detail. Computed on 2 x 2 block means at half the window, the three images
     in one separable filtering (cheaper than a full-resolution Gaussian blur of each)."""
@@ -389,4 +398,4 @@ def _coarse_rgb(rendered: torch.Tensor, observed: torch.Tensor, weight: torch.Te
     stack = torch.cat([pool(rendered * weight), pool(observed.to(rendered.dtype) * weight), wp], dim=1)
     ours, theirs, norm = filter2d_separable(stack, kernel, kernel, border_type="constant").split([3, 3, 1], dim=1)
     diff = (ours - theirs) / norm.clamp(min=1e-3)
-    return 4.0 * ((diff**2).sum(1, keepdim=True) * wp).sum()
+    return 4.0 * ((diff**2).sum(1, keepdim=True) * wp).flatten(1).sum(1)

@@ -18,7 +18,7 @@ a smoothing metric: over ``z`` with the vertices ``x0 + M z``, ``M M^T = (I + c 
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 
 import torch
 
@@ -27,7 +27,7 @@ from sft.observation import Observation
 from sft.refine.losses import (COLOUR_TERMS, DEFAULT_WEIGHTS, PAPER_WEIGHTS, TERMS, WIDE_WEIGHTS, LossWeights,
                                RobustSettings, TermInputs, evaluate_terms)
 from sft.render.raycast import template_texture
-from sft.render.splat import SplatOutput, SplatSettings, face_samples, sample_albedo, splat
+from sft.render.splat import SplatSettings, face_samples, sample_albedo, splat
 from sft.settings import (Settings, check_bool, check_choice, check_device, check_int, check_positive, check_range,
                           resolve_device)
 from sft.template import Template
@@ -466,23 +466,21 @@ def _refine_runs(obs: Observation, template: Template, inits: torch.Tensor, s: R
         progress_share = min(1.0, it / problem.anneal_steps)
         fade = fade_at(it)
         factor = {k: fade if _SCHEDULE[k] == "fade" else 1.0 for k in w}
-        out = []
-        for i, run in enumerate(batch):
-            one = rendered if len(batch) == 1 else SplatOutput(*(getattr(rendered, f.name)[i:i + 1]
-                                                                  for f in fields(SplatOutput)))
-            surface = surfaces[i:i + 1]
-            inputs = TermInputs(verts[i:i + 1], one, images, problem.observed, surface, faces, edges, rest, scale,
-                                landmarks=problem.landmarks,
-                                landmark_sigma=sigma0 * (sigma1 / sigma0) ** progress_share,
-                                coarse_sigma=s.rgb_sigma, flow=run.flow, flow_sigma=s.flow_sigma,
-                                robust=s.robust if s.robust.kind != "none" else None,
-                                robust_factor=s.robust.anneal ** (1.0 - progress_share)
-                                if s.robust.kind == "geman-mcclure" else 1.0,
-                                surface_weights=None if problem.holes is None else
-                                _off_holes(surface.detach(), problem.levels[1][0], problem.holes),
-                                prior=prior)
-            terms = evaluate_terms(inputs, {k: w[k] * factor[k] for k in w}, off=problem.off)
-            out.append((sum(w[k] * factor[k] * v for k, v in terms.items()), terms))
+        weights = None
+        if problem.holes is not None:
+            weights = torch.cat([_off_holes(surfaces[i:i + 1].detach(), problem.levels[1][0], problem.holes)
+                                 for i in range(len(batch))])
+        inputs = TermInputs(verts, rendered, images, problem.observed, surfaces, faces, edges, rest, scale,
+                            landmarks=problem.landmarks,
+                            landmark_sigma=sigma0 * (sigma1 / sigma0) ** progress_share,
+                            coarse_sigma=s.rgb_sigma, flow=batch[0].flow if len(batch) == 1 else [r.flow for r in batch],
+                            flow_sigma=s.flow_sigma, robust=s.robust if s.robust.kind != "none" else None,
+                            robust_factor=s.robust.anneal ** (1.0 - progress_share)
+                            if s.robust.kind == "geman-mcclure" else 1.0,
+                            surface_weights=weights, prior=prior)
+        terms = evaluate_terms(inputs, {k: w[k] * factor[k] for k in w}, off=problem.off)  # each (B,)
+        totals = sum(w[k] * factor[k] * v for k, v in terms.items())
+        out = [(totals[i], {k: v[i] for k, v in terms.items()}) for i in range(len(batch))]
         return out
 
     for run in runs:

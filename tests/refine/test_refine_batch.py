@@ -111,3 +111,48 @@ def test_a_failure_mid_line_search_is_raised_and_no_thread_is_left(setup, monkey
     with pytest.raises(type(error)):
         refine_batch(obs, t, _starts(t, truth)[:3], RefineSettings(optimizer="lbfgs", iterations=10))
     assert len(calls) == 4 and threading.active_count() == before
+
+
+@pytest.mark.parametrize("robust", [None, "huber"])
+def test_batched_terms_are_each_mesh_alone(setup, robust):
+    """Every term of a batch of three meshes (each with its own flow correspondences and surface
+    weights, shared landmarks, prior and edge weights) equals the term of each mesh alone."""
+    from sft.pointcloud import observed_points
+    from sft.refine.losses import TERMS, RobustSettings, TermInputs, evaluate_terms
+    from sft.render.splat import splat
+
+    t, truth, obs = setup
+    verts = torch.stack(_starts(t, truth)[2:5])  # (3, V, 3)
+    rendered = splat(verts, t.faces, obs.camera, uvs=t.uvs, texture=t.texture_tensor())
+    images = {"rgb": obs.rgb[None], "depth": obs.depth[None], "normals": obs.normals[None], "mask": obs.mask[None],
+              "edge_weight": torch.rand(1, 1, obs.height, obs.width, generator=torch.Generator().manual_seed(1))}
+    g = torch.Generator().manual_seed(2)
+    faces = t.faces.long()
+
+    def correspondences(n):
+        pick = torch.randint(0, len(faces), (n,), generator=g)
+        bary = torch.rand(n, 3, generator=g)
+        return faces[pick], bary / bary.sum(1, keepdim=True), truth[faces[pick]].mean(1)[None] + 0.01
+
+    flows = [correspondences(n) for n in (5, 9, 3)]
+    surface = verts[:, t.faces].mean(2)
+    weights = (torch.rand(3, surface.shape[1], generator=g) > 0.2).float()
+    rs = None if robust is None else RobustSettings(kind=robust, chamfer=0.02, depth=0.01)
+
+    def inputs(idx):
+        one = type(rendered)(*(getattr(rendered, f)[idx] for f in ("rgb", "depth", "normals", "silhouette", "weight")))
+        return TermInputs(verts[idx], one, images, observed_points(obs).points[None], surface[idx], t.faces, t.edges,
+                          t.rest_edge_lengths, t.shorter_side, landmarks=correspondences(7), landmark_sigma=0.1,
+                          flow=[flows[i] for i in range(3)][idx] if isinstance(idx, slice) else flows[idx],
+                          surface_weights=weights[idx], prior=truth[None], robust=rs)
+
+    factors = {term.name: 1.0 for term in TERMS}
+    g.manual_seed(3)
+    together = evaluate_terms(inputs(slice(0, 3)), factors)
+    for i in range(3):
+        g.manual_seed(3)  # the same landmarks
+        alone = evaluate_terms(inputs(slice(i, i + 1)), factors)
+        for name in together:
+            assert together[name].shape == (3,)
+            torch.testing.assert_close(together[name][i], alone[name][0], rtol=1e-5, atol=1e-8, msg=name)
+    assert all(float(together[name].abs().max()) > 0 for name in ("rgb", "chamfer", "flow", "landmarks", "temporal"))
