@@ -351,9 +351,9 @@ def refine_batch(
 
     Each start keeps its own optimiser state: its own Adam moments, or its own L-BFGS history and
     line search (the starts' line searches run in lockstep, each its own step length, and a start
-    whose search has ended waits for the others), and its own plateau stop. Results can differ from
-    :func:`refine`'s in the last digits only, from the order of floating-point sums in a batched
-    render.
+    whose search has ended waits for the others), and its own plateau stop. With one torch thread
+    the results match :func:`refine`'s; with more, a batched render sums in another order, and the
+    last digits it changes can grow along an L-BFGS path.
 
     Args:
         init_vertices: (B, V, 3) the starts, or a sequence of B (V, 3) ones.
@@ -466,10 +466,7 @@ def _refine_runs(obs: Observation, template: Template, inits: torch.Tensor, s: R
         progress_share = min(1.0, it / problem.anneal_steps)
         fade = fade_at(it)
         factor = {k: fade if _SCHEDULE[k] == "fade" else 1.0 for k in w}
-        weights = None
-        if problem.holes is not None:
-            weights = torch.cat([_off_holes(surfaces[i:i + 1].detach(), problem.levels[1][0], problem.holes)
-                                 for i in range(len(batch))])
+        weights = None if problem.holes is None else _off_holes(surfaces.detach(), problem.levels[1][0], problem.holes)
         inputs = TermInputs(verts, rendered, images, problem.observed, surfaces, faces, edges, rest, scale,
                             landmarks=problem.landmarks,
                             landmark_sigma=sigma0 * (sigma1 / sigma0) ** progress_share,
@@ -480,8 +477,7 @@ def _refine_runs(obs: Observation, template: Template, inits: torch.Tensor, s: R
                             surface_weights=weights, prior=prior)
         terms = evaluate_terms(inputs, {k: w[k] * factor[k] for k in w}, off=problem.off)  # each (B,)
         totals = sum(w[k] * factor[k] * v for k, v in terms.items())
-        out = [(totals[i], {k: v[i] for k, v in terms.items()}) for i in range(len(batch))]
-        return out
+        return [(totals[i], {k: v[i] for k, v in terms.items()}) for i in range(len(batch))]
 
     for run in runs:
         run.opt = new_optimizer(run.param)
@@ -652,16 +648,16 @@ def _edge_weight(mask: torch.Tensor, band: float) -> torch.Tensor:
 
 
 def _off_holes(points: torch.Tensor, camera, holes: torch.Tensor) -> torch.Tensor:
-    """(1, Q) weights of (1, Q, 3) world points: 0 where a point projects into a ``holes`` (H, W)
-    pixel (nearest pixel), else 1."""
-    uv = camera.project(points.to(camera.dtype))[0]  # (Q, 2) pixel coordinates
+    """(B, Q) weights of (B, Q, 3) world points seen by one camera: 0 where a point projects into a
+    ``holes`` (H, W) pixel (nearest pixel), else 1."""
+    uv = camera.project(points.reshape(1, -1, 3).to(camera.dtype))[0]  # (B Q, 2) pixel coordinates
     h, w = holes.shape
     x = uv[:, 0].round().long()
     y = uv[:, 1].round().long()
     inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
     hit = torch.zeros(len(uv), dtype=torch.bool, device=points.device)
     hit[inside] = holes[y[inside], x[inside]]
-    return (~hit).to(points.dtype)[None]
+    return (~hit).to(points.dtype).reshape(points.shape[:2])
 
 
 def _as_landmarks(matches, template: Template) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -156,3 +156,18 @@ def test_batched_terms_are_each_mesh_alone(setup, robust):
             assert together[name].shape == (3,)
             torch.testing.assert_close(together[name][i], alone[name][0], rtol=1e-5, atol=1e-8, msg=name)
     assert all(float(together[name].abs().max()) > 0 for name in ("rgb", "chamfer", "flow", "landmarks", "temporal"))
+
+
+def test_neutral_holes_each_start_as_alone(setup):
+    """With a depth hole and neutral holes, each start's surface weights are its own: the batch
+    gives each start what it gets alone."""
+    t, truth, obs = setup
+    depth = obs.depth.clone()
+    depth[0, 20:40, 20:40] = 0.0
+    holed = sft.Observation(rgb=obs.rgb, depth=depth, normals=obs.normals, mask=obs.mask, camera=obs.camera)
+    s = RefineSettings(optimizer="lbfgs", iterations=8, neutral_holes=True)
+    starts = _starts(t, truth)[:3]
+    for start, together in zip(starts, refine_batch(holed, t, starts, s)):
+        alone = refine(holed, t, start, s)
+        torch.testing.assert_close(together.vertices, alone.vertices, atol=1e-5, rtol=0)
+        assert together.evaluations == alone.evaluations
