@@ -2,10 +2,23 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
 from pathlib import Path
+
+
+def sample_parser(doc: str, *, protocol: str, limit: int, threads: int) -> argparse.ArgumentParser:
+    """The options such a benchmark shares: ``--protocol``, ``--data``, ``--limit``, ``--threads``
+    (of its one process) and ``--json``, with these defaults."""
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--protocol", default=protocol)
+    parser.add_argument("--data", default=None, help="where the protocol's data are kept (made if missing)")
+    parser.add_argument("--limit", type=int, default=limit)
+    parser.add_argument("--threads", type=int, default=threads, help="torch threads of the one process")
+    parser.add_argument("--json", type=Path, required=True)
+    return parser
 
 
 def open_report(path: Path, command: str, **fields) -> tuple[dict, list[dict], set[int]]:

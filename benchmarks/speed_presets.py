@@ -14,15 +14,13 @@ peak resident memory. Resumes: samples already in the JSON are not run again.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import resource
 import time
-from pathlib import Path
 
 import numpy as np
-from _report import open_report
+from _report import open_report, sample_parser
 
 PRESETS = ("fast", "default", "accurate")
 
@@ -54,14 +52,9 @@ def summary(rows: list[dict], name: str, reference: str = "accurate") -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--protocol", default="paper")
-    parser.add_argument("--data", default=None, help="where the protocol's data are kept (made if missing)")
-    parser.add_argument("--limit", type=int, default=50)
-    parser.add_argument("--threads", type=int, default=2, help="torch threads of the one process")
+    parser = sample_parser(__doc__, protocol="paper", limit=50, threads=2)
     parser.add_argument("--presets", default=",".join(PRESETS),
                         help="comma-separated presets to run (all three by default; `accurate` takes most of the time)")
-    parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
     presets = tuple(p for p in PRESETS if p in args.presets.split(","))
     if not presets or set(args.presets.split(",")) - set(PRESETS):

@@ -15,14 +15,12 @@ samples already in the JSON are not run again.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
-from pathlib import Path
 
 import numpy as np
-from _report import open_report
+from _report import open_report, sample_parser
 
 
 def summary(rows: list[dict]) -> dict:
@@ -50,13 +48,7 @@ def summary(rows: list[dict]) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--protocol", default="folds")
-    parser.add_argument("--data", default=None, help="where the protocol's data are kept (made if missing)")
-    parser.add_argument("--limit", type=int, default=20)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads of the one process")
-    parser.add_argument("--json", type=Path, required=True)
-    args = parser.parse_args()
+    args = sample_parser(__doc__, protocol="folds", limit=20, threads=1).parse_args()
     os.environ["OMP_NUM_THREADS"] = str(args.threads)
     import torch
 
