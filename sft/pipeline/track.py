@@ -29,10 +29,10 @@ from sft.observation import Observation
 from sft.pipeline.hybrid import HybridSettings, estimate_hybrid
 from sft.pipeline.quality import QualitySettings, fit_quality, mask_iou
 from sft.refine.losses import WIDE_WEIGHTS
-from sft.refine.refine import RefineSettings, refine
+from sft.refine.refine import RefineSettings, refine, refine_steps
 from sft.render.splat import SplatSettings
 from sft.result import FitResult
-from sft.settings import Settings, check_bool, check_choice, check_range
+from sft.settings import Settings, check_bool, check_choice, check_int, check_range
 from sft.template import Template
 
 __all__ = ["MOTION_MODELS", "TRACK_WEIGHTS", "TrackSettings", "sequence_folders", "track"]
@@ -79,6 +79,11 @@ class TrackSettings(Settings):
             the last estimate once with the single-frame method's refinement (``first.refine``,
             with texture-match landmarks when ``first.landmarks``): the time a cloth at rest leaves
             goes into the estimate the following still frames keep (``info['settled']``).
+        settle_evaluations: the settling refinement's renders per still frame: it runs whole
+            steps (L-BFGS phases) until it has made this many in the frame, and goes on in the
+            next still frame from where it stopped (``info['settling']``; each frame reports the
+            estimate so far), so that no frame waits for all of it; a frame that shows motion
+            again ends it there. 0: all of it in the first still frame.
         quality: the scores below which a tracked frame is re-initialised
             (:class:`~sft.pipeline.quality.QualitySettings`).
         reinit: re-initialise poorly scored frames (False: never; each frame's score is still
@@ -95,6 +100,7 @@ class TrackSettings(Settings):
     min_prediction_iou: float = 0.6
     still: float = 0.0005
     settle: bool = True
+    settle_evaluations: int = 12
     quality: QualitySettings = QualitySettings()
     reinit: bool = True
 
@@ -108,6 +114,7 @@ class TrackSettings(Settings):
         check_range("min_prediction_iou", self.min_prediction_iou, 0.0, 1.0)
         check_range("still", self.still, 0.0, 1.0)
         check_bool("settle", self.settle)
+        check_int("settle_evaluations", self.settle_evaluations, minimum=0)
         check_bool("reinit", self.reinit)
         for name, cls in (("first", HybridSettings), ("refine", RefineSettings), ("quality", QualitySettings)):
             if not isinstance(getattr(self, name), cls):
@@ -191,7 +198,10 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
         or the tracked estimate's failed scores), ``prediction_iou`` (that overlap), ``damping``
         (the share of the last step in the prediction refined, :attr:`TrackSettings.dampings`),
         ``still`` (the frame showed no motion: the last estimate kept, see ``TrackSettings.still``),
-        ``settled`` (the resting cloth refined once, ``TrackSettings.settle``),
+        ``settled`` (the resting cloth's refinement finished in this frame, ``TrackSettings.settle``),
+        ``settling`` (it made ``TrackSettings.settle_evaluations`` renders here and goes on in the
+        next still frame), ``settling_ended`` (the frame showed motion before it finished: the
+        resting estimate so far stood),
         ``quality`` (the kept estimate's :func:`~sft.pipeline.quality.fit_quality`), ``tracked_quality``
         (the tracked estimate's, before a re-initialisation), ``seconds``, ``evaluations``
         (renders of the frame's refinement) and ``skipped``.
@@ -224,6 +234,7 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
     last = previous[-1] if previous else None
     before = previous[-2] if len(previous) == 2 else None
     last_obs, last_quality, settled = None, None, False
+    settling: _Settling | None = None  # a settling refinement that goes on in the next still frame
     count = 0
     for index, frame in enumerate(tqdm(frames, disable=not progress, unit="frame")):
         count += 1
@@ -247,20 +258,31 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
             continue
         first_obs = obs if first_obs is None else first_obs
         info: dict = {"frame": index, "skipped": None, "tracked_quality": None, "evaluations": 0,
-                      "prediction_iou": None, "damping": None, "still": False, "settled": False}
+                      "prediction_iou": None, "damping": None, "still": False, "settled": False,
+                      "settling": False, "settling_ended": False}
         restart = prediction is None  # no velocity across a (re)start
         if last is not None and last_obs is not None and s.still > 0 and _unchanged(last_obs, obs, s.still * template.shorter_side):
             # nothing moved: the last estimate stands (and the cloth is at rest: no velocity)
             message = "still: the frame shows no motion"
             if s.settle and not settled:
-                last, info["evaluations"] = _settle(obs, template, last, s)
+                if settling is None:
+                    settling = _Settling(obs, template, last, s)
+                last, info["evaluations"], finished = settling.advance(s.settle_evaluations)
                 last_quality = fit_quality(obs, template, last, s.quality)
-                info["settled"], settled, message = True, True, message + "; the resting cloth refined once"
+                if finished:
+                    settling = None
+                    info["settled"], settled, message = True, True, message + "; the resting cloth refined once"
+                else:
+                    info["settling"], message = True, message + "; refining the resting cloth (it goes on in the next still frame)"
             info.update(still=True, reinitialised=False, reasons=[], quality=last_quality,
                         seconds=time.perf_counter() - start)
             before = last  # compared with the frame last refined, so that a slow drift adds up
             yield FitResult(vertices=last.clone(), method="track", message=message, info=info)
             continue
+        if settling is not None:  # the cloth moves again: the resting estimate so far stands
+            settling.close()
+            settling = None
+            info["settling_ended"] = True
         if prediction is not None:
             prediction, info["damping"], overlap = _choose_prediction(obs, template, last, before, s)
             info["prediction_iou"] = overlap
@@ -351,14 +373,31 @@ def _choose_prediction(obs: Observation, template: Template, last: torch.Tensor,
     return best
 
 
-def _settle(obs: Observation, template: Template, verts: torch.Tensor, s: TrackSettings) -> tuple[torch.Tensor, int]:
+class _Settling:
     """The resting cloth's estimate refined by the single-frame method's refinement (with texture
-    matches when it uses them), and the renders it took."""
-    from sft.classical.matching import texture_matches
+    matches when it uses them), a few steps at a time (:func:`sft.refine.refine_steps`)."""
 
-    matches = texture_matches(obs, template, s.first.matching) if s.first.landmarks else None
-    result = refine(obs, template, verts, s.first.refine, matches=matches)
-    return result.vertices, result.evaluations
+    def __init__(self, obs: Observation, template: Template, verts: torch.Tensor, s: TrackSettings):
+        from sft.classical.matching import texture_matches
+
+        matches = texture_matches(obs, template, s.first.matching) if s.first.landmarks else None
+        self.steps = refine_steps(obs, template, verts, s.first.refine, matches=matches)
+        self.evaluations = 0
+
+    def advance(self, budget: int) -> tuple[torch.Tensor, int, bool]:
+        """Steps until ``budget`` renders were made in this call (at least one step; 0: to the end):
+        the (V, 3) estimate so far, the renders made and whether the refinement has finished."""
+        start = self.evaluations
+        while True:
+            step = next(self.steps)
+            self.evaluations = step.evaluations
+            if step.result is not None:
+                return step.result.vertices, self.evaluations - start, True
+            if budget and self.evaluations - start >= budget:
+                return step.vertices, self.evaluations - start, False
+
+    def close(self) -> None:
+        self.steps.close()
 
 
 def _single_frame(obs: Observation, template: Template, s: TrackSettings) -> torch.Tensor:

@@ -18,6 +18,7 @@ a smoothing metric: over ``z`` with the vertices ``x0 + M z``, ``M M^T = (I + c 
 from __future__ import annotations
 
 import functools
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 
 import torch
@@ -32,7 +33,8 @@ from sft.settings import (Settings, check_bool, check_choice, check_device, chec
                           resolve_device)
 from sft.template import Template
 
-__all__ = ["OPTIMIZERS", "RefineResult", "RefineSettings", "WEIGHT_PRESETS", "refine", "refine_batch", "resolve_weights", "smoothing_basis"]
+__all__ = ["OPTIMIZERS", "RefineResult", "RefineSettings", "RefineStep", "WEIGHT_PRESETS", "refine", "refine_batch", "refine_steps",
+           "resolve_weights", "smoothing_basis"]
 
 OPTIMIZERS = ("adam", "lbfgs")
 
@@ -375,6 +377,63 @@ def refine_batch(
     return _refine_runs(obs, template, inits, s, matches, prior, False)
 
 
+@dataclass(frozen=True)
+class RefineStep:
+    """One step of :func:`refine_steps`.
+
+    Attributes:
+        vertices: (V, 3) the estimate so far: the current iterate, and on the last step the result's.
+        iterations: iterations run so far.
+        evaluations: objective evaluations (renders with gradients) so far.
+        result: the :class:`RefineResult` on the last step (the same as :func:`refine`'s), else None.
+    """
+
+    vertices: torch.Tensor
+    iterations: int
+    evaluations: int
+    result: RefineResult | None = None
+
+
+def refine_steps(
+    obs: Observation,
+    template: Template,
+    init_vertices: torch.Tensor,
+    settings: RefineSettings | None = None,
+    *,
+    matches=None,
+    prior: torch.Tensor | None = None,
+) -> Iterator[RefineStep]:
+    """:func:`refine`, one step at a time: a generator of :class:`RefineStep`, one after each
+    L-BFGS phase (``lbfgs_phase`` iterations) or Adam iteration; the last, after the optimiser's
+    last step, carries the result.
+
+    The steps are :func:`refine`'s own (the same vertices in the end): a caller with a budget per
+    call (a tracker's frame) runs a few, uses the estimate so far and goes on later; closing the
+    generator abandons the refinement. The arguments are :func:`refine`'s.
+
+    Raises:
+        InputError: as :func:`refine`, when the generator is created.
+    """
+    s = _check_settings(settings)
+    init = _check_inputs(obs, template, init_vertices)
+    return _steps_of_one(_refine_steps(obs, template, init[None], s, matches, prior, False), s.iterations)
+
+
+def _steps_of_one(steps, iterations: int) -> Iterator[RefineStep]:
+    """The :class:`RefineStep` of one run's ``_refine_steps``; the optimiser's last step and the
+    result (its value where the last phase ended) come as one."""
+    while True:
+        try:
+            runs, basis_t = next(steps)
+        except StopIteration as stop:
+            result = stop.value[0]
+            yield RefineStep(result.vertices, result.iterations, result.evaluations, result)
+            return
+        run = runs[0]
+        if run.done is None and run.reached < iterations:
+            yield RefineStep(run.vertices(basis_t).detach()[0].cpu().clone(), run.reached, run.evaluations)
+
+
 def _check_settings(settings) -> RefineSettings:
     s = RefineSettings() if settings is None else settings
     if not isinstance(s, RefineSettings):
@@ -397,6 +456,7 @@ class _Run:
     flow: tuple | None = None
     flow_round: int = -1
     evaluations: int = 0
+    reached: int = 0  # the iterations run so far
     done: int | None = None
     converged: bool = False
 
@@ -411,6 +471,18 @@ class _Run:
 def _refine_runs(obs: Observation, template: Template, inits: torch.Tensor, s: RefineSettings, matches, prior,
                  progress: bool) -> list[RefineResult]:
     """:func:`refine` of each of the (B, V, 3) checked starts ``inits``, evaluated together."""
+    steps = _refine_steps(obs, template, inits, s, matches, prior, progress)
+    while True:
+        try:
+            next(steps)
+        except StopIteration as stop:
+            return stop.value
+
+
+def _refine_steps(obs: Observation, template: Template, inits: torch.Tensor, s: RefineSettings, matches, prior,
+                  progress: bool):
+    """:func:`_refine_runs` as a generator: it yields ``(runs, basis_t)`` after each step (an L-BFGS
+    phase or an Adam iteration) and returns the results."""
     from tqdm import tqdm
 
     from sft.refine.flow import flow_matches
@@ -523,11 +595,13 @@ def _refine_runs(obs: Observation, template: Template, inits: torch.Tensor, s: R
             steps = [(total, terms, 1) for total, terms in values]
         for run, here, (total, terms, n) in zip(live, heres, steps):
             run.evaluations += n
+            run.reached = min(s.iterations, it + stride)
             entry = _history_entry(total, terms)  # one copy to the host per iteration
             run.history.append(entry)
             if run.plateau.update(it, entry["total"], here, stride):
                 run.done, run.converged = it + 1, True
         bar.set_postfix(loss=f"{runs[0].history[-1]['total']:.4g}")
+        yield runs, basis_t
     ended = [r for r in runs if r.done is None]
     for run in ended:
         run.done = s.iterations

@@ -229,7 +229,7 @@ def test_a_still_frame_keeps_the_estimate(sheet):
     off = list(track(frames, t, quiet.replace(still=0.0), previous=[truth[0]]))
     assert not any(r.info["still"] for r in off) and off[1].info["evaluations"] > 0
     # settling: the first still frame refines the resting cloth once, the next ones keep it
-    settled = list(track(frames, t, QUICK, previous=[truth[0]]))
+    settled = list(track(frames, t, QUICK.replace(settle_evaluations=0), previous=[truth[0]]))
     assert [r.info["settled"] for r in settled] == [False, True, False, False]
     assert settled[1].info["evaluations"] > 0 and settled[2].info["evaluations"] == 0
     assert torch.equal(settled[2].vertices, settled[1].vertices)
@@ -268,3 +268,30 @@ def test_still_check_sees_through_sensor_noise(sheet):
     assert not _unchanged(a, lifted, 0.002)  # a coherent change of 3x the tolerance is motion
     moved = observe(rigid(t, 2))
     assert not _unchanged(a, moved, 0.002)
+
+
+def test_settling_goes_on_over_the_still_frames(sheet):
+    """With a budget of renders per still frame the resting cloth's refinement runs over several
+    frames, each reporting the estimate so far, and ends where the one-frame settling ends."""
+    t, _, observe = sheet
+    truth = [rigid(t, k) for k in range(3)]
+    frames = [observe(truth[1])] * 6 + [observe(truth[2])]
+    whole = list(track(frames, t, QUICK.replace(settle_evaluations=0), previous=[truth[0]]))
+    steps = list(track(frames, t, QUICK.replace(settle_evaluations=1), previous=[truth[0]]))  # one phase a frame
+    assert [r.info["settled"] for r in whole][:3] == [False, True, False]
+    settling = [r.info["settling"] for r in steps]
+    done = [r.info["settled"] for r in steps].index(True)
+    assert done >= 2 and settling[1:done] == [True] * (done - 1) and not any(settling[done:])
+    assert torch.equal(steps[done].vertices, whole[1].vertices)  # the same refinement, in pieces
+    assert sum(r.info["evaluations"] for r in steps[1:done + 1]) == whole[1].info["evaluations"]
+    phase = QUICK.first.refine.lbfgs_phase * QUICK.first.refine.lbfgs_evaluations
+    assert all(0 < r.info["evaluations"] <= phase for r in steps[1:done + 1])
+    assert not torch.equal(steps[1].vertices, steps[0].vertices)  # a frame in between shows the progress
+    assert torch.equal(steps[done + 1].vertices, steps[done].vertices) and steps[done + 1].info["evaluations"] == 0
+    # motion before the end: the resting estimate so far stands and the frame is tracked from it
+    cut = [observe(truth[1])] * 3 + [observe(truth[2])]
+    longer = QUICK.replace(settle_evaluations=1, first=QUICK.first.replace(refine=QUICK.first.refine.replace(iterations=20)))
+    ended = list(track(cut, t, longer, previous=[truth[0]]))
+    assert [r.info["settling"] for r in ended] == [False, True, True, False]
+    assert ended[3].info["settling_ended"] and not ended[3].info["still"]
+    assert float((ended[3].vertices - truth[2]).norm(dim=-1).mean()) < 0.04
