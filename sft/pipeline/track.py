@@ -81,9 +81,11 @@ class TrackSettings(Settings):
             goes into the estimate the following still frames keep (``info['settled']``).
         settle_evaluations: the settling refinement's renders per still frame: it runs whole
             steps (L-BFGS phases) until it has made this many in the frame, and goes on in the
-            next still frame from where it stopped (``info['settling']``; each frame reports the
-            estimate so far), so that no frame waits for all of it; a frame that shows motion
-            again ends it there. 0: all of it in the first still frame.
+            next still frame from where it stopped (``info['settling']``), so that no frame waits
+            for all of it. Each frame keeps its estimate so far
+            (:class:`~sft.refine.refine.RefineStep`: the one it started from until its objective
+            is fixed, then its best); a frame that shows motion again ends it there. 0: all of it
+            in the first still frame.
         quality: the scores below which a tracked frame is re-initialised
             (:class:`~sft.pipeline.quality.QualitySettings`).
         reinit: re-initialise poorly scored frames (False: never; each frame's score is still

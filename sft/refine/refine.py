@@ -382,7 +382,10 @@ class RefineStep:
     """One step of :func:`refine_steps`.
 
     Attributes:
-        vertices: (V, 3) the estimate so far: the current iterate, and on the last step the result's.
+        vertices: (V, 3) the estimate so far: the start while the objective's schedule still
+            changes (a coarse level, fading terms, annealed landmarks: an iterate then may explain
+            the observation worse than the start), then the best iterate of the fixed objective;
+            on the last step the result's.
         iterations: iterations run so far.
         evaluations: objective evaluations (renders with gradients) so far.
         result: the :class:`RefineResult` on the last step (the same as :func:`refine`'s), else None.
@@ -416,12 +419,12 @@ def refine_steps(
     """
     s = _check_settings(settings)
     init = _check_inputs(obs, template, init_vertices)
-    return _steps_of_one(_refine_steps(obs, template, init[None], s, matches, prior, False), s.iterations)
+    return _steps_of_one(_refine_steps(obs, template, init[None], s, matches, prior, False), init, s.iterations)
 
 
-def _steps_of_one(steps, iterations: int) -> Iterator[RefineStep]:
-    """The :class:`RefineStep` of one run's ``_refine_steps``; the optimiser's last step and the
-    result (its value where the last phase ended) come as one."""
+def _steps_of_one(steps, init: torch.Tensor, iterations: int) -> Iterator[RefineStep]:
+    """The :class:`RefineStep` of one run's ``_refine_steps`` from ``init`` (V, 3); the optimiser's
+    last step and the result (its value where the last phase ended) come as one."""
     while True:
         try:
             runs, basis_t = next(steps)
@@ -431,7 +434,8 @@ def _steps_of_one(steps, iterations: int) -> Iterator[RefineStep]:
             return
         run = runs[0]
         if run.done is None and run.reached < iterations:
-            yield RefineStep(run.vertices(basis_t).detach()[0].cpu().clone(), run.reached, run.evaluations)
+            fixed = run.plateau.best < float("inf")  # the plateau keeps a best once the objective is fixed
+            yield RefineStep((run.plateau.best_verts.cpu() if fixed else init).clone(), run.reached, run.evaluations)
 
 
 def _check_settings(settings) -> RefineSettings:

@@ -272,26 +272,30 @@ def test_still_check_sees_through_sensor_noise(sheet):
 
 def test_settling_goes_on_over_the_still_frames(sheet):
     """With a budget of renders per still frame the resting cloth's refinement runs over several
-    frames, each reporting the estimate so far, and ends where the one-frame settling ends."""
+    frames, each keeping what it would return if stopped there, and ends where the one-frame
+    settling ends."""
     t, _, observe = sheet
     truth = [rigid(t, k) for k in range(3)]
-    frames = [observe(truth[1])] * 6 + [observe(truth[2])]
-    whole = list(track(frames, t, QUICK.replace(settle_evaluations=0), previous=[truth[0]]))
-    steps = list(track(frames, t, QUICK.replace(settle_evaluations=1), previous=[truth[0]]))  # one phase a frame
+    frames = [observe(truth[1])] * 8 + [observe(truth[2])]
+    # 25 iterations in phases of 5, its objective fixed from the 15th (the wide terms fade out)
+    longer = QUICK.replace(first=QUICK.first.replace(refine=QUICK.first.refine.replace(iterations=25)))
+    whole = list(track(frames, t, longer.replace(settle_evaluations=0), previous=[truth[0]]))
+    steps = list(track(frames, t, longer.replace(settle_evaluations=1), previous=[truth[0]]))  # one phase a frame
     assert [r.info["settled"] for r in whole][:3] == [False, True, False]
     settling = [r.info["settling"] for r in steps]
     done = [r.info["settled"] for r in steps].index(True)
-    assert done >= 2 and settling[1:done] == [True] * (done - 1) and not any(settling[done:])
+    assert done == 5 and settling[1:done] == [True] * 4 and not any(settling[done:])
     assert torch.equal(steps[done].vertices, whole[1].vertices)  # the same refinement, in pieces
     assert sum(r.info["evaluations"] for r in steps[1:done + 1]) == whole[1].info["evaluations"]
-    phase = QUICK.first.refine.lbfgs_phase * QUICK.first.refine.lbfgs_evaluations
+    phase = longer.first.refine.lbfgs_phase * longer.first.refine.lbfgs_evaluations
     assert all(0 < r.info["evaluations"] <= phase for r in steps[1:done + 1])
-    assert not torch.equal(steps[1].vertices, steps[0].vertices)  # a frame in between shows the progress
+    # while its schedule changes a frame keeps the estimate the settling started from; then its best so far
+    assert all(torch.equal(steps[k].vertices, steps[0].vertices) for k in (1, 2, 3))
+    assert not torch.equal(steps[4].vertices, steps[0].vertices)
     assert torch.equal(steps[done + 1].vertices, steps[done].vertices) and steps[done + 1].info["evaluations"] == 0
     # motion before the end: the resting estimate so far stands and the frame is tracked from it
     cut = [observe(truth[1])] * 3 + [observe(truth[2])]
-    longer = QUICK.replace(settle_evaluations=1, first=QUICK.first.replace(refine=QUICK.first.refine.replace(iterations=20)))
-    ended = list(track(cut, t, longer, previous=[truth[0]]))
+    ended = list(track(cut, t, longer.replace(settle_evaluations=1), previous=[truth[0]]))
     assert [r.info["settling"] for r in ended] == [False, True, True, False]
     assert ended[3].info["settling_ended"] and not ended[3].info["still"]
     assert float((ended[3].vertices - truth[2]).norm(dim=-1).mean()) < 0.04

@@ -6,8 +6,7 @@ import pytest
 import torch
 
 import sft
-from sft.refine import RefineSettings, refine
-from sft.refine.refine import refine_steps
+from sft.refine import RefineSettings, refine, refine_steps
 
 
 @pytest.mark.parametrize("settings", [
@@ -30,8 +29,10 @@ def test_the_steps_end_in_refines_result(setup, settings):
     assert len(middle) == -(-alone.iterations // stride) - 1
     assert [s.iterations for s in middle] == list(range(stride, alone.iterations, stride))
     assert all(a.evaluations < b.evaluations for a, b in zip(middle + [last], middle[1:] + [last]))
-    # the estimate so far is the current iterate: it moves from the start towards the answer
-    assert not torch.equal(middle[0].vertices, start) and middle[0].vertices.shape == start.shape
+    # the estimate so far: the start while the schedule changes, then the best iterate so far
+    assert all(step.vertices.shape == start.shape for step in middle)
+    moved = [step for step in middle if not torch.equal(step.vertices, start)]
+    assert moved and moved == middle[len(middle) - len(moved):]  # once it moves it does not go back
     err = lambda v: float((v - truth).norm(dim=-1).mean())  # noqa: E731
     assert err(middle[-1].vertices) < err(start)
 
@@ -40,7 +41,7 @@ def test_closing_the_steps_abandons_the_refinement(setup):
     t, truth, obs = setup
     steps = refine_steps(obs, t, truth + 0.03, RefineSettings(optimizer="lbfgs", iterations=20))
     first = next(steps)
-    assert first.result is None and first.iterations == 5
+    assert first.result is None and first.iterations == 5 and first.evaluations > 0
     steps.close()
     with pytest.raises(StopIteration):
         next(steps)
