@@ -51,10 +51,6 @@ VARIANTS = {
     "10 iterations, subdivision 2, 700 points": {"iterations": 10, "splat.subdivision": 2, "max_points": 700},
     "subdivision 1": {"splat.subdivision": 1},
     "subdivision 1, 16 iterations": {"splat.subdivision": 1, "iterations": 16},
-    "precondition 2": {"precondition": 2.0},
-    "precondition 2, 8 iterations": {"precondition": 2.0, "iterations": 8},
-    "precondition 8, 8 iterations": {"precondition": 8.0, "iterations": 8},
-    "precondition 0.2": {"precondition": 0.2},
 }
 
 
