@@ -425,17 +425,20 @@ def refine_steps(
 def _steps_of_one(steps, init: torch.Tensor, iterations: int) -> Iterator[RefineStep]:
     """The :class:`RefineStep` of one run's ``_refine_steps`` from ``init`` (V, 3); the optimiser's
     last step and the result (its value where the last phase ended) come as one."""
-    while True:
-        try:
-            runs, basis_t = next(steps)
-        except StopIteration as stop:
-            result = stop.value[0]
-            yield RefineStep(result.vertices, result.iterations, result.evaluations, result)
-            return
-        run = runs[0]
-        if run.done is None and run.reached < iterations:
-            fixed = run.plateau.best < float("inf")  # the plateau keeps a best once the objective is fixed
-            yield RefineStep((run.plateau.best_verts.cpu() if fixed else init).clone(), run.reached, run.evaluations)
+    try:
+        while True:
+            try:
+                runs, _ = next(steps)
+            except StopIteration as stop:
+                result = stop.value[0]
+                yield RefineStep(result.vertices, result.iterations, result.evaluations, result)
+                return
+            run = runs[0]
+            if run.done is None and run.reached < iterations:
+                fixed = run.plateau.best < float("inf")  # the plateau keeps a best once the objective is fixed
+                yield RefineStep((run.plateau.best_verts.cpu() if fixed else init).clone(), run.reached, run.evaluations)
+    finally:
+        steps.close()  # abandoned early: the refinement's own generator ends too
 
 
 def _check_settings(settings) -> RefineSettings:
