@@ -79,13 +79,14 @@ class TrackSettings(Settings):
             the last estimate once with the single-frame method's refinement (``first.refine``,
             with texture-match landmarks when ``first.landmarks``): the time a cloth at rest leaves
             goes into the estimate the following still frames keep (``info['settled']``).
-        settle_evaluations: the settling refinement's renders per still frame: it runs whole
-            steps (L-BFGS phases) until it has made this many in the frame, and goes on in the
-            next still frame from where it stopped (``info['settling']``), so that no frame waits
-            for all of it. Each frame keeps its estimate so far
-            (:class:`~sft.refine.refine.RefineStep`: the one it started from until its objective
-            is fixed, then its best); a frame that shows motion again ends it there. 0: all of it
-            in the first still frame.
+        settle_evaluations: 0 (the default): the settling refinement runs whole in the first
+            still frame. N > 0: it makes about N renders per still frame (whole steps, L-BFGS
+            phases, until it has made N in the frame) and goes on in the next still frame from
+            where it stopped (``info['settling']``), so that no frame waits for all of it; each
+            frame keeps its estimate so far (:class:`~sft.refine.refine.RefineStep`: the one it
+            started from until its objective is fixed, then its best), and a frame that shows
+            motion again ends it there. That bounds the time of a still frame, and costs
+            accuracy where the cloth rests for fewer frames than the refinement needs.
         quality: the scores below which a tracked frame is re-initialised
             (:class:`~sft.pipeline.quality.QualitySettings`).
         reinit: re-initialise poorly scored frames (False: never; each frame's score is still
@@ -102,7 +103,7 @@ class TrackSettings(Settings):
     min_prediction_iou: float = 0.6
     still: float = 0.0005
     settle: bool = True
-    settle_evaluations: int = 12
+    settle_evaluations: int = 0
     quality: QualitySettings = QualitySettings()
     reinit: bool = True
 

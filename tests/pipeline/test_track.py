@@ -299,3 +299,5 @@ def test_settling_goes_on_over_the_still_frames(sheet):
     assert [r.info["settling"] for r in ended] == [False, True, True, False]
     assert ended[3].info["settling_ended"] and not ended[3].info["still"]
     assert float((ended[3].vertices - truth[2]).norm(dim=-1).mean()) < 0.04
+    with pytest.raises(sft.InputError, match="settle_evaluations"):
+        TrackSettings(settle_evaluations=-1)
