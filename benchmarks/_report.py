@@ -1,4 +1,4 @@
-"""What the benchmarks that resume from their JSON share: opening the report and its rows."""
+"""What the benchmarks that resume from their JSON share: their options, their samples, opening the report and its rows."""
 
 from __future__ import annotations
 
@@ -19,6 +19,16 @@ def sample_parser(doc: str, *, protocol: str, limit: int, threads: int) -> argpa
     parser.add_argument("--threads", type=int, default=threads, help="torch threads of the one process")
     parser.add_argument("--json", type=Path, required=True)
     return parser
+
+
+def sample_split(args: argparse.Namespace):
+    """The first ``args.limit`` samples of ``args.protocol`` (made under ``args.data`` when missing),
+    as a :class:`sft.data.SplitData`."""
+    from sft.data import load_split
+    from sft.eval.protocols import get_protocol, protocol_data
+
+    root = protocol_data(get_protocol(args.protocol), args.data, limit=args.limit, progress=False)
+    return load_split(root, allow_incomplete=True)
 
 
 def open_report(path: Path, command: str, **fields) -> tuple[dict, list[dict], set[int]]:

@@ -20,7 +20,7 @@ import resource
 import time
 
 import numpy as np
-from _report import open_report, sample_parser
+from _report import open_report, sample_parser, sample_split
 
 PRESETS = ("fast", "default", "accurate")
 
@@ -65,13 +65,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     from tqdm import tqdm
 
-    from sft.data import load_split
-    from sft.eval.protocols import get_protocol, protocol_data
     from sft.io import atomic_write_json
     from sft.pipeline.registry import method_settings
 
-    root = protocol_data(get_protocol(args.protocol), args.data, limit=args.limit, progress=False)
-    split = load_split(root, allow_incomplete=True)
+    split = sample_split(args)
     report, rows, done = open_report(
         args.json, f"python benchmarks/speed_presets.py --protocol {args.protocol} --limit {args.limit} "
                    f"--threads {args.threads} --presets {','.join(presets)} --json {args.json}",

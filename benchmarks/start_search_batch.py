@@ -20,7 +20,7 @@ import os
 import time
 
 import numpy as np
-from _report import open_report, sample_parser
+from _report import open_report, sample_parser, sample_split
 
 
 def summary(rows: list[dict]) -> dict:
@@ -57,15 +57,12 @@ def main() -> None:
 
     from sft.classical.folds import landmark_inliers
     from sft.classical.matching import texture_matches
-    from sft.data import load_split
-    from sft.eval.protocols import get_protocol, protocol_data
     from sft.io import atomic_write_json
     from sft.pipeline.hybrid import HybridSettings, _network_start, _other_starts
     from sft.pipeline.starts import best_start
 
     settings = HybridSettings()
-    root = protocol_data(get_protocol(args.protocol), args.data, limit=args.limit, progress=False)
-    split = load_split(root, allow_incomplete=True)
+    split = sample_split(args)
     report, rows, done = open_report(
         args.json, f"python benchmarks/start_search_batch.py --protocol {args.protocol} --limit {args.limit} "
                    f"--threads {args.threads} --json {args.json}",
