@@ -162,7 +162,8 @@ def estimate_hybrid(obs: Observation, template: Template, settings: HybridSettin
             if k:
                 why = (f"only {agree} of {with_depth} texture matches agreed" if folds else
                        f"the network's start was weak ({with_depth} texture matches)" if first == "network" else
-                       "no network made for this template")
+                       "the family network is made for no one template, so its start is checked"
+                       if first == "family-network" else "no network made for this template")
                 note = f"{note} (start {candidates[k][0]} of {len(candidates)}: {why})"
     result = refine(obs, template, init, final, matches=matches)
     last = result.history[-1] if result.history else {}

@@ -89,5 +89,10 @@ def test_hybrid_weak_start_competes_with_arap_icp(tiny_split):
     assert "arap-icp" in auto.info["short_scores"]
     best = min(auto.info["short_scores"], key=auto.info["short_scores"].get)
     assert auto.info["start"] == best
+    if best == "arap-icp":  # the message says why the search ran, and not that there is no network
+        assert "the family network is made for no one template" in auto.message
+        assert "no network made" not in auto.message
+    else:  # the network's own start won: no note on another start
+        assert "(start " not in auto.message
     off = hybrid(obs, split.template, "refine.iterations=3", "starts=auto", "classical_start=false")
     assert "starts_tried" not in off.info or "arap-icp" not in off.info.get("short_scores", {})
