@@ -69,7 +69,8 @@ class _SequenceRunner:
             rows.append({"frame": k, "error": err, "symmetric_error": sym, "seconds": result.info["seconds"],
                          "reinitialised": bool(result.info["reinitialised"]), "evaluations": result.info["evaluations"],
                          "still": bool(result.info.get("still")), "prediction_iou": result.info.get("prediction_iou"),
-                         "damping": result.info.get("damping"),
+                         "damping": result.info.get("damping"), "settled": bool(result.info.get("settled")),
+                         "settling": bool(result.info.get("settling")), "rested": bool(result.info.get("rested")),
                          "reasons": result.info["reasons"], "silhouette_iou": result.info["quality"]["silhouette_iou"]})
             estimates.append(result.vertices)
         track_seconds = time.perf_counter() - start
@@ -133,6 +134,8 @@ def summarize_sequences(records: list[dict], single_methods: list[str], headline
             "ms_per_frame": _stats(1000.0 * f["seconds"] for f in tracked),
             "ms_per_refined_frame": _stats(1000.0 * f["seconds"] for f in tracked if not f.get("still")),
             "still_share": sum(bool(f.get("still")) for f in frames) / max(1, len(frames)),
+            "settling_share": sum(bool(f.get("settled") or f.get("settling")) for f in frames) / max(1, len(frames)),
+            "ms_per_settling_frame": _stats(1000.0 * f["seconds"] for f in tracked if f.get("settled") or f.get("settling")),
             "ms_per_reinitialised_frame": _stats(1000.0 * f["seconds"] for f in frames if f["reinitialised"]),
             "reinitialised_share": (sum(f["reinitialised"] and f["frame"] > 0 for f in frames)
                                     / max(1, sum(f["frame"] > 0 for f in frames))),
@@ -200,6 +203,8 @@ def _report(summary: dict, command: str | None) -> str:
               f"| ms per tracked frame, p95 | {f(t['ms_per_frame'], 'p95', '{:.0f}')} |",
               f"| ms per refined frame (tracked, not still), median | {f(t['ms_per_refined_frame'], 'median', '{:.0f}')} |",
               f"| still frames (the last estimate kept) | {100 * t['still_share']:.1f}% |",
+              f"| settling frames (the resting cloth refined), share and median ms | {100 * t['settling_share']:.1f}%, "
+              f"{f(t['ms_per_settling_frame'], 'median', '{:.0f}')} |",
               f"| re-initialised frames (after the first) | {100 * t['reinitialised_share']:.1f}% |",
               f"| ms per re-initialised frame, median | {f(t['ms_per_reinitialised_frame'], 'median', '{:.0f}')} |",
               f"| jitter / truth's, mean over sequences | {f(t['jitter_ratio'], fmt='{:.2f}')} |", ""]

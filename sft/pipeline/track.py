@@ -87,6 +87,11 @@ class TrackSettings(Settings):
             started from until its objective is fixed, then its best), and a frame that shows
             motion again ends it there. That bounds the time of a still frame, and costs
             accuracy where the cloth rests for fewer frames than the refinement needs.
+        resettle: the resting cloth is refined again (``settle``) only once its estimate has moved
+            from where the last settling (or re-initialisation) left it by more than this mean
+            vertex distance, in shorter sides; a frame showing a little motion between still ones
+            (a cloth creeping to rest) is tracked without starting another, which would move the
+            estimate once more and keep that frame waiting. 0: every tracked frame does.
         quality: the scores below which a tracked frame is re-initialised
             (:class:`~sft.pipeline.quality.QualitySettings`).
         reinit: re-initialise poorly scored frames (False: never; each frame's score is still
@@ -104,6 +109,7 @@ class TrackSettings(Settings):
     still: float = 0.0005
     settle: bool = True
     settle_evaluations: int = 0
+    resettle: float = 0.02
     quality: QualitySettings = QualitySettings()
     reinit: bool = True
 
@@ -118,6 +124,7 @@ class TrackSettings(Settings):
         check_range("still", self.still, 0.0, 1.0)
         check_bool("settle", self.settle)
         check_int("settle_evaluations", self.settle_evaluations, minimum=0)
+        check_range("resettle", self.resettle, 0.0, 1.0)
         check_bool("reinit", self.reinit)
         for name, cls in (("first", HybridSettings), ("refine", RefineSettings), ("quality", QualitySettings)):
             if not isinstance(getattr(self, name), cls):
@@ -204,7 +211,8 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
         ``settled`` (the resting cloth's refinement finished in this frame, ``TrackSettings.settle``),
         ``settling`` (it made ``TrackSettings.settle_evaluations`` renders here and goes on in the
         next still frame), ``settling_ended`` (the frame showed motion before it finished: the
-        resting estimate so far stood),
+        resting estimate so far stood), ``rested`` (a tracked frame that left the estimate within
+        ``TrackSettings.resettle`` of its last resting refinement: no new one at the next rest),
         ``quality`` (the kept estimate's :func:`~sft.pipeline.quality.fit_quality`), ``tracked_quality``
         (the tracked estimate's, before a re-initialisation), ``seconds``, ``evaluations``
         (renders of the frame's refinement) and ``skipped``.
@@ -237,6 +245,7 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
     last = previous[-1] if previous else None
     before = previous[-2] if len(previous) == 2 else None
     last_obs, last_quality, settled = None, None, False
+    rested = None  # where the last settling or re-initialisation left the estimate (V, 3)
     settling: _Settling | None = None  # a settling refinement that goes on in the next still frame
     count = 0
     for index, frame in enumerate(tqdm(frames, disable=not progress, unit="frame")):
@@ -262,7 +271,7 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
         first_obs = obs if first_obs is None else first_obs
         info: dict = {"frame": index, "skipped": None, "tracked_quality": None, "evaluations": 0,
                       "prediction_iou": None, "damping": None, "still": False, "settled": False,
-                      "settling": False, "settling_ended": False}
+                      "settling": False, "settling_ended": False, "rested": False}
         restart = prediction is None  # no velocity across a (re)start
         if last is not None and last_obs is not None and s.still > 0 and _unchanged(last_obs, obs, s.still * template.shorter_side):
             # nothing moved: the last estimate stands (and the cloth is at rest: no velocity)
@@ -275,6 +284,7 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
                 if finished:
                     settling = None
                     info["settled"], settled, message = True, True, message + "; the resting cloth refined once"
+                    rested = last
                 else:
                     info["settling"], message = True, message + "; refining the resting cloth (it goes on in the next still frame)"
             info.update(still=True, reinitialised=False, reasons=[], quality=last_quality,
@@ -316,11 +326,24 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
         info.update(reasons=reasons, quality=quality, seconds=time.perf_counter() - start)
         before, last = (None if restart else last), vertices
         last_obs, last_quality = obs, quality
-        settled = bool(info["reinitialised"])  # a frame fitted by the single-frame method needs no settling
+        # A frame fitted by the single-frame method needs no settling; after one that was tracked
+        # the cloth settles again at its next rest, unless it has barely moved since the last.
+        if info["reinitialised"]:
+            settled, rested = True, vertices
+        elif s.resettle > 0 and settled and not _moved_from(rested, vertices, s.resettle * template.shorter_side):
+            info["rested"] = True
+        else:
+            settled = False
         message = ("re-initialised: " + "; ".join(reasons)) if info["reinitialised"] else "tracked"
         yield FitResult(vertices=vertices, method="track", message=message, info=info)
     if count == 0:
         raise InputError("no frames to track: the sequence is empty")
+
+
+def _moved_from(rested: torch.Tensor | None, vertices: torch.Tensor, tolerance: float) -> bool:
+    """Whether ``vertices`` (V, 3) lie further than ``tolerance`` (mean vertex distance) from
+    ``rested`` (V, 3; None: no resting estimate, so moved)."""
+    return rested is None or float((vertices - rested).norm(dim=-1).mean()) > tolerance
 
 
 def _unchanged(a: Observation, b: Observation, depth_tolerance: float) -> bool:

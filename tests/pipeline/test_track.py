@@ -301,3 +301,24 @@ def test_settling_goes_on_over_the_still_frames(sheet):
     assert float((ended[3].vertices - truth[2]).norm(dim=-1).mean()) < 0.04
     with pytest.raises(sft.InputError, match="settle_evaluations"):
         TrackSettings(settle_evaluations=-1)
+
+
+def test_a_creeping_cloth_is_not_settled_again(sheet):
+    """With ``resettle``, a frame that moves the estimate less than that from where the last
+    settling left it does not start another settling at the next rest; a larger motion does."""
+    t, _, observe = sheet
+    truth = [rigid(t, k) for k in range(3)]
+    crept = truth[1] + torch.tensor([0.0, 0.0, 0.01])  # a lift of 0.005 shorter sides: motion to the still test
+    frames = [observe(truth[1]), observe(truth[1]), observe(crept), observe(crept), observe(truth[2]), observe(truth[2])]
+    every = list(track(frames, t, QUICK.replace(resettle=0.0), previous=[truth[0]]))
+    assert [r.info["settled"] for r in every] == [False, True, False, True, False, True]
+    assert not any(r.info["rested"] for r in every)
+    calm = list(track(frames, t, QUICK, previous=[truth[0]]))  # the default resettle, 0.02
+    assert [r.info["settled"] for r in calm] == [False, True, False, False, False, True]
+    assert [r.info["rested"] for r in calm] == [False, False, True, False, False, False]
+    assert calm[3].info["still"] and calm[3].info["evaluations"] == 0
+    assert torch.equal(calm[3].vertices, calm[2].vertices)
+    assert float((calm[3].vertices - crept).norm(dim=-1).mean()) < 0.04
+    for bad in (-0.1, 2.0):
+        with pytest.raises(sft.InputError, match="resettle"):
+            TrackSettings(resettle=bad)
