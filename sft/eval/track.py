@@ -126,6 +126,7 @@ def summarize_sequences(records: list[dict], single_methods: list[str], headline
     """The summary of :func:`run_track_bench`'s per-sequence records (see the module notes)."""
     frames = [f for r in records for f in r["frames"]]
     tracked = [f for f in frames if not f["reinitialised"]]
+    settling = [f for f in frames if f.get("settled") or f.get("settling")]  # still frames: never re-initialised
     out: dict = {
         "sequences": len(records), "frames": len(frames),
         "track": {
@@ -134,8 +135,8 @@ def summarize_sequences(records: list[dict], single_methods: list[str], headline
             "ms_per_frame": _stats(1000.0 * f["seconds"] for f in tracked),
             "ms_per_refined_frame": _stats(1000.0 * f["seconds"] for f in tracked if not f.get("still")),
             "still_share": sum(bool(f.get("still")) for f in frames) / max(1, len(frames)),
-            "settling_share": sum(bool(f.get("settled") or f.get("settling")) for f in frames) / max(1, len(frames)),
-            "ms_per_settling_frame": _stats(1000.0 * f["seconds"] for f in tracked if f.get("settled") or f.get("settling")),
+            "settling_share": len(settling) / max(1, len(frames)),
+            "ms_per_settling_frame": _stats(1000.0 * f["seconds"] for f in settling),
             "ms_per_reinitialised_frame": _stats(1000.0 * f["seconds"] for f in frames if f["reinitialised"]),
             "reinitialised_share": (sum(f["reinitialised"] and f["frame"] > 0 for f in frames)
                                     / max(1, sum(f["frame"] > 0 for f in frames))),

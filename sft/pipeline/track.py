@@ -244,8 +244,10 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
     # the last two kept estimates (V, 3); ``before`` None after a (re)start
     last = previous[-1] if previous else None
     before = previous[-2] if len(previous) == 2 else None
-    last_obs, last_quality, settled = None, None, False
-    rested = None  # where the last settling or re-initialisation left the estimate (V, 3)
+    last_obs, last_quality = None, None
+    # where the last settling or re-initialisation left the estimate (V, 3); None: the cloth has
+    # moved since, and settles at its next rest
+    rested = None
     settling: _Settling | None = None  # a settling refinement that goes on in the next still frame
     count = 0
     for index, frame in enumerate(tqdm(frames, disable=not progress, unit="frame")):
@@ -276,15 +278,14 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
         if last is not None and last_obs is not None and s.still > 0 and _unchanged(last_obs, obs, s.still * template.shorter_side):
             # nothing moved: the last estimate stands (and the cloth is at rest: no velocity)
             message = "still: the frame shows no motion"
-            if s.settle and not settled:
+            if s.settle and rested is None:
                 if settling is None:
                     settling = _Settling(obs, template, last, s)
                 last, info["evaluations"], finished = settling.advance(s.settle_evaluations)
                 last_quality = fit_quality(obs, template, last, s.quality)
                 if finished:
                     settling = None
-                    info["settled"], settled, message = True, True, message + "; the resting cloth refined once"
-                    rested = last
+                    info["settled"], rested, message = True, last, message + "; the resting cloth refined once"
                 else:
                     info["settling"], message = True, message + "; refining the resting cloth (it goes on in the next still frame)"
             info.update(still=True, reinitialised=False, reasons=[], quality=last_quality,
@@ -329,21 +330,21 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
         # A frame fitted by the single-frame method needs no settling; after one that was tracked
         # the cloth settles again at its next rest, unless it has barely moved since the last.
         if info["reinitialised"]:
-            settled, rested = True, vertices
-        elif s.resettle > 0 and settled and not _moved_from(rested, vertices, s.resettle * template.shorter_side):
+            rested = vertices
+        elif s.resettle > 0 and rested is not None and not _moved_from(rested, vertices, s.resettle * template.shorter_side):
             info["rested"] = True
         else:
-            settled = False
+            rested = None
         message = ("re-initialised: " + "; ".join(reasons)) if info["reinitialised"] else "tracked"
         yield FitResult(vertices=vertices, method="track", message=message, info=info)
     if count == 0:
         raise InputError("no frames to track: the sequence is empty")
 
 
-def _moved_from(rested: torch.Tensor | None, vertices: torch.Tensor, tolerance: float) -> bool:
+def _moved_from(rested: torch.Tensor, vertices: torch.Tensor, tolerance: float) -> bool:
     """Whether ``vertices`` (V, 3) lie further than ``tolerance`` (mean vertex distance) from
-    ``rested`` (V, 3; None: no resting estimate, so moved)."""
-    return rested is None or float((vertices - rested).norm(dim=-1).mean()) > tolerance
+    ``rested`` (V, 3)."""
+    return float((vertices - rested).norm(dim=-1).mean()) > tolerance
 
 
 def _unchanged(a: Observation, b: Observation, depth_tolerance: float) -> bool:

@@ -428,7 +428,7 @@ def _steps_of_one(steps, init: torch.Tensor, iterations: int) -> Iterator[Refine
     try:
         while True:
             try:
-                runs, _ = next(steps)
+                runs = next(steps)
             except StopIteration as stop:
                 result = stop.value[0]
                 yield RefineStep(result.vertices, result.iterations, result.evaluations, result)
@@ -488,8 +488,8 @@ def _refine_runs(obs: Observation, template: Template, inits: torch.Tensor, s: R
 
 def _refine_steps(obs: Observation, template: Template, inits: torch.Tensor, s: RefineSettings, matches, prior,
                   progress: bool):
-    """:func:`_refine_runs` as a generator: it yields ``(runs, basis_t)`` after each step (an L-BFGS
-    phase or an Adam iteration) and returns the results."""
+    """:func:`_refine_runs` as a generator: it yields the runs after each step (an L-BFGS phase or
+    an Adam iteration) and returns the results."""
     from tqdm import tqdm
 
     from sft.refine.flow import flow_matches
@@ -608,7 +608,7 @@ def _refine_steps(obs: Observation, template: Template, inits: torch.Tensor, s: 
             if run.plateau.update(it, entry["total"], here, stride):
                 run.done, run.converged = it + 1, True
         bar.set_postfix(loss=f"{runs[0].history[-1]['total']:.4g}")
-        yield runs, basis_t
+        yield runs
     ended = [r for r in runs if r.done is None]
     for run in ended:
         run.done = s.iterations
