@@ -71,6 +71,7 @@ class _SequenceRunner:
                          "still": bool(result.info.get("still")), "prediction_iou": result.info.get("prediction_iou"),
                          "damping": result.info.get("damping"), "settled": bool(result.info.get("settled")),
                          "settling": bool(result.info.get("settling")), "rested": bool(result.info.get("rested")),
+                         "repaired": bool(result.info.get("repaired")),
                          "reasons": result.info["reasons"], "silhouette_iou": result.info["quality"]["silhouette_iou"]})
             estimates.append(result.vertices)
         track_seconds = time.perf_counter() - start
@@ -140,6 +141,7 @@ def summarize_sequences(records: list[dict], single_methods: list[str], headline
             "ms_per_reinitialised_frame": _stats(1000.0 * f["seconds"] for f in frames if f["reinitialised"]),
             "reinitialised_share": (sum(f["reinitialised"] and f["frame"] > 0 for f in frames)
                                     / max(1, sum(f["frame"] > 0 for f in frames))),
+            "repaired_share": sum(bool(f.get("repaired")) for f in frames) / max(1, len(frames)),
             "evaluations_per_frame": _stats(f["evaluations"] for f in tracked),
             "damping_share": _shares(f.get("damping") for f in tracked if not f.get("still")),
             "jitter_ratio": _stats(r["jitter"] / max(r["jitter_truth"], 1e-12) for r in records),
@@ -207,6 +209,7 @@ def _report(summary: dict, command: str | None) -> str:
               f"| settling frames (the resting cloth refined), share and median ms | {100 * t['settling_share']:.1f}%, "
               f"{f(t['ms_per_settling_frame'], 'median', '{:.0f}')} |",
               f"| re-initialised frames (after the first) | {100 * t['reinitialised_share']:.1f}% |",
+              f"| repaired frames (a poorly scored tracked estimate refined and kept) | {100 * t['repaired_share']:.1f}% |",
               f"| ms per re-initialised frame, median | {f(t['ms_per_reinitialised_frame'], 'median', '{:.0f}')} |",
               f"| jitter / truth's, mean over sequences | {f(t['jitter_ratio'], fmt='{:.2f}')} |", ""]
     for method, s in summary["single"].items():

@@ -96,6 +96,14 @@ class TrackSettings(Settings):
             (:class:`~sft.pipeline.quality.QualitySettings`).
         reinit: re-initialise poorly scored frames (False: never; each frame's score is still
             recorded).
+        repair: before a poorly scored tracked frame is re-initialised, refine its tracked
+            estimate with the single-frame method's refinement (``first.refine``, with texture-match
+            landmarks when ``first.landmarks``, as the settling does); when that scores well the
+            frame keeps it (``info['repaired']``) and the single-frame method is not run. A tracked
+            estimate knows which layer of a fold lies where, which one frame's fit often does not,
+            and a single stretched edge or a slipped border is within a refinement's reach. Where
+            the repaired estimate scores poorly too, the single-frame fit is made and the better
+            scored of the two kept.
     """
 
     first: HybridSettings = HybridSettings()
@@ -112,6 +120,7 @@ class TrackSettings(Settings):
     resettle: float = 0.02
     quality: QualitySettings = QualitySettings()
     reinit: bool = True
+    repair: bool = True
 
     def _check(self) -> None:
         check_choice("motion", self.motion, MOTION_MODELS)
@@ -126,6 +135,7 @@ class TrackSettings(Settings):
         check_int("settle_evaluations", self.settle_evaluations, minimum=0)
         check_range("resettle", self.resettle, 0.0, 1.0)
         check_bool("reinit", self.reinit)
+        check_bool("repair", self.repair)
         for name, cls in (("first", HybridSettings), ("refine", RefineSettings), ("quality", QualitySettings)):
             if not isinstance(getattr(self, name), cls):
                 raise InputError(f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
@@ -213,9 +223,11 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
         next still frame), ``settling_ended`` (the frame showed motion before it finished: the
         resting estimate so far stood), ``rested`` (a tracked frame that left the estimate within
         ``TrackSettings.resettle`` of its last resting refinement: no new one at the next rest),
-        ``quality`` (the kept estimate's :func:`~sft.pipeline.quality.fit_quality`), ``tracked_quality``
-        (the tracked estimate's, before a re-initialisation), ``seconds``, ``evaluations``
-        (renders of the frame's refinement) and ``skipped``.
+        ``repaired`` (the tracked estimate scored poorly and its refinement by the single-frame
+        method's refinement was kept, ``TrackSettings.repair``), ``quality`` (the kept estimate's
+        :func:`~sft.pipeline.quality.fit_quality`), ``tracked_quality`` (the tracked estimate's,
+        before a repair or a re-initialisation), ``seconds``, ``evaluations`` (renders of the
+        frame's refinements, a repair's included) and ``skipped``.
 
     Raises:
         InputError: (without ``skip_bad_frames``) a frame that fails to load or was seen by
@@ -273,7 +285,7 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
         first_obs = obs if first_obs is None else first_obs
         info: dict = {"frame": index, "skipped": None, "tracked_quality": None, "evaluations": 0,
                       "prediction_iou": None, "damping": None, "still": False, "settled": False,
-                      "settling": False, "settling_ended": False, "rested": False}
+                      "settling": False, "settling_ended": False, "rested": False, "repaired": False}
         restart = prediction is None  # no velocity across a (re)start
         if last is not None and last_obs is not None and s.still > 0 and _unchanged(last_obs, obs, s.still * template.shorter_side):
             # nothing moved: the last estimate stands (and the cloth is at rest: no velocity)
@@ -314,14 +326,21 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
             quality = fit_quality(obs, template, vertices, s.quality)
             info["tracked_quality"], reasons = quality, list(quality["reasons"])
             info["reinitialised"] = False
-            if reasons and s.reinit:
+            if reasons and s.reinit and s.repair:
+                repaired = _repair(obs, template, vertices, s)
+                repaired_quality = fit_quality(obs, template, repaired.vertices, s.quality)
+                info["evaluations"] += repaired.evaluations
+                if _better(repaired_quality, quality):
+                    vertices, quality, info["repaired"] = repaired.vertices, repaired_quality, True
+            if reasons and s.reinit and quality["quality"] != "good":
                 fresh = _single_frame(obs, template, s)
                 fresh_quality = fit_quality(obs, template, fresh, s.quality)
                 info["reinitialised"] = True
                 if _better(fresh_quality, quality):
-                    vertices, quality, restart = fresh, fresh_quality, True
+                    vertices, quality, restart, info["repaired"] = fresh, fresh_quality, True, False
                 else:
-                    reasons = reasons + ["the single-frame fit scored no better: the tracked estimate is kept"]
+                    kept = "repaired" if info["repaired"] else "tracked"
+                    reasons = reasons + [f"the single-frame fit scored no better: the {kept} estimate is kept"]
         if quality is None:
             quality = fit_quality(obs, template, vertices, s.quality)
         info.update(reasons=reasons, quality=quality, seconds=time.perf_counter() - start)
@@ -335,7 +354,9 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
             info["rested"] = True
         else:
             rested = None
-        message = ("re-initialised: " + "; ".join(reasons)) if info["reinitialised"] else "tracked"
+        message = ("re-initialised: " + "; ".join(reasons) if info["reinitialised"] else
+                   "tracked; repaired (the single-frame method's refinement of the tracked estimate, which scored "
+                   "poorly: " + "; ".join(reasons) + ")" if info["repaired"] else "tracked")
         yield FitResult(vertices=vertices, method="track", message=message, info=info)
     if count == 0:
         raise InputError("no frames to track: the sequence is empty")
@@ -398,6 +419,15 @@ def _choose_prediction(obs: Observation, template: Template, last: torch.Tensor,
         if best is None or overlap > best[2]:
             best = (candidate, share, overlap)
     return best
+
+
+def _repair(obs: Observation, template: Template, verts: torch.Tensor, s: TrackSettings):
+    """The single-frame method's refinement (:class:`~sft.refine.refine.RefineResult`) of a
+    poorly scored tracked estimate ``verts`` (V, 3), with texture matches when it uses them."""
+    from sft.classical.matching import texture_matches
+
+    matches = texture_matches(obs, template, s.first.matching) if s.first.landmarks else None
+    return refine(obs, template, verts, s.first.refine, matches=matches)
 
 
 class _Settling:

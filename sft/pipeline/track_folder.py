@@ -143,8 +143,8 @@ def track_folder(sequence: str | os.PathLike, out: str | os.PathLike, *, templat
         quality = result.info["quality"] or {}
         verts = result.vertices.detach().cpu().float()
         entry = {"name": names[k], "index": k, "message": result.message,
-                 "reinitialised": bool(result.info["reinitialised"]), "reasons": result.info["reasons"],
-                 "skipped": result.info["skipped"], "seconds": result.info["seconds"],
+                 "reinitialised": bool(result.info["reinitialised"]), "repaired": bool(result.info.get("repaired")),
+                 "reasons": result.info["reasons"], "skipped": result.info["skipped"], "seconds": result.info["seconds"],
                  "evaluations": result.info["evaluations"], "quality": result.info["quality"],
                  "tracked_quality": result.info["tracked_quality"]}
         scale = 1.0
@@ -215,6 +215,7 @@ def _summary(entries: list[dict]) -> dict:
     tracked = [e["seconds"] for e in entries if not e["reinitialised"] and not e["skipped"]]
     return {"frames": len(entries),
             "reinitialised": sum(e["reinitialised"] for e in entries[1:]),
+            "repaired": sum(bool(e.get("repaired")) for e in entries),
             "skipped": sum(e["skipped"] is not None for e in entries),
             "ms_per_tracked_frame_median": 1000.0 * float(np.median(tracked)) if tracked else float("nan")}
 

@@ -165,11 +165,11 @@ def test_jitter_against_its_formula():
 def test_summary_of_records():
     from sft.eval.track import summarize_sequences
 
-    def frame(k, err, secs, reinit=False, still=False, damping=None, settled=False):
+    def frame(k, err, secs, reinit=False, still=False, damping=None, settled=False, repaired=False):
         return {"frame": k, "error": err, "symmetric_error": err, "seconds": secs, "reinitialised": reinit,
-                "evaluations": 3, "still": still, "damping": damping, "settled": settled}
+                "evaluations": 3, "still": still, "damping": damping, "settled": settled, "repaired": repaired}
 
-    records = [{"sequence": 0, "frames": [frame(0, 0.1, 5.0, True), frame(1, 0.2, 0.1, damping=0.7),
+    records = [{"sequence": 0, "frames": [frame(0, 0.1, 5.0, True), frame(1, 0.2, 0.1, damping=0.7, repaired=True),
                                           frame(2, 0.3, 0.2, still=True, settled=True)],
                 "single": {"hybrid": [{"frame": 1, "error": 0.4, "symmetric_error": 0.4, "seconds": 2.0}]},
                 "jitter": 0.2, "jitter_truth": 0.1, "p95_over_median": 1.4}]
@@ -184,6 +184,7 @@ def test_summary_of_records():
     assert s["track"]["damping_share"] == {"0.7": 1.0}  # of the refined frames with a velocity
     assert s["track"]["settling_share"] == pytest.approx(1 / 3)
     assert s["track"]["ms_per_settling_frame"]["median"] == pytest.approx(200.0)
+    assert s["track"]["repaired_share"] == pytest.approx(1 / 3)
 
 
 @pytest.mark.slow

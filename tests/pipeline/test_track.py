@@ -322,3 +322,34 @@ def test_a_creeping_cloth_is_not_settled_again(sheet):
     for bad in (-0.1, 2.0):
         with pytest.raises(sft.InputError, match="resettle"):
             TrackSettings(resettle=bad)
+
+
+def test_a_poorly_scored_frame_is_repaired_before_it_is_reinitialised(sheet, monkeypatch):
+    """A tracked estimate that scores poorly (a corner pulled up, which one short refinement does
+    not pull back) is refined by the single-frame method's refinement and kept when that scores
+    well; the single-frame fit runs only without the repair."""
+    import sft.pipeline.track as tracking
+
+    t, _, observe = sheet
+    truth = rigid(t, 1)
+    pulled = truth.clone()
+    pulled[0, 2] += 0.6  # a corner lifted by 0.3 shorter sides: its edges stretched far beyond the threshold
+    weak = QUICK.replace(refine=QUICK.refine.replace(iterations=1))
+    worst = lambda v: float((v - truth).norm(dim=-1).max())  # noqa: E731
+
+    def no_single_frame(*args):
+        raise AssertionError("the single-frame fit ran although the repair scored well")
+
+    monkeypatch.setattr(tracking, "_single_frame", no_single_frame)
+    result = next(track([observe(truth)], t, weak, previous=[pulled]))
+    assert result.info["tracked_quality"]["quality"] == "poor"
+    assert any("edge stretch" in r for r in result.info["tracked_quality"]["reasons"])
+    assert result.info["repaired"] and not result.info["reinitialised"]
+    assert result.info["quality"]["quality"] == "good" and "repaired" in result.message
+    assert worst(result.vertices) < 0.25 * worst(pulled), worst(result.vertices)  # the corner pulled back
+    monkeypatch.undo()
+    # without the repair the frame is fitted again by the single-frame method
+    plain = next(track([observe(truth)], t, weak.replace(repair=False), previous=[pulled]))
+    assert plain.info["reinitialised"] and not plain.info["repaired"]
+    with pytest.raises(sft.InputError, match="repair"):
+        TrackSettings(repair="yes")
