@@ -48,8 +48,9 @@ def track_command(sequence, template_path, out, skip_bad_frames, overwrite, no_o
     Writes OUT/meshes/<frame>.obj (metres, in the table frame, for a camera's files),
     OUT/track.npz (vertices (T, V, 3) and per-frame scores), OUT/result.json, OUT/overlay.gif and,
     for a camera's files, OUT/observations/<frame>/. The first frame is fitted by hybrid; each later one is
-    refined from the motion model's prediction, scored, and fitted again by hybrid when its score
-    is poor (a re-initialisation, logged per frame). track.npz and result.json are rewritten after
+    refined from the motion model's prediction and scored; a poor score is first repaired by
+    hybrid's refinement of the tracked estimate, and where that scores poorly too the frame is
+    fitted again by hybrid (a re-initialisation; both logged per frame). track.npz and result.json are rewritten after
     every frame, and running the same command again resumes after the last frame written.
 
     \b
