@@ -421,13 +421,17 @@ def _choose_prediction(obs: Observation, template: Template, last: torch.Tensor,
     return best
 
 
+def _first_matches(obs: Observation, template: Template, s: TrackSettings):
+    """The texture matches the single-frame method's refinement uses (None without landmarks)."""
+    from sft.classical.matching import texture_matches
+
+    return texture_matches(obs, template, s.first.matching) if s.first.landmarks else None
+
+
 def _repair(obs: Observation, template: Template, verts: torch.Tensor, s: TrackSettings):
     """The single-frame method's refinement (:class:`~sft.refine.refine.RefineResult`) of a
     poorly scored tracked estimate ``verts`` (V, 3), with texture matches when it uses them."""
-    from sft.classical.matching import texture_matches
-
-    matches = texture_matches(obs, template, s.first.matching) if s.first.landmarks else None
-    return refine(obs, template, verts, s.first.refine, matches=matches)
+    return refine(obs, template, verts, s.first.refine, matches=_first_matches(obs, template, s))
 
 
 class _Settling:
@@ -435,10 +439,7 @@ class _Settling:
     matches when it uses them), a few steps at a time (:func:`sft.refine.refine_steps`)."""
 
     def __init__(self, obs: Observation, template: Template, verts: torch.Tensor, s: TrackSettings):
-        from sft.classical.matching import texture_matches
-
-        matches = texture_matches(obs, template, s.first.matching) if s.first.landmarks else None
-        self.steps = refine_steps(obs, template, verts, s.first.refine, matches=matches)
+        self.steps = refine_steps(obs, template, verts, s.first.refine, matches=_first_matches(obs, template, s))
         self.evaluations = 0
 
     def advance(self, budget: int) -> tuple[torch.Tensor, int, bool]:
