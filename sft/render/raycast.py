@@ -53,9 +53,27 @@ class RenderOutput:
 
 
 def camera_rays(camera: Camera, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rays of camera ``index``: (H*W, 6) world origin+direction, and the camera-frame directions."""
-    k = camera.intrinsics[index].double()
-    w2c = camera.world_to_camera[index].double()
+    """Rays of camera ``index``: (H*W, 6) float32 world origin+direction, the (H*W, 3) camera-frame
+    directions and the (3, 3) world-to-camera rotation (float64). Built once per camera (by its
+    values: a tracked sequence's frames each bring their own copy of one camera) and shared: the
+    arrays are read-only."""
+    k = camera.intrinsics[index].detach().cpu().double()
+    w2c = camera.world_to_camera[index].detach().cpu().double()
+    key = (k.numpy().tobytes(), w2c.numpy().tobytes(), camera.width, camera.height)
+    found = _RAYS.get(key)
+    if found is None:
+        if len(_RAYS) >= _RAYS_KEPT:
+            _RAYS.pop(next(iter(_RAYS)))  # the oldest
+        found = _RAYS[key] = _camera_rays(camera, k, w2c)
+    return found
+
+
+_RAYS: dict = {}
+_RAYS_KEPT = 4  # cameras kept (a 640 x 480 camera's rays take 14 MB)
+
+
+def _camera_rays(camera: Camera, k: torch.Tensor, w2c: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`camera_rays` of the camera with intrinsics ``k`` (3, 3) and pose ``w2c`` (4, 4), computed."""
     grid = camera.pixel_grid(dtype=torch.float64).reshape(-1, 2)
     d_cam = torch.stack(
         [(grid[:, 0] - k[0, 2]) / k[0, 0], (grid[:, 1] - k[1, 2]) / k[1, 1], torch.ones(len(grid), dtype=torch.float64)],
@@ -65,16 +83,21 @@ def camera_rays(camera: Camera, index: int) -> tuple[np.ndarray, np.ndarray, np.
     centre = -(rot.T @ w2c[:3, 3])
     d_world = d_cam @ rot  # rows: R^T d
     rays = torch.cat([centre.expand_as(d_world), d_world], dim=-1)
-    return rays.float().numpy(), d_cam.numpy(), rot.numpy()
+    out = (rays.float().numpy(), d_cam.numpy(), rot.numpy().copy())
+    for a in out:
+        a.setflags(write=False)
+    return out
 
 
 def facing_normals(hit: dict, d_cam: np.ndarray, rot: np.ndarray) -> np.ndarray:
     """(N, 3) camera-frame geometric normals of the faces ``hit`` (a ``cast_rays`` answer), turned
     towards the camera (the cloth is double-sided); 0 where the ray hit nothing."""
     mask = np.isfinite(hit["t_hit"].numpy())
-    n_cam = hit["primitive_normals"].numpy().astype(np.float64) @ rot.T
-    flip = np.sign(np.einsum("ij,ij->i", n_cam, d_cam))
-    return np.where(mask[:, None], -np.where(flip == 0, 1.0, flip)[:, None] * n_cam, 0.0)
+    out = np.zeros((len(mask), 3))
+    n_cam = hit["primitive_normals"].numpy()[mask].astype(np.float64) @ rot.T  # the hits only
+    flip = np.sign(np.einsum("ij,ij->i", n_cam, d_cam[mask]))
+    out[mask] = -np.where(flip == 0, 1.0, flip)[:, None] * n_cam
+    return out
 
 
 def hit_uvs(bary: np.ndarray, tri: np.ndarray, uvs: np.ndarray) -> np.ndarray:

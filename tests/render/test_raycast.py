@@ -197,3 +197,24 @@ def test_template_texture_is_converted_once_per_template():
     other = sft.Template.grid(2.0, 3.0, 5, 7, texture_px_per_unit=16, texture="plain")
     assert template_texture(other) is not first
     torch.testing.assert_close(template_texture(other), other.texture_tensor(), rtol=0, atol=0)
+
+
+def test_camera_rays_are_built_once_per_camera():
+    """Equal cameras (each frame of a sequence brings its own copy) share one set of read-only
+    rays, equal to the rays built from the camera's definition; another pose or size gets its own."""
+    from sft.render.raycast import camera_rays
+
+    def look(eye, size=24):
+        return sft.Camera.look_at(eye=eye, target=(0.0, 0.0, 0.0), width=size, height=size, fov_deg=50.0)
+
+    a, b = look((0.5, -2.0, 3.0)), look((0.5, -2.0, 3.0))
+    assert a is not b
+    first = camera_rays(a, 0)
+    assert all(x is y for x, y in zip(first, camera_rays(b, 0)))
+    assert not any(x.flags.writeable for x in first)
+    origin, world, cam = _rays_world(a)
+    np.testing.assert_allclose(first[0][:, :3], origin.expand(24 * 24, 3).numpy(), atol=1e-6)
+    np.testing.assert_allclose(first[0][:, 3:], world.reshape(-1, 3).numpy(), rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(first[1], cam.reshape(-1, 3).numpy())
+    moved, smaller = camera_rays(look((0.6, -2.0, 3.0)), 0), camera_rays(look((0.5, -2.0, 3.0), 16), 0)
+    assert not np.array_equal(moved[0], first[0]) and smaller[0].shape == (16 * 16, 6)
