@@ -332,7 +332,7 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
                 info["evaluations"] += repaired.evaluations
                 if _better(repaired_quality, quality):
                     vertices, quality, info["repaired"] = repaired.vertices, repaired_quality, True
-            if reasons and s.reinit and quality["quality"] != "good":
+            if s.reinit and quality["quality"] != "good":  # tracked (and repaired) poorly
                 fresh = _single_frame(obs, template, s)
                 fresh_quality = fit_quality(obs, template, fresh, s.quality)
                 info["reinitialised"] = True
@@ -354,9 +354,13 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
             info["rested"] = True
         else:
             rested = None
-        message = ("re-initialised: " + "; ".join(reasons) if info["reinitialised"] else
-                   "tracked; repaired (the single-frame method's refinement of the tracked estimate, which scored "
-                   "poorly: " + "; ".join(reasons) + ")" if info["repaired"] else "tracked")
+        if info["reinitialised"]:
+            message = "re-initialised: " + "; ".join(reasons)
+        elif info["repaired"]:
+            message = ("tracked; repaired (the single-frame method's refinement of the tracked estimate, which scored "
+                       "poorly: " + "; ".join(reasons) + ")")
+        else:
+            message = "tracked"
         yield FitResult(vertices=vertices, method="track", message=message, info=info)
     if count == 0:
         raise InputError("no frames to track: the sequence is empty")
