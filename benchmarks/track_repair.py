@@ -39,7 +39,7 @@ def _kinds(results) -> str:
 def _run(split, index: int, repair: bool) -> dict:
     import torch
 
-    from sft.eval.track import jitter
+    from sft.eval.track import error_spread, jitter
     from sft.pipeline.track import TrackSettings, track
 
     frames = split.sequence(index)
@@ -50,7 +50,7 @@ def _run(split, index: int, repair: bool) -> dict:
     err = (est - truth).norm(dim=-1).mean(-1).numpy()
     return {"error": float(err.mean()), "errors": [float(e) for e in err],
             "jitter_ratio": jitter(est) / max(jitter(truth), 1e-12),
-            "p95_over_median": float(np.percentile(err, 95) / max(np.median(err), 1e-12)),
+            "p95_over_median": error_spread(err),
             "kinds": _kinds(results), "seconds": time.perf_counter() - start,
             "failed_frames": [r.info["frame"] for r in results
                               if r.info.get("tracked_quality") and r.info["tracked_quality"]["quality"] != "good"]}

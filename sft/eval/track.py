@@ -28,7 +28,7 @@ import torch
 from sft.errors import InputError
 from sft.io import atomic_write_json, atomic_write_text
 
-__all__ = ["run_track_bench", "jitter", "summarize_sequences"]
+__all__ = ["run_track_bench", "jitter", "error_spread", "summarize_sequences"]
 
 
 def jitter(verts: torch.Tensor) -> float:
@@ -39,6 +39,13 @@ def jitter(verts: torch.Tensor) -> float:
     if verts.shape[0] < 3:
         return 0.0
     return float((verts[2:] - 2.0 * verts[1:-1] + verts[:-2]).norm(dim=-1).mean())
+
+
+def error_spread(errors) -> float:
+    """The 95th percentile of a sequence's (T,) per-frame errors over their median (a track whose
+    error grows without bound has a large one); the median is floored at 1e-12."""
+    errors = np.asarray(errors)
+    return float(np.percentile(errors, 95) / max(np.median(errors), 1e-12))
 
 
 class _SequenceRunner:
@@ -87,11 +94,10 @@ class _SequenceRunner:
                 out.append({"frame": k, "error": err, "symmetric_error": sym, "seconds": time.perf_counter() - t0,
                             "success": bool(fitted.success)})
             single[method] = out
-        errors = np.array([r["error"] for r in rows])
         return {
             "sequence": index, "frames": rows, "single": single, "track_seconds": track_seconds,
             "jitter": jitter(torch.stack(estimates)), "jitter_truth": jitter(truth),
-            "p95_over_median": float(np.percentile(errors, 95) / max(np.median(errors), 1e-12)),
+            "p95_over_median": error_spread([r["error"] for r in rows]),
             "held": [bool(x) for x in np.asarray(split[index]["seq_held"])],
         }
 

@@ -162,6 +162,14 @@ def test_jitter_against_its_formula():
     assert jitter(v[:2]) == 0.0
 
 
+def test_error_spread_against_its_definition():
+    from sft.eval.track import error_spread
+
+    errors = [float(k) for k in range(1, 21)]  # the 95th percentile by linear interpolation: 19.05; median 10.5
+    assert error_spread(errors) == pytest.approx(19.05 / 10.5)
+    assert error_spread([0.0, 0.0, 1.0]) == pytest.approx(0.9 / 1e-12)  # a zero median is floored
+
+
 def test_summary_of_records():
     from sft.eval.track import summarize_sequences
 
