@@ -21,6 +21,8 @@ import argparse
 import json
 import os
 import platform
+import shlex
+import sys
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -58,7 +60,7 @@ def main() -> None:
             raise InputError(f"--set {text}: expected METHOD:KEY=VALUE with METHOD one of {','.join(methods)}")
         changes[target].append(rest)
     settings = {m: method_settings(m, None, changes[m]) for m in methods if changes[m]}
-    report: dict = {"limit": args.limit, "methods": methods, "default": args.default, "workers": args.workers,
+    report: dict = {"command": "python benchmarks/any_cloth.py " + shlex.join(sys.argv[1:]), "limit": args.limit, "methods": methods, "default": args.default, "workers": args.workers,
                     "set": args.assignments,
                     "threads": {"torch": 1, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")},
                     "machine": platform.platform(), "cpus": os.cpu_count(), "versions": library_versions(), "protocols": {}}
