@@ -37,18 +37,23 @@ __all__ = ["train_command"]
               help="Share of training pairs whose normals input is computed from their depth (what a camera gives) "
                    "instead of the renderer's exact face normals; the validation then also reports that error.")
 @click.option("--init", "init", default=None, type=click.Path(path_type=Path), help="Start from this checkpoint's weights (fine-tune).")
+@click.option("--model", "model_kind", default="deformnet", show_default=True, type=click.Choice(["deformnet", "dense"]),
+              help="deformnet: DeformNet (the family model on family splits); dense: the dense-correspondence network "
+                   "(any grid cloth's splits).")
 def train_command(data, sensor_data, out, epochs, encoder, modalities, batch_size, lr, loss_preset, no_fourier, val_data, max_samples,
-                  device, bf16, channels_last, threads, seed, depth_normals, init) -> None:
+                  device, bf16, channels_last, threads, seed, depth_normals, init, model_kind) -> None:
     """Train DeformNet; re-running the same command resumes from OUT/last.pt.
 
     Splits made with `sft generate --family` train the family model (one network for every grid
     cloth; `--batch-size`, `--lr`, `--epochs`, `--val`, `--max-samples`, `--seed`, `--threads` and
     `--init` apply to it); `--init` with a family checkpoint fine-tunes it on any grid cloth's split.
+    `--model dense` trains the dense-correspondence network (the same options apply to it).
 
     \b
     Examples:
       sft train --data data/train --out runs/small --epochs 10
       sft train --data family/train --val family/val --out runs/family --epochs 15 --batch-size 16
+      sft train --model dense --data family/train --val family/val --out runs/dense --batch-size 16
       sft train --data mytowel/train --init sft/learned/weights/deformnet-family.pt --out runs/mytowel
       sft train --data paper/train --data folds/train --out runs/mixed --init runs/small/best.pt
       sft train --data sensor/train --sensor-data sensor/train --out runs/sensor-mix --init runs/small/best.pt
@@ -69,6 +74,13 @@ def train_command(data, sensor_data, out, epochs, encoder, modalities, batch_siz
         torch.set_num_threads(threads)
     first = load_split((data or sensor_data)[0], allow_incomplete=True)
     data = list(data) + [load_split(p, allow_incomplete=True).sensor_split() for p in sensor_data]
+    if model_kind == "dense":
+        from sft.training.dense import DenseTrainConfig, train_dense
+
+        config = DenseTrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, max_samples=max_samples, seed=seed)
+        result = train_dense(list(data), out, config, val_data=[val_data] if val_data else [], init=init)
+        click.echo(f"best validation position error {result['best_val_error']:.4f} shorter sides; checkpoints in {out}")
+        return
     if first.is_family or (init is not None and is_family_checkpoint(Path(init))):
         from sft.training.family import FamilyTrainConfig, train_family
 

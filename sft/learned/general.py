@@ -80,18 +80,18 @@ class FamilyNetConfig:
         return asdict(self)
 
 
-def check_grid_template(template: Template) -> tuple[int, int]:
-    """``(ny, nx)`` of a flat rectangular grid template.
+def check_grid_template(template: Template, needs: str = "the family DeformNet") -> tuple[int, int]:
+    """``(ny, nx)`` of a flat rectangular grid template (``needs``: what the message says needs one).
 
     Raises:
         InputError: the template is not a regular grid lying flat, which the family model needs.
     """
     if template.grid_shape is None:
-        raise InputError(f"template {template.name!r} is not a regular grid; the family DeformNet needs a grid cloth "
+        raise InputError(f"template {template.name!r} is not a regular grid; {needs} needs a grid cloth "
                          "(make one with `sft template grid`)")
     z = template.verts[:, 2]
     if float(z.max() - z.min()) > 1e-4 * template.shorter_side:
-        raise InputError(f"template {template.name!r} does not lie flat; the family DeformNet needs a flat grid")
+        raise InputError(f"template {template.name!r} does not lie flat; {needs} needs a flat grid")
     return template.grid_shape
 
 

@@ -11,11 +11,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+import torch
+
 from sft.classical.arap import estimate_arap_icp
 from sft.classical.folds import fold_candidates, landmark_inliers
 from sft.classical.matching import MatchSettings, texture_matches
 from sft.classical.rigid import estimate_rigid_icp, estimate_template
+from sft.classical.settings import ArapSettings
 from sft.errors import InputError
+from sft.learned.dense import DenseSettings, default_dense_model, dense_matches, dense_model_for
 from sft.learned.predict import DeformNetSettings, estimate_deformnet
 from sft.observation import Observation
 from sft.pipeline.starts import StartSearch, best_start
@@ -75,6 +80,16 @@ class HybridSettings(Settings):
             start and the ``arap-icp`` estimate compete in the start search even when ``starts``
             would not try others; ``False``: never.
         min_matches: see ``classical_start``.
+        dense_start: also try the start made from the dense correspondences
+            (:func:`sft.learned.dense.dense_matches`: hundreds of pixels, each tied to the template
+            point the network places there, on any grid cloth, with or without texture), fitted by
+            ``arap-icp`` with ``dense_arap``'s settings: ``True``: on every grid template, and the
+            start search then always runs; ``False``: never. Where the cloth's texture is
+            asymmetric, the labelling of the dense start is the one most texture matches agree with
+            (all four, or eight, with fewer than ``min_matches`` matches).
+        dense: the dense network's settings (:class:`~sft.learned.dense.DenseSettings`).
+        dense_arap: the ``arap-icp`` settings of the dense start: the correspondences are trusted
+            (no gate, a strong weight), since a dense network's errors are small and many.
     """
 
     network: DeformNetSettings = DeformNetSettings()
@@ -88,6 +103,9 @@ class HybridSettings(Settings):
     iterations_after_starts: int | None = None
     classical_start: bool | str = "auto"
     min_matches: int = 10
+    dense_start: bool = False
+    dense: DenseSettings = DenseSettings()
+    dense_arap: ArapSettings = ArapSettings(landmark_gate=100.0, w_land=10.0, iterations=40)
 
     def _check(self) -> None:
         if not isinstance(self.matching, MatchSettings):
@@ -95,6 +113,7 @@ class HybridSettings(Settings):
         if self.classical_start not in (True, False, "auto"):
             raise InputError(f"classical_start must be true, false or 'auto', got {self.classical_start!r}")
         check_int("min_matches", self.min_matches, minimum=0)
+        check_bool("dense_start", self.dense_start)
         check_choice("starts", self.starts, STARTS)
         check_range("agreement", self.agreement, 0.0, 1.0)
         check_bool("landmarks", self.landmarks)
@@ -127,6 +146,35 @@ def _other_starts(obs: Observation, template: Template, settings: HybridSettings
     return candidates
 
 
+def _dense_starts(obs: Observation, template: Template, settings: HybridSettings, matches) -> tuple[list, dict]:
+    """``([(name, (V, 3) vertices)], info)``: the ``arap-icp`` fit to the dense correspondences, in
+    the labelling the texture matches prefer (every labelling when they cannot tell); no start
+    where the template is not a grid the dense model covers, or too few correspondences have depth."""
+    from sft.family import grid_relabellings
+
+    try:
+        ckpt = settings.dense.checkpoint
+        model = dense_model_for(template, ckpt) if ckpt is not None else default_dense_model(template)[0]
+    except InputError as exc:
+        return [], {"dense": f"not used: {exc}"}
+    found = dense_matches(model, obs, template, count=settings.dense.count, max_error=settings.dense.max_error)
+    n = int(found.has_depth.sum())
+    info = {"dense_matches": n}
+    if n < 3 * settings.min_matches:
+        return [], {**info, "dense": f"not used: {n} dense correspondences with depth"}
+    verts = estimate_arap_icp(obs, template, settings.dense_arap, matches=found).vertices
+    if len(template.symmetries()) > 1 or model.config.template:  # a plain cloth, or a model that knows this texture
+        return [("dense", verts)], info
+    w, h = template.size
+    perms = grid_relabellings(*template.grid_shape, square=abs(w - h) <= 1e-6 * max(w, h))
+    options = [verts[torch.from_numpy(p)] for p in perms]
+    if matches is not None and int(matches.has_depth.sum()) >= settings.min_matches:
+        agree = [landmark_inliers(v, matches, template, 0.05 * template.shorter_side) for v in options]
+        k = int(np.argmax(agree))
+        return [(f"dense-{k}", options[k])], {**info, "dense_labelling_agreement": agree}
+    return [(f"dense-{k}", v) for k, v in enumerate(options)], info
+
+
 def estimate_hybrid(obs: Observation, template: Template, settings: HybridSettings | None = None) -> FitResult:
     """DeformNet initialisation, then :func:`sft.refine.refine` (see :class:`HybridSettings`).
     Without a network for this template it starts from the rigid placement, as ``optimize`` does,
@@ -150,8 +198,11 @@ def estimate_hybrid(obs: Observation, template: Template, settings: HybridSettin
         folds = settings.starts == "all" or (settings.starts == "auto" and agree < settings.agreement * with_depth)
         weak = first != "network" or with_depth < settings.min_matches
         classical = settings.classical_start is True or (settings.classical_start == "auto" and weak)
-        if folds or (classical and settings.classical_start == "auto" and settings.starts != "network"):
+        dense, dense_info = _dense_starts(obs, template, settings, matches) if settings.dense_start else ([], {})
+        info.update(dense_info)
+        if folds or dense or (classical and settings.classical_start == "auto" and settings.starts != "network"):
             candidates = _other_starts(obs, template, settings, first, init, matches, folds=folds, classical=classical)
+            candidates += dense
             k, _, short = best_start(obs, template, [v for _, v in candidates], refine_settings=settings.refine,
                                      search=settings.search, matches=matches)
             init = candidates[k][1]
@@ -160,7 +211,8 @@ def estimate_hybrid(obs: Observation, template: Template, settings: HybridSettin
             info.update(start=candidates[k][0], starts_tried=len(candidates),
                         short_scores={candidates[a][0]: b for a, b in short.items()})
             if k:
-                why = (f"only {agree} of {with_depth} texture matches agreed" if folds else
+                why = ("the dense correspondences' start fitted best" if candidates[k][0].startswith("dense") else
+                       f"only {agree} of {with_depth} texture matches agreed" if folds else
                        f"the network's start was weak ({with_depth} texture matches)" if first == "network" else
                        "the family network is made for no one template, so its start is checked"
                        if first == "family-network" else "no network made for this template")

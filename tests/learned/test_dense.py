@@ -1,0 +1,238 @@
+"""The dense-correspondence network: crop camera, exact targets, the symmetric loss, matches,
+checkpoints, training, and its start in ``hybrid``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import sft
+from sft.data.generate import generate_split
+from sft.errors import InputError
+from sft.family import ClothFamily
+from sft.learned import dense as D
+from sft.learned.dense import (DenseCorrespondenceNet, DenseNetConfig, crop_camera, dense_inputs, dense_matches,
+                               dense_state, dense_targets, load_dense_model, plane_symmetries, rest_coordinates,
+                               symmetric_dense_loss)
+from sft.render.cameras import CAMERA_SAMPLINGS
+from sft.training.dense import DenseTrainConfig, train_dense
+
+SMALL = DenseNetConfig(image_size=32, output_size=16, widths=(4, 4, 4, 4))
+FAMILY = ClothFamily(shorter_verts=(4, 5), aspect=(1.0, 2.0), exclude_aspect=())
+
+
+def _camera(template: sft.Template, size: int = 48) -> sft.Camera:
+    s = template.shorter_side
+    return sft.Camera.look_at(eye=[0.2 * s, -1.5 * s, 3.0 * s], width=size, height=size, fov_deg=60)
+
+
+def _observation(template: sft.Template, verts: torch.Tensor | None = None, size: int = 48) -> sft.Observation:
+    from sft.render import render_template
+
+    cam = _camera(template, size)
+    r = render_template(template, cam, verts)
+    return sft.Observation(rgb=r.rgb[0], depth=r.depth[0], normals=r.normals[0], mask=r.mask[0], camera=cam)
+
+
+def _bent(template: sft.Template) -> torch.Tensor:
+    """The template bent along its longer side into an arc (no stretch): a non-flat truth."""
+    v = template.verts.clone().double()
+    y = v[:, 1]
+    radius = 0.6 * template.shorter_side
+    v[:, 1] = radius * torch.sin(y / radius)
+    v[:, 2] = radius * (1 - torch.cos(y / radius))
+    return v.float()
+
+
+class TestGeometry:
+    def test_plane_symmetries(self):
+        rect = sft.Template.grid(1.0, 1.5, 4, 6)
+        square = sft.Template.grid(1.0, 1.0, 5, 5)
+        for t, n in ((rect, 4), (square, 8)):
+            maps = plane_symmetries(t, dtype=torch.float64)
+            assert len(maps) == n
+            p = rest_coordinates(t)
+            # each map takes the rest grid onto itself (the set of positions is kept)
+            for a in maps:
+                q = p @ a.T
+                assert torch.cdist(q, p).min(1).values.max() < 1e-9
+            assert len({tuple(a.reshape(-1).tolist()) for a in maps}) == n
+
+    def test_texture_symmetries(self):
+        assert len(D.texture_symmetries(sft.Template.grid(1.0, 1.5, 4, 6))) == 1  # the procedural texture
+        assert len(D.texture_symmetries(sft.Template.grid(1.0, 1.5, 4, 6, texture="plain"))) == 4
+        square = D.texture_symmetries(sft.Template.grid(1.0, 1.0, 5, 5, texture="plain"))
+        assert len(square) == 8 and torch.equal(square[0], torch.eye(2))
+
+    def test_rest_coordinates(self):
+        t = sft.Template.grid(2.0, 3.0, 5, 7)
+        p = rest_coordinates(t)
+        assert torch.allclose(p.amin(0), torch.tensor([-0.5, -0.75], dtype=torch.float64))
+        assert torch.allclose(p.amax(0), torch.tensor([0.5, 0.75], dtype=torch.float64))
+
+    def test_crop_camera_against_the_full_image(self):
+        t = sft.Template.grid(1.0, 1.5, 4, 6)
+        cam = _camera(t, 64)
+        box = (30.3, 27.9, 41.0)
+        crop = crop_camera(cam, box, 16)
+        pts = torch.tensor([[[0.1, 0.2, 0.0], [-0.4, 0.6, 0.1], [0.3, -0.5, 0.05]]])
+        full = cam.project(pts)[0].double()
+        small = crop.project(pts)[0].double()
+        cx, cy, side = box
+        expect = torch.stack([(full[:, 0] + 0.5 - (cx - side / 2)) * 16 / side - 0.5,
+                              (full[:, 1] + 0.5 - (cy - side / 2)) * 16 / side - 0.5], 1)
+        assert torch.allclose(small, expect, atol=1e-4)
+
+    def test_targets_against_ray_plane_intersection(self):
+        """A flat cloth at rest: the point seen at each crop pixel is the ray's hit on z = 0."""
+        t = sft.Template.grid(1.0, 1.5, 4, 6)
+        obs = _observation(t, size=64)
+        _, box = dense_inputs(obs, t, DenseNetConfig(image_size=32, output_size=16, widths=(4, 4, 4, 4)))
+        target, hit = dense_targets(t.verts, t, obs.camera, box, 16)
+        crop = crop_camera(obs.camera, box, 16).to(dtype=torch.float64)
+        assert hit.sum() > 50
+        for v, u in torch.nonzero(hit)[::7].tolist():
+            origin = crop.center[0]
+            far = crop.unproject(torch.tensor([[[float(u), float(v)]]], dtype=torch.float64),
+                                 torch.ones(1, 1, dtype=torch.float64))[0, 0]
+            d = far - origin
+            world = origin + d * (-origin[2] / d[2])
+            expect = (world[:2] - 0.5 * (t.verts[:, :2].amin(0) + t.verts[:, :2].amax(0)).double()) / t.shorter_side
+            assert torch.allclose(target[:, v, u].double(), expect, atol=2e-3)
+
+
+class TestLoss:
+    def test_zero_for_a_relabelled_truth_and_gradient(self):
+        t = sft.Template.grid(1.0, 1.5, 4, 6)
+        maps = plane_symmetries(t)[None]  # (1, 4, 2, 2)
+        target = torch.randn(1, 2, 5, 5)
+        valid = torch.rand(1, 5, 5) > 0.3
+        for k in range(4):
+            pred = torch.cat([torch.einsum("ij,bjhw->bihw", maps[0, k], target), torch.zeros(1, 1, 5, 5)], 1)
+            loss, _, index = symmetric_dense_loss(pred, target, valid, maps)
+            assert float(loss) < 1e-6 and int(index) == k
+        pred = torch.randn(1, 3, 5, 5, dtype=torch.float64, requires_grad=True)
+        loss, head, _ = symmetric_dense_loss(pred, target.double(), valid, maps.double())
+        (loss + head).sum().backward()
+        assert pred.grad[:, :2].abs().sum() > 0 and pred.grad[:, 2].abs().sum() > 0
+        assert torch.all(pred.grad[:, :, ~valid[0]] == 0)
+
+    def test_against_a_loop(self):
+        maps = plane_symmetries(sft.Template.grid(1.0, 1.0, 3, 3))[None].expand(2, -1, -1, -1)
+        pred, target = torch.randn(2, 3, 4, 4), torch.randn(2, 2, 4, 4)
+        valid = torch.rand(2, 4, 4) > 0.4
+        loss, _, _ = symmetric_dense_loss(pred, target, valid, maps)
+        for b in range(2):
+            best = min(float(np.mean([float((pred[b, :2, i, j] - a @ target[b, :, i, j]).norm())
+                                      for i, j in torch.nonzero(valid[b]).tolist()])) for a in maps[b])
+            assert float(loss[b]) == pytest.approx(best, rel=1e-5)
+
+
+class TestMatches:
+    def test_exact_prediction_gives_matches_on_the_surface(self, monkeypatch):
+        t = sft.Template.grid(1.0, 1.5, 6, 9)
+        truth = _bent(t)
+        obs = _observation(t, truth, size=64)
+        config = DenseNetConfig(image_size=64, output_size=32, widths=(4, 4, 4, 4))
+        model = DenseCorrespondenceNet(config)
+
+        def exact(model, obs, template):
+            _, box = dense_inputs(obs, template, model.config)
+            p, hit = dense_targets(truth, template, obs.camera, box, model.config.output_size)
+            return p, torch.where(hit, 0.01, 1.0), box
+
+        monkeypatch.setattr(D, "predict_dense", exact)
+        m = dense_matches(model, obs, t, count=150)
+        assert 100 <= len(m) <= 150 and m.counts["dense_kept"] == len(m)
+        on_truth = m.surface_points(truth.numpy(), t.faces.numpy())
+        gap = np.linalg.norm(on_truth - m.points, axis=1)
+        # the observed depth is the nearest pixel's, so the gap is about a pixel's footprint
+        assert np.median(gap) < 0.03 * t.shorter_side
+        proj = obs.camera.project(torch.from_numpy(on_truth).float()[None])[0].numpy()
+        assert np.median(np.linalg.norm(proj - m.pixels, axis=1)) < 1.0
+        # an error threshold below every pixel's leaves none
+        assert len(dense_matches(model, obs, t, max_error=0.001)) == 0
+
+    def test_not_a_grid(self):
+        t = sft.Template.grid(1.0, 1.5, 4, 6)
+        bumpy = sft.Template(t.verts + torch.tensor([0.0, 0.0, 0.1]) * torch.rand(len(t.verts), 1), t.faces, t.uvs,
+                             t.texture)
+        with pytest.raises(InputError, match="not a regular grid; the dense-correspondence network"):
+            dense_inputs(_observation(t), bumpy, SMALL)
+
+
+class TestCheckpoint:
+    def test_round_trip_and_errors(self, tmp_path):
+        model = DenseCorrespondenceNet(SMALL)
+        torch.save(dense_state(model), tmp_path / "m.pt")
+        back = load_dense_model(tmp_path / "m.pt")
+        x = torch.randn(1, 10, 32, 32)
+        assert torch.allclose(back(x), model.eval()(x))
+        torch.save({"format": "other"}, tmp_path / "bad.pt")
+        with pytest.raises(InputError, match="not a dense-correspondence checkpoint"):
+            load_dense_model(tmp_path / "bad.pt")
+        state = dense_state(model)
+        state["config"]["widths"] = [8, 8, 8, 8]
+        torch.save(state, tmp_path / "wrong.pt")
+        with pytest.raises(InputError, match="do not fit"):
+            load_dense_model(tmp_path / "wrong.pt")
+        family = dense_state(DenseCorrespondenceNet(DenseNetConfig(**{**SMALL.to_dict(), "family": FAMILY.to_dict()})))
+        torch.save(family, tmp_path / "fam.pt")
+        with pytest.raises(InputError, match="another family"):
+            load_dense_model(tmp_path / "fam.pt", sft.Template.grid(1.0, 4.0, 4, 16))
+
+    def test_a_model_for_one_cloth_is_refused_for_another(self, tmp_path):
+        t = sft.Template.grid(1.0, 1.5, 4, 6)
+        config = DenseNetConfig(**{**SMALL.to_dict(), "template": D.template_key(t)})
+        torch.save(dense_state(DenseCorrespondenceNet(config)), tmp_path / "one.pt")
+        assert D.dense_model_for(t, tmp_path / "one.pt").config.template == D.template_key(t)
+        with pytest.raises(InputError, match="another cloth .*texture_sha1"):
+            D.dense_model_for(sft.Template.grid(1.0, 1.5, 4, 6, texture="plain"), tmp_path / "one.pt")
+        with pytest.raises(InputError, match="another cloth .*num_verts"):
+            D.dense_model_for(sft.Template.grid(1.0, 1.5, 5, 7), tmp_path / "one.pt")
+        with pytest.raises(InputError, match="no dense-correspondence weights"):
+            D.dense_model_for(t, tmp_path / "missing.pt")
+
+    @pytest.mark.parametrize("bad", [dict(image_size=40), dict(output_size=20), dict(widths=(4, 4)),
+                                     dict(crop_margin=1.5), dict(image_size=True)])
+    def test_config_errors(self, bad):
+        with pytest.raises(InputError):
+            DenseNetConfig(**{**SMALL.to_dict(), **bad})
+
+    def test_shape(self):
+        assert DenseCorrespondenceNet(SMALL)(torch.randn(2, 10, 32, 32)).shape == (2, 3, 16, 16)
+
+
+@pytest.mark.slow
+def test_train_resume_and_hybrid_start(tmp_path):
+    generate_split(tmp_path / "data", split="train", count=6, image_size=(32, 32), progress=False, workers=1, family=FAMILY,
+                   camera_sampling=CAMERA_SAMPLINGS["varied"], seed=0)
+    first = train_dense(tmp_path / "data" / "train", tmp_path / "run", DenseTrainConfig(epochs=2, batch_size=2),
+                        net=SMALL, progress=False)
+    assert len(first["history"]) == 2 and np.isfinite(first["best_val_error"])
+    again = train_dense(tmp_path / "data" / "train", tmp_path / "run", DenseTrainConfig(epochs=3, batch_size=2), progress=False)
+    assert [h["epoch"] for h in again["history"]] == [1, 2, 3]
+    model = load_dense_model(tmp_path / "run" / "best.pt")
+    assert model.config.family == FAMILY.to_dict()
+
+    # one cloth: the checkpoint records it, and its texture's symmetries alone are in the loss
+    one = sft.Template.grid(1.0, 1.2, 5, 6)
+    generate_split(tmp_path / "one", split="train", count=4, image_size=(32, 32), progress=False, workers=1, template=one, seed=1)
+    tuned = train_dense(tmp_path / "one" / "train", tmp_path / "run-one", DenseTrainConfig(epochs=1, batch_size=2),
+                        init=tmp_path / "run" / "best.pt", progress=False)
+    assert np.isfinite(tuned["best_val_error"])
+    assert load_dense_model(tmp_path / "run-one" / "best.pt").config.template == D.template_key(one)
+    cache = torch.load(tmp_path / "run-one" / "inputs-0.pt", weights_only=True)
+    assert all(torch.equal(c["maps"], torch.eye(2).expand(8, 2, 2)) for c in cache.values())
+
+    from sft.pipeline.hybrid import HybridSettings, estimate_hybrid
+
+    t = sft.Template.grid(1.0, 1.4, 5, 7, texture="plain")
+    obs = _observation(t, _bent(t), size=32)
+    s = HybridSettings().override([f"dense.checkpoint={tmp_path / 'run' / 'best.pt'}", "dense_start=true",
+                                   "dense.max_error=100", "refine.iterations=3", "search.iterations=2"])
+    r = estimate_hybrid(obs, t, s)
+    assert r.info["dense_matches"] > 0 and r.info["starts_tried"] >= 2
+    missing = estimate_hybrid(obs, t, s.override([f"dense.checkpoint={tmp_path / 'none.pt'}"]))
+    assert "no dense-correspondence weights" in missing.info["dense"]
