@@ -63,7 +63,7 @@ class DenseSettings(Settings):
 
     checkpoint: str | None = None
     count: int = 400
-    max_error: float = 0.1
+    max_error: float = 0.25
 
     def _check(self) -> None:
         if self.checkpoint is not None and not isinstance(self.checkpoint, (str, os.PathLike)):
@@ -296,7 +296,7 @@ def _rest_to_uv(template: Template) -> np.ndarray:
 
 
 def dense_matches(model: DenseCorrespondenceNet, obs: Observation, template: Template, *, count: int = 400,
-                  max_error: float = 0.1, seed: int = 0) -> Matches:
+                  max_error: float = 0.25, seed: int = 0) -> Matches:
     """Correspondences from the network: up to ``count`` pixels of the observed mask, each tied to
     the template point the network places there.
 

@@ -37,12 +37,12 @@ STARTS = ("auto", "all", "network")
 # 26 iterations, 700 observed points in the Chamfer term, texture matches on the image enlarged
 # twice, short runs of 25 in the start search). ``'fast'``: 10 iterations with the flow term
 # recomputed every 5, 4 splat samples per face (subdivision 2) instead of 9, 400 observed points,
-# short runs of 10. ``'accurate'`` is an earlier default: Adam's 200 steps on the vertices
+# short runs of 10, no dense start. ``'accurate'`` is an earlier default: Adam's 200 steps on the vertices
 # themselves, 1,500 observed points, the image enlarged three times for the matches, 60 iterations
 # in the start search.
 SPEED_PRESETS = {
     "fast": {"refine.iterations": 10, "refine.flow_every": 5, "refine.splat.subdivision": 2, "refine.max_points": 400,
-             "search.iterations": 10},
+             "search.iterations": 10, "dense_start": False},
     "default": {},
     "accurate": {"refine.optimizer": "adam", "refine.precondition": 0.0, "refine.iterations": 200, "refine.flow_every": 40,
                  "refine.max_points": 1500, "matching.upscale": 3, "search.iterations": 60},
@@ -84,12 +84,18 @@ class HybridSettings(Settings):
             (:func:`sft.learned.dense.dense_matches`: hundreds of pixels, each tied to the template
             point the network places there, on any grid cloth, with or without texture), fitted by
             ``arap-icp`` with ``dense_arap``'s settings: ``True``: on every grid template, and the
-            start search then always runs; ``False``: never. Where the cloth's texture is
+            start search then always runs; ``'auto'``: where the start search runs for the other
+            starts (the network's start disagrees with the texture matches, or is weak) and the
+            dense model can tell the labelling (a cloth whose texture keeps the rectangle's
+            symmetries, plain; or a model fine-tuned on this cloth); ``False``: never. Where the cloth's texture is
             asymmetric, the labelling of the dense start is the one most texture matches agree with
             (all four, or eight, with fewer than ``min_matches`` matches).
         dense: the dense network's settings (:class:`~sft.learned.dense.DenseSettings`).
         dense_arap: the ``arap-icp`` settings of the dense start: the correspondences are trusted
             (no gate, a strong weight), since a dense network's errors are small and many.
+        dense_landmarks: where the dense start wins in its own labelling and fewer than
+            ``min_matches`` texture matches have depth, the final refinement takes the dense
+            correspondences as its landmarks.
     """
 
     network: DeformNetSettings = DeformNetSettings()
@@ -103,9 +109,10 @@ class HybridSettings(Settings):
     iterations_after_starts: int | None = None
     classical_start: bool | str = "auto"
     min_matches: int = 10
-    dense_start: bool = False
+    dense_start: bool | str = "auto"
     dense: DenseSettings = DenseSettings()
-    dense_arap: ArapSettings = ArapSettings(landmark_gate=100.0, w_land=10.0, iterations=40)
+    dense_arap: ArapSettings = ArapSettings(landmark_gate=100.0, w_land=10.0, iterations=20)
+    dense_landmarks: bool = False
 
     def _check(self) -> None:
         if not isinstance(self.matching, MatchSettings):
@@ -113,7 +120,9 @@ class HybridSettings(Settings):
         if self.classical_start not in (True, False, "auto"):
             raise InputError(f"classical_start must be true, false or 'auto', got {self.classical_start!r}")
         check_int("min_matches", self.min_matches, minimum=0)
-        check_bool("dense_start", self.dense_start)
+        if self.dense_start not in (True, False, "auto"):
+            raise InputError(f"dense_start must be true, false or 'auto', got {self.dense_start!r}")
+        check_bool("dense_landmarks", self.dense_landmarks)
         check_choice("starts", self.starts, STARTS)
         check_range("agreement", self.agreement, 0.0, 1.0)
         check_bool("landmarks", self.landmarks)
@@ -146,8 +155,23 @@ def _other_starts(obs: Observation, template: Template, settings: HybridSettings
     return candidates
 
 
-def _dense_starts(obs: Observation, template: Template, settings: HybridSettings, matches) -> tuple[list, dict]:
-    """``([(name, (V, 3) vertices)], info)``: the ``arap-icp`` fit to the dense correspondences, in
+def _dense_knows_labelling(template: Template, settings: HybridSettings) -> bool:
+    """Whether the dense start comes in the right labelling without the texture matches' help: a
+    cloth whose texture keeps the rectangle's symmetries (every labelling is right), or a dense
+    model fine-tuned on this cloth. (On an asymmetric texture the family dense model's start
+    competes in every labelling, four starts more, and has not been seen to win.)"""
+    if len(template.symmetries()) > 1:
+        return True
+    try:
+        ckpt = settings.dense.checkpoint
+        model = dense_model_for(template, ckpt) if ckpt is not None else default_dense_model(template)[0]
+    except InputError:
+        return False
+    return bool(model.config.template)
+
+
+def _dense_starts(obs: Observation, template: Template, settings: HybridSettings, matches) -> tuple[list, dict, object]:
+    """``([(name, (V, 3) vertices)], info, the dense matches or None)``: the ``arap-icp`` fit to the dense correspondences, in
     the labelling the texture matches prefer (every labelling when they cannot tell); no start
     where the template is not a grid the dense model covers, or too few correspondences have depth."""
     from sft.family import grid_relabellings
@@ -156,23 +180,23 @@ def _dense_starts(obs: Observation, template: Template, settings: HybridSettings
         ckpt = settings.dense.checkpoint
         model = dense_model_for(template, ckpt) if ckpt is not None else default_dense_model(template)[0]
     except InputError as exc:
-        return [], {"dense": f"not used: {exc}"}
+        return [], {"dense": f"not used: {exc}"}, None
     found = dense_matches(model, obs, template, count=settings.dense.count, max_error=settings.dense.max_error)
     n = int(found.has_depth.sum())
     info = {"dense_matches": n}
     if n < 3 * settings.min_matches:
-        return [], {**info, "dense": f"not used: {n} dense correspondences with depth"}
+        return [], {**info, "dense": f"not used: {n} dense correspondences with depth"}, None
     verts = estimate_arap_icp(obs, template, settings.dense_arap, matches=found).vertices
     if len(template.symmetries()) > 1 or model.config.template:  # a plain cloth, or a model that knows this texture
-        return [("dense", verts)], info
+        return [("dense", verts)], info, found
     w, h = template.size
     perms = grid_relabellings(*template.grid_shape, square=abs(w - h) <= 1e-6 * max(w, h))
     options = [verts[torch.from_numpy(p)] for p in perms]
     if matches is not None and int(matches.has_depth.sum()) >= settings.min_matches:
         agree = [landmark_inliers(v, matches, template, 0.05 * template.shorter_side) for v in options]
         k = int(np.argmax(agree))
-        return [(f"dense-{k}", options[k])], {**info, "dense_labelling_agreement": agree}
-    return [(f"dense-{k}", v) for k, v in enumerate(options)], info
+        return [(f"dense-{k}", options[k])], {**info, "dense_labelling_agreement": agree}, found
+    return [(f"dense-{k}", v) for k, v in enumerate(options)], info, found
 
 
 def estimate_hybrid(obs: Observation, template: Template, settings: HybridSettings | None = None) -> FitResult:
@@ -198,9 +222,11 @@ def estimate_hybrid(obs: Observation, template: Template, settings: HybridSettin
         folds = settings.starts == "all" or (settings.starts == "auto" and agree < settings.agreement * with_depth)
         weak = first != "network" or with_depth < settings.min_matches
         classical = settings.classical_start is True or (settings.classical_start == "auto" and weak)
-        dense, dense_info = _dense_starts(obs, template, settings, matches) if settings.dense_start else ([], {})
+        search = folds or (classical and settings.classical_start == "auto" and settings.starts != "network")
+        want = settings.dense_start is True or (settings.dense_start == "auto" and search and _dense_knows_labelling(template, settings))
+        dense, dense_info, found = _dense_starts(obs, template, settings, matches) if want else ([], {}, None)
         info.update(dense_info)
-        if folds or dense or (classical and settings.classical_start == "auto" and settings.starts != "network"):
+        if search or dense:
             candidates = _other_starts(obs, template, settings, first, init, matches, folds=folds, classical=classical)
             candidates += dense
             k, _, short = best_start(obs, template, [v for _, v in candidates], refine_settings=settings.refine,
@@ -217,6 +243,9 @@ def estimate_hybrid(obs: Observation, template: Template, settings: HybridSettin
                        "the family network is made for no one template, so its start is checked"
                        if first == "family-network" else "no network made for this template")
                 note = f"{note} (start {candidates[k][0]} of {len(candidates)}: {why})"
+            if settings.dense_landmarks and candidates[k][0] == "dense" and with_depth < settings.min_matches:
+                matches = found  # the start's own labelling
+                info.update(landmarks="dense")
     result = refine(obs, template, init, final, matches=matches)
     last = result.history[-1] if result.history else {}
     colour = "" if obs.has_rgb else "; depth only: no colour terms, no texture matches"

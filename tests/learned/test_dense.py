@@ -236,3 +236,53 @@ def test_train_resume_and_hybrid_start(tmp_path):
     assert r.info["dense_matches"] > 0 and r.info["starts_tried"] >= 2
     missing = estimate_hybrid(obs, t, s.override([f"dense.checkpoint={tmp_path / 'none.pt'}"]))
     assert "no dense-correspondence weights" in missing.info["dense"]
+
+
+class TestHybridStart:
+    def test_dense_start_competes_and_gives_its_landmarks(self, tmp_path, monkeypatch):
+        import sft.pipeline.hybrid as H
+
+        torch.save(dense_state(DenseCorrespondenceNet(DenseNetConfig(image_size=64, output_size=32, widths=(4, 4, 4, 4)))),
+                   tmp_path / "d.pt")
+        t = sft.Template.grid(1.0, 1.4, 6, 8, texture="plain")
+        obs = _observation(t, _bent(t), size=64).without_rgb()
+        seen = {}
+
+        def last_start(obs, template, starts, **kw):  # the dense start (added last) wins the search
+            seen["starts"] = len(starts)
+            return len(starts) - 1, None, {}
+
+        real = H.refine
+
+        def capture(obs, template, init, settings, matches=None):
+            seen["matches"] = matches
+            return real(obs, template, init, settings.replace(iterations=1), matches=matches)
+
+        monkeypatch.setattr(H, "best_start", last_start)
+        monkeypatch.setattr(H, "refine", capture)
+        base = [f"dense.checkpoint={tmp_path / 'd.pt'}", "dense.max_error=100"]
+        r = H.estimate_hybrid(obs, t, H.HybridSettings().override(base + ["dense_landmarks=true"]))
+        assert r.info["start"] == "dense" and r.info["landmarks"] == "dense"
+        assert len(seen["matches"]) == r.info["dense_matches"] > 30
+        assert "dense correspondences' start" in r.message
+        r = H.estimate_hybrid(obs, t, H.HybridSettings().override(base))
+        assert r.info["start"] == "dense" and "landmarks" not in r.info and len(seen["matches"]) == 0
+        # off: no dense start at all
+        r = H.estimate_hybrid(obs, t, H.HybridSettings().override(base + ["dense_start=false"]))
+        assert "dense_matches" not in r.info and r.info["start"] != "dense"
+
+    def test_an_asymmetric_texture_tries_every_labelling_without_matches(self, tmp_path, monkeypatch):
+        import sft.pipeline.hybrid as H
+
+        torch.save(dense_state(DenseCorrespondenceNet(DenseNetConfig(image_size=64, output_size=32, widths=(4, 4, 4, 4)))),
+                   tmp_path / "d.pt")
+        t = sft.Template.grid(1.0, 1.4, 6, 8)  # the procedural texture: one labelling is right
+        obs = _observation(t, _bent(t), size=64).without_rgb()
+        s = H.HybridSettings().override([f"dense.checkpoint={tmp_path / 'd.pt'}", "dense.max_error=100"])
+        starts, info, found = H._dense_starts(obs, t, s, None)
+        assert [n for n, _ in starts] == ["dense-0", "dense-1", "dense-2", "dense-3"]
+        v0 = starts[0][1]
+        from sft.family import grid_relabellings
+
+        for (_, v), perm in zip(starts, grid_relabellings(8, 6)):
+            assert torch.equal(v, v0[torch.from_numpy(perm)])

@@ -69,12 +69,14 @@ def test_hybrid_classical_start(tiny_split, monkeypatch):
         return real(obs, template, settings, **kwargs)
 
     monkeypatch.setattr(pipeline_hybrid, "estimate_arap_icp", spy)
-    plain = hybrid(obs, split.template, "refine.iterations=3", "starts=all", "classical_start=false")
+    # (the dense start, which fits arap-icp to its own correspondences, is off here)
+    plain = hybrid(obs, split.template, "refine.iterations=3", "starts=all", "classical_start=false", "dense_start=false")
     assert not seen
-    with_arap = hybrid(obs, split.template, "refine.iterations=3", "starts=all", "classical_start=true")
+    with_arap = hybrid(obs, split.template, "refine.iterations=3", "starts=all", "classical_start=true", "dense_start=false")
     assert len(seen) == 1 and seen[0] is not None and int(seen[0].has_depth.sum()) == with_arap.info["matches"]
     assert with_arap.info["starts_tried"] == plain.info["starts_tried"] + 1
-    network_only = hybrid(obs, split.template, "refine.iterations=3", "starts=network", "classical_start=true")
+    network_only = hybrid(obs, split.template, "refine.iterations=3", "starts=network", "classical_start=true",
+                          "dense_start=false")
     assert len(seen) == 1 and "starts_tried" not in network_only.info  # only where the other starts are tried
 
 
@@ -84,7 +86,7 @@ def test_hybrid_weak_start_competes_with_arap_icp(tiny_split):
     where no other starts are tried, and the search keeps the better by its short refinement's score."""
     split = load_split(tiny_split)
     obs = split.observation(0).without_rgb()  # no texture matches: no fold starts either
-    auto = hybrid(obs, split.template, "refine.iterations=3", "starts=auto")
+    auto = hybrid(obs, split.template, "refine.iterations=3", "starts=auto", "dense_start=false")
     assert auto.info["starts_tried"] == 2 and len(auto.info["short_scores"]) == 2
     assert "arap-icp" in auto.info["short_scores"]
     best = min(auto.info["short_scores"], key=auto.info["short_scores"].get)
@@ -94,5 +96,16 @@ def test_hybrid_weak_start_competes_with_arap_icp(tiny_split):
         assert "no network made" not in auto.message
     else:  # the network's own start won: no note on another start
         assert "(start " not in auto.message
-    off = hybrid(obs, split.template, "refine.iterations=3", "starts=auto", "classical_start=false")
+    off = hybrid(obs, split.template, "refine.iterations=3", "starts=auto", "classical_start=false", "dense_start=false")
     assert "starts_tried" not in off.info or "arap-icp" not in off.info.get("short_scores", {})
+    # the shipped (family) dense model cannot tell this asymmetric texture's labelling: by default
+    # its start is not tried; asked for, it competes in all four labelling (no matches to choose)
+    auto = hybrid(obs, split.template, "refine.iterations=3", "starts=auto")
+    assert auto.info["starts_tried"] == 2 and "dense_matches" not in auto.info
+    dense = hybrid(obs, split.template, "refine.iterations=3", "starts=auto", "dense_start=true")
+    assert dense.info["starts_tried"] == 6 and dense.info["dense_matches"] > 0
+    assert {f"dense-{k}" for k in range(4)} <= set(dense.info["short_scores"])
+    # on a plain cloth every labelling is right: the default tries the one dense start
+    plain = split.template.with_texture("plain")
+    one = hybrid(split.observation(0).without_rgb(), plain, "refine.iterations=3", "starts=auto")
+    assert one.info["starts_tried"] == 3 and "dense" in one.info["short_scores"]
