@@ -62,6 +62,28 @@ def read_checkpoint_file(path: str | os.PathLike):
         raise InputError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
 
 
+def build_from_checkpoint(path: str | os.PathLike, fmt: str, what: str, config_cls, model_cls):
+    """``(model, state)``: the model a checkpoint of format ``fmt`` describes (``config_cls(**config)``,
+    ``model_cls(config)``, its weights in float32), in eval mode, and the file's contents.
+
+    Raises:
+        InputError: not a readable ``what`` checkpoint, or weights that do not fit its config.
+    """
+    path = Path(path)
+    state = read_checkpoint_file(path)
+    # `type(...) is` first: comparing a tensor stored there with `!=` gives a tensor, not a bool.
+    if not isinstance(state, dict) or type(state.get("format")) is not str or state["format"] != fmt:
+        found = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise InputError(f"{path}: not a {what} checkpoint (format {found!r}, expected {fmt!r})")
+    try:
+        model = model_cls(config_cls(**state["config"]))
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["state_dict"].items()})
+    except (TypeError, ValueError, RuntimeError, KeyError) as exc:
+        raise InputError(f"{path}: the weights do not fit the model ({type(exc).__name__}: {exc})") from None
+    model.history = list(state.get("history", []))
+    return model.eval(), state
+
+
 def load_checkpoint(path: str | os.PathLike) -> dict:
     """The checkpoint's contents, checked for format and version."""
     path = Path(path)

@@ -350,32 +350,31 @@ def load_dense_model(path, template: Template | None = None) -> DenseCorresponde
 
     Raises:
         InputError: not a readable dense-correspondence checkpoint, weights that do not fit its
-            config, or (with ``template``) a template that is not a flat grid or lies outside the
-            checkpoint's family (the message says what differs).
+            config, or (with ``template``) a template that is not a flat grid, lies outside the
+            checkpoint's family or is not the one cloth it was fine-tuned on (the message says
+            what differs).
     """
-    from pathlib import Path
+    from sft.learned.checkpoint import build_from_checkpoint
 
-    from sft.learned.checkpoint import read_checkpoint_file
+    model, _ = build_from_checkpoint(path, DENSE_FORMAT, "dense-correspondence", DenseNetConfig, DenseCorrespondenceNet)
+    if template is not None:
+        _check_covers(model, template, path)
+    return model
+
+
+def _check_covers(model: DenseCorrespondenceNet, template: Template, path) -> None:
+    """Raise :class:`InputError` saying what differs where ``model`` is not made for ``template``."""
     from sft.learned.general import family_covers
 
-    path = Path(path)
-    state = read_checkpoint_file(path)
-    if not isinstance(state, dict) or type(state.get("format")) is not str or state["format"] != DENSE_FORMAT:
-        found = state.get("format") if isinstance(state, dict) else type(state).__name__
-        raise InputError(f"{path}: not a dense-correspondence checkpoint (format {found!r}, expected {DENSE_FORMAT!r})")
-    try:
-        config = DenseNetConfig(**state["config"])
-        model = DenseCorrespondenceNet(config)
-        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["state_dict"].items()})
-    except (TypeError, ValueError, RuntimeError, KeyError) as exc:
-        raise InputError(f"{path}: the weights do not fit the model ({type(exc).__name__}: {exc})") from None
-    if template is not None:
-        check_grid_template(template, _NEEDS)
-        why = family_covers(config.family, template) if config.family else None
-        if why:
-            raise InputError(f"{path}: made for another family of cloths: {why}")
-    model.history = list(state.get("history", []))
-    return model.eval()
+    check_grid_template(template, _NEEDS)
+    if model.config.template:
+        mine = template_key(template)
+        differs = [k for k in sorted(model.config.template) if model.config.template[k] != mine.get(k)]
+        if differs:
+            raise InputError(f"{path}: made for another cloth (its {', '.join(differs)} differ from this template's)")
+    why = family_covers(model.config.family, template) if model.config.family else None
+    if why:
+        raise InputError(f"{path}: made for another family of cloths: {why}")
 
 
 _LOADED: dict[tuple, DenseCorrespondenceNet] = {}
@@ -397,17 +396,7 @@ def dense_model_for(template: Template, checkpoint: str | os.PathLike | None = N
             _LOADED.pop(next(iter(_LOADED)))
         _LOADED[key] = load_dense_model(path)
     model = _LOADED[key]
-    check_grid_template(template, _NEEDS)
-    from sft.learned.general import family_covers
-
-    if model.config.template:
-        mine = template_key(template)
-        differs = [k for k in sorted(model.config.template) if model.config.template[k] != mine.get(k)]
-        if differs:
-            raise InputError(f"{path}: made for another cloth (its {', '.join(differs)} differ from this template's)")
-    why = family_covers(model.config.family, template) if model.config.family else None
-    if why:
-        raise InputError(f"{path}: made for another family of cloths: {why}")
+    _check_covers(model, template, path)
     return model
 
 

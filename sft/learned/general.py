@@ -259,28 +259,15 @@ def load_family_model(path, template: Template | None = None) -> FamilyDeformNet
             ``template``) a template that is not a flat grid or lies outside the checkpoint's family
             (the message says what differs).
     """
-    from pathlib import Path
+    from sft.learned.checkpoint import build_from_checkpoint
 
-    from sft.learned.checkpoint import read_checkpoint_file
-
-    path = Path(path)
-    state = read_checkpoint_file(path)
-    if not isinstance(state, dict) or type(state.get("format")) is not str or state["format"] != FAMILY_FORMAT:
-        found = state.get("format") if isinstance(state, dict) else type(state).__name__
-        raise InputError(f"{path}: not a family DeformNet checkpoint (format {found!r}, expected {FAMILY_FORMAT!r})")
-    try:
-        config = FamilyNetConfig(**state["config"])
-        model = FamilyDeformNet(config)
-        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["state_dict"].items()})
-    except (TypeError, ValueError, RuntimeError, KeyError) as exc:
-        raise InputError(f"{path}: the weights do not fit the model ({type(exc).__name__}: {exc})") from None
+    model, _ = build_from_checkpoint(path, FAMILY_FORMAT, "family DeformNet", FamilyNetConfig, FamilyDeformNet)
     if template is not None:
         check_grid_template(template)
-        why = family_covers(config.family, template)
+        why = family_covers(model.config.family, template)
         if why:
             raise InputError(f"{path}: made for another family of cloths: {why}")
-    model.history = list(state.get("history", []))
-    return model.eval()
+    return model
 
 
 def export_family_weights(src, dst, **extra):

@@ -14,7 +14,6 @@ Outputs: ``last.pt`` (resume), ``best.pt`` (lowest validation error), ``history.
 
 from __future__ import annotations
 
-import io
 import math
 import os
 import time
@@ -22,15 +21,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from sft.errors import InputError
-from sft.io import atomic_write_bytes, atomic_write_json
 from sft.learned.dense import (DenseCorrespondenceNet, DenseNetConfig, dense_inputs, dense_state, dense_targets,
                                load_dense_model, plane_symmetries, symmetric_dense_loss, template_key,
                                texture_symmetries)
-from sft.settings import Settings, check_int, check_positive, check_range
+from sft.settings import check_range
+from sft.training.family import FamilyTrainConfig
+from sft.training.loop import (cached_inputs, finished_samples, open_splits, optimizer_and_schedule, resume_state,
+                               save_run, shuffling_generator, train_epoch, training_sets, run_config)
 
 __all__ = ["DenseTrainConfig", "train_dense"]
 
@@ -38,36 +38,17 @@ _MAX_MAPS = 8
 
 
 @dataclass(frozen=True)
-class DenseTrainConfig(Settings):
-    """The settings of a dense-correspondence run.
+class DenseTrainConfig(FamilyTrainConfig):
+    """The settings of a dense-correspondence run: the family trainer's
+    (:class:`~sft.training.family.FamilyTrainConfig`: epochs, batch size, learning rate, colour
+    dropout, the held-out share, the sample cap, the seed) and ``error_weight``, the weight of the
+    error head's loss."""
 
-    Attributes:
-        epochs: passes over the training samples (a resumed run continues up to this).
-        batch_size: samples per optimizer step.
-        lr: AdamW's initial learning rate; cosine decay to 0 at ``epochs``.
-        rgb_dropout: probability that a training sample's colour is withheld.
-        error_weight: weight of the error head's loss.
-        max_samples: use only the first N finished samples of each split (None: all).
-        seed: initialisation and shuffling.
-    """
-
-    epochs: int = 10
-    batch_size: int = 16
-    lr: float = 1e-3
-    rgb_dropout: float = 0.3
     error_weight: float = 0.1
-    max_samples: int | None = None
-    seed: int = 0
 
     def _check(self) -> None:
-        check_int("epochs", self.epochs, minimum=1)
-        check_int("batch_size", self.batch_size, minimum=2)
-        check_positive("lr", self.lr)
-        check_range("rgb_dropout", self.rgb_dropout, 0.0, 1.0)
+        super()._check()
         check_range("error_weight", self.error_weight, 0.0, 100.0)
-        if self.max_samples is not None:
-            check_int("max_samples", self.max_samples, minimum=2)
-        check_int("seed", self.seed, minimum=0)
 
 
 def _sample_inputs(split, i: int, config: DenseNetConfig) -> dict:
@@ -86,19 +67,7 @@ def _sample_inputs(split, i: int, config: DenseNetConfig) -> dict:
 
 def _cache(split, indices: list[int], config: DenseNetConfig, path: Path, progress: bool) -> dict:
     """``{index: inputs}`` for every sample of ``indices`` (computed once, kept in ``path``)."""
-    from tqdm import tqdm
-
-    done: dict = {}
-    if path.exists():
-        done = {int(k): v for k, v in torch.load(path, map_location="cpu", weights_only=True).items()}
-    todo = [i for i in indices if i not in done]
-    for n, i in enumerate(tqdm(todo, desc="inputs", disable=not progress or not todo, unit="sample")):
-        done[i] = _sample_inputs(split, i, config)
-        if (n + 1) % 500 == 0 or n + 1 == len(todo):
-            buf = io.BytesIO()
-            torch.save(done, buf)
-            atomic_write_bytes(path, buf.getvalue())
-    return done
+    return cached_inputs(path, indices, lambda i: _sample_inputs(split, i, config), progress=progress)
 
 
 class _Samples(torch.utils.data.Dataset):
@@ -138,8 +107,8 @@ def train_dense(data: str | os.PathLike | Sequence[str | os.PathLike], out: str 
         out: output folder; re-running with the same one resumes.
         config: :class:`DenseTrainConfig`.
         net: the model's :class:`~sft.learned.dense.DenseNetConfig` for a new run.
-        val_data: splits to validate on (their finished samples); without any, the last 5% of each
-            training split is held out.
+        val_data: splits to validate on (their finished samples); without any, the last
+            ``val_fraction`` of each training split is held out.
         init: a dense checkpoint to start from (ignored when ``out`` holds a run to resume).
 
     Splits of one cloth (not family splits) fine-tune for that cloth: the loss then takes only the
@@ -148,31 +117,17 @@ def train_dense(data: str | os.PathLike | Sequence[str | os.PathLike], out: str 
     Raises:
         InputError: no split, too few finished samples, or one-cloth splits of different cloths.
     """
-    from tqdm import tqdm
 
     from sft.data import load_split
 
     config = DenseTrainConfig() if config is None else config
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    datas = [data] if isinstance(data, (str, os.PathLike)) else list(data)
+    datas, splits = open_splits(data)
     vals = [val_data] if isinstance(val_data, (str, os.PathLike)) else list(val_data)
-    if not datas:
-        raise InputError("no training split given")
-    from sft.data.dataset import SplitData
-
-    splits = [d if isinstance(d, SplitData) else load_split(d, allow_incomplete=True) for d in datas]
-    datas = [s.name if isinstance(d, SplitData) else d for d, s in zip(datas, splits)]
     torch.manual_seed(config.seed)
-    last = out / "last.pt"
-    state = torch.load(last, map_location="cpu", weights_only=True) if last.exists() else None
-    if state is not None:
-        net = DenseNetConfig(**state["config"])
-    elif init is not None:
-        start = load_dense_model(init)
-        net = start.config
-    elif net is None:
-        net = DenseNetConfig()
+    state = resume_state(out)
+    net, start = run_config(state, init, net, DenseNetConfig, load_dense_model)
     if not net.family:
         fams = [s.meta["family"] for s in splits if s.is_family]
         net.family = dict(fams[0]) if fams else {}
@@ -183,60 +138,32 @@ def train_dense(data: str | os.PathLike | Sequence[str | os.PathLike], out: str 
         net.template = keys[0]
     net.extra = {**net.extra, "data": [str(d) for d in datas]}
     model = DenseCorrespondenceNet(net)
-    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda e: 0.5 * (1 + math.cos(math.pi * min(e, config.epochs) / config.epochs)))
-    history: list[dict] = []
-    if state is None and init is not None:
-        model.load_state_dict(start.state_dict())
-    if state is not None:
-        model.load_state_dict(state["state_dict"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        history = list(state["history"])
+    opt, sched, history = optimizer_and_schedule(model, config.lr, config.epochs, state=state,
+                                                 init=start)
 
-    train_sets, val_sets = [], []
-    for k, (d, s) in enumerate(zip(datas, splits)):
-        finished = np.flatnonzero(s.field("done") != 0).tolist()
-        if config.max_samples is not None:
-            finished = finished[: config.max_samples]
-        if len(finished) < 2:
-            raise InputError(f"{d}: only {len(finished)} finished samples; at least 2 are needed")
-        n_val = 0 if vals else max(1, int(round(0.05 * len(finished))))
-        cache = _cache(s, finished, net, out / f"inputs-{k}.pt", progress)
-        train_sets.append(_Samples(cache, finished[: len(finished) - n_val]))
-        if n_val:
-            val_sets.append(_Samples(cache, finished[-n_val:]))
+    train_sets, val_sets = training_sets(
+        datas, splits, max_samples=config.max_samples, val_fraction=config.val_fraction, hold_out=not vals,
+        cache=lambda s, idx, k: _cache(s, idx, net, out / f"inputs-{k}.pt", progress), dataset=_Samples)
     for k, d in enumerate(vals):
         v = load_split(d, allow_incomplete=True)
-        finished = np.flatnonzero(v.field("done") != 0).tolist()
-        if not finished:
-            raise InputError(f"{d}: no finished samples to validate on")
+        finished = finished_samples(v, d, minimum=1)
         val_sets.append(_Samples(_cache(v, finished, net, out / f"inputs-val-{k}.pt", progress), finished))
     train_set = torch.utils.data.ConcatDataset(train_sets)
-    gen = torch.Generator().manual_seed(config.seed)
-    if state is not None and "generator" in state:
-        gen.set_state(state["generator"])
+    gen = shuffling_generator(config.seed, state)
     best = min((h["val_error"] for h in history), default=math.inf)
+
+    def loss_fn(b: dict):
+        loss, head, _ = symmetric_dense_loss(model(b["images"]), b["target"], b["valid"], b["maps"])
+        return loss, (loss + config.error_weight * head).mean()
 
     for epoch in range(len(history), config.epochs):
         t0 = time.perf_counter()
-        model.train()
-        loader = torch.utils.data.DataLoader(train_set, batch_size=config.batch_size, shuffle=True, generator=gen,
-                                             drop_last=len(train_set) > config.batch_size,
-                                             collate_fn=lambda b: _collate(b, gen, config.rgb_dropout))
-        total, count = 0.0, 0
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress, unit="batch")
-        for b in bar:
-            loss, head, _ = symmetric_dense_loss(model(b["images"]), b["target"], b["valid"], b["maps"])
-            opt.zero_grad(set_to_none=True)
-            (loss + config.error_weight * head).mean().backward()
-            opt.step()
-            total += float(loss.detach().sum())
-            count += len(loss)
-            bar.set_postfix(loss=f"{total / count:.4g}")
+        train_error = train_epoch(model, opt, train_set, batch_size=config.batch_size, generator=gen,
+                                  collate=lambda b: _collate(b, gen, config.rgb_dropout), loss_fn=loss_fn,
+                                  desc=f"epoch {epoch + 1}/{config.epochs}", progress=progress)
         sched.step()
         val = {f"val_error{'' if k == 0 else f'_{k}'}": e for k, e in enumerate(_validate(model, s) for s in val_sets)}
-        record = {"epoch": epoch + 1, "train_error": total / max(count, 1), **val,
+        record = {"epoch": epoch + 1, "train_error": train_error, **val,
                   "seconds": time.perf_counter() - t0, "lr": opt.param_groups[0]["lr"]}
         history.append(record)
         improved = val["val_error"] < best
@@ -262,15 +189,7 @@ def _validate(model: DenseCorrespondenceNet, val_set) -> float:
 
 
 def _save(out: Path, model, opt, sched, history, config: DenseTrainConfig, best: bool, generator: torch.Generator) -> None:
-    state = dense_state(model, history=history, train_config=config.to_dict())
-    if best:
-        buf = io.BytesIO()
-        torch.save(state, buf)
-        atomic_write_bytes(out / "best.pt", buf.getvalue())
-    buf = io.BytesIO()
-    torch.save({**state, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "generator": generator.get_state()}, buf)
-    atomic_write_bytes(out / "last.pt", buf.getvalue())
-    atomic_write_json(out / "history.json", history)
+    save_run(out, dense_state(model, history=history, train_config=config.to_dict()), opt, sched, history, best, generator)
     from sft.plotting import new_figure, save_png
 
     fig, ax = new_figure(1, 1, figsize=(5, 3.2))

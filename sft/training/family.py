@@ -12,7 +12,6 @@ validation error), ``history.json`` and ``loss_curve.png``.
 
 from __future__ import annotations
 
-import io
 import math
 import os
 import time
@@ -20,15 +19,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from sft.errors import InputError
 from sft.family import ClothFamily, grid_relabellings, grid_rest
-from sft.io import atomic_write_bytes, atomic_write_json
 from sft.learned.general import (FamilyDeformNet, FamilyNetConfig, check_grid_template, crop_inputs, family_state,
                                  global_inputs, load_family_model, vertex_queries)
 from sft.settings import Settings, check_int, check_positive, check_range
+from sft.training.loop import (cached_inputs, finished_samples, open_splits, optimizer_and_schedule, resume_state,
+                               save_run, shuffling_generator, train_epoch, training_sets, run_config)
 
 __all__ = ["FamilyTrainConfig", "train_family", "symmetric_displacement_loss"]
 
@@ -109,17 +108,10 @@ class _Samples(torch.utils.data.Dataset):
 
 def _cache_inputs(split, indices: list[int], config: FamilyNetConfig, path: Path, progress: bool) -> dict:
     """``{index: inputs}`` for every sample of ``indices`` (computed once, kept in ``path``)."""
-    from tqdm import tqdm
-
     from sft.learned.placement import placement
     from sft.observation import fill_depth_holes
 
-    done: dict = {}
-    if path.exists():
-        done = torch.load(path, map_location="cpu", weights_only=True)
-        done = {int(k): v for k, v in done.items()}
-    todo = [i for i in indices if i not in done]
-    for n, i in enumerate(tqdm(todo, desc="inputs", disable=not progress or not todo, unit="sample")):
+    def make(i: int) -> dict:
         if split.is_family:  # a new texture per sample: only the grid's relabellings are known
             spec = split.cloth(i)
             template = spec.template()
@@ -132,20 +124,13 @@ def _cache_inputs(split, indices: list[int], config: FamilyNetConfig, path: Path
         obs = fill_depth_holes(split.observation(i))  # as prediction gives it to the network
         placed, rot = placement(obs, template)
         images, side = crop_inputs(obs, template.shorter_side, size=config.image_size, margin=config.crop_margin)
-        done[i] = {
+        return {
             "images": images.half(), "globals": global_inputs(obs, rot, template, side, True),
             "placed": placed.float(), "rot": rot.float(), "verts": split.verts(i).float(),
             "rest": rest, "perms": perms, "num_verts": template.num_verts, "shorter_side": template.shorter_side,
         }
-        if (n + 1) % 500 == 0 or n + 1 == len(todo):
-            _save_cache(done, path)
-    return done
 
-
-def _save_cache(done: dict, path: Path) -> None:
-    buf = io.BytesIO()
-    torch.save(done, buf)
-    atomic_write_bytes(path, buf.getvalue())
+    return cached_inputs(path, indices, make, progress=progress)
 
 
 def _collate(batch: list[dict], rng: torch.Generator, p: float) -> dict:
@@ -188,100 +173,59 @@ def train_family(data: str | os.PathLike | Sequence[str | os.PathLike], out: str
     Raises:
         InputError: a split that is not a family split, or too few finished samples.
     """
-    from tqdm import tqdm
 
     from sft.data import load_split
 
     config = FamilyTrainConfig() if config is None else config
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    datas = [data] if isinstance(data, (str, os.PathLike)) else list(data)
-    if not datas:
-        raise InputError("no training split given")
-    from sft.data.dataset import SplitData
-
-    splits = [d if isinstance(d, SplitData) else load_split(d, allow_incomplete=True) for d in datas]
-    datas = [s.name if isinstance(d, SplitData) else d for d, s in zip(datas, splits)]
+    datas, splits = open_splits(data)
     for d, s in zip(datas, splits):
         if not s.is_family:
             check_grid_template(s.template)
     families = [ClothFamily.from_dict(s.meta["family"]) for s in splits if s.is_family]
     torch.manual_seed(config.seed)
-    last = out / "last.pt"
-    state = torch.load(last, map_location="cpu", weights_only=True) if last.exists() else None
-    if state is not None:
-        net = FamilyNetConfig(**state["config"])
-    elif init is not None:
-        start = load_family_model(init)
-        net = start.config
+    state = resume_state(out)
+    net, start = run_config(state, init, net, FamilyNetConfig, load_family_model)
+    if start is not None:
         net.extra = {**net.extra, "init": str(init)}
-    elif net is None:
-        net = FamilyNetConfig()
     if not net.family:
         if not families:
             raise InputError("a new family model needs a family split (`sft generate --family`), or --init a family checkpoint")
         net.family = families[0].to_dict()
     net.extra = {**net.extra, "data": [str(d) for d in datas]}
     model = FamilyDeformNet(net)
-    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda e: 0.5 * (1 + math.cos(math.pi * min(e, config.epochs) / config.epochs)))
-    history: list[dict] = []
-    if state is None and init is not None:
-        model.load_state_dict(start.state_dict())
-    if state is not None:
-        model.load_state_dict(state["state_dict"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        history = list(state["history"])
+    opt, sched, history = optimizer_and_schedule(model, config.lr, config.epochs, state=state,
+                                                 init=start)
 
-    train_sets, val_sets = [], []
-    for k, (d, s) in enumerate(zip(datas, splits)):
-        finished = np.flatnonzero(s.field("done") != 0).tolist()
-        if config.max_samples is not None:
-            finished = finished[: config.max_samples]
-        if len(finished) < 2:
-            raise InputError(f"{d}: only {len(finished)} finished samples; at least 2 are needed")
-        n_val = 0 if val_data is not None else max(1, int(round(config.val_fraction * len(finished))))
-        cache = _cache_inputs(s, finished, net, out / f"inputs-{k}.pt", progress)
-        train_sets.append(_Samples(cache, finished[: len(finished) - n_val], net.fourier_frequencies))
-        if n_val:
-            val_sets.append(_Samples(cache, finished[-n_val:], net.fourier_frequencies))
+    train_sets, val_sets = training_sets(
+        datas, splits, max_samples=config.max_samples, val_fraction=config.val_fraction, hold_out=val_data is None,
+        cache=lambda s, idx, k: _cache_inputs(s, idx, net, out / f"inputs-{k}.pt", progress),
+        dataset=lambda inputs, idx: _Samples(inputs, idx, net.fourier_frequencies))
     if val_data is not None:
         v = load_split(val_data, allow_incomplete=True)
         if not v.is_family:
             check_grid_template(v.template)
-        finished = np.flatnonzero(v.field("done") != 0).tolist()
-        if not finished:
-            raise InputError(f"{val_data}: no finished samples to validate on")
+        finished = finished_samples(v, val_data, minimum=1)
         val_sets.append(_Samples(_cache_inputs(v, finished, net, out / "inputs-val.pt", progress), finished,
                                  net.fourier_frequencies))
     train_set = torch.utils.data.ConcatDataset(train_sets)
     val_set = torch.utils.data.ConcatDataset(val_sets)
-    gen = torch.Generator().manual_seed(config.seed)
-    if state is not None and "generator" in state:  # a resumed run goes on drawing where the stopped one was
-        gen.set_state(state["generator"])
+    gen = shuffling_generator(config.seed, state)
     best = min((h["val_error"] for h in history), default=math.inf)
+
+    def loss_fn(b: dict):
+        loss, _ = symmetric_displacement_loss(model(b["images"], b["globals"], b["queries"]), b["target"], b["valid"])
+        return loss, loss.mean()
 
     for epoch in range(len(history), config.epochs):
         t0 = time.perf_counter()
-        model.train()
-        loader = torch.utils.data.DataLoader(train_set, batch_size=config.batch_size, shuffle=True, generator=gen,
-                                             drop_last=len(train_set) > config.batch_size,
-                                             collate_fn=lambda b: _collate(b, gen, config.rgb_dropout))
-        total, count = 0.0, 0
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress, unit="batch")
-        for b in bar:
-            pred = model(b["images"], b["globals"], b["queries"])
-            loss, _ = symmetric_displacement_loss(pred, b["target"], b["valid"])
-            opt.zero_grad(set_to_none=True)
-            loss.mean().backward()
-            opt.step()
-            total += float(loss.detach().sum())
-            count += len(loss)
-            bar.set_postfix(loss=f"{total / count:.4g}")
+        train_loss = train_epoch(model, opt, train_set, batch_size=config.batch_size, generator=gen,
+                                 collate=lambda b: _collate(b, gen, config.rgb_dropout), loss_fn=loss_fn,
+                                 desc=f"epoch {epoch + 1}/{config.epochs}", progress=progress)
         sched.step()
         val = _validate(model, val_set)
-        record = {"epoch": epoch + 1, "train_loss": total / max(count, 1), **val, "seconds": time.perf_counter() - t0,
+        record = {"epoch": epoch + 1, "train_loss": train_loss, **val, "seconds": time.perf_counter() - t0,
                   "lr": opt.param_groups[0]["lr"]}
         history.append(record)
         improved = val["val_error"] < best
@@ -318,16 +262,7 @@ def _save(out: Path, model, opt, sched, history, config: FamilyTrainConfig, best
           generator: torch.Generator | None = None) -> None:
     """Write ``last.pt`` (what a resume needs: the optimiser, schedule and, with ``generator``, the
     shuffling's random state), ``best.pt`` when ``best``, ``history.json`` and ``loss_curve.png``."""
-    state = family_state(model, history=history, train_config=config.to_dict())
-    if best:
-        buf = io.BytesIO()
-        torch.save(state, buf)
-        atomic_write_bytes(out / "best.pt", buf.getvalue())
-    buf = io.BytesIO()
-    extra = {} if generator is None else {"generator": generator.get_state()}
-    torch.save({**state, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), **extra}, buf)
-    atomic_write_bytes(out / "last.pt", buf.getvalue())
-    atomic_write_json(out / "history.json", history)
+    save_run(out, family_state(model, history=history, train_config=config.to_dict()), opt, sched, history, best, generator)
     from sft.plotting import new_figure, save_png
 
     fig, ax = new_figure(1, 1, figsize=(5, 3.2))
