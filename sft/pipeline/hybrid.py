@@ -20,6 +20,7 @@ from sft.classical.matching import MatchSettings, texture_matches
 from sft.classical.rigid import estimate_rigid_icp, estimate_template
 from sft.classical.settings import ArapSettings
 from sft.errors import InputError
+from sft.family import grid_relabellings
 from sft.learned.dense import DenseSettings, default_dense_model, dense_matches, dense_model_for
 from sft.learned.predict import DeformNetSettings, estimate_deformnet
 from sft.observation import Observation
@@ -86,10 +87,10 @@ class HybridSettings(Settings):
             ``arap-icp`` with ``dense_arap``'s settings: ``True``: on every grid template, and the
             start search then always runs; ``'auto'``: where the start search runs for the other
             starts (the network's start disagrees with the texture matches, or is weak) and the
-            dense model can tell the labelling (a cloth whose texture keeps the rectangle's
-            symmetries, plain; or a model fine-tuned on this cloth); ``False``: never. Where the cloth's texture is
-            asymmetric, the labelling of the dense start is the one most texture matches agree with
-            (all four, or eight, with fewer than ``min_matches`` matches).
+            dense model can tell the labelling (a cloth whose texture keeps its rectangle's
+            symmetries, such as a plain one; or a model fine-tuned on this cloth); ``False``: never.
+            Otherwise the labelling of the dense start is the one most texture matches agree with
+            (all four, or eight, compete with fewer than ``min_matches`` matches).
         dense: the dense network's settings (:class:`~sft.learned.dense.DenseSettings`).
         dense_arap: the ``arap-icp`` settings of the dense start: the correspondences are trusted
             (no gate, a strong weight), since a dense network's errors are small and many.
@@ -155,30 +156,45 @@ def _other_starts(obs: Observation, template: Template, settings: HybridSettings
     return candidates
 
 
+def _dense_model(template: Template, settings: HybridSettings):
+    """The dense model ``settings.dense`` names (the shipped one for ``template`` by default).
+
+    Raises:
+        InputError: none fits the template (not a grid, another cloth or family, no weights).
+    """
+    ckpt = settings.dense.checkpoint
+    return dense_model_for(template, ckpt) if ckpt is not None else default_dense_model(template)[0]
+
+
+def _every_labelling_looks_alike(template: Template) -> bool:
+    """Whether the cloth's texture keeps every symmetry of its rectangle (a plain cloth): then any
+    labelling of a fit is as right as another."""
+    w, h = template.size
+    return len(template.symmetries()) == len(grid_relabellings(*template.grid_shape, square=abs(w - h) <= 1e-6 * max(w, h)))
+
+
 def _dense_knows_labelling(template: Template, settings: HybridSettings) -> bool:
     """Whether the dense start comes in the right labelling without the texture matches' help: a
-    cloth whose texture keeps the rectangle's symmetries (every labelling is right), or a dense
-    model fine-tuned on this cloth. (On an asymmetric texture the family dense model's start
-    competes in every labelling, four starts more, and has not been seen to win.)"""
-    if len(template.symmetries()) > 1:
+    cloth whose texture keeps its rectangle's symmetries, or a dense model fine-tuned on this cloth.
+    (Elsewhere the family dense model's start competes in every labelling, four starts more, and
+    has not been seen to win.)"""
+    if template.grid_shape is None:
+        return False
+    if _every_labelling_looks_alike(template):
         return True
     try:
-        ckpt = settings.dense.checkpoint
-        model = dense_model_for(template, ckpt) if ckpt is not None else default_dense_model(template)[0]
+        return bool(_dense_model(template, settings).config.template)
     except InputError:
         return False
-    return bool(model.config.template)
 
 
 def _dense_starts(obs: Observation, template: Template, settings: HybridSettings, matches) -> tuple[list, dict, object]:
-    """``([(name, (V, 3) vertices)], info, the dense matches or None)``: the ``arap-icp`` fit to the dense correspondences, in
-    the labelling the texture matches prefer (every labelling when they cannot tell); no start
-    where the template is not a grid the dense model covers, or too few correspondences have depth."""
-    from sft.family import grid_relabellings
-
+    """``([(name, (V, 3) vertices)], info, the dense matches or None)``: the ``arap-icp`` fit to the
+    dense correspondences, in the labelling the texture matches prefer (every labelling when they
+    cannot tell); no start where the template is not a grid the dense model covers, or too few
+    correspondences have depth."""
     try:
-        ckpt = settings.dense.checkpoint
-        model = dense_model_for(template, ckpt) if ckpt is not None else default_dense_model(template)[0]
+        model = _dense_model(template, settings)
     except InputError as exc:
         return [], {"dense": f"not used: {exc}"}, None
     found = dense_matches(model, obs, template, count=settings.dense.count, max_error=settings.dense.max_error)
@@ -187,7 +203,7 @@ def _dense_starts(obs: Observation, template: Template, settings: HybridSettings
     if n < 3 * settings.min_matches:
         return [], {**info, "dense": f"not used: {n} dense correspondences with depth"}, None
     verts = estimate_arap_icp(obs, template, settings.dense_arap, matches=found).vertices
-    if len(template.symmetries()) > 1 or model.config.template:  # a plain cloth, or a model that knows this texture
+    if model.config.template or _every_labelling_looks_alike(template):  # its labelling is right as it is
         return [("dense", verts)], info, found
     w, h = template.size
     perms = grid_relabellings(*template.grid_shape, square=abs(w - h) <= 1e-6 * max(w, h))
