@@ -26,6 +26,7 @@ import torch
 
 from sft.classical.arap import estimate_arap_icp
 from sft.classical.matching import _depth_points, uv_to_surface
+from sft.classical.settings import ArapSettings
 from sft.data import load_split
 from sft.eval.protocols import get_protocol, protocol_data
 from sft.geometry.correspondences import Matches
@@ -76,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.reference:
         ref = json.load(open(args.reference))["protocols"][args.protocol]["methods"]["hybrid"]["per_sample"]
         reference = {i: ref[i] for i in indices if i < len(ref)}
-    variants = {"default gate": HybridSettings().dense_arap.__class__(), "gate open": HybridSettings().dense_arap}
+    variants = {"default gate": ArapSettings(), "gate open": HybridSettings().dense_arap}
     records = []
     for noise in [float(x) for x in args.noise.split(",")]:
         rng = np.random.default_rng(0)

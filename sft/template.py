@@ -248,27 +248,36 @@ class Template:
         A template that is not a grid (``grid_shape`` None) or whose rest shape is not planar has only
         the identity. The result is computed once per template and shared: do not modify it.
         """
-        return self._symmetries
+        return self._symmetry_table[0]
+
+    def symmetry_maps(self) -> torch.Tensor:
+        """(S, 2, 2) float64: the map ``A`` of each row of :meth:`symmetries`, in the same order (the
+        table there), acting on the sheet's plane coordinates (``x`` along the grid's rows, about
+        its centre). The identity alone where :meth:`symmetries` has only the identity. Shared: do
+        not modify it."""
+        return self._symmetry_table[1]
 
     @functools.cached_property
-    def _symmetries(self) -> torch.Tensor:
+    def _symmetry_table(self) -> tuple[torch.Tensor, torch.Tensor]:
         identity = torch.arange(self.num_verts, dtype=torch.int64)[None]
+        eye = torch.eye(2, dtype=torch.float64)[None]
         if self.grid_shape is None:
-            return identity
+            return identity, eye
         side = self.shorter_side
         if not side > 0:
-            return identity
+            return identity, eye
         local = _plane_coordinates(self.verts, self.grid_shape, tol=_SYMMETRY_TOL * side)
         if local is None:
-            return identity
-        rows = [identity[0]]
+            return identity, eye
+        rows, maps = [identity[0]], [eye[0]]
         for matrix, perm in _grid_candidates(*self.grid_shape)[1:]:
-            mapped = local @ torch.tensor(matrix, dtype=torch.float64).T
-            if float((local[perm] - mapped).abs().max()) > _SYMMETRY_TOL * side:
+            a = torch.tensor(matrix, dtype=torch.float64)
+            if float((local[perm] - local @ a.T).abs().max()) > _SYMMETRY_TOL * side:
                 continue
             if _texture_invariant(self.texture, self.uvs, perm):
                 rows.append(perm)
-        return torch.stack(rows)
+                maps.append(a)
+        return torch.stack(rows), torch.stack(maps)
 
     # ----------------------------------------------------------------- I/O
     @classmethod

@@ -34,7 +34,7 @@ from torch import nn
 from sft.camera import Camera
 from sft.errors import InputError
 from sft.geometry.correspondences import Matches
-from sft.learned.general import check_grid_template, crop_inputs
+from sft.learned.general import _crop_box, check_grid_template, crop_inputs, crop_width
 from sft.learned.model import pixel_coords
 from sft.observation import Observation
 from sft.settings import Settings, check_int, check_positive
@@ -42,7 +42,7 @@ from sft.template import Template
 
 __all__ = ["DEFAULT_DENSE_CHECKPOINT", "DEFAULT_DENSE_TEMPLATE_CHECKPOINT", "DenseSettings", "dense_model_for",
            "default_dense_model", "texture_symmetries", "template_key", "DenseNetConfig", "DenseCorrespondenceNet", "dense_inputs", "crop_camera", "rest_coordinates",
-           "plane_symmetries", "dense_targets", "symmetric_dense_loss", "predict_dense", "dense_matches",
+           "plane_symmetries", "rest_to_uv", "dense_targets", "symmetric_dense_loss", "predict_dense", "dense_matches",
            "DENSE_FORMAT", "dense_state", "load_dense_model", "export_dense_weights", "INPUT_CHANNELS"]
 
 INPUT_CHANNELS = 8 + 2 + 2  # crop channels, pixel coordinates, log aspect and crop width
@@ -145,12 +145,6 @@ class DenseCorrespondenceNet(nn.Module):
         return self.head(x)
 
 
-def _box(mask: torch.Tensor, margin: float) -> tuple[float, float, float]:
-    from sft.learned.general import _crop_box
-
-    return _crop_box(mask, margin)
-
-
 def dense_inputs(obs: Observation, template: Template, config: DenseNetConfig) -> tuple[torch.Tensor, tuple[float, float, float]]:
     """The network's input for one observation: ((10, S, S) float32, the crop box (cx, cy, side) in pixels).
 
@@ -160,12 +154,9 @@ def dense_inputs(obs: Observation, template: Template, config: DenseNetConfig) -
     check_grid_template(template, _NEEDS)
     has_rgb = bool(getattr(obs, "has_rgb", True))
     images, side = crop_inputs(obs, template.shorter_side, size=config.image_size, margin=config.crop_margin, has_rgb=has_rgb)
-    cx, cy, _ = _box(obs.mask[0].cpu(), config.crop_margin)
-    valid = obs.mask[0].cpu() & (obs.depth[0].cpu() > 0)
-    depth = float(obs.depth[0].cpu()[valid].median()) if valid.any() else 1.0
-    width = side * depth / float(obs.camera.intrinsics[0, 0, 0]) / template.shorter_side
+    cx, cy, _ = _crop_box(obs.mask[0].cpu(), config.crop_margin)
     w, h = template.size
-    const = torch.tensor([math.log(max(w, h) / min(w, h)), width], dtype=torch.float32)
+    const = torch.tensor([math.log(max(w, h) / min(w, h)), crop_width(obs, template, side)], dtype=torch.float32)
     size = config.image_size
     return torch.cat([images, const[:, None, None].expand(2, size, size)], 0), (cx, cy, side)
 
@@ -196,28 +187,18 @@ def rest_coordinates(template: Template) -> torch.Tensor:
 
 
 def plane_symmetries(template: Template, *, dtype=torch.float32) -> torch.Tensor:
-    """(S, 2, 2) the maps of the rest plane onto itself that keep the rectangle: the identity and
-    the flips of x, y and both; for a square also the four that swap x and y. They act on
-    :func:`rest_coordinates` (the texture is not considered: this is the shape's group)."""
-    w, h = template.size
-    maps = [[[1, 0], [0, 1]], [[-1, 0], [0, 1]], [[1, 0], [0, -1]], [[-1, 0], [0, -1]]]
-    if abs(w - h) <= 1e-6 * max(w, h):
-        maps += [[[0, 1], [1, 0]], [[0, -1], [1, 0]], [[0, 1], [-1, 0]], [[0, -1], [-1, 0]]]
-    return torch.tensor(maps, dtype=dtype)
+    """(S, 2, 2) the maps of the rest plane onto itself that keep the rectangle (the identity, the
+    half turn and the two mirrors; on a square also the quarter turns and the diagonal mirrors),
+    whatever the texture: :meth:`~sft.template.Template.symmetry_maps` of the cloth made plain.
+    They act on :func:`rest_coordinates`."""
+    return template.with_texture("plain").symmetry_maps().to(dtype)
 
 
 def texture_symmetries(template: Template, *, dtype=torch.float32) -> torch.Tensor:
     """(S, 2, 2) the maps of :func:`plane_symmetries` that the template's texture does not break
-    (those whose vertex relabelling is one of :meth:`~sft.template.Template.symmetries`): the
-    identity alone for an asymmetric texture, all of them for a plain cloth."""
-    maps = plane_symmetries(template, dtype=torch.float64)
-    p = rest_coordinates(template)
-    kept = {tuple(row) for row in template.symmetries().tolist()}
-    keep = []
-    for a in maps:
-        perm = torch.cdist(p @ a.T, p).argmin(1)  # vertex i takes the rest position of vertex perm[i]
-        keep.append(tuple(perm.tolist()) in kept)
-    return maps[torch.tensor(keep)].to(dtype)
+    (:meth:`~sft.template.Template.symmetry_maps`): the identity alone for an asymmetric texture,
+    all of them for a plain cloth."""
+    return template.symmetry_maps().to(dtype)
 
 
 def template_key(template: Template) -> dict:
@@ -288,7 +269,7 @@ def predict_dense(model: DenseCorrespondenceNet, obs: Observation, template: Tem
     return out[:2], out[2].exp(), box
 
 
-def _rest_to_uv(template: Template) -> np.ndarray:
+def rest_to_uv(template: Template) -> np.ndarray:
     """(3, 2) the affine map from rest coordinates ``[p, 1]`` to the template's UVs (exact on a grid)."""
     p = rest_coordinates(template).numpy()
     a = np.c_[p, np.ones(len(p))]
@@ -330,7 +311,7 @@ def dense_matches(model: DenseCorrespondenceNet, obs: Observation, template: Tem
     rest = p.reshape(2, -1).T.double().numpy()[idx]
     half = 0.5 * np.array(template.size) / template.shorter_side
     rest = np.clip(rest, -half + 1e-6, half - 1e-6)
-    uv = np.c_[rest, np.ones(len(rest))] @ _rest_to_uv(template)
+    uv = np.c_[rest, np.ones(len(rest))] @ rest_to_uv(template)
     faces, bary = uv_to_surface(template, uv)
     ok = faces >= 0
     pix, faces, bary = pix[ok], faces[ok], bary[ok]

@@ -33,7 +33,7 @@ from sft.learned.model import _mlp_body, _small_cnn, pixel_coords
 from sft.observation import Observation
 from sft.template import Template
 
-__all__ = ["FamilyNetConfig", "FamilyDeformNet", "vertex_queries", "crop_inputs", "global_inputs", "check_grid_template",
+__all__ = ["FamilyNetConfig", "FamilyDeformNet", "vertex_queries", "crop_inputs", "crop_width", "global_inputs", "check_grid_template",
            "family_covers", "prepare", "predict_family", "FAMILY_FORMAT", "family_state", "load_family_model",
            "export_family_weights",
            "IMAGE_CHANNELS", "GLOBAL_DIM"]
@@ -165,13 +165,16 @@ def global_inputs(obs: Observation, rotation: torch.Tensor, template: Template, 
     median depth in shorter sides, ``log`` of the aspect, and 1 with colour (0 without)."""
     r_wc = obs.camera.world_to_camera[0, :3, :3].cpu().double()
     r = (r_wc @ rotation.cpu().double()).float().reshape(9)
-    valid = obs.mask[0].cpu() & (obs.depth[0].cpu() > 0)
-    depth = float(obs.depth[0].cpu()[valid].median()) if valid.any() else 1.0
-    fx = float(obs.camera.intrinsics[0, 0, 0])
-    width = crop_side * depth / fx / template.shorter_side
     w, h = template.size
     aspect = max(w, h) / min(w, h)
-    return torch.cat([r, torch.tensor([width, math.log(aspect), 1.0 if has_rgb else 0.0])])
+    return torch.cat([r, torch.tensor([crop_width(obs, template, crop_side), math.log(aspect), 1.0 if has_rgb else 0.0])])
+
+
+def crop_width(obs: Observation, template: Template, crop_side: float) -> float:
+    """The crop's width (``crop_side`` pixels) at the cloth's median depth, in shorter sides."""
+    valid = obs.mask[0].cpu() & (obs.depth[0].cpu() > 0)
+    depth = float(obs.depth[0].cpu()[valid].median()) if valid.any() else 1.0
+    return crop_side * depth / float(obs.camera.intrinsics[0, 0, 0]) / template.shorter_side
 
 
 class FamilyDeformNet(nn.Module):

@@ -166,11 +166,18 @@ def _dense_model(template: Template, settings: HybridSettings):
     return dense_model_for(template, ckpt) if ckpt is not None else default_dense_model(template)[0]
 
 
+def _shape_relabellings(template: Template) -> np.ndarray:
+    """(S, V) the relabellings of the template's grid that keep its rectangle
+    (:func:`sft.family.grid_relabellings`: 8 for a square grid of equal sides, else 4)."""
+    w, h = template.size
+    ny, nx = template.grid_shape
+    return grid_relabellings(ny, nx, square=nx == ny and abs(w - h) <= 1e-6 * max(w, h))
+
+
 def _every_labelling_looks_alike(template: Template) -> bool:
     """Whether the cloth's texture keeps every symmetry of its rectangle (a plain cloth): then any
     labelling of a fit is as right as another."""
-    w, h = template.size
-    return len(template.symmetries()) == len(grid_relabellings(*template.grid_shape, square=abs(w - h) <= 1e-6 * max(w, h)))
+    return len(template.symmetries()) == len(_shape_relabellings(template))
 
 
 def _dense_knows_labelling(template: Template, settings: HybridSettings) -> bool:
@@ -205,9 +212,7 @@ def _dense_starts(obs: Observation, template: Template, settings: HybridSettings
     verts = estimate_arap_icp(obs, template, settings.dense_arap, matches=found).vertices
     if model.config.template or _every_labelling_looks_alike(template):  # its labelling is right as it is
         return [("dense", verts)], info, found
-    w, h = template.size
-    perms = grid_relabellings(*template.grid_shape, square=abs(w - h) <= 1e-6 * max(w, h))
-    options = [verts[torch.from_numpy(p)] for p in perms]
+    options = [verts[torch.from_numpy(p)] for p in _shape_relabellings(template)]
     if matches is not None and int(matches.has_depth.sum()) >= settings.min_matches:
         agree = [landmark_inliers(v, matches, template, 0.05 * template.shorter_side) for v in options]
         k = int(np.argmax(agree))
