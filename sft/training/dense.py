@@ -32,7 +32,7 @@ from sft.training.family import FamilyTrainConfig
 from sft.training.loop import (cached_inputs, finished_samples, open_splits, optimizer_and_schedule, resume_state,
                                save_run, shuffling_generator, train_epoch, training_sets, run_config)
 
-__all__ = ["DenseTrainConfig", "train_dense"]
+__all__ = ["DenseTrainConfig", "dense_errors", "train_dense"]
 
 _MAX_MAPS = 8
 
@@ -175,17 +175,47 @@ def train_dense(data: str | os.PathLike | Sequence[str | os.PathLike], out: str 
     return {"history": history, "best_val_error": best, "out": str(out)}
 
 
-def _validate(model: DenseCorrespondenceNet, val_set) -> float:
-    """The mean over samples of the mean symmetric position error (shorter sides) over their pixels."""
+def dense_errors(model: DenseCorrespondenceNet, data: str | os.PathLike, limit: int | None = None, *,
+                 cache: str | os.PathLike | None = None, progress: bool = False) -> torch.Tensor:
+    """(N,) the model's error on each of a split's first ``limit`` finished samples: the mean over
+    the cloth's pixels of the position error (shorter sides) under the best symmetry (a family
+    split's rectangle symmetries, one cloth's split's texture symmetries), as the training's
+    validation measures it.
+
+    Args:
+        model: a :class:`~sft.learned.dense.DenseCorrespondenceNet` (:func:`~sft.learned.dense.load_dense_model`).
+        data: a split folder (``sft generate``).
+        limit: at most this many samples (None: every finished one).
+        cache: a file that keeps the inputs between calls (None: computed each time).
+
+    Raises:
+        InputError: the split has no finished sample.
+    """
+    from sft.data import load_split
+
+    split = load_split(data, allow_incomplete=True)
+    finished = finished_samples(split, data, limit, minimum=1)
+    inputs = (_cache(split, finished, model.config, Path(cache), progress) if cache is not None
+              else {i: _sample_inputs(split, i, model.config) for i in finished})
+    return _errors(model, _Samples(inputs, finished))
+
+
+def _errors(model: DenseCorrespondenceNet, samples) -> torch.Tensor:
+    """(N,) the mean symmetric position error (shorter sides) over each sample's pixels."""
     model.eval()
     errs = []
     with torch.no_grad():
-        loader = torch.utils.data.DataLoader(val_set, batch_size=32, shuffle=False,
+        loader = torch.utils.data.DataLoader(samples, batch_size=32, shuffle=False,
                                              collate_fn=lambda b: _collate(b, torch.Generator(), 0.0))
         for b in loader:
             loss, _, _ = symmetric_dense_loss(model(b["images"]), b["target"], b["valid"], b["maps"])
             errs.append(loss)
-    return float(torch.cat(errs).mean())
+    return torch.cat(errs)
+
+
+def _validate(model: DenseCorrespondenceNet, val_set) -> float:
+    """The mean over samples of the mean symmetric position error (shorter sides) over their pixels."""
+    return float(_errors(model, val_set).mean())
 
 
 def _save(out: Path, model, opt, sched, history, config: DenseTrainConfig, best: bool, generator: torch.Generator) -> None:

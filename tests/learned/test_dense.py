@@ -16,7 +16,7 @@ from sft.learned.dense import (DenseCorrespondenceNet, DenseNetConfig, crop_came
                                dense_state, dense_targets, load_dense_model, plane_symmetries, rest_coordinates,
                                symmetric_dense_loss)
 from sft.render.cameras import CAMERA_SAMPLINGS
-from sft.training.dense import DenseTrainConfig, train_dense
+from sft.training.dense import DenseTrainConfig, dense_errors, train_dense
 
 SMALL = DenseNetConfig(image_size=32, output_size=16, widths=(4, 4, 4, 4))
 FAMILY = ClothFamily(shorter_verts=(4, 5), aspect=(1.0, 2.0), exclude_aspect=())
@@ -215,6 +215,22 @@ def test_train_resume_and_hybrid_start(tmp_path):
     assert [h["epoch"] for h in again["history"]] == [1, 2, 3]
     model = load_dense_model(tmp_path / "run" / "best.pt")
     assert model.config.family == FAMILY.to_dict()
+
+    # each sample's error against the obvious loop: predict, ray-cast the truth, best symmetry
+    errors = dense_errors(model, tmp_path / "data" / "train", 3, cache=tmp_path / "cache.pt")
+    split = sft.data.load_split(tmp_path / "data" / "train")
+    for i, e in enumerate(errors.tolist()):
+        obs, t = split.observation(i), split.template_at(i)
+        images, box = dense_inputs(obs, t, model.config)
+        target, hit = dense_targets(split.verts(i), t, obs.camera, box, model.config.output_size)
+        with torch.no_grad():
+            p = model(images[None])[0, :2]
+        valid = hit & (images[4, ::2, ::2] > 0.5)
+        best = min(float((p - torch.einsum("ij,jhw->ihw", a, target)).norm(dim=0)[valid].mean())
+                   for a in plane_symmetries(t))
+        assert e == pytest.approx(best, rel=2e-2)  # the cached inputs are half precision
+    assert torch.equal(dense_errors(model, tmp_path / "data" / "train", 3, cache=tmp_path / "cache.pt"), errors)
+    assert len(dense_errors(model, tmp_path / "data" / "train")) == 6
 
     # one cloth: the checkpoint records it, and its texture's symmetries alone are in the loss
     one = sft.Template.grid(1.0, 1.2, 5, 6)
