@@ -41,14 +41,17 @@ _MAX_MAPS = 8
 class DenseTrainConfig(FamilyTrainConfig):
     """The settings of a dense-correspondence run: the family trainer's
     (:class:`~sft.training.family.FamilyTrainConfig`: epochs, batch size, learning rate, colour
-    dropout, the held-out share, the sample cap, the seed) and ``error_weight``, the weight of the
-    error head's loss."""
+    dropout, the held-out share, the sample cap, the seed), ``error_weight``, the weight of the
+    error head's loss, and ``flip``, the probability that a training sample is mirrored left to
+    right (its cloth's mirror image is a cloth too, seen from its back)."""
 
     error_weight: float = 0.1
+    flip: float = 0.0
 
     def _check(self) -> None:
         super()._check()
         check_range("error_weight", self.error_weight, 0.0, 100.0)
+        check_range("flip", self.flip, 0.0, 1.0)
 
 
 def _sample_inputs(split, i: int, config: DenseNetConfig) -> dict:
@@ -81,7 +84,7 @@ class _Samples(torch.utils.data.Dataset):
         return self.cache[self.indices[k]]
 
 
-def _collate(batch: list[dict], rng: torch.Generator, p: float) -> dict:
+def _collate(batch: list[dict], rng: torch.Generator, p: float, flip: float = 0.0) -> dict:
     out = {
         "images": torch.stack([b["images"] for b in batch]).float(),
         "target": torch.stack([b["target"] for b in batch]).float(),
@@ -91,6 +94,8 @@ def _collate(batch: list[dict], rng: torch.Generator, p: float) -> dict:
     if p > 0:
         drop = torch.rand(len(batch), generator=rng) < p
         out["images"][drop, :3] = 0.0
+    if flip > 0:
+        out = _mirror(out, torch.rand(len(batch), generator=rng) < flip)
     # a pixel counts where the cloth is seen in the crop and the exact render hits it
     out["valid"] = out["hit"] & (out["images"][:, 4, ::2, ::2] > 0.5)
     return out
@@ -159,7 +164,7 @@ def train_dense(data: str | os.PathLike | Sequence[str | os.PathLike], out: str 
     for epoch in range(len(history), config.epochs):
         t0 = time.perf_counter()
         train_error = train_epoch(model, opt, train_set, batch_size=config.batch_size, generator=gen,
-                                  collate=lambda b: _collate(b, gen, config.rgb_dropout), loss_fn=loss_fn,
+                                  collate=lambda b: _collate(b, gen, config.rgb_dropout, config.flip), loss_fn=loss_fn,
                                   desc=f"epoch {epoch + 1}/{config.epochs}", progress=progress)
         sched.step()
         val = {f"val_error{'' if k == 0 else f'_{k}'}": e for k, e in enumerate(_validate(model, s) for s in val_sets)}
@@ -173,6 +178,19 @@ def train_dense(data: str | os.PathLike | Sequence[str | os.PathLike], out: str 
             print(f"epoch {epoch + 1}: train {record['train_error']:.4f}, "
                   + ", ".join(f"{k} {v:.4f}" for k, v in val.items()) + f" shorter sides, {record['seconds']:.0f} s")
     return {"history": history, "best_val_error": best, "out": str(out)}
+
+
+def _mirror(batch: dict, which: torch.Tensor) -> dict:
+    """The batch with the samples ``which`` (B,) bool mirrored left to right: the image of the
+    cloth's mirror image (its back seen where its front was), with the same rest position at each
+    mirrored pixel. The normals' x (camera frame) changes sign; the crop-constant channels do not
+    change."""
+    images, target, hit = batch["images"].clone(), batch["target"].clone(), batch["hit"].clone()
+    images[which, :8] = images[which, :8].flip(-1)
+    images[which, 5] = -images[which, 5]
+    target[which] = target[which].flip(-1)
+    hit[which] = hit[which].flip(-1)
+    return {**batch, "images": images, "target": target, "hit": hit}
 
 
 def dense_errors(model: DenseCorrespondenceNet, data: str | os.PathLike, limit: int | None = None, *,

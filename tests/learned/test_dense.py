@@ -16,7 +16,7 @@ from sft.learned.dense import (DenseCorrespondenceNet, DenseNetConfig, crop_came
                                dense_state, dense_targets, load_dense_model, plane_symmetries, rest_coordinates,
                                symmetric_dense_loss)
 from sft.render.cameras import CAMERA_SAMPLINGS
-from sft.training.dense import DenseTrainConfig, dense_errors, train_dense
+from sft.training.dense import DenseTrainConfig, _mirror, dense_errors, train_dense
 
 SMALL = DenseNetConfig(image_size=32, output_size=16, widths=(4, 4, 4, 4))
 FAMILY = ClothFamily(shorter_verts=(4, 5), aspect=(1.0, 2.0), exclude_aspect=())
@@ -100,6 +100,41 @@ class TestGeometry:
             world = origin + d * (-origin[2] / d[2])
             expect = (world[:2] - 0.5 * (t.verts[:, :2].amin(0) + t.verts[:, :2].amax(0)).double()) / t.shorter_side
             assert torch.allclose(target[:, v, u].double(), expect, atol=2e-3)
+
+
+class TestMirror:
+    def test_a_mirrored_sample_is_the_mirror_images_own(self):
+        # the camera's x axis is the world's, through x = 0: the world's mirror in x is the image's
+        t = sft.Template.grid(1.0, 1.5, 8, 12, texture="plain")
+        turn = torch.tensor(np.radians(25.0), dtype=torch.float32)
+        rot = torch.tensor([[torch.cos(turn), -torch.sin(turn), 0.0], [torch.sin(turn), torch.cos(turn), 0.0],
+                            [0.0, 0.0, 1.0]])
+        truth = (_bent(t) - torch.tensor([0.0, 0.4, 0.0])) @ rot.T
+        mirrored = truth * torch.tensor([-1.0, 1.0, 1.0])
+        s = t.shorter_side
+        cam = sft.Camera.look_at(eye=[0.0, -1.5 * s, 3.0 * s], width=96, height=96, fov_deg=60)
+        config = DenseNetConfig(image_size=64, output_size=32, widths=(4, 4, 4, 4))
+
+        def sample(verts):
+            from sft.render import render_template
+
+            r = render_template(t, cam, verts)
+            obs = sft.Observation(rgb=r.rgb[0], depth=r.depth[0], normals=r.normals[0], mask=r.mask[0], camera=cam)
+            images, box = dense_inputs(obs, t, config)
+            target, hit = dense_targets(verts, t, cam, box, config.output_size)
+            return {"images": images[None], "target": target[None], "hit": hit[None]}
+
+        a, b = sample(truth), sample(mirrored)
+        flipped = _mirror(a, torch.tensor([True]))
+        assert torch.equal(_mirror(a, torch.tensor([False]))["images"], a["images"])
+        inside = (flipped["images"][0, 4] > 0.5) & (b["images"][0, 4] > 0.5)
+        assert inside.sum() > 0.95 * (b["images"][0, 4] > 0.5).sum()
+        normals = (flipped["images"][0, 5:8] - b["images"][0, 5:8]).norm(dim=0)[inside]
+        assert normals.median() < 0.05  # the x component's sign changes with the image
+        both = flipped["hit"][0] & b["hit"][0]
+        assert both.sum() > 0.9 * b["hit"][0].sum()
+        gap = (flipped["target"][0] - b["target"][0]).norm(dim=0)[both]
+        assert gap.median() < 0.02 and gap.mean() < 0.05  # the same rest position at the mirrored pixel
 
 
 class TestLoss:
