@@ -37,12 +37,12 @@ from sft.geometry.correspondences import Matches
 from sft.learned.general import _crop_box, check_grid_template, crop_inputs, crop_width
 from sft.learned.model import pixel_coords
 from sft.observation import Observation
-from sft.settings import Settings, check_int, check_positive
+from sft.settings import Settings, check_bool, check_int, check_positive
 from sft.template import Template
 
 __all__ = ["DEFAULT_DENSE_CHECKPOINT", "DEFAULT_DENSE_TEMPLATE_CHECKPOINT", "DenseSettings", "dense_model_for",
            "default_dense_model", "texture_symmetries", "template_key", "DenseNetConfig", "DenseCorrespondenceNet", "dense_inputs", "crop_camera", "rest_coordinates",
-           "plane_symmetries", "rest_to_uv", "dense_targets", "symmetric_dense_loss", "predict_dense", "dense_matches",
+           "plane_symmetries", "rest_to_uv", "dense_targets", "symmetric_dense_loss", "mirror_inputs", "predict_dense", "dense_matches",
            "DENSE_FORMAT", "dense_state", "load_dense_model", "export_dense_weights", "INPUT_CHANNELS"]
 
 INPUT_CHANNELS = 8 + 2 + 2  # crop channels, pixel coordinates, log aspect and crop width
@@ -59,17 +59,20 @@ DEFAULT_DENSE_TEMPLATE_CHECKPOINT = Path(__file__).parent / "weights" / "dense-4
 class DenseSettings(Settings):
     """Attributes: ``checkpoint``, the weights' file (None: the shipped ones); ``count``, the most
     correspondences kept; ``max_error``, the largest expected error (shorter sides) a pixel may
-    have to be kept (:func:`dense_matches`)."""
+    have to be kept; ``mirror``, whether the prediction is averaged with the mirror image's
+    (:func:`dense_matches`, :func:`predict_dense`)."""
 
     checkpoint: str | None = None
     count: int = 400
     max_error: float = 0.25
+    mirror: bool = False
 
     def _check(self) -> None:
         if self.checkpoint is not None and not isinstance(self.checkpoint, (str, os.PathLike)):
             raise InputError(f"dense.checkpoint must be a file path or null, got {self.checkpoint!r}")
         check_int("dense.count", self.count, minimum=1)
         check_positive("dense.max_error", self.max_error)
+        check_bool("dense.mirror", self.mirror)
 
 
 @dataclass
@@ -258,15 +261,40 @@ def symmetric_dense_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.
     return best, head, index
 
 
-def predict_dense(model: DenseCorrespondenceNet, obs: Observation, template: Template
+def mirror_inputs(images: torch.Tensor) -> torch.Tensor:
+    """(B, 10, S, S) the inputs of the mirror images, left to right, of ``images`` (B, 10, S, S)
+    (:func:`dense_inputs`): the crop's channels flipped and the normals' x (camera frame) negated;
+    the crop-constant channels are kept. A cloth's mirror image is the image of a cloth too (the
+    mirrored cloth, seen from its back), with the same rest position at each mirrored pixel."""
+    out = images.clone()
+    out[:, :8] = images[:, :8].flip(-1)
+    out[:, 5] = -out[:, 5]
+    return out
+
+
+def predict_dense(model: DenseCorrespondenceNet, obs: Observation, template: Template, *, mirror: bool = False
                   ) -> tuple[torch.Tensor, torch.Tensor, tuple[float, float, float]]:
     """The prediction on one observation: ((2, So, So) ``p``, (So, So) expected error in shorter
-    sides, the crop box), in the crop's frame (:func:`crop_camera`)."""
+    sides, the crop box), in the crop's frame (:func:`crop_camera`).
+
+    With ``mirror`` the prediction is averaged with the one made on the mirror image
+    (:func:`mirror_inputs`), flipped back and brought into the same labelling (the symmetry of
+    :func:`plane_symmetries` under which the two agree best over the cloth); the expected error is
+    then the larger of the two's mean and half their disagreement."""
     images, box = dense_inputs(obs, template, model.config)
     model.eval()
     with torch.no_grad():
         out = model(images[None])[0]
-    return out[:2], out[2].exp(), box
+        p, err = out[:2], out[2].exp()
+        if mirror:
+            back = model(mirror_inputs(images[None]))[0].flip(-1)
+            maps = plane_symmetries(template, dtype=out.dtype).to(out.device)
+            q = torch.einsum("sij,jhw->sihw", maps, back[:2])  # (S, 2, So, So)
+            cloth = (images[4, ::2, ::2] > 0.5).to(out.dtype)
+            q = q[int(((p[None] - q).norm(dim=1) * cloth).sum((1, 2)).argmin())]
+            err = torch.maximum(0.5 * (err + back[2].exp()), 0.5 * (p - q).norm(dim=0))
+            p = 0.5 * (p + q)
+    return p, err, box
 
 
 def rest_to_uv(template: Template) -> np.ndarray:
@@ -277,20 +305,21 @@ def rest_to_uv(template: Template) -> np.ndarray:
 
 
 def dense_matches(model: DenseCorrespondenceNet, obs: Observation, template: Template, *, count: int = 400,
-                  max_error: float = 0.25, seed: int = 0) -> Matches:
+                  max_error: float = 0.25, mirror: bool = False, seed: int = 0) -> Matches:
     """Correspondences from the network: up to ``count`` pixels of the observed mask, each tied to
     the template point the network places there.
 
     Pixels whose expected error is above ``max_error`` (shorter sides) are left out; of the rest,
     ``count`` are drawn evenly (a seeded draw). ``points`` are the observed depth there (NaN where
     it is invalid). ``counts`` says how many pixels the network saw, passed and were kept.
+    ``mirror``: average with the mirror image's prediction (:func:`predict_dense`).
 
     Raises:
         InputError: the template is not a flat grid, or the mask is empty.
     """
     from sft.classical.matching import _depth_points, uv_to_surface
 
-    p, err, box = predict_dense(model, obs, template)
+    p, err, box = predict_dense(model, obs, template, mirror=mirror)
     size = p.shape[-1]
     cx, cy, side = box
     v, u = torch.meshgrid(torch.arange(size, dtype=torch.float64), torch.arange(size, dtype=torch.float64), indexing="ij")

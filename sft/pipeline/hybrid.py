@@ -204,7 +204,8 @@ def _dense_starts(obs: Observation, template: Template, settings: HybridSettings
         model = _dense_model(template, settings)
     except InputError as exc:
         return [], {"dense": f"not used: {exc}"}, None
-    found = dense_matches(model, obs, template, count=settings.dense.count, max_error=settings.dense.max_error)
+    found = dense_matches(model, obs, template, count=settings.dense.count, max_error=settings.dense.max_error,
+                          mirror=settings.dense.mirror)
     n = int(found.has_depth.sum())
     info = {"dense_matches": n}
     if n < 3 * settings.min_matches:

@@ -25,7 +25,7 @@ import torch
 
 from sft.errors import InputError
 from sft.learned.dense import (DenseCorrespondenceNet, DenseNetConfig, dense_inputs, dense_state, dense_targets,
-                               load_dense_model, plane_symmetries, symmetric_dense_loss, template_key,
+                               load_dense_model, mirror_inputs, plane_symmetries, symmetric_dense_loss, template_key,
                                texture_symmetries)
 from sft.settings import check_range
 from sft.training.family import FamilyTrainConfig
@@ -183,11 +183,9 @@ def train_dense(data: str | os.PathLike | Sequence[str | os.PathLike], out: str 
 def _mirror(batch: dict, which: torch.Tensor) -> dict:
     """The batch with the samples ``which`` (B,) bool mirrored left to right: the image of the
     cloth's mirror image (its back seen where its front was), with the same rest position at each
-    mirrored pixel. The normals' x (camera frame) changes sign; the crop-constant channels do not
-    change."""
+    mirrored pixel (:func:`~sft.learned.dense.mirror_inputs`)."""
     images, target, hit = batch["images"].clone(), batch["target"].clone(), batch["hit"].clone()
-    images[which, :8] = images[which, :8].flip(-1)
-    images[which, 5] = -images[which, 5]
+    images[which] = mirror_inputs(images[which])
     target[which] = target[which].flip(-1)
     hit[which] = hit[which].flip(-1)
     return {**batch, "images": images, "target": target, "hit": hit}

@@ -137,6 +137,25 @@ class TestMirror:
         assert gap.median() < 0.02 and gap.mean() < 0.05  # the same rest position at the mirrored pixel
 
 
+    def test_mirror_averaging_brings_the_mirror_prediction_into_the_same_labelling(self):
+        class Fake(torch.nn.Module):
+            """p from the depth; its x changes sign with the normals' x (so on the mirror image
+            the prediction comes in the mirrored labelling)."""
+            config = DenseNetConfig(image_size=32, output_size=16, widths=(4, 4, 4, 4))
+
+            def forward(self, x):
+                d = torch.nn.functional.avg_pool2d(x[:, 3:4], 2) + 0.1
+                sign = torch.sign(x[:, 5].sum((1, 2)))[:, None, None, None]
+                return torch.cat([d * sign, 0.5 * d, torch.full_like(d, -1.0)], 1)
+
+        t = sft.Template.grid(1.0, 1.5, 6, 9, texture="plain")
+        obs = _observation(t, _bent(t), size=48)
+        p, err, box = D.predict_dense(Fake(), obs, t)
+        q, err_m, box_m = D.predict_dense(Fake(), obs, t, mirror=True)
+        assert box == box_m and float(p[0].abs().max()) > 0.05
+        assert torch.allclose(q, p, atol=1e-6) and torch.allclose(err_m, err, atol=1e-6)
+
+
 class TestLoss:
     def test_zero_for_a_relabelled_truth_and_gradient(self):
         t = sft.Template.grid(1.0, 1.5, 4, 6)
@@ -172,7 +191,7 @@ class TestMatches:
         config = DenseNetConfig(image_size=64, output_size=32, widths=(4, 4, 4, 4))
         model = DenseCorrespondenceNet(config)
 
-        def exact(model, obs, template):
+        def exact(model, obs, template, mirror=False):
             _, box = dense_inputs(obs, template, model.config)
             p, hit = dense_targets(truth, template, obs.camera, box, model.config.output_size)
             return p, torch.where(hit, 0.01, 1.0), box
