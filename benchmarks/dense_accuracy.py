@@ -3,7 +3,9 @@
 For each checkpoint and protocol, the mean over the protocol's first ``--limit`` test samples of
 each sample's mean position error over the cloth's pixels (shorter sides, under the best symmetry
 the cloth's texture keeps; :func:`sft.training.dense.dense_errors`), with the median and the
-per-sample errors. The inputs are computed once per protocol and kept under ``--cache``.
+per-sample errors; with ``--mirror`` also with each prediction averaged with the mirror image's
+(:func:`sft.learned.dense.mirror_average`). The inputs are computed once per protocol and kept
+under ``--cache``.
 
     OMP_NUM_THREADS=1 python benchmarks/dense_accuracy.py --checkpoints sft/learned/weights/dense.pt,runs/dense/best.pt \\
         --protocols square,crumple-plain --limit 200 --json benchmarks/results/dense_accuracy.json
@@ -27,6 +29,7 @@ def main() -> None:
     parser.add_argument("--limit", type=int, default=200)
     parser.add_argument("--data", default=None, help="where the protocols' data are kept (default $SFT_DATA)")
     parser.add_argument("--cache", type=Path, default=Path("/tmp/sft-dense-accuracy"))
+    parser.add_argument("--mirror", action="store_true", help="also score each checkpoint with mirror averaging")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
 
@@ -52,10 +55,12 @@ def main() -> None:
             # the inputs depend on the crop's size and margin only: checkpoints that share them share the cache
             cfg = model.config
             cache = args.cache / f"{name}-{cfg.image_size}-{cfg.crop_margin}.pt"
-            errors = dense_errors(model, folder, args.limit, cache=cache, progress=False)
-            rows[ckpt] = {"mean": float(errors.mean()), "median": float(errors.median()),
-                          "per_sample": [round(float(e), 5) for e in errors]}
-            print(name, ckpt, f"{rows[ckpt]['mean']:.4f} (median {rows[ckpt]['median']:.4f})", flush=True)
+            for mirror in (False, True) if args.mirror else (False,):
+                errors = dense_errors(model, folder, args.limit, cache=cache, mirror=mirror, progress=False)
+                key = ckpt + (" (mirror averaged)" if mirror else "")
+                rows[key] = {"mean": float(errors.mean()), "median": float(errors.median()),
+                             "per_sample": [round(float(e), 5) for e in errors]}
+                print(name, key, f"{rows[key]['mean']:.4f} (median {rows[key]['median']:.4f})", flush=True)
         report["protocols"][name] = rows
         atomic_write_json(args.json, report)
 

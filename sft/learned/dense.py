@@ -42,7 +42,7 @@ from sft.template import Template
 
 __all__ = ["DEFAULT_DENSE_CHECKPOINT", "DEFAULT_DENSE_TEMPLATE_CHECKPOINT", "DenseSettings", "dense_model_for",
            "default_dense_model", "texture_symmetries", "template_key", "DenseNetConfig", "DenseCorrespondenceNet", "dense_inputs", "crop_camera", "rest_coordinates",
-           "plane_symmetries", "rest_to_uv", "dense_targets", "symmetric_dense_loss", "mirror_inputs", "predict_dense", "dense_matches",
+           "plane_symmetries", "rest_to_uv", "dense_targets", "symmetric_dense_loss", "mirror_inputs", "mirror_average", "predict_dense", "dense_matches",
            "DENSE_FORMAT", "dense_state", "load_dense_model", "export_dense_weights", "INPUT_CHANNELS"]
 
 INPUT_CHANNELS = 8 + 2 + 2  # crop channels, pixel coordinates, log aspect and crop width
@@ -284,17 +284,25 @@ def predict_dense(model: DenseCorrespondenceNet, obs: Observation, template: Tem
     images, box = dense_inputs(obs, template, model.config)
     model.eval()
     with torch.no_grad():
-        out = model(images[None])[0]
-        p, err = out[:2], out[2].exp()
-        if mirror:
-            back = model(mirror_inputs(images[None]))[0].flip(-1)
-            maps = plane_symmetries(template, dtype=out.dtype).to(out.device)
-            q = torch.einsum("sij,jhw->sihw", maps, back[:2])  # (S, 2, So, So)
-            cloth = (images[4, ::2, ::2] > 0.5).to(out.dtype)
-            q = q[int(((p[None] - q).norm(dim=1) * cloth).sum((1, 2)).argmin())]
-            err = torch.maximum(0.5 * (err + back[2].exp()), 0.5 * (p - q).norm(dim=0))
-            p = 0.5 * (p + q)
-    return p, err, box
+        out = (mirror_average(model, images[None], plane_symmetries(template)) if mirror else model(images[None]))[0]
+    return out[:2], out[2].exp(), box
+
+
+def mirror_average(model: DenseCorrespondenceNet, images: torch.Tensor, maps: torch.Tensor) -> torch.Tensor:
+    """(B, 3, So, So) the model's output on ``images`` (B, 10, S, S) averaged with its output on
+    their mirror images (:func:`mirror_inputs`), flipped back and brought into the same labelling:
+    the map of ``maps`` ((S, 2, 2), or (B, S, 2, 2) per image) under which the two agree best over
+    the cloth's pixels. Channel 2 is the log of the expected error: the larger of the two's mean and
+    half their disagreement."""
+    out = model(images)
+    back = model(mirror_inputs(images)).flip(-1)
+    maps = (maps if maps.ndim == 4 else maps.expand(len(images), -1, -1, -1)).to(out)
+    q = torch.einsum("bsij,bjhw->bsihw", maps, back[:, :2])  # (B, S, 2, So, So)
+    cloth = (images[:, 4, ::2, ::2] > 0.5).to(out)
+    gap = ((out[:, None, :2] - q).norm(dim=2) * cloth[:, None]).sum((2, 3))  # (B, S)
+    q = q[torch.arange(len(q)), gap.argmin(1)]
+    err = torch.maximum(0.5 * (out[:, 2].exp() + back[:, 2].exp()), 0.5 * (out[:, :2] - q).norm(dim=1))
+    return torch.cat([0.5 * (out[:, :2] + q), err.clamp_min(1e-12).log()[:, None]], 1)
 
 
 def rest_to_uv(template: Template) -> np.ndarray:

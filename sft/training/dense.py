@@ -25,7 +25,7 @@ import torch
 
 from sft.errors import InputError
 from sft.learned.dense import (DenseCorrespondenceNet, DenseNetConfig, dense_inputs, dense_state, dense_targets,
-                               load_dense_model, mirror_inputs, plane_symmetries, symmetric_dense_loss, template_key,
+                               load_dense_model, mirror_average, mirror_inputs, plane_symmetries, symmetric_dense_loss, template_key,
                                texture_symmetries)
 from sft.settings import check_range
 from sft.training.family import FamilyTrainConfig
@@ -192,7 +192,7 @@ def _mirror(batch: dict, which: torch.Tensor) -> dict:
 
 
 def dense_errors(model: DenseCorrespondenceNet, data: str | os.PathLike, limit: int | None = None, *,
-                 cache: str | os.PathLike | None = None, progress: bool = False) -> torch.Tensor:
+                 cache: str | os.PathLike | None = None, mirror: bool = False, progress: bool = False) -> torch.Tensor:
     """(N,) the model's error on each of a split's first ``limit`` finished samples: the mean over
     the cloth's pixels of the position error (shorter sides) under the best symmetry (a family
     split's rectangle symmetries, one cloth's split's texture symmetries), as the training's
@@ -203,6 +203,8 @@ def dense_errors(model: DenseCorrespondenceNet, data: str | os.PathLike, limit: 
         data: a split folder (``sft generate``).
         limit: at most this many samples (None: every finished one).
         cache: a file that keeps the inputs between calls (None: computed each time).
+        mirror: score the prediction averaged with the mirror image's
+            (:func:`~sft.learned.dense.mirror_average`).
 
     Raises:
         InputError: the split has no finished sample.
@@ -213,10 +215,10 @@ def dense_errors(model: DenseCorrespondenceNet, data: str | os.PathLike, limit: 
     finished = finished_samples(split, data, limit, minimum=1)
     inputs = (_cache(split, finished, model.config, Path(cache), progress) if cache is not None
               else {i: _sample_inputs(split, i, model.config) for i in finished})
-    return _errors(model, _Samples(inputs, finished))
+    return _errors(model, _Samples(inputs, finished), mirror)
 
 
-def _errors(model: DenseCorrespondenceNet, samples) -> torch.Tensor:
+def _errors(model: DenseCorrespondenceNet, samples, mirror: bool = False) -> torch.Tensor:
     """(N,) the mean symmetric position error (shorter sides) over each sample's pixels."""
     model.eval()
     errs = []
@@ -224,7 +226,8 @@ def _errors(model: DenseCorrespondenceNet, samples) -> torch.Tensor:
         loader = torch.utils.data.DataLoader(samples, batch_size=32, shuffle=False,
                                              collate_fn=lambda b: _collate(b, torch.Generator(), 0.0))
         for b in loader:
-            loss, _, _ = symmetric_dense_loss(model(b["images"]), b["target"], b["valid"], b["maps"])
+            out = mirror_average(model, b["images"], b["maps"]) if mirror else model(b["images"])
+            loss, _, _ = symmetric_dense_loss(out, b["target"], b["valid"], b["maps"])
             errs.append(loss)
     return torch.cat(errs)
 

@@ -285,6 +285,8 @@ def test_train_resume_and_hybrid_start(tmp_path):
         assert e == pytest.approx(best, rel=2e-2)  # the cached inputs are half precision
     assert torch.equal(dense_errors(model, tmp_path / "data" / "train", 3, cache=tmp_path / "cache.pt"), errors)
     assert len(dense_errors(model, tmp_path / "data" / "train")) == 6
+    averaged = dense_errors(model, tmp_path / "data" / "train", 3, cache=tmp_path / "cache.pt", mirror=True)
+    assert averaged.shape == (3,) and torch.isfinite(averaged).all() and not torch.equal(averaged, errors)
 
     # one cloth: the checkpoint records it, and its texture's symmetries alone are in the loss
     one = sft.Template.grid(1.0, 1.2, 5, 6)
