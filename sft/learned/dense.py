@@ -42,7 +42,7 @@ from sft.template import Template
 
 __all__ = ["DEFAULT_DENSE_CHECKPOINT", "DEFAULT_DENSE_TEMPLATE_CHECKPOINT", "DenseSettings", "dense_model_for",
            "default_dense_model", "texture_symmetries", "template_key", "DenseNetConfig", "DenseCorrespondenceNet", "dense_inputs", "crop_camera", "rest_coordinates",
-           "plane_symmetries", "rest_to_uv", "dense_targets", "symmetric_dense_loss", "mirror_inputs", "mirror_average", "predict_dense", "dense_matches",
+           "plane_symmetries", "rest_to_uv", "dense_targets", "symmetric_dense_loss", "mirror_inputs", "mirror_average", "output_mask", "predict_dense", "dense_matches",
            "DENSE_FORMAT", "dense_state", "load_dense_model", "export_dense_weights", "INPUT_CHANNELS"]
 
 INPUT_CHANNELS = 8 + 2 + 2  # crop channels, pixel coordinates, log aspect and crop width
@@ -272,6 +272,12 @@ def mirror_inputs(images: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def output_mask(images: torch.Tensor) -> torch.Tensor:
+    """(B, So, So) bool: where the crop's mask channel of ``images`` (B, 10, S, S) shows the cloth,
+    at the output's resolution (every other pixel: ``So = S / 2``)."""
+    return images[:, 4, ::2, ::2] > 0.5
+
+
 def predict_dense(model: DenseCorrespondenceNet, obs: Observation, template: Template, *, mirror: bool = False
                   ) -> tuple[torch.Tensor, torch.Tensor, tuple[float, float, float]]:
     """The prediction on one observation: ((2, So, So) ``p``, (So, So) expected error in shorter
@@ -298,7 +304,7 @@ def mirror_average(model: DenseCorrespondenceNet, images: torch.Tensor, maps: to
     back = model(mirror_inputs(images)).flip(-1)
     maps = (maps if maps.ndim == 4 else maps.expand(len(images), -1, -1, -1)).to(out)
     q = torch.einsum("bsij,bjhw->bsihw", maps, back[:, :2])  # (B, S, 2, So, So)
-    cloth = (images[:, 4, ::2, ::2] > 0.5).to(out)
+    cloth = output_mask(images).to(out)
     gap = ((out[:, None, :2] - q).norm(dim=2) * cloth[:, None]).sum((2, 3))  # (B, S)
     q = q[torch.arange(len(q)), gap.argmin(1)]
     err = torch.maximum(0.5 * (out[:, 2].exp() + back[:, 2].exp()), 0.5 * (out[:, :2] - q).norm(dim=1))

@@ -25,7 +25,7 @@ import torch
 
 from sft.errors import InputError
 from sft.learned.dense import (DenseCorrespondenceNet, DenseNetConfig, dense_inputs, dense_state, dense_targets,
-                               load_dense_model, mirror_average, mirror_inputs, plane_symmetries, symmetric_dense_loss, template_key,
+                               load_dense_model, mirror_average, mirror_inputs, output_mask, plane_symmetries, symmetric_dense_loss, template_key,
                                texture_symmetries)
 from sft.settings import check_range
 from sft.training.family import FamilyTrainConfig
@@ -97,7 +97,7 @@ def _collate(batch: list[dict], rng: torch.Generator, p: float, flip: float = 0.
     if flip > 0:
         out = _mirror(out, torch.rand(len(batch), generator=rng) < flip)
     # a pixel counts where the cloth is seen in the crop and the exact render hits it
-    out["valid"] = out["hit"] & (out["images"][:, 4, ::2, ::2] > 0.5)
+    out["valid"] = out["hit"] & output_mask(out["images"])
     return out
 
 
@@ -122,9 +122,6 @@ def train_dense(data: str | os.PathLike | Sequence[str | os.PathLike], out: str 
     Raises:
         InputError: no split, too few finished samples, or one-cloth splits of different cloths.
     """
-
-    from sft.data import load_split
-
     config = DenseTrainConfig() if config is None else config
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -149,10 +146,7 @@ def train_dense(data: str | os.PathLike | Sequence[str | os.PathLike], out: str 
     train_sets, val_sets = training_sets(
         datas, splits, max_samples=config.max_samples, val_fraction=config.val_fraction, hold_out=not vals,
         cache=lambda s, idx, k: _cache(s, idx, net, out / f"inputs-{k}.pt", progress), dataset=_Samples)
-    for k, d in enumerate(vals):
-        v = load_split(d, allow_incomplete=True)
-        finished = finished_samples(v, d, minimum=1)
-        val_sets.append(_Samples(_cache(v, finished, net, out / f"inputs-val-{k}.pt", progress), finished))
+    val_sets += [_split_samples(d, net, out / f"inputs-val-{k}.pt", None, progress) for k, d in enumerate(vals)]
     train_set = torch.utils.data.ConcatDataset(train_sets)
     gen = shuffling_generator(config.seed, state)
     best = min((h["val_error"] for h in history), default=math.inf)
@@ -209,13 +203,19 @@ def dense_errors(model: DenseCorrespondenceNet, data: str | os.PathLike, limit: 
     Raises:
         InputError: the split has no finished sample.
     """
+    return _errors(model, _split_samples(data, model.config, cache, limit, progress), mirror)
+
+
+def _split_samples(data, config: DenseNetConfig, cache, limit: int | None, progress: bool) -> _Samples:
+    """A split's first ``limit`` finished samples (at least one; None: all) with their inputs, kept
+    in the file ``cache`` when one is given."""
     from sft.data import load_split
 
     split = load_split(data, allow_incomplete=True)
     finished = finished_samples(split, data, limit, minimum=1)
-    inputs = (_cache(split, finished, model.config, Path(cache), progress) if cache is not None
-              else {i: _sample_inputs(split, i, model.config) for i in finished})
-    return _errors(model, _Samples(inputs, finished), mirror)
+    inputs = (_cache(split, finished, config, Path(cache), progress) if cache is not None
+              else {i: _sample_inputs(split, i, config) for i in finished})
+    return _Samples(inputs, finished)
 
 
 def _errors(model: DenseCorrespondenceNet, samples, mirror: bool = False) -> torch.Tensor:
