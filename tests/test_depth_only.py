@@ -116,6 +116,27 @@ def test_refine_without_colour_terms(small_template, oblique_camera, observe):
     assert with_colour.used_colour is True and with_colour.history[0]["rgb"] > 0.0
 
 
+def test_refine_without_colour_keeps_matches_made_without_colour(small_template, oblique_camera, observe):
+    """Correspondences made without colour (a dense network's: ``from_colour`` False) stay the
+    landmarks of a depth-only refinement, and pull the start towards the truth."""
+    import dataclasses
+
+    from sft.classical.matching import texture_matches
+    from sft.refine.refine import RefineSettings, refine
+
+    obs, truth = _depth_only(observe, small_template, oblique_camera)
+    colour = texture_matches(observe(small_template, truth, oblique_camera), small_template)
+    depth_made = dataclasses.replace(colour, from_colour=False)
+    assert depth_made.subset(np.arange(3)).from_colour is False
+    start = small_template.verts.clone()
+    settings = RefineSettings(iterations=10, weights="wide", flow_every=10, wide_until=0.6)
+    kept = refine(obs, small_template, start, settings, matches=depth_made)
+    assert kept.history[0]["landmarks"] > 0.0 and kept.history[0]["rgb"] == 0.0
+    dropped = refine(obs, small_template, start, settings, matches=colour)
+    assert dropped.history[0]["landmarks"] == 0.0
+    assert not torch.equal(kept.vertices, dropped.vertices)
+
+
 def test_convex_sft_needs_colour():
     from sft.classical.convex import estimate_convex_sft
 

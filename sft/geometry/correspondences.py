@@ -32,6 +32,9 @@ class Matches:
         points: (M, 3) world points from the observed depth; NaN where the depth is invalid.
         mirrored: (M,) True where the match came from the mirrored texture (the cloth's back).
         counts: how many survived each stage (keypoints, ratio test, on the surface, geometric check).
+        from_colour: whether the matches were found in the colour image (texture matches, optical
+            flow); False for correspondences made without colour (a dense network's from depth and
+            normals). The refinement of a depth-only observation leaves colour matches out.
     """
 
     pixels: np.ndarray
@@ -40,6 +43,7 @@ class Matches:
     points: np.ndarray
     mirrored: np.ndarray
     counts: dict = field(default_factory=dict)
+    from_colour: bool = True
 
     def __len__(self) -> int:
         return int(self.pixels.shape[0])
@@ -59,4 +63,5 @@ class Matches:
         return barycentric_matrix(np.asarray(faces)[self.faces], self.bary, num_verts)
 
     def subset(self, keep: np.ndarray) -> Matches:
-        return Matches(self.pixels[keep], self.faces[keep], self.bary[keep], self.points[keep], self.mirrored[keep], dict(self.counts))
+        return Matches(self.pixels[keep], self.faces[keep], self.bary[keep], self.points[keep], self.mirrored[keep], dict(self.counts),
+                       self.from_colour)

@@ -360,7 +360,7 @@ def dense_matches(model: DenseCorrespondenceNet, obs: Observation, template: Tem
     pix, faces, bary = pix[ok], faces[ok], bary[ok]
     points = _depth_points(obs, pix) if len(pix) else np.zeros((0, 3))
     return Matches(pix, faces.astype(np.int64), bary, points, np.zeros(len(pix), bool),
-                   {"dense_pixels": seen, "dense_passed": passed, "dense_kept": int(len(pix))})
+                   {"dense_pixels": seen, "dense_passed": passed, "dense_kept": int(len(pix))}, from_colour=False)
 
 
 def dense_state(model: DenseCorrespondenceNet, **extra) -> dict:

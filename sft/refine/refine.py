@@ -235,11 +235,14 @@ def _prepare(obs: Observation, template: Template, settings: RefineSettings, mat
     w = s.loss_weights.to_dict()
     if not has_depth:  # no depth: RGB and silhouette terms only, and say so in the history
         w.update(depth=0.0, chamfer=0.0, normals=0.0, silhouette=max(w["silhouette"], 1.0))
-    # No colour (a depth-only observation): the colour terms are off and not computed, and the
-    # landmarks (texture matches) are left out. Terms that are never computed read 0 in the history.
+    # No colour (a depth-only observation): the colour terms are off and not computed, and
+    # landmarks found in colour (texture matches) are left out; correspondences made without
+    # colour (a dense network's) stay. Terms that are never computed read 0 in the history.
     off = () if obs.has_rgb else COLOUR_TERMS
     if off:
-        w.update({k: 0.0 for k in off}, landmarks=0.0)
+        w.update({k: 0.0 for k in off})
+        if matches is None or matches.from_colour:
+            w.update(landmarks=0.0)
     if len(pts) > s.max_points:
         keep = torch.randperm(len(pts), generator=torch.Generator().manual_seed(0))[: s.max_points]
         pts = pts[keep]
@@ -326,7 +329,8 @@ def refine(
         matches: texture matches (:class:`sft.geometry.correspondences.Matches`) for the
             ``landmarks`` term; those without depth are left out. None: no landmark term.
             A depth-only observation (``obs.has_rgb`` False) runs without the colour terms
-            (:data:`~sft.refine.losses.COLOUR_TERMS`: weights 0, never computed) and the landmarks.
+            (:data:`~sft.refine.losses.COLOUR_TERMS`: weights 0, never computed) and without
+            landmarks found in colour (``matches.from_colour``; a dense network's stay).
         prior: (V, 3) the shape the ``temporal`` term ties the estimate to (a tracker's
             prediction for this frame); None: no temporal term.
         progress: show a progress bar.

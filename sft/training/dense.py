@@ -18,7 +18,7 @@ import math
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -58,7 +58,9 @@ def _sample_inputs(split, i: int, config: DenseNetConfig) -> dict:
     """One sample's cached inputs: the crop (half precision), the target, its pixels and the maps."""
     from sft.observation import fill_depth_holes
 
-    template = split.template_at(i)
+    # a family sample's texture plays no part here (the crop, the targets and the rectangle's
+    # symmetries need its geometry only): a plain template of its grid, cheaper to make
+    template = replace(split.cloth(i), texture="plain", texture_seed=0).template() if split.is_family else split.template
     obs = fill_depth_holes(split.observation(i))
     images, box = dense_inputs(obs, template, config)
     target, hit = dense_targets(split.verts(i), template, obs.camera, box, config.output_size)

@@ -199,6 +199,7 @@ class TestMatches:
         monkeypatch.setattr(D, "predict_dense", exact)
         m = dense_matches(model, obs, t, count=150)
         assert 100 <= len(m) <= 150 and m.counts["dense_kept"] == len(m)
+        assert m.from_colour is False  # made from depth and normals: a depth-only refinement keeps them
         on_truth = m.surface_points(truth.numpy(), t.faces.numpy())
         gap = np.linalg.norm(on_truth - m.points, axis=1)
         # the observed depth is the nearest pixel's, so the gap is about a pixel's footprint
