@@ -18,11 +18,13 @@ from sft.io import atomic_write_bytes
 from sft.learned.model import DeformNet, DeformNetConfig
 from sft.template import Template
 
-__all__ = ["FORMAT", "VERSION", "template_signature", "save_checkpoint", "read_checkpoint_file", "load_checkpoint", "load_model",
-           "export_weights", "write_half_weights"]
+__all__ = ["FORMAT", "PRECISIONS", "VERSION", "template_signature", "save_checkpoint", "read_checkpoint_file",
+           "load_checkpoint", "load_model", "export_weights", "float_weights", "write_weights"]
 
 FORMAT = "sft-deformnet"
 VERSION = 1
+# how exported weights are stored: float16, or int8 with a float32 scale per output channel
+PRECISIONS = ("float16", "int8")
 
 
 def template_signature(template: Template) -> dict:
@@ -77,7 +79,7 @@ def build_from_checkpoint(path: str | os.PathLike, fmt: str, what: str, config_c
         raise InputError(f"{path}: not a {what} checkpoint (format {found!r}, expected {fmt!r})")
     try:
         model = model_cls(config_cls(**state["config"]))
-        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["state_dict"].items()})
+        model.load_state_dict(float_weights(state))
     except (TypeError, ValueError, RuntimeError, KeyError) as exc:
         raise InputError(f"{path}: the weights do not fit the model ({type(exc).__name__}: {exc})") from None
     model.history = list(state.get("history", []))
@@ -108,9 +110,9 @@ def load_model(path: str | os.PathLike, template: Template, *, device: torch.dev
     config = _config(path, state)
     try:
         model = DeformNet(config, template.uvs)
-        # Shipped weights are stored in float16 (half the size); the model runs in float32.
-        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["state_dict"].items()})
-    except (TypeError, ValueError, RuntimeError) as exc:  # RuntimeError: missing, unexpected or misshapen weights
+        # Shipped weights are stored in float16 or int8 (smaller); the model runs in float32.
+        model.load_state_dict(float_weights(state))
+    except (TypeError, ValueError, RuntimeError, KeyError) as exc:  # RuntimeError: missing, unexpected or misshapen weights
         raise InputError(f"{path}: the weights do not fit the model ({type(exc).__name__}: {exc})") from None
     return model.to(device).eval()
 
@@ -144,20 +146,64 @@ def _config(path: Path, state: dict) -> DeformNetConfig:
     return config
 
 
-def export_weights(src: str | os.PathLike, dst: str | os.PathLike, **extra) -> Path:
-    """Write ``src``'s weights, config and template signature (no optimizer state) in float16 to ``dst``."""
-    return write_half_weights(load_checkpoint(src), ("format", "version", "config", "template"), dst, **extra)
+def export_weights(src: str | os.PathLike, dst: str | os.PathLike, *, precision: str = "float16", **extra) -> Path:
+    """Write ``src``'s weights, config and template signature (no optimizer state) to ``dst``, in
+    ``precision`` (:data:`PRECISIONS`; see :func:`write_weights`)."""
+    return write_weights(load_checkpoint(src), ("format", "version", "config", "template"), dst, precision=precision,
+                         **extra)
 
 
-def write_half_weights(state: dict, keys, dst: str | os.PathLike, **extra) -> Path:
-    """Write ``state``'s ``keys``, its weights in float16, its history and ``extra`` to ``dst``
-    atomically (what a shipped checkpoint holds: no optimizer state)."""
+def write_weights(state: dict, keys, dst: str | os.PathLike, *, precision: str = "float16", **extra) -> Path:
+    """Write ``state``'s ``keys``, its weights, its history and ``extra`` to ``dst`` atomically
+    (what a shipped checkpoint holds: no optimizer state).
+
+    ``precision``: ``'float16'`` (every floating tensor in half precision) or ``'int8'`` (the
+    weights of two or more dimensions, convolution kernels and linear maps, as int8 with a float32
+    scale per output channel, kept under ``'int8_scales'``: about half float16's size; the other
+    tensors in float16). :func:`float_weights` reads both back in float32.
+
+    Raises:
+        InputError: an unknown ``precision``.
+    """
     import io
 
+    if precision not in PRECISIONS:
+        raise InputError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
     out = {k: state[k] for k in keys}
-    out["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in state["state_dict"].items()}
+    weights, scales = {}, {}
+    for k, v in state["state_dict"].items():
+        if precision == "int8" and v.is_floating_point() and v.ndim >= 2:
+            v = v.float()
+            scale = v.abs().amax(dim=tuple(range(1, v.ndim))).clamp_min(1e-30) / 127.0
+            weights[k] = torch.round(v / scale.view(-1, *(1,) * (v.ndim - 1))).clamp(-127, 127).to(torch.int8)
+            scales[k] = scale
+        else:
+            weights[k] = v.half() if v.is_floating_point() else v
+    out["state_dict"] = weights
+    if scales:
+        out["int8_scales"] = scales
     out["history"] = state.get("history", [])
     out.update(extra)
     buf = io.BytesIO()
     torch.save(out, buf)
     return atomic_write_bytes(Path(dst), buf.getvalue())
+
+
+def float_weights(state: dict) -> dict:
+    """The float32 state dict of a checkpoint's contents, however its weights are stored (float32,
+    float16, or int8 with per-channel scales: :func:`write_weights`); other tensors as they are.
+
+    Raises:
+        KeyError, ValueError: an int8 weight without its scale, or a scale of the wrong shape.
+    """
+    scales = state.get("int8_scales", {})
+    out = {}
+    for k, v in state["state_dict"].items():
+        if v.dtype == torch.int8:
+            scale = scales[k]
+            if not isinstance(scale, torch.Tensor) or scale.shape != v.shape[:1]:
+                raise ValueError(f"the int8 weight {k} has no per-channel scale of shape {tuple(v.shape[:1])}")
+            out[k] = v.float() * scale.float().view(-1, *(1,) * (v.ndim - 1))
+        else:
+            out[k] = v.float() if v.is_floating_point() else v
+    return out

@@ -443,8 +443,9 @@ def default_dense_model(template: Template) -> tuple[DenseCorrespondenceNet, Pat
     raise InputError("no dense-correspondence model fits this template: " + "; ".join(reasons))
 
 
-def export_dense_weights(src, dst, **extra):
-    """Write ``src``'s config and weights (no optimizer state) in float16 to ``dst`` atomically."""
-    from sft.learned.checkpoint import read_checkpoint_file, write_half_weights
+def export_dense_weights(src, dst, *, precision: str = "float16", **extra):
+    """Write ``src``'s config and weights (no optimizer state) to ``dst`` atomically, in
+    ``precision`` (``'float16'`` or ``'int8'``: :func:`sft.learned.checkpoint.write_weights`)."""
+    from sft.learned.checkpoint import read_checkpoint_file, write_weights
 
-    return write_half_weights(read_checkpoint_file(src), ("format", "version", "config"), dst, **extra)
+    return write_weights(read_checkpoint_file(src), ("format", "version", "config"), dst, precision=precision, **extra)

@@ -85,12 +85,13 @@ class HybridSettings(Settings):
             (:func:`sft.learned.dense.dense_matches`: hundreds of pixels, each tied to the template
             point the network places there, on any grid cloth, with or without texture), fitted by
             ``arap-icp`` with ``dense_arap``'s settings: ``True``: on every grid template, and the
-            start search then always runs; ``'auto'``: where the start search runs for the other
-            starts (the network's start disagrees with the texture matches, or is weak) and the
-            dense model can tell the labelling (a cloth whose texture keeps its rectangle's
-            symmetries, such as a plain one; or a model fine-tuned on this cloth); ``False``: never.
-            Otherwise the labelling of the dense start is the one most texture matches agree with
-            (all four, or eight, compete with fewer than ``min_matches`` matches).
+            start search then always runs; ``'auto'``: on a grid template where the start search
+            runs for the other starts (the network's start disagrees with the texture matches, or
+            is weak); ``False``: never. Its labelling: as it comes where the dense model can tell
+            it (a cloth whose texture keeps its rectangle's symmetries, such as a plain one; or a
+            model fine-tuned on this cloth); elsewhere the one most texture matches agree with,
+            and with fewer than ``min_matches`` of them every labelling competes (four starts, or
+            eight).
         dense: the dense network's settings (:class:`~sft.learned.dense.DenseSettings`).
         dense_arap: the ``arap-icp`` settings of the dense start: the correspondences are trusted
             (no gate, a strong weight), since a dense network's errors are small and many.
@@ -180,21 +181,6 @@ def _every_labelling_looks_alike(template: Template) -> bool:
     return len(template.symmetries()) == len(_shape_relabellings(template))
 
 
-def _dense_knows_labelling(template: Template, settings: HybridSettings) -> bool:
-    """Whether the dense start comes in the right labelling without the texture matches' help: a
-    cloth whose texture keeps its rectangle's symmetries, or a dense model fine-tuned on this cloth.
-    (Elsewhere the family dense model's start competes in every labelling, four starts more, and
-    has not been seen to win.)"""
-    if template.grid_shape is None:
-        return False
-    if _every_labelling_looks_alike(template):
-        return True
-    try:
-        return bool(_dense_model(template, settings).config.template)
-    except InputError:
-        return False
-
-
 def _dense_starts(obs: Observation, template: Template, settings: HybridSettings, matches) -> tuple[list, dict, object]:
     """``([(name, (V, 3) vertices)], info, the dense matches or None)``: the ``arap-icp`` fit to the
     dense correspondences, in the labelling the texture matches prefer (every labelling when they
@@ -245,7 +231,7 @@ def estimate_hybrid(obs: Observation, template: Template, settings: HybridSettin
         weak = first != "network" or with_depth < settings.min_matches
         classical = settings.classical_start is True or (settings.classical_start == "auto" and weak)
         search = folds or (classical and settings.classical_start == "auto" and settings.starts != "network")
-        want = settings.dense_start is True or (settings.dense_start == "auto" and search and _dense_knows_labelling(template, settings))
+        want = settings.dense_start is True or (settings.dense_start == "auto" and search and template.grid_shape is not None)
         dense, dense_info, found = _dense_starts(obs, template, settings, matches) if want else ([], {}, None)
         info.update(dense_info)
         if search or dense:

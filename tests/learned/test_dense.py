@@ -237,6 +237,21 @@ class TestCheckpoint:
         with pytest.raises(InputError, match="another family"):
             load_dense_model(tmp_path / "fam.pt", sft.Template.grid(1.0, 4.0, 4, 16))
 
+    def test_exported_weights_in_both_precisions(self, tmp_path):
+        from sft.learned.dense import export_dense_weights
+
+        model = DenseCorrespondenceNet(DenseNetConfig(image_size=32, output_size=16, widths=(16, 16, 24, 32)))
+        torch.save(dense_state(model), tmp_path / "m.pt")
+        half = export_dense_weights(tmp_path / "m.pt", tmp_path / "half.pt")
+        small = export_dense_weights(tmp_path / "m.pt", tmp_path / "int8.pt", precision="int8")
+        assert small.stat().st_size < 0.7 * half.stat().st_size
+        x = torch.randn(2, 10, 32, 32)
+        y = model.eval()(x)
+        for path, tol in ((half, 1e-2), (small, 5e-2)):
+            back = load_dense_model(path)
+            assert back.config == model.config
+            torch.testing.assert_close(back(x), y, rtol=tol, atol=tol * y.abs().max().item())
+
     def test_a_model_for_one_cloth_is_refused_for_another(self, tmp_path):
         t = sft.Template.grid(1.0, 1.5, 4, 6)
         config = DenseNetConfig(**{**SMALL.to_dict(), "template": D.template_key(t)})
@@ -343,6 +358,30 @@ class TestHybridStart:
         # off: no dense start at all
         r = H.estimate_hybrid(obs, t, H.HybridSettings().override(base + ["dense_start=false"]))
         assert "dense_matches" not in r.info and r.info["start"] != "dense"
+
+    def test_auto_tries_the_dense_start_on_a_textured_cloth(self, tmp_path):
+        """``dense_start='auto'`` on a cloth whose labelling the family model cannot tell: where the
+        start search runs, the dense start is tried in the labelling the texture matches prefer
+        when at least ``min_matches`` of them have depth, and in every labelling with fewer."""
+        import sft.pipeline.hybrid as H
+
+        torch.save(dense_state(DenseCorrespondenceNet(DenseNetConfig(image_size=64, output_size=32, widths=(4, 4, 4, 4)))),
+                   tmp_path / "d.pt")
+        t = sft.Template.grid(1.0, 1.4, 6, 8)  # the procedural texture: one labelling is right
+        obs = _observation(t, _bent(t), size=64)
+        base = [f"dense.checkpoint={tmp_path / 'd.pt'}", "dense.max_error=100", "starts=all", "refine.iterations=2",
+                "search.iterations=1"]
+
+        def fit(*extra):
+            return H.estimate_hybrid(obs, t, H.HybridSettings().override(base + list(extra)))
+
+        r, off = fit("min_matches=0"), fit("min_matches=0", "dense_start=false")
+        assert len(r.info["dense_labelling_agreement"]) == 4 and r.info["dense_matches"] > 0
+        assert "dense_matches" not in off.info
+        assert r.info["starts_tried"] == off.info["starts_tried"] + 1  # one dense start, in the matches' labelling
+        few = f"min_matches={r.info['matches'] + 1}"
+        r, off = fit(few), fit(few, "dense_start=false")
+        assert "dense_labelling_agreement" not in r.info and r.info["starts_tried"] == off.info["starts_tried"] + 4
 
     def test_an_asymmetric_texture_tries_every_labelling_without_matches(self, tmp_path, monkeypatch):
         import sft.pipeline.hybrid as H

@@ -169,6 +169,42 @@ def test_exported_half_precision_weights(tiny_split, tmp_path):
     torch.testing.assert_close(load_model(half, template)(*x), net.eval()(*x), rtol=1e-2, atol=1e-3)
 
 
+def test_exported_int8_weights(tiny_split, tmp_path):
+    """int8 export: each weight of two or more dimensions within half a step of its channel's
+    scale (max |w| / 127) of the float32 one, smaller than float16, the model's output close;
+    an unknown precision and an int8 weight without its scale are refused."""
+    from sft.learned.checkpoint import export_weights, float_weights, read_checkpoint_file
+
+    template = load_split(tiny_split).template
+    net = DeformNet(DeformNetConfig(num_verts=template.num_verts, image_size=(32, 32)), template.uvs)
+    torch.nn.init.normal_(net.head.weight, std=0.01)
+    full = save_checkpoint(tmp_path / "full.pt", net, template)
+    half = export_weights(full, tmp_path / "half.pt")
+    small = export_weights(full, tmp_path / "int8.pt", precision="int8")
+    assert small.stat().st_size < 0.7 * half.stat().st_size
+    stored, weights = read_checkpoint_file(small), float_weights(read_checkpoint_file(small))
+    quantised = 0
+    for k, v in net.state_dict().items():
+        if v.is_floating_point() and v.ndim >= 2:
+            quantised += 1
+            assert stored["state_dict"][k].dtype == torch.int8
+            for c in range(v.shape[0]):  # channel by channel, the obvious way
+                step = float(v[c].abs().max()) / 127
+                assert float((weights[k][c] - v[c]).abs().max()) <= 0.5 * step + 1e-7
+        elif v.is_floating_point():
+            torch.testing.assert_close(weights[k], v.half().float())
+    assert quantised > 5
+    x = (torch.rand(1, 3, 32, 32), torch.rand(1, 1, 32, 32), torch.rand(1, 3, 32, 32))
+    torch.testing.assert_close(load_model(small, template)(*x), net.eval()(*x), rtol=5e-2, atol=5e-3)
+    with pytest.raises(InputError, match="precision must be one of"):
+        export_weights(full, tmp_path / "x.pt", precision="int4")
+    assert not (tmp_path / "x.pt").exists()
+    del stored["int8_scales"][next(iter(stored["int8_scales"]))]
+    torch.save(stored, tmp_path / "broken.pt")
+    with pytest.raises(InputError, match="do not fit the model"):
+        load_model(tmp_path / "broken.pt", template)
+
+
 def test_shipped_weights_load_for_the_default_template():
     from sft.learned.predict import DEFAULT_CHECKPOINT
 

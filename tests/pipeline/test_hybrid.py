@@ -98,13 +98,16 @@ def test_hybrid_weak_start_competes_with_arap_icp(tiny_split):
         assert "(start " not in auto.message
     off = hybrid(obs, split.template, "refine.iterations=3", "starts=auto", "classical_start=false", "dense_start=false")
     assert "starts_tried" not in off.info or "arap-icp" not in off.info.get("short_scores", {})
-    # the shipped (family) dense model cannot tell this asymmetric texture's labelling: by default
-    # its start is not tried; asked for, it competes in all four labelling (no matches to choose)
+    # the shipped (family) dense model cannot tell this asymmetric texture's labelling, and there
+    # are no texture matches to choose one: where the search runs its start competes in all four
     auto = hybrid(obs, split.template, "refine.iterations=3", "starts=auto")
-    assert auto.info["starts_tried"] == 2 and "dense_matches" not in auto.info
-    dense = hybrid(obs, split.template, "refine.iterations=3", "starts=auto", "dense_start=true")
-    assert dense.info["starts_tried"] == 6 and dense.info["dense_matches"] > 0
-    assert {f"dense-{k}" for k in range(4)} <= set(dense.info["short_scores"])
+    assert auto.info["starts_tried"] == 6 and auto.info["dense_matches"] > 0
+    assert {f"dense-{k}" for k in range(4)} <= set(auto.info["short_scores"])
+    # and where it does not run (the network's start alone), none is tried unless asked for
+    alone = hybrid(obs, split.template, "refine.iterations=3", "starts=network", "classical_start=false")
+    assert "starts_tried" not in alone.info and "dense_matches" not in alone.info
+    dense = hybrid(obs, split.template, "refine.iterations=3", "starts=network", "classical_start=false", "dense_start=true")
+    assert dense.info["starts_tried"] == 5 and dense.info["dense_matches"] > 0
     # on a plain cloth every labelling is right: the default tries the one dense start
     plain = split.template.with_texture("plain")
     one = hybrid(split.observation(0).without_rgb(), plain, "refine.iterations=3", "starts=auto")
