@@ -40,8 +40,11 @@ __all__ = ["train_command"]
 @click.option("--model", "model_kind", default="deformnet", show_default=True, type=click.Choice(["deformnet", "dense"]),
               help="deformnet: DeformNet (the family model on family splits); dense: the dense-correspondence network "
                    "(any grid cloth's splits).")
+@click.option("--widths", default=None,
+              help="--model dense, a new run: the network's channels at its four scales, comma-separated "
+                   "(default 32,48,64,96; a resumed or --init run keeps its checkpoint's).")
 def train_command(data, sensor_data, out, epochs, encoder, modalities, batch_size, lr, loss_preset, no_fourier, val_data, max_samples,
-                  device, bf16, channels_last, threads, seed, depth_normals, init, model_kind) -> None:
+                  device, bf16, channels_last, threads, seed, depth_normals, init, model_kind, widths) -> None:
     """Train DeformNet; re-running the same command resumes from OUT/last.pt.
 
     Splits made with `sft generate --family` train the family model (one network for every grid
@@ -54,6 +57,7 @@ def train_command(data, sensor_data, out, epochs, encoder, modalities, batch_siz
       sft train --data data/train --out runs/small --epochs 10
       sft train --data family/train --val family/val --out runs/family --epochs 15 --batch-size 16
       sft train --model dense --data family/train --val family/val --out runs/dense --batch-size 16
+      sft train --model dense --widths 48,72,96,144 --data family/train --out runs/dense-wide
       sft train --data mytowel/train --init sft/learned/weights/deformnet-family.pt --out runs/mytowel
       sft train --data paper/train --data folds/train --out runs/mixed --init runs/small/best.pt
       sft train --data sensor/train --sensor-data sensor/train --out runs/sensor-mix --init runs/small/best.pt
@@ -70,6 +74,17 @@ def train_command(data, sensor_data, out, epochs, encoder, modalities, batch_siz
 
     if not data and not sensor_data:
         raise click.UsageError("give --data or --sensor-data (or both)")
+    net = None
+    if widths is not None:
+        if model_kind != "dense":
+            raise click.UsageError("--widths applies to --model dense only")
+        from sft.learned.dense import DenseNetConfig
+
+        try:
+            channels = tuple(int(w) for w in widths.split(","))
+        except ValueError:
+            raise click.BadParameter(f"expected four comma-separated integers, got {widths!r}", param_hint="--widths") from None
+        net = DenseNetConfig(widths=channels)  # a bad count or size raises InputError (exit code 2)
     if threads:  # both trainers below run with them
         torch.set_num_threads(threads)
     first = load_split((data or sensor_data)[0], allow_incomplete=True)
@@ -78,7 +93,7 @@ def train_command(data, sensor_data, out, epochs, encoder, modalities, batch_siz
         from sft.training.dense import DenseTrainConfig, train_dense
 
         config = DenseTrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, max_samples=max_samples, seed=seed)
-        result = train_dense(list(data), out, config, val_data=[val_data] if val_data else [], init=init)
+        result = train_dense(list(data), out, config, net=net, val_data=[val_data] if val_data else [], init=init)
         click.echo(f"best validation position error {result['best_val_error']:.4f} shorter sides; checkpoints in {out}")
         return
     if first.is_family or (init is not None and is_family_checkpoint(Path(init))):

@@ -212,3 +212,17 @@ def test_threads_option(tmp_path, keep_threads):
     res = CliRunner().invoke(cli, ["fit", "--example", "towel-fold", "--method", "template", "--threads", "0",
                                    "--out", str(tmp_path / "b")])
     assert res.exit_code == 2 and "--threads" in res.output and not (tmp_path / "b").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--widths", "8,8"], "widths must be four integers"),
+    (["--widths", "8,a,8,8"], "four comma-separated integers"),
+    (["--model", "deformnet", "--widths", "8,8,8,8"], "--widths applies to --model dense only"),
+])
+def test_train_dense_widths_errors(tmp_path, args, message):
+    """A bad ``--widths`` is refused with exit code 2 before any data is read or anything written."""
+    args = ["train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "run")] + (
+        args if "--model" in args else ["--model", "dense"] + args)
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 2 and message in res.output, res.output
+    assert not (tmp_path / "run").exists()

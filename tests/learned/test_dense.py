@@ -285,6 +285,15 @@ def test_train_resume_and_hybrid_start(tmp_path):
     assert [h["epoch"] for h in again["history"]] == [1, 2, 3]
     model = load_dense_model(tmp_path / "run" / "best.pt")
     assert model.config.family == FAMILY.to_dict()
+    # `sft train --model dense --widths` makes a network of those channels
+    from click.testing import CliRunner
+
+    from sft_cli.main import cli
+
+    res = CliRunner().invoke(cli, ["train", "--model", "dense", "--widths", "4,8,8,12", "--data", str(tmp_path / "data" / "train"),
+                                   "--out", str(tmp_path / "cli"), "--epochs", "1", "--batch-size", "2"])
+    assert res.exit_code == 0, res.output
+    assert load_dense_model(tmp_path / "cli" / "best.pt").config.widths == (4, 8, 8, 12)
 
     # each sample's error against the obvious loop: predict, ray-cast the truth, best symmetry
     errors = dense_errors(model, tmp_path / "data" / "train", 3, cache=tmp_path / "cache.pt")
