@@ -134,7 +134,9 @@ def test_refine_without_colour_keeps_matches_made_without_colour(small_template,
     assert kept.history[0]["landmarks"] > 0.0 and kept.history[0]["rgb"] == 0.0
     dropped = refine(obs, small_template, start, settings, matches=colour)
     assert dropped.history[0]["landmarks"] == 0.0
-    err = lambda v: float((v - truth).norm(dim=-1).mean())  # noqa: E731
+    def err(v):
+        return float((v - truth).norm(dim=-1).mean())
+
     assert err(kept.vertices) < err(dropped.vertices) < err(start)
 
 

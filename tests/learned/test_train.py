@@ -182,7 +182,8 @@ def test_exported_int8_weights(tiny_split, tmp_path):
     half = export_weights(full, tmp_path / "half.pt")
     small = export_weights(full, tmp_path / "int8.pt", precision="int8")
     assert small.stat().st_size < 0.7 * half.stat().st_size
-    stored, weights = read_checkpoint_file(small), float_weights(read_checkpoint_file(small))
+    stored = read_checkpoint_file(small)
+    weights = float_weights(stored)
     quantised = 0
     for k, v in net.state_dict().items():
         if v.is_floating_point() and v.ndim >= 2:
