@@ -22,11 +22,12 @@ _PATH = click.Path(path_type=Path)
 @click.option("--overwrite", is_flag=True, help="Track again from the first frame instead of resuming.")
 @click.option("--no-overlay", is_flag=True, help="Do not write overlay.gif.")
 @click.option("--set", "assignments", multiple=True, metavar="KEY=VALUE",
-              help="Change one tracker setting, e.g. --set refine.iterations=20 (repeatable; values as JSON).")
+              help="Change one tracker setting, e.g. --set gauss_newton.steps=6 or --set solver=render (repeatable; values as JSON).")
 @click.option("--settings", "settings_file", default=None, type=_PATH,
               help="JSON file of tracker settings (a track's result.json works as it is).")
 @click.option("--show-settings", is_flag=True, help="Print the tracker's settings as JSON and exit.")
-@click.option("--device", default=None, metavar="DEVICE", help="Run the refinements there (cpu, cuda).")
+@click.option("--device", default=None, metavar="DEVICE", help="Run the single-frame fits, the settling and the repairs there "
+              "(cpu, cuda); the default Gauss-Newton solver runs on the CPU.")
 @click.option("--depth-scale", default=1000.0, show_default=True, help="A camera's files: depth PNG units per metre.")
 @click.option("--scale", "metres_per_unit", default=1.0, show_default=True, type=float,
               help="A camera's files: metres per template unit (1: a metric template).")
@@ -58,7 +59,7 @@ def track_command(sequence, template_path, out, skip_bad_frames, overwrite, no_o
       sft track frames/ --out track-out
       sft track frames/ --template towel.obj --skip-bad-frames --out track-out
       sft track recording/ --template towel.obj --out track-out     (recording/color, recording/depth, intrinsics.json)
-      sft track frames/ --set refine.iterations=10 --set settle=false --out track-fast
+      sft track frames/ --set gauss_newton.steps=3 --set settle=false --out track-fast
       sft track frames/ --threads 1 --out track-out
       sft track --show-settings
     """

@@ -1,6 +1,6 @@
 """How well a fit explains its observation: a score computed from the final mesh alone.
 
-The estimate is rendered exactly (:func:`sft.render.raycast.render_template`, the renderer that made
+The estimate is ray cast exactly (:func:`sft.render.raycast.raycast_hits`, the ray caster that made
 the synthetic data) with the observation's camera, and compared with what was observed:
 
 - ``silhouette_iou``: ``|M_r & M_o| / |M_r | M_o|`` of the rendered mask ``M_r`` and the observed
@@ -82,18 +82,19 @@ def fit_quality(obs: Observation, template: Template, vertices: torch.Tensor,
     Raises:
         InputError: ``vertices`` not of the template's shape (V, 3).
     """
-    from sft.render.raycast import render_template
+    from sft.render.raycast import raycast_hits
 
     settings = QualitySettings() if settings is None else settings
     verts = vertices.detach().cpu().float()
     if verts.shape != template.verts.shape:
         raise InputError(f"vertices must have the template's shape {tuple(template.verts.shape)}, got {tuple(verts.shape)}")
-    rendered = render_template(template, obs.camera, verts, shade=False)  # the geometry alone is compared
-    obs_mask, est_mask = obs.mask[0].cpu(), rendered.mask[0, 0]
+    hits = raycast_hits(verts, template.faces, obs.camera)  # the geometry alone is compared
+    est_mask, est_depth = torch.from_numpy(hits.mask), torch.from_numpy(hits.depth).float()
+    obs_mask = obs.mask[0].cpu()
     iou = mask_iou(obs_mask, est_mask)
     obs_depth = obs.depth[0].cpu()
-    both = obs_mask & est_mask & (obs_depth > 0) & (rendered.depth[0, 0] > 0)
-    residual = (rendered.depth[0, 0] - obs_depth).abs()[both].double()
+    both = obs_mask & est_mask & (obs_depth > 0) & (est_depth > 0)
+    residual = (est_depth - obs_depth).abs()[both].double()
 
     stretch_mean, stretch_max = edge_stretch(verts, template.edges, template.rest_edge_lengths)
     out = {

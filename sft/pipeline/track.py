@@ -3,9 +3,10 @@
 The first frame is fitted by a single-frame method (``hybrid``). Every later frame starts from a
 prediction of the motion model (the previous estimate moved on by a share of its last step: of
 the shares tried, the one whose prediction's silhouette overlaps the frame's mask most), is
-refined briefly against the frame (:func:`sft.refine.refine`, 12 L-BFGS iterations of
-``hybrid``'s objective in its smoothing metric, with a ``temporal`` term that ties it to the
-prediction), and is scored
+refined briefly against the frame (by default a few Gauss-Newton steps on depth, silhouette,
+optical-flow, edge, bending and temporal residuals, :func:`sft.refine.gauss_newton.gauss_newton`;
+or 12 L-BFGS iterations of ``hybrid``'s objective through the splat renderer,
+:func:`sft.refine.refine`, with a ``temporal`` term that ties it to the prediction), and is scored
 on the frame (:func:`sft.pipeline.quality.fit_quality`: silhouette IoU, depth residual, stretch).
 A frame that shows no motion keeps the last estimate (the first such frame refines the resting
 cloth once). A frame the prediction overlaps too little, or whose tracked estimate scores poorly,
@@ -28,6 +29,7 @@ from sft.errors import InputError
 from sft.observation import Observation
 from sft.pipeline.hybrid import HybridSettings, estimate_hybrid
 from sft.pipeline.quality import QualitySettings, fit_quality, mask_iou
+from sft.refine.gauss_newton import GaussNewtonSettings, gauss_newton
 from sft.refine.losses import WIDE_WEIGHTS
 from sft.refine.refine import RefineSettings, refine, refine_steps
 from sft.render.splat import SplatSettings
@@ -35,9 +37,10 @@ from sft.result import FitResult
 from sft.settings import Settings, check_bool, check_choice, check_int, check_range
 from sft.template import Template
 
-__all__ = ["MOTION_MODELS", "TRACK_WEIGHTS", "TrackSettings", "sequence_folders", "track"]
+__all__ = ["MOTION_MODELS", "SOLVERS", "TRACK_WEIGHTS", "TrackSettings", "sequence_folders", "track"]
 
 MOTION_MODELS = ("constant-velocity", "static")
+SOLVERS = ("gauss-newton", "render")
 
 # hybrid's weights (the wide-reach terms included) with the temporal term; no landmarks (no
 # texture matches per frame: the flow correspondences from the prediction's render take their place).
@@ -50,7 +53,13 @@ class TrackSettings(Settings):
 
     Attributes:
         first: the single-frame method (``hybrid``) for the first frame and the re-initialisations.
-        refine: each frame's refinement from the prediction: 12 L-BFGS iterations of hybrid's
+        solver: how a tracked frame is refined from its prediction: ``'gauss-newton'``, a few
+            Gauss-Newton steps on geometric residuals (depth, silhouette, optical flow, edge
+            lengths, bending and temporal terms; :func:`sft.refine.gauss_newton.gauss_newton`,
+            settings ``gauss_newton``), or ``'render'``, an L-BFGS refinement through the splat
+            renderer (:func:`sft.refine.refine`, settings ``refine``).
+        gauss_newton: the ``'gauss-newton'`` solver's settings.
+        refine: the ``'render'`` solver's settings: each frame's refinement from the prediction: 12 L-BFGS iterations of hybrid's
             objective in its smoothing metric (``precondition=0.5``; the ``wide`` terms, flow
             correspondences every 5 iterations, the wide-reach terms faded out by 60%) without
             landmarks, plus the ``temporal`` term (weight ``weights.temporal``) towards the
@@ -107,6 +116,8 @@ class TrackSettings(Settings):
     """
 
     first: HybridSettings = HybridSettings()
+    solver: str = "gauss-newton"
+    gauss_newton: GaussNewtonSettings = GaussNewtonSettings()
     refine: RefineSettings = RefineSettings(optimizer="lbfgs", iterations=12, weights=TRACK_WEIGHTS, flow_every=5,
                                             wide_until=0.6, precondition=0.5, splat=SplatSettings(subdivision=2),
                                             max_points=400)
@@ -124,6 +135,7 @@ class TrackSettings(Settings):
 
     def _check(self) -> None:
         check_choice("motion", self.motion, MOTION_MODELS)
+        check_choice("solver", self.solver, SOLVERS)
         check_range("damping", self.damping, 0.0, 1.0)
         if not isinstance(self.dampings, (tuple, list)):
             raise InputError(f"dampings must be a tuple of shares in [0, 1], got {self.dampings!r}")
@@ -136,7 +148,8 @@ class TrackSettings(Settings):
         check_range("resettle", self.resettle, 0.0, 1.0)
         check_bool("reinit", self.reinit)
         check_bool("repair", self.repair)
-        for name, cls in (("first", HybridSettings), ("refine", RefineSettings), ("quality", QualitySettings)):
+        for name, cls in (("first", HybridSettings), ("gauss_newton", GaussNewtonSettings), ("refine", RefineSettings),
+                          ("quality", QualitySettings)):
             if not isinstance(getattr(self, name), cls):
                 raise InputError(f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
 
@@ -321,7 +334,10 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
                         "cloth moved further than the tracker follows, or the frame shows another scene"])
             info["reinitialised"], restart = True, True
         else:
-            result = refine(obs, template, prediction, s.refine, prior=prediction)
+            if s.solver == "gauss-newton":
+                result = gauss_newton(obs, template, prediction, s.gauss_newton, prior=prediction)
+            else:
+                result = refine(obs, template, prediction, s.refine, prior=prediction)
             vertices, info["evaluations"] = result.vertices, result.evaluations
             quality = fit_quality(obs, template, vertices, s.quality)
             info["tracked_quality"], reasons = quality, list(quality["reasons"])
@@ -397,9 +413,9 @@ _STILL_BLOCK = 8
 
 def _silhouette_iou(obs: Observation, template: Template, verts: torch.Tensor) -> float:
     """IoU of the exact render's silhouette of ``verts`` (V, 3) and the observed mask."""
-    from sft.render.raycast import render_template
+    from sft.render.raycast import raycast_hits
 
-    drawn = render_template(template, obs.camera, verts.detach().cpu().float(), shade=False).mask[0, 0]
+    drawn = torch.from_numpy(raycast_hits(verts, template.faces, obs.camera).mask)
     return mask_iou(drawn, obs.mask[0].cpu())
 
 

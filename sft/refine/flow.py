@@ -11,6 +11,9 @@ background).
 
 from __future__ import annotations
 
+import weakref
+from typing import TYPE_CHECKING
+
 import cv2
 import numpy as np
 import torch
@@ -20,6 +23,9 @@ from sft.observation import Observation
 from sft.template import Template
 from sft.texture import rgb_to_uint8
 
+if TYPE_CHECKING:
+    from sft.render.raycast import Hits
+
 __all__ = ["flow_matches"]
 
 _PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
@@ -27,7 +33,7 @@ _PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOP
 
 
 def flow_matches(obs: Observation, template: Template, verts: torch.Tensor, *, max_matches: int = 400,
-                 consistency_px: float = 1.0, preset: str = "fast", seed: int = 0) -> Matches:
+                 consistency_px: float = 1.0, preset: str = "fast", seed: int = 0, hits: Hits | None = None) -> Matches:
     """Correspondences between points of the estimate's surface and observed 3D points.
 
     Args:
@@ -35,13 +41,16 @@ def flow_matches(obs: Observation, template: Template, verts: torch.Tensor, *, m
         max_matches: at most this many (a seeded random subset of the consistent pixels).
         consistency_px: largest forward-backward flow disagreement kept, in pixels.
         preset: OpenCV DIS optical flow preset {'ultrafast', 'fast', 'medium'}.
+        hits: the estimate's ray hits (:func:`sft.render.raycast.raycast_hits` of ``verts`` and
+            the observation's camera), when the caller has them: the estimate's image is then
+            shaded from them in NumPy (:func:`sft.render.raycast.grey_image`), not rendered anew.
 
     Returns:
         :class:`~sft.geometry.correspondences.Matches`: for each kept pixel of the estimate's render, its
         face and barycentric coordinates on the estimate, and the observed point where the flow
         lands (nearest pixel's depth); only pixels landing inside the mask with valid depth.
     """
-    from sft.render.raycast import render_template
+    from sft.render.raycast import grey_image, render_template
 
     if preset not in _PRESETS:
         raise ValueError(f"preset must be one of {sorted(_PRESETS)}, got {preset!r}")
@@ -50,14 +59,19 @@ def flow_matches(obs: Observation, template: Template, verts: torch.Tensor, *, m
     verts = torch.as_tensor(verts).detach().cpu().float()
     if verts.shape != template.verts.shape:
         raise ValueError(f"verts must have shape {tuple(template.verts.shape)}, got {tuple(verts.shape)}")
-    camera = obs.camera.to(dtype=torch.float64)
-    render = render_template(template, obs.camera.to(dtype=torch.float32), verts)
-    ours, theirs = _grey(render.rgb[0]), _grey(obs.rgb)
+    if hits is None:
+        render = render_template(template, obs.camera.to(dtype=torch.float32), verts)
+        ours = _grey(render.rgb[0])
+        drawn, face_ids, bary_img = render.mask[0, 0].numpy(), render.face_ids[0, 0].numpy(), render.bary[0].numpy()
+    else:
+        ours = grey_image(template, obs.camera, verts, hits)
+        drawn, face_ids, bary_img = hits.mask, hits.face_ids, hits.bary.transpose(2, 0, 1)
+    theirs = _observed_grey(obs)
     dis = cv2.DISOpticalFlow_create(_PRESETS[preset])
     forward, backward = dis.calc(ours, theirs, None), dis.calc(theirs, ours, None)
 
     h, w = ours.shape
-    ys, xs = np.nonzero(render.mask[0, 0].numpy())
+    ys, xs = np.nonzero(drawn)
     tx, ty = xs + forward[ys, xs, 0], ys + forward[ys, xs, 1]
     ti, tj = np.round(ty).astype(np.int64), np.round(tx).astype(np.int64)
     keep = (ti >= 0) & (ti < h) & (tj >= 0) & (tj < w)
@@ -70,12 +84,29 @@ def flow_matches(obs: Observation, template: Template, verts: torch.Tensor, *, m
         pick = np.sort(np.random.default_rng(seed).choice(len(ys), max_matches, replace=False))
         ys, xs, tx, ty, ti, tj = (a[pick] for a in (ys, xs, tx, ty, ti, tj))
 
-    faces = render.face_ids[0, 0].numpy()[ys, xs]
-    bary = render.bary[0].numpy()[:, ys, xs].T.astype(np.float64)
-    points = camera.unproject(torch.from_numpy(np.stack([tj, ti], 1).astype(np.float64))[None],
-                              torch.from_numpy(depth[ti, tj].astype(np.float64))[None])[0].numpy()
+    faces = face_ids[ys, xs]
+    bary = bary_img[:, ys, xs].T.astype(np.float64)
+    # the landing pixels back-projected with their depth: K^-1 [x, y, 1] z in the camera frame, then to the world
+    k = obs.camera.intrinsics[0].detach().cpu().double().numpy()
+    c2w = obs.camera.camera_to_world[0].detach().cpu().double().numpy()
+    z = depth[ti, tj].astype(np.float64)
+    cam = np.stack([(tj - k[0, 2]) / k[0, 0] * z, (ti - k[1, 2]) / k[1, 1] * z, z], 1)
+    points = cam @ c2w[:3, :3].T + c2w[:3, 3]
     return Matches(np.stack([tx, ty], 1), faces.astype(np.int64), bary, points, np.zeros(len(ys), bool),
-                   {"rendered": int(render.mask.sum()), "consistent": int(keep.sum()), "kept": len(ys)})
+                   {"rendered": int(drawn.sum()), "consistent": int(keep.sum()), "kept": len(ys)})
+
+
+# Each observation's grey image, by observation object (an Observation is frozen): a tracked
+# frame's refinement finds flow from it several times.
+_OBSERVED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _observed_grey(obs: Observation) -> np.ndarray:
+    grey = _OBSERVED.get(obs)
+    if grey is None:
+        grey = _OBSERVED[obs] = _grey(obs.rgb)
+        grey.setflags(write=False)
+    return grey
 
 
 def _grey(rgb: torch.Tensor) -> np.ndarray:

@@ -23,7 +23,8 @@ from sft.camera import Camera
 from sft.render.shading import DEFAULT_AMBIENT, DEFAULT_LIGHT, lambert
 from sft.texture import sample_texture
 
-__all__ = ["RenderOutput", "raycast", "render_template", "camera_rays", "facing_normals", "hit_uvs", "template_texture"]
+__all__ = ["RenderOutput", "Hits", "raycast", "raycast_hits", "grey_image", "render_template", "camera_rays", "facing_normals", "hit_uvs",
+           "template_texture"]
 
 
 @dataclass(frozen=True)
@@ -106,6 +107,69 @@ def hit_uvs(bary: np.ndarray, tri: np.ndarray, uvs: np.ndarray) -> np.ndarray:
     return (1.0 - bary[:, :1] - bary[:, 1:2]) * uvs[tri[:, 0]] + bary[:, :1] * uvs[tri[:, 1]] + bary[:, 1:2] * uvs[tri[:, 2]]
 
 
+@dataclass(frozen=True)
+class Hits:
+    """What each pixel's ray hits, as NumPy arrays (the geometry alone: no colour, no normals).
+
+    Attributes:
+        face_ids: (H, W) int64 face index, -1 where nothing is hit.
+        bary: (H, W, 3) float64 barycentric coordinates of the hit in that face; 0 where nothing is hit.
+        depth: (H, W) float64 z-depth; 0 where nothing is hit.
+    """
+
+    face_ids: np.ndarray
+    bary: np.ndarray
+    depth: np.ndarray
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(H, W) bool, True where the mesh is hit."""
+        return self.face_ids >= 0
+
+
+def _cast(verts: np.ndarray, faces: np.ndarray, rays: np.ndarray) -> tuple[dict, np.ndarray]:
+    """Open3D's answer for the rays (N, 6) against one mesh (``verts`` (V, 3) float32, ``faces``
+    (F, 3) uint32), and the (N,) hit mask."""
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(verts)), o3d.core.Tensor(faces))
+    hit = scene.cast_rays(o3d.core.Tensor(rays))
+    return hit, np.isfinite(hit["t_hit"].numpy())
+
+
+def _hit_bary(hit: dict, mask: np.ndarray) -> np.ndarray:
+    """(N, 3) float64 barycentrics of the hits (0 where none): Open3D's primitive_uvs (u, v) weigh
+    the face's corners 1 and 2; corner 0 gets 1 - u - v."""
+    uv_prim = hit["primitive_uvs"].numpy().astype(np.float64)
+    return np.where(mask[:, None], np.concatenate([1.0 - uv_prim.sum(1, keepdims=True), uv_prim], 1), 0.0)
+
+
+def raycast_hits(verts: np.ndarray | torch.Tensor, faces: np.ndarray | torch.Tensor, camera: Camera) -> Hits:
+    """The faces, barycentrics and depths one mesh shows a camera, without the images of
+    :func:`raycast` (for callers that need only where each pixel lands on the surface, many times
+    a frame).
+
+    Args:
+        verts: (V, 3) world positions.
+        faces: (F, 3) triangles.
+        camera: one camera (its first, when a batch).
+
+    Returns:
+        :class:`Hits` of the camera's image size.
+    """
+    v = np.asarray(verts.detach().cpu() if isinstance(verts, torch.Tensor) else verts, dtype=np.float32)
+    f = np.asarray(faces.detach().cpu() if isinstance(faces, torch.Tensor) else faces).astype(np.uint32)
+    if v.ndim != 2 or v.shape[1] != 3 or not np.isfinite(v).all():
+        raise ValueError(f"verts must be finite, of shape (V, 3), got {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3 or (f.size and int(f.max()) >= len(v)):
+        raise ValueError(f"faces must have shape (F, 3) and index the {len(v)} vertices")
+    rays, _, _ = camera_rays(camera, 0)
+    hit, mask = _cast(v, f, rays)
+    h, w = camera.height, camera.width
+    face_ids = np.where(mask, hit["primitive_ids"].numpy().astype(np.int64), -1).reshape(h, w)
+    depth = np.where(mask, hit["t_hit"].numpy().astype(np.float64), 0.0).reshape(h, w)
+    return Hits(face_ids, _hit_bary(hit, mask).reshape(h, w, 3), depth)
+
+
 def raycast(
     verts: torch.Tensor,
     faces: torch.Tensor,
@@ -161,29 +225,22 @@ def raycast(
     for b in range(batch):
         vb = verts[b if len(verts) > 1 else 0].detach().cpu().float().numpy()
         rays, d_cam, rot = camera_rays(camera, b if len(camera) > 1 else 0)
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vb)), o3d.core.Tensor(faces_np))
-        hit = scene.cast_rays(o3d.core.Tensor(rays))
-        t = hit["t_hit"].numpy().astype(np.float64)
-        mask = np.isfinite(t)
+        hit, mask = _cast(vb, faces_np, rays)
         fid = np.where(mask, hit["primitive_ids"].numpy().astype(np.int64), -1)
         n_cam = facing_normals(hit, d_cam, rot)
-        depth = np.where(mask, t, 0.0)
-        # Open3D's primitive_uvs (u, v) weigh the face's corners 1 and 2; corner 0 gets 1 - u - v.
-        uv_prim = hit["primitive_uvs"].numpy().astype(np.float64)
-        bary = np.where(mask[:, None], np.concatenate([1.0 - uv_prim.sum(1, keepdims=True), uv_prim], 1), 0.0)
+        depth = np.where(mask, hit["t_hit"].numpy().astype(np.float64), 0.0)
+        bary = _hit_bary(hit, mask)
 
         normals_t = torch.from_numpy(n_cam).float()
-        if not shade:
-            rgb = torch.zeros(h * w, 3)
-        else:
+        rgb = torch.zeros(h * w, 3)
+        if shade and mask.any():  # the pixels that hit the mesh; the others stay 0
+            on = np.nonzero(mask)[0]
             if texture is not None:
-                tri = faces_np[np.where(mask, fid, 0)].astype(np.int64)
-                uv_hit = hit_uvs(uv_prim, tri, uvs.detach().cpu().double().numpy())
+                uv_hit = hit_uvs(bary[on, 1:], faces_np[fid[on]].astype(np.int64), uvs.detach().cpu().double().numpy())
                 albedo = sample_texture(texture.detach().cpu().float(), torch.from_numpy(uv_hit).float()[None])[0]
             else:
-                albedo = torch.full((h * w, 3), 0.8)
-            rgb = lambert(albedo, normals_t, light=light, ambient=ambient) * torch.from_numpy(mask)[:, None]
+                albedo = torch.full((len(on), 3), 0.8)
+            rgb[torch.from_numpy(on)] = lambert(albedo, normals_t[torch.from_numpy(on)], light=light, ambient=ambient)
 
         out["rgb"].append(rgb.T.reshape(3, h, w))
         out["depth"].append(torch.from_numpy(depth).float().reshape(1, h, w))
@@ -220,3 +277,50 @@ def template_texture(template, *, device: torch.device | str | None = None, dtyp
     if key not in cached:
         cached[key] = template.texture_tensor(device=device, dtype=dtype)
     return cached[key]
+
+
+# Each template's texture as one 8-bit grey image (Ht, Wt), by template object.
+_GREY_TEXTURES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def grey_image(template, camera: Camera, verts: np.ndarray | torch.Tensor, hits: Hits, *,
+               light: tuple[float, float, float] = DEFAULT_LIGHT, ambient: float = DEFAULT_AMBIENT) -> np.ndarray:
+    """(H, W) uint8 luminance of the shaded, textured render of ``verts`` (V, 3) whose ray hits are
+    ``hits`` (:func:`raycast_hits` of the same vertices and camera), computed in NumPy and OpenCV
+    from the hits: the grey texture (Rec. 601 luminance of the 8-bit texture) sampled bilinearly
+    at each hit's UV, times the Lambert factor of :func:`sft.render.shading.lambert`. It matches
+    the grey of :func:`render_template`'s image to within a few levels (the texture is quantised
+    before it is sampled, not after), for callers that compare it with a photograph many times a
+    frame (optical flow), where the render's full RGB is not needed.
+    """
+    import cv2
+
+    from sft.texture import rgb_to_uint8
+
+    grey_texture = _GREY_TEXTURES.get(template)
+    if grey_texture is None:
+        grey_texture = cv2.cvtColor(rgb_to_uint8(template_texture(template)), cv2.COLOR_RGB2GRAY).astype(np.float32)
+        _GREY_TEXTURES[template] = grey_texture
+    v = np.asarray(verts.detach().cpu() if isinstance(verts, torch.Tensor) else verts, dtype=np.float64)
+    faces = template.faces.cpu().numpy()
+    out = np.zeros(hits.face_ids.shape, np.uint8)
+    ys, xs = np.nonzero(hits.mask)
+    if not len(ys):
+        return out
+    fid = hits.face_ids[ys, xs]
+    tri = faces[fid]
+    uv = hit_uvs(hits.bary[ys, xs, 1:], tri, template.uvs.cpu().double().numpy())
+    th, tw = grey_texture.shape
+    # grid_sample's align_corners=False: u = 0 and 1 are the outer edges of the border texels; v points up
+    map_x = (uv[:, 0] * tw - 0.5).astype(np.float32)[:, None]
+    map_y = ((1.0 - uv[:, 1]) * th - 0.5).astype(np.float32)[:, None]
+    albedo = cv2.remap(grey_texture, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
+    a, b, c = v[tri[:, 0]], v[tri[:, 1]], v[tri[:, 2]]
+    normal = np.cross(b - a, c - a)
+    rot = camera.world_to_camera[0, :3, :3].detach().cpu().double().numpy()
+    normal = normal @ rot.T
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-30)
+    l = np.asarray(light, np.float64)
+    cos = np.abs(normal @ (l / np.linalg.norm(l)))
+    out[ys, xs] = np.clip(np.rint(albedo * (ambient + (1.0 - ambient) * cos)), 0, 255).astype(np.uint8)
+    return out

@@ -14,6 +14,7 @@ from click.testing import CliRunner
 import sft
 from sft.pipeline.hybrid import HybridSettings
 from sft.pipeline.track import TrackSettings, sequence_folders, track
+from sft.refine.gauss_newton import GaussNewtonSettings, gauss_newton
 from sft.refine.refine import refine
 from sft.render import render_template
 
@@ -58,11 +59,12 @@ def _errors(results, truth):
     return [float((r.vertices - v).norm(dim=-1).mean()) for r, v in zip(results, truth)]
 
 
+@pytest.mark.parametrize("solver", ["gauss-newton", "render"])
 @pytest.mark.parametrize("motion", [rigid, rolling])
-def test_tracks_an_analytic_sequence(sheet, motion):
+def test_tracks_an_analytic_sequence(sheet, motion, solver):
     t, _, observe = sheet
     truth = [motion(t, k) for k in range(7)]
-    results = list(track([observe(v) for v in truth[1:]], t, QUICK, previous=[truth[0]]))
+    results = list(track([observe(v) for v in truth[1:]], t, QUICK.replace(solver=solver), previous=[truth[0]]))
     errors = _errors(results, truth[1:])
     drift = [float((truth[k + 1] - truth[0]).norm(dim=-1).mean()) for k in range(6)]
     # within 2% of the shorter side on every frame, while the sheet moves up to 0.38 away (the
@@ -106,6 +108,21 @@ def test_warm_start_needs_fewer_steps_than_cold(sheet):
     warm = err(refine(obs, t, truth[0], s.replace(iterations=5), prior=truth[0]).vertices)
     cold = err(refine(obs, t, t.verts + torch.tensor([0.0, 0.0, 0.02]), s.replace(iterations=20)).vertices)
     assert warm < 0.015 and cold > warm  # 5 warm steps beat 20 cold ones
+    # the Gauss-Newton solver likewise: 4 steps from the last frame against 12 from the flat sheet
+    warm = err(gauss_newton(obs, t, truth[0], GaussNewtonSettings(steps=4), prior=truth[0]).vertices)
+    cold = err(gauss_newton(obs, t, t.verts + torch.tensor([0.0, 0.0, 0.02]), GaussNewtonSettings(steps=12)).vertices)
+    assert warm < 0.015 and cold > 2 * warm
+
+
+def test_the_solver_is_a_setting():
+    assert TrackSettings().solver == "gauss-newton"
+    s = TrackSettings().override(["solver=render", "gauss_newton.steps=2"])
+    assert s.solver == "render" and s.gauss_newton.steps == 2
+    assert TrackSettings.from_dict(s.to_dict()) == s
+    with pytest.raises(sft.InputError, match="solver"):
+        TrackSettings(solver="newton")
+    with pytest.raises(sft.InputError, match="gauss_newton must be a GaussNewtonSettings"):
+        TrackSettings(gauss_newton={"steps": 2})
 
 
 def test_constant_velocity_prediction():
@@ -334,7 +351,7 @@ def test_a_poorly_scored_frame_is_repaired_before_it_is_reinitialised(sheet, mon
     truth = rigid(t, 1)
     pulled = truth.clone()
     pulled[0, 2] += 0.6  # a corner lifted by 0.3 shorter sides: its edges stretched far beyond the threshold
-    weak = QUICK.replace(refine=QUICK.refine.replace(iterations=1))
+    weak = QUICK.replace(solver="render", refine=QUICK.refine.replace(iterations=1))
     worst = lambda v: float((v - truth).norm(dim=-1).max())  # noqa: E731
 
     def no_single_frame(*args):
@@ -353,3 +370,8 @@ def test_a_poorly_scored_frame_is_repaired_before_it_is_reinitialised(sheet, mon
     assert plain.info["reinitialised"] and not plain.info["repaired"]
     with pytest.raises(sft.InputError, match="repair"):
         TrackSettings(repair="yes")
+    # the default solver's few Gauss-Newton steps pull the corner most of the way back themselves
+    # (0.6 -> 0.2): its edges no longer fail the stretch threshold, and no repair runs
+    direct = next(track([observe(truth)], t, QUICK, previous=[pulled]))
+    assert direct.info["tracked_quality"]["quality"] == "good" and not direct.info["repaired"]
+    assert worst(direct.vertices) < 0.4 * worst(pulled)
