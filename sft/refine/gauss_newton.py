@@ -5,8 +5,8 @@ a flat start, at the cost of a differentiable splat render and its backward pass
 A tracked frame starts from the motion model's prediction, a few pixels from where the cloth is,
 and there a linearised problem suffices. :func:`gauss_newton` solves, a few times, the normal
 equations of a sparse least-squares problem in the vertex positions (3V unknowns), with the data
-associated anew each time from one exact render of the current estimate
-(:func:`sft.render.raycast.render_template`: which face, and where in it, each pixel sees):
+associated anew each time from one exact ray cast of the current estimate
+(:func:`sft.render.raycast.raycast_hits`: which face, and where in it, each pixel sees):
 
 - ``depth``, estimate to observation: at pixels where the estimate is drawn inside the observed
   mask with depth, the distance of the drawn surface point from the observed point along the
@@ -14,8 +14,9 @@ associated anew each time from one exact render of the current estimate
 - ``silhouette``, both ways: a surface point drawn outside the observed mask is pulled to the
   nearest observed point; an observed point the estimate does not cover pulls the nearest drawn
   surface point (the Chamfer term's two directions, on the pixels where they disagree);
-- ``flow``: optical-flow correspondences between the estimate's exact render and the observed
-  colour image (:func:`sft.refine.flow.flow_matches`), once, before the first step; off for a
+- ``flow``: optical-flow correspondences between the estimate's image (shaded from the step's ray
+  hits, :func:`sft.render.raycast.grey_image`) and the observed colour image
+  (:func:`sft.refine.flow.flow_matches`), found anew every ``flow_every`` steps; off for a
   depth-only observation;
 - ``edge``: each edge's length against its rest length, ``L / L0 - 1``;
 - ``bending``: the uniform Laplacian of the displacement from the prior (the shape's local detail
@@ -26,8 +27,9 @@ associated anew each time from one exact render of the current estimate
 Each term's cost is its weight times the mean of its squared residuals (lengths over the
 template's shorter side), as in :mod:`sft.refine.losses`; the data terms are robust (Geman-McClure
 weights, recomputed each step), so a wrong association pulls little. Each step solves
-``(J^T J + damping diag(J^T J)) dx = -J^T r`` by a sparse Cholesky-free LU (SciPy's SuperLU), and
-no vertex moves more than ``max_step`` shorter sides in one step.
+``(J^T J + damping diag(J^T J)) dx = -J^T r``, assembled directly in banded form (the vertices in
+reverse Cuthill-McKee order, once per template) and factored by LAPACK's banded Cholesky; no
+vertex moves more than ``max_step`` shorter sides in one step.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ import torch
 
 from sft.errors import InputError
 from sft.observation import Observation
-from sft.settings import Settings, check_bool, check_int, check_positive
+from sft.settings import Settings, check_int, check_positive
 from sft.template import Template
 
 __all__ = ["GaussNewtonSettings", "GaussNewtonResult", "gauss_newton"]
@@ -52,16 +54,16 @@ class GaussNewtonSettings(Settings):
 
     Attributes:
         steps: Gauss-Newton steps (each one sparse solve).
-        associate_every: the pixels' surface points (one exact render) are found anew every this
-            many steps; in between, the same surface points are followed as the vertices move.
+        associate_every: the pixels' surface points (one exact ray cast) are found anew every
+            this many steps; in between, the same surface points are followed as they move.
         depth, silhouette, flow, edge, bending, temporal, table: the terms' weights (>= 0; 0 turns
             a term off), each on the mean of its squared residuals in shorter sides.
         depth_scale, silhouette_scale, flow_scale: the Geman-McClure scales of the data terms, in
             shorter sides: a residual much larger than its scale pulls little.
         max_points: at most this many pixels a data term takes per step (a seeded subset).
         max_flow: at most this many flow correspondences.
-        flow_every: the flow correspondences are found anew, from the current estimate's render,
-            every this many steps; 0: once, from the start's.
+        flow_every: the flow correspondences are found anew, from the current estimate's image,
+            every this many steps; 0: once, at the first step.
         damping: Levenberg-Marquardt damping, relative to the diagonal of ``J^T J`` (> 0).
         max_step: the largest move of one vertex in one step, in shorter sides.
         seed: the subsets' seed.
@@ -85,7 +87,6 @@ class GaussNewtonSettings(Settings):
     damping: float = 1e-3
     max_step: float = 0.1
     seed: int = 0
-    flow_enabled: bool = True
 
     def _check(self) -> None:
         check_int("steps", self.steps, minimum=1)
@@ -98,7 +99,6 @@ class GaussNewtonSettings(Settings):
         check_int("max_flow", self.max_flow, minimum=1)
         check_int("flow_every", self.flow_every, minimum=0)
         check_int("seed", self.seed, minimum=0)
-        check_bool("flow_enabled", self.flow_enabled)
 
 
 @dataclass
@@ -107,7 +107,8 @@ class GaussNewtonResult:
 
     Attributes:
         vertices: (V, 3) the refined estimate, the input's dtype.
-        evaluations: exact renders made (one a step, one more for the flow).
+        evaluations: exact ray casts made (one a step that associates anew, and one for a flow
+            found at a step that does not).
         costs: the linearised problem's cost at the start of each step (its terms' weighted sum).
     """
 
@@ -286,6 +287,21 @@ def _uniform_laplacian_rows(template: Template) -> tuple[np.ndarray, np.ndarray]
     return corners, coefs
 
 
+def _observed(obs: Observation) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The observation as NumPy arrays: the mask (H, W), the pixels in it with depth (H, W), each
+    pixel's back-projected world point (H, W, 3) and its observed normal in the world frame
+    (H, W, 3; 0 where unknown)."""
+    depth = obs.depth[0].detach().cpu().numpy().astype(np.float64)
+    mask = obs.mask[0].detach().cpu().numpy()
+    k = obs.camera.intrinsics[0].detach().cpu().double().numpy()
+    c2w = obs.camera.camera_to_world[0].detach().cpu().double().numpy()
+    ys, xs = np.mgrid[0:obs.height, 0:obs.width]
+    rays = np.stack([(xs - k[0, 2]) / k[0, 0], (ys - k[1, 2]) / k[1, 1], np.ones(xs.shape)], -1)
+    points = (rays * depth[..., None]) @ c2w[:3, :3].T + c2w[:3, 3]
+    normals = np.einsum("ij,jhw->hwi", c2w[:3, :3], obs.normals.detach().cpu().double().numpy())
+    return mask, mask & (depth > 0), points, normals
+
+
 def gauss_newton(obs: Observation, template: Template, init_vertices: torch.Tensor,
                  settings: GaussNewtonSettings | None = None, *, prior: torch.Tensor | None = None) -> GaussNewtonResult:
     """Refine ``init_vertices`` against ``obs`` by a few Gauss-Newton steps (see the module's text).
@@ -328,16 +344,7 @@ def gauss_newton(obs: Observation, template: Template, init_vertices: torch.Tens
     def subset(n: int, count: int) -> np.ndarray:
         return np.sort(rng.choice(n, count, replace=False)) if n > count else np.arange(n)
 
-    # the observation, once: world points and normals of the masked pixels with depth
-    depth = obs.depth[0].detach().cpu().numpy().astype(np.float64)
-    mask = obs.mask[0].detach().cpu().numpy()
-    valid = mask & (depth > 0)
-    k = obs.camera.intrinsics[0].detach().cpu().double().numpy()
-    c2w = obs.camera.camera_to_world[0].detach().cpu().double().numpy()
-    ys, xs = np.mgrid[0:obs.height, 0:obs.width]
-    rays = np.stack([(xs - k[0, 2]) / k[0, 0], (ys - k[1, 2]) / k[1, 1], np.ones(xs.shape)], -1)
-    points_img = (rays * depth[..., None]) @ c2w[:3, :3].T + c2w[:3, 3]
-    normals_img = np.einsum("ij,jhw->hwi", c2w[:3, :3], obs.normals.detach().cpu().double().numpy())
+    mask, valid, points_img, normals_img = _observed(obs)
     has_normal = np.linalg.norm(normals_img, axis=-1) > 0.5
     obs_ys, obs_xs = np.nonzero(valid)
     obs_points = points_img[obs_ys, obs_xs]
@@ -348,13 +355,12 @@ def gauss_newton(obs: Observation, template: Template, init_vertices: torch.Tens
 
     edges = template.edges.cpu().numpy()
     rest = template.rest_edge_lengths.cpu().double().numpy()
-    lap_anchor = _structure(template).lap @ anchor
+    structure = _structure(template)
+    lap_anchor = structure.lap @ anchor
 
     evaluations = 0
     flow = None
-    use_flow = s.flow > 0 and s.flow_enabled and obs.has_rgb
-
-    structure = _structure(template)
+    use_flow = s.flow > 0 and obs.has_rgb
     costs = []
     for step_index in range(s.steps):
         system = _System(structure)

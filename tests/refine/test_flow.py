@@ -31,6 +31,19 @@ def test_flow_matches_at_the_truth(setup):
     assert len(flow_matches(obs, t, truth, max_matches=50)) == 50
 
 
+def test_flow_matches_from_the_estimates_hits(setup):
+    """Given the estimate's ray hits, the flow shades its image from them (no render): the same
+    correspondences, within the flow's own tolerance."""
+    from sft.render.raycast import raycast_hits
+
+    t, truth, obs = setup
+    start = _slid(truth, 0.12)
+    m = flow_matches(obs, t, start, hits=raycast_hits(start, t.faces, obs.camera))
+    assert len(m) > 100 and np.allclose(m.bary.sum(1), 1.0)
+    assert np.median(_residuals(m, start, t)) > 0.08
+    assert np.median(_residuals(m, truth, t)) < 0.03
+
+
 def test_flow_matches_point_to_where_the_texture_went(setup):
     """Started slid by 0.12 (about 2 pixels), the flow says where each drawn point was seen."""
     t, truth, obs = setup

@@ -218,3 +218,45 @@ def test_camera_rays_are_built_once_per_camera():
     np.testing.assert_array_equal(first[1], cam.reshape(-1, 3).numpy())
     moved, smaller = camera_rays(look((0.6, -2.0, 3.0)), 0), camera_rays(look((0.5, -2.0, 3.0), 16), 0)
     assert not np.array_equal(moved[0], first[0]) and smaller[0].shape == (16 * 16, 6)
+
+
+def test_raycast_hits_are_the_renders_geometry():
+    """The NumPy hits (faces, barycentrics, depth) are the exact render's, pixel for pixel."""
+    from sft.render.raycast import raycast_hits
+
+    t = sft.Template.grid(2.0, 3.0, 9, 13, texture_px_per_unit=16)
+    v = t.verts.clone()
+    v[:, 2] = 0.3 * torch.sin(1.5 * v[:, 1]) + 0.3
+    camera = sft.Camera.look_at(eye=(0.4, -3.0, 4.0), target=(0.0, 0.0, 0.2), width=48, height=40, fov_deg=50.0)
+    r = render_template(t, camera, v)
+    h = raycast_hits(v, t.faces, camera)
+    assert h.face_ids.shape == (40, 48) and h.bary.shape == (40, 48, 3)
+    np.testing.assert_array_equal(h.face_ids, r.face_ids[0, 0].numpy())
+    np.testing.assert_array_equal(h.mask, r.mask[0, 0].numpy())
+    np.testing.assert_allclose(h.bary, r.bary[0].permute(1, 2, 0).numpy(), atol=1e-6)
+    np.testing.assert_array_equal(h.depth.astype(np.float32), r.depth[0, 0].numpy())
+    assert np.allclose(h.bary[h.mask].sum(1), 1.0) and (h.bary[~h.mask] == 0).all()
+    with pytest.raises(ValueError, match="verts"):
+        raycast_hits(v[:, :2], t.faces, camera)
+    with pytest.raises(ValueError, match="faces"):
+        raycast_hits(v[:5], t.faces, camera)
+
+
+def test_grey_image_against_the_renders_grey():
+    """The NumPy grey image of the hits is the exact render's luminance within one grey level
+    (the texture is quantised before it is sampled, not after), 0 off the cloth."""
+    import cv2
+
+    from sft.render.raycast import grey_image, raycast_hits
+    from sft.texture import rgb_to_uint8
+
+    t = sft.Template.grid(2.0, 3.0, 9, 13, texture_px_per_unit=32)
+    v = t.verts.clone()
+    v[:, 2] = 0.3 * torch.sin(1.5 * v[:, 1]) + 0.3  # a wave: the shading varies across the cloth
+    camera = sft.Camera.look_at(eye=(0.4, -3.0, 4.0), target=(0.0, 0.0, 0.2), width=64, height=64, fov_deg=50.0)
+    hits = raycast_hits(v, t.faces, camera)
+    ours = grey_image(t, camera, v, hits)
+    theirs = cv2.cvtColor(rgb_to_uint8(render_template(t, camera, v).rgb[0]), cv2.COLOR_RGB2GRAY)
+    assert ours.dtype == np.uint8 and ours.shape == (64, 64)
+    assert np.abs(ours.astype(int) - theirs.astype(int)).max() <= 1
+    assert (ours[~hits.mask] == 0).all() and ours[hits.mask].std() > 5  # the texture is there
