@@ -240,7 +240,7 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
         method's refinement was kept, ``TrackSettings.repair``), ``quality`` (the kept estimate's
         :func:`~sft.pipeline.quality.fit_quality`), ``tracked_quality`` (the tracked estimate's,
         before a repair or a re-initialisation), ``seconds``, ``evaluations`` (renders of the
-        frame's refinements, a repair's included) and ``skipped``.
+        frame's refinements, a repair's included; the Gauss-Newton solver's ray casts) and ``skipped``.
 
     Raises:
         InputError: (without ``skip_bad_frames``) a frame that fails to load or was seen by
