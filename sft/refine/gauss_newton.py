@@ -109,7 +109,8 @@ class GaussNewtonResult:
         vertices: (V, 3) the refined estimate, the input's dtype.
         evaluations: exact ray casts made (one a step that associates anew, and one for a flow
             found at a step that does not).
-        costs: the linearised problem's cost at the start of each step (its terms' weighted sum).
+        costs: one dict a step, each term's weighted cost at the step's start (the sum of its
+            squared weighted residuals; a term with nothing to compare is absent).
     """
 
     vertices: torch.Tensor
