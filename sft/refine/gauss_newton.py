@@ -82,7 +82,7 @@ class GaussNewtonSettings(Settings):
     silhouette_scale: float = 0.1
     flow_scale: float = 0.05
     max_points: int = 800
-    max_flow: int = 400
+    max_flow: int = 800
     flow_every: int = 2
     damping: float = 1e-3
     max_step: float = 0.1
