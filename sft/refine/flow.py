@@ -50,7 +50,7 @@ def flow_matches(obs: Observation, template: Template, verts: torch.Tensor, *, m
         face and barycentric coordinates on the estimate, and the observed point where the flow
         lands (nearest pixel's depth); only pixels landing inside the mask with valid depth.
     """
-    from sft.render.raycast import grey_image, render_template
+    from sft.render.raycast import camera_rays, grey_image, render_template
 
     if preset not in _PRESETS:
         raise ValueError(f"preset must be one of {sorted(_PRESETS)}, got {preset!r}")
@@ -86,12 +86,10 @@ def flow_matches(obs: Observation, template: Template, verts: torch.Tensor, *, m
 
     faces = face_ids[ys, xs]
     bary = bary_img[:, ys, xs].T.astype(np.float64)
-    # the landing pixels back-projected with their depth: K^-1 [x, y, 1] z in the camera frame, then to the world
-    k = obs.camera.intrinsics[0].detach().cpu().double().numpy()
+    # the landing pixels back-projected with their depth: K^-1 [x, y, 1] z (the camera's cached rays), then to the world
     c2w = obs.camera.camera_to_world[0].detach().cpu().double().numpy()
-    z = depth[ti, tj].astype(np.float64)
-    cam = np.stack([(tj - k[0, 2]) / k[0, 0] * z, (ti - k[1, 2]) / k[1, 1] * z, z], 1)
-    points = cam @ c2w[:3, :3].T + c2w[:3, 3]
+    _, rays, _ = camera_rays(obs.camera, 0)
+    points = (rays[ti * w + tj] * depth[ti, tj].astype(np.float64)[:, None]) @ c2w[:3, :3].T + c2w[:3, 3]
     return Matches(np.stack([tx, ty], 1), faces.astype(np.int64), bary, points, np.zeros(len(ys), bool),
                    {"rendered": int(drawn.sum()), "consistent": int(keep.sum()), "kept": len(ys)})
 

@@ -147,9 +147,11 @@ class _Structure:
         import scipy.sparse as sp
         from scipy.sparse.csgraph import reverse_cuthill_mckee
 
-        corners, coefs = _uniform_laplacian_rows(template)
-        v = len(corners)
-        self.lap = sp.csr_matrix((coefs.ravel(), (np.repeat(np.arange(v), corners.shape[1]), corners.ravel())), shape=(v, v))
+        from sft.geometry import uniform_laplacian
+
+        v = template.num_verts
+        lap = uniform_laplacian(v, template.edges.cpu(), dtype=torch.float64)
+        self.lap = sp.csr_matrix((lap.values().numpy(), lap.indices().numpy()), shape=(v, v))
         ltl = (self.lap.T @ self.lap).tocoo()
         ring = abs(self.lap) + sp.eye(v)  # each vertex's one-ring (positive: the product below cancels nothing)
         pattern = (ring.T @ ring).tocsr()  # the two-ring
@@ -277,28 +279,17 @@ class _System:
         return step.reshape(-1, 3)[self.structure.rank]
 
 
-def _uniform_laplacian_rows(template: Template) -> tuple[np.ndarray, np.ndarray]:
-    """(V, 1 + K) corners (each vertex, then its one-ring, padded with itself) and coefficients
-    (1, then -1/valence for each neighbour, 0 for the padding) of the uniform Laplacian."""
-    idx, mask = (t.cpu().numpy() for t in template.neighbors)
-    v = len(idx)
-    valence = np.maximum(mask.sum(1, keepdims=True), 1)
-    corners = np.concatenate([np.arange(v)[:, None], np.where(mask, idx, np.arange(v)[:, None])], 1)
-    coefs = np.concatenate([np.ones((v, 1)), np.where(mask, -1.0 / valence, 0.0)], 1)
-    return corners, coefs
-
-
 def _observed(obs: Observation) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The observation as NumPy arrays: the mask (H, W), the pixels in it with depth (H, W), each
     pixel's back-projected world point (H, W, 3) and its observed normal in the world frame
     (H, W, 3; 0 where unknown)."""
+    from sft.render.raycast import camera_rays
+
     depth = obs.depth[0].detach().cpu().numpy().astype(np.float64)
     mask = obs.mask[0].detach().cpu().numpy()
-    k = obs.camera.intrinsics[0].detach().cpu().double().numpy()
     c2w = obs.camera.camera_to_world[0].detach().cpu().double().numpy()
-    ys, xs = np.mgrid[0:obs.height, 0:obs.width]
-    rays = np.stack([(xs - k[0, 2]) / k[0, 0], (ys - k[1, 2]) / k[1, 1], np.ones(xs.shape)], -1)
-    points = (rays * depth[..., None]) @ c2w[:3, :3].T + c2w[:3, 3]
+    _, rays, _ = camera_rays(obs.camera, 0)  # (H W, 3) K^-1 [x, y, 1] of each pixel, built once per camera
+    points = (rays.reshape(depth.shape + (3,)) * depth[..., None]) @ c2w[:3, :3].T + c2w[:3, 3]
     normals = np.einsum("ij,jhw->hwi", c2w[:3, :3], obs.normals.detach().cpu().double().numpy())
     return mask, mask & (depth > 0), points, normals
 

@@ -136,11 +136,14 @@ def _cast(verts: np.ndarray, faces: np.ndarray, rays: np.ndarray) -> tuple[dict,
     return hit, np.isfinite(hit["t_hit"].numpy())
 
 
-def _hit_bary(hit: dict, mask: np.ndarray) -> np.ndarray:
-    """(N, 3) float64 barycentrics of the hits (0 where none): Open3D's primitive_uvs (u, v) weigh
-    the face's corners 1 and 2; corner 0 gets 1 - u - v."""
+def _hit_arrays(hit: dict, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per ray: the (N,) int64 face id (-1 where none), the (N, 3) float64 barycentrics (0 where
+    none: Open3D's primitive_uvs (u, v) weigh the face's corners 1 and 2; corner 0 gets 1 - u - v)
+    and the (N,) float64 z-depth (0 where none)."""
+    fid = np.where(mask, hit["primitive_ids"].numpy().astype(np.int64), -1)
     uv_prim = hit["primitive_uvs"].numpy().astype(np.float64)
-    return np.where(mask[:, None], np.concatenate([1.0 - uv_prim.sum(1, keepdims=True), uv_prim], 1), 0.0)
+    bary = np.where(mask[:, None], np.concatenate([1.0 - uv_prim.sum(1, keepdims=True), uv_prim], 1), 0.0)
+    return fid, bary, np.where(mask, hit["t_hit"].numpy().astype(np.float64), 0.0)
 
 
 def raycast_hits(verts: np.ndarray | torch.Tensor, faces: np.ndarray | torch.Tensor, camera: Camera) -> Hits:
@@ -163,11 +166,9 @@ def raycast_hits(verts: np.ndarray | torch.Tensor, faces: np.ndarray | torch.Ten
     if f.ndim != 2 or f.shape[1] != 3 or (f.size and int(f.max()) >= len(v)):
         raise ValueError(f"faces must have shape (F, 3) and index the {len(v)} vertices")
     rays, _, _ = camera_rays(camera, 0)
-    hit, mask = _cast(v, f, rays)
+    fid, bary, depth = _hit_arrays(*_cast(v, f, rays))
     h, w = camera.height, camera.width
-    face_ids = np.where(mask, hit["primitive_ids"].numpy().astype(np.int64), -1).reshape(h, w)
-    depth = np.where(mask, hit["t_hit"].numpy().astype(np.float64), 0.0).reshape(h, w)
-    return Hits(face_ids, _hit_bary(hit, mask).reshape(h, w, 3), depth)
+    return Hits(fid.reshape(h, w), bary.reshape(h, w, 3), depth.reshape(h, w))
 
 
 def raycast(
@@ -226,10 +227,8 @@ def raycast(
         vb = verts[b if len(verts) > 1 else 0].detach().cpu().float().numpy()
         rays, d_cam, rot = camera_rays(camera, b if len(camera) > 1 else 0)
         hit, mask = _cast(vb, faces_np, rays)
-        fid = np.where(mask, hit["primitive_ids"].numpy().astype(np.int64), -1)
+        fid, bary, depth = _hit_arrays(hit, mask)
         n_cam = facing_normals(hit, d_cam, rot)
-        depth = np.where(mask, hit["t_hit"].numpy().astype(np.float64), 0.0)
-        bary = _hit_bary(hit, mask)
 
         normals_t = torch.from_numpy(n_cam).float()
         rgb = torch.zeros(h * w, 3)

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import sft
-from sft.refine.gauss_newton import GaussNewtonSettings, _Structure, _System, _uniform_laplacian_rows, gauss_newton
+from sft.refine.gauss_newton import GaussNewtonSettings, _Structure, _System, gauss_newton
 from sft.render import render_template
 
 
@@ -84,14 +84,12 @@ def test_normal_equations_against_a_dense_jacobian(sheet):
             rows.append(row({(corners[i, c], d): s * coefs[i, c] / 2.0 for c in range(3)}))
             res.append(s * diff[i, d])
     # the bending term: the Laplacian of a displacement, in units of 2
-    lap_corners, lap_coefs = _uniform_laplacian_rows(t)
+    lap_matrix = structure.lap.toarray()
     lap = rng.normal(size=(nv, 3))
     system.add_laplacian("bending", lap, 5.0, 2.0)
     for v in range(nv):
         for d in range(3):
-            entries = {}
-            for c, coef in zip(lap_corners[v], lap_coefs[v]):
-                entries[(c, d)] = entries.get((c, d), 0.0) + math.sqrt(5.0 / nv) * coef / 2.0
+            entries = {(c, d): math.sqrt(5.0 / nv) * lap_matrix[v, c] / 2.0 for c in np.nonzero(lap_matrix[v])[0]}
             rows.append(row(entries))
             res.append(math.sqrt(5.0 / nv) * lap[v, d] / 2.0)
 
@@ -116,11 +114,10 @@ def test_the_vertex_order_makes_a_narrow_band(sheet):
     assert structure.width <= 2 * 9 + 2
 
 
-def test_uniform_laplacian_rows_against_the_one_ring_mean(sheet):
+def test_the_structures_laplacian_against_the_one_ring_mean(sheet):
     t, _ = sheet
-    corners, coefs = _uniform_laplacian_rows(t)
     v = t.verts.double().numpy() + np.random.default_rng(3).normal(scale=0.1, size=t.verts.shape)
-    lap = np.einsum("vc,vcd->vd", coefs, v[corners])
+    lap = _Structure(t).lap @ v
     idx, mask = (a.numpy() for a in t.neighbors)
     for i in (0, 5, 40, t.num_verts - 1):  # a corner, an edge, an inner and the last vertex
         ring = idx[i][mask[i]]
