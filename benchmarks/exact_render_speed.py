@@ -1,11 +1,13 @@
-"""Time the exact renderer (`sft.render.render_template`) against a baseline revision of the code.
+"""Time the exact renderer (`sft.render.render_template`) and the ray caster's hits
+(`sft.render.raycast.raycast_hits`) against a baseline revision of the code.
 
-The tracker renders every refined frame exactly several times (its predictions' silhouettes, the
-optical flow's images, the score), and `hybrid` does for its flow and score. This times those
-renders on frames of a protocol, shaded (the flow's) and unshaded (the geometry alone), with the
-working tree and with ``--baseline`` (checked out into a temporary git worktree). The two sides run
-as alternating processes of one torch thread, so both see the machine's load of the moment; each
-side's figure is its fastest round. The renders of both sides are also compared for equality.
+The tracker ray casts every refined frame many times (its predictions' silhouettes, each
+Gauss-Newton step, the score), and `hybrid` renders for its flow and score. This times those
+casts on frames of a protocol: renders shaded (the flow's) and unshaded (the geometry alone), and
+the hits alone, with the working tree and with ``--baseline`` (checked out into a temporary git
+worktree). The two sides run as alternating processes of one torch thread, so both see the
+machine's load of the moment; each side's figure is its fastest round. The outputs of both sides
+are also compared for equality.
 
     python benchmarks/exact_render_speed.py --baseline HEAD~1 --protocol track-folds --frames 6 \\
         --json benchmarks/results/exact_render_speed.json
@@ -29,6 +31,7 @@ torch.set_num_threads(1)
 import sft
 from sft.data import load_split
 from sft.render import render_template
+from sft.render.raycast import raycast_hits
 assert sft.__file__.startswith(sys.argv[1]), (sft.__file__, sys.argv[1])
 split = load_split(sys.argv[2], allow_incomplete=True)
 frames, rounds = int(sys.argv[3]), int(sys.argv[4])
@@ -45,16 +48,22 @@ for o, t, v in cases:
         r = render_template(t, o.camera, v, shade=shade)
         for x in (r.rgb, r.depth, r.normals, r.mask, r.face_ids, r.bary):
             digest.update(x.numpy().tobytes())
+    h = raycast_hits(v, t.faces, o.camera)
+    for x in (h.face_ids, h.bary, h.depth):
+        digest.update(x.tobytes())
 out = {"digest": digest.hexdigest()}
-for shade in (True, False):
+kinds = {"shaded": lambda o, t, v: render_template(t, o.camera, v, shade=True),
+         "unshaded": lambda o, t, v: render_template(t, o.camera, v, shade=False),
+         "hits": lambda o, t, v: raycast_hits(v, t.faces, o.camera)}
+for name, cast in kinds.items():
     best = float("inf")
     for _ in range(rounds):
         start = time.perf_counter()
         for _ in range(10):
             for o, t, v in cases:
-                render_template(t, o.camera, v, shade=shade)
+                cast(o, t, v)
         best = min(best, (time.perf_counter() - start) / (10 * len(cases)))
-    out["shaded" if shade else "unshaded"] = 1000.0 * best
+    out[name] = 1000.0 * best
 print(json.dumps(out))
 """
 
@@ -93,12 +102,14 @@ def main() -> None:
                 runs["working tree"].append(_side(here, folder, a.frames, a.rounds))
         finally:
             subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=here, check=False)
-    best = {side: {k: min(r[k] for r in rs) for k in ("shaded", "unshaded")} for side, rs in runs.items()}
+    kinds = ("shaded", "unshaded", "hits")
+    best = {side: {k: min(r[k] for r in rs) for k in kinds} for side, rs in runs.items()}
     out = {
-        "what": "ms per exact render (render_template) at the protocol's image size, fastest round of each side",
+        "what": "ms per exact render (render_template, shaded and unshaded) and per ray cast of the hits alone "
+                "(raycast_hits) at the protocol's image size, fastest round of each side",
         "protocol": a.protocol, "frames": a.frames, "baseline": revision, "threads": 1,
         "machine": platform.processor() or platform.machine(), "ms": best,
-        "ratio": {k: best["working tree"][k] / best["baseline"][k] for k in ("shaded", "unshaded")},
+        "ratio": {k: best["working tree"][k] / best["baseline"][k] for k in kinds},
         "same_renders": len({r["digest"] for rs in runs.values() for r in rs}) == 1,
         "runs": runs, "command": "python benchmarks/exact_render_speed.py " + " ".join(sys.argv[1:]),
     }

@@ -59,7 +59,7 @@ def track_command(sequence, template_path, out, skip_bad_frames, overwrite, no_o
       sft track frames/ --out track-out
       sft track frames/ --template towel.obj --skip-bad-frames --out track-out
       sft track recording/ --template towel.obj --out track-out     (recording/color, recording/depth, intrinsics.json)
-      sft track frames/ --set gauss_newton.steps=3 --set settle=false --out track-fast
+      sft track frames/ --set gauss_newton.max_steps=5 --set settle=false --out track-fast
       sft track frames/ --threads 1 --out track-out
       sft track --show-settings
     """

@@ -323,7 +323,7 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
             settling = None
             info["settling_ended"] = True
         if prediction is not None:
-            prediction, info["damping"], overlap = _choose_prediction(obs, template, last, before, s)
+            prediction, info["damping"], overlap, hits = _choose_prediction(obs, template, last, before, s)
             info["prediction_iou"] = overlap
             if s.reinit and overlap < s.min_prediction_iou:
                 prediction = None
@@ -335,7 +335,7 @@ def track(frames: Iterable[Observation | str | os.PathLike], template: Template,
             info["reinitialised"], restart = True, True
         else:
             if s.solver == "gauss-newton":
-                result = gauss_newton(obs, template, prediction, s.gauss_newton, prior=prediction)
+                result = gauss_newton(obs, template, prediction, s.gauss_newton, prior=prediction, hits=hits)
             else:
                 result = refine(obs, template, prediction, s.refine, prior=prediction)
             vertices, info["evaluations"] = result.vertices, result.evaluations
@@ -411,12 +411,13 @@ def _unchanged(a: Observation, b: Observation, depth_tolerance: float) -> bool:
 _STILL_BLOCK = 8
 
 
-def _silhouette_iou(obs: Observation, template: Template, verts: torch.Tensor) -> float:
-    """IoU of the exact render's silhouette of ``verts`` (V, 3) and the observed mask."""
+def _silhouette_iou(obs: Observation, template: Template, verts: torch.Tensor):
+    """IoU of the exact render's silhouette of ``verts`` (V, 3) and the observed mask, and the
+    ray hits (:class:`~sft.render.raycast.Hits`) it came from."""
     from sft.render.raycast import raycast_hits
 
-    drawn = torch.from_numpy(raycast_hits(verts, template.faces, obs.camera).mask)
-    return mask_iou(drawn, obs.mask[0].cpu())
+    hits = raycast_hits(verts, template.faces, obs.camera)
+    return mask_iou(torch.from_numpy(hits.mask), obs.mask[0].cpu()), hits
 
 
 def _predict(last: torch.Tensor, before: torch.Tensor | None, s: TrackSettings, damping: float | None = None) -> torch.Tensor:
@@ -427,17 +428,18 @@ def _predict(last: torch.Tensor, before: torch.Tensor | None, s: TrackSettings, 
 
 
 def _choose_prediction(obs: Observation, template: Template, last: torch.Tensor, before: torch.Tensor | None,
-                       s: TrackSettings) -> tuple[torch.Tensor, float | None, float]:
-    """The prediction to refine, its damping (None without a velocity) and its silhouette IoU with
-    the frame's mask: of ``s.damping`` and ``s.dampings``, the best overlapping (the first of a tie)."""
+                       s: TrackSettings):
+    """The prediction to refine, its damping (None without a velocity), its silhouette IoU with
+    the frame's mask and its ray hits: of ``s.damping`` and ``s.dampings``, the best overlapping
+    (the first of a tie)."""
     moving = before is not None and s.motion == "constant-velocity"
     shares = [s.damping, *s.dampings] if moving else [None]
     best = None
     for share in dict.fromkeys(shares):  # each share once, in order
         candidate = _predict(last, before, s, share)
-        overlap = _silhouette_iou(obs, template, candidate)
+        overlap, hits = _silhouette_iou(obs, template, candidate)
         if best is None or overlap > best[2]:
-            best = (candidate, share, overlap)
+            best = (candidate, share, overlap, hits)
     return best
 
 

@@ -29,7 +29,9 @@ template's shorter side), as in :mod:`sft.refine.losses`; the data terms are rob
 weights, recomputed each step), so a wrong association pulls little. Each step solves
 ``(J^T J + damping diag(J^T J)) dx = -J^T r``, assembled directly in banded form (the vertices in
 reverse Cuthill-McKee order, once per template) and factored by LAPACK's banded Cholesky; no
-vertex moves more than ``max_step`` shorter sides in one step.
+vertex moves more than ``max_step`` shorter sides in one step. ``steps`` steps are made, or
+``max_steps`` where the first one moves the vertices far (``far``): a start far from its answer
+converges over more steps, while near it further steps gain nothing.
 """
 
 from __future__ import annotations
@@ -54,6 +56,10 @@ class GaussNewtonSettings(Settings):
 
     Attributes:
         steps: Gauss-Newton steps (each one sparse solve).
+        max_steps: the steps made instead when the first one moves the vertices by more than
+            ``far`` (a start far from its answer, which converges over more steps; near its
+            answer, further steps gain nothing); at most ``steps``: always ``steps``.
+        far: that mean vertex move, in shorter sides (> 0).
         associate_every: the pixels' surface points (one exact ray cast) are found anew every
             this many steps; in between, the same surface points are followed as they move.
         depth, silhouette, flow, edge, bending, temporal, table: the terms' weights (>= 0; 0 turns
@@ -70,6 +76,8 @@ class GaussNewtonSettings(Settings):
     """
 
     steps: int = 5
+    max_steps: int = 10
+    far: float = 0.005
     associate_every: int = 1
     depth: float = 1.0
     silhouette: float = 1.0
@@ -90,6 +98,8 @@ class GaussNewtonSettings(Settings):
 
     def _check(self) -> None:
         check_int("steps", self.steps, minimum=1)
+        check_int("max_steps", self.max_steps, minimum=1)
+        check_positive("far", self.far)
         check_int("associate_every", self.associate_every, minimum=1)
         for name in ("depth", "silhouette", "flow", "edge", "bending", "temporal", "table"):
             check_positive(name, getattr(self, name), allow_zero=True)
@@ -295,7 +305,8 @@ def _observed(obs: Observation) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
 
 
 def gauss_newton(obs: Observation, template: Template, init_vertices: torch.Tensor,
-                 settings: GaussNewtonSettings | None = None, *, prior: torch.Tensor | None = None) -> GaussNewtonResult:
+                 settings: GaussNewtonSettings | None = None, *, prior: torch.Tensor | None = None,
+                 hits=None) -> GaussNewtonResult:
     """Refine ``init_vertices`` against ``obs`` by a few Gauss-Newton steps (see the module's text).
 
     Args:
@@ -305,6 +316,8 @@ def gauss_newton(obs: Observation, template: Template, init_vertices: torch.Tens
         settings: :class:`GaussNewtonSettings` (its defaults when None).
         prior: (V, 3) the shape the ``bending`` and ``temporal`` terms keep to (``init_vertices``
             when None).
+        hits: :func:`sft.render.raycast.raycast_hits` of ``init_vertices`` in ``obs.camera``, when
+            the caller has cast them already (the first step then casts none).
 
     Returns:
         :class:`GaussNewtonResult`.
@@ -326,6 +339,9 @@ def gauss_newton(obs: Observation, template: Template, init_vertices: torch.Tens
         raise InputError(f"init_vertices must have the template's shape {shape}, got {tuple(v0.shape)}")
     if prior is not None and tuple(prior.shape) != shape:
         raise InputError(f"prior must have the template's shape {shape}, got {tuple(prior.shape)}")
+    if hits is not None and hits.face_ids.shape != (obs.camera.height, obs.camera.width):
+        raise ValueError(f"hits are of a {hits.face_ids.shape} image, the camera's is "
+                         f"{(obs.camera.height, obs.camera.width)}")
     verts = v0.detach().cpu().double().numpy().copy()
     anchor = verts.copy() if prior is None else torch.as_tensor(prior).detach().cpu().double().numpy()
     side = float(template.shorter_side)
@@ -354,12 +370,15 @@ def gauss_newton(obs: Observation, template: Template, init_vertices: torch.Tens
     flow = None
     use_flow = s.flow > 0 and obs.has_rgb
     costs = []
-    for step_index in range(s.steps):
+    for step_index in range(max(s.steps, s.max_steps)):
         system = _System(structure)
         associate = step_index % s.associate_every == 0
         if associate:  # which surface point each pixel sees, anew
-            drawn = raycast_hits(verts, faces, obs.camera)
-            evaluations += 1
+            if step_index == 0 and hits is not None:
+                drawn = hits
+            else:
+                drawn = raycast_hits(verts, faces, obs.camera)
+                evaluations += 1
             face_img = drawn.face_ids
             d_ys, d_xs = np.nonzero(face_img >= 0)
             d_corners = faces[face_img[d_ys, d_xs]]
@@ -433,6 +452,11 @@ def gauss_newton(obs: Observation, template: Template, init_vertices: torch.Tens
         step = system.solve(s.damping)
         norm = np.linalg.norm(step, axis=1, keepdims=True)
         limit = s.max_step * side
-        verts = verts + step * np.minimum(1.0, limit / np.maximum(norm, 1e-12))
+        step = step * np.minimum(1.0, limit / np.maximum(norm, 1e-12))
+        verts = verts + step
+        if step_index == 0:  # a start far from its answer moves far at once: it gets more steps
+            far = float(np.linalg.norm(step, axis=1).mean()) > s.far * side
+        if step_index + 1 >= (max(s.steps, s.max_steps) if far else s.steps):
+            break
     out = torch.from_numpy(verts).to(dtype=v0.dtype if v0.is_floating_point() else torch.float32, device=v0.device)
     return GaussNewtonResult(out, evaluations, costs)

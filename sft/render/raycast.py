@@ -156,6 +156,9 @@ def raycast_hits(verts: np.ndarray | torch.Tensor, faces: np.ndarray | torch.Ten
         faces: (F, 3) triangles.
         camera: one camera (its first, when a batch).
 
+    Only the rays of the pixels around the vertices' image (:func:`_covered_pixels`) are cast;
+    the others miss.
+
     Returns:
         :class:`Hits` of the camera's image size.
     """
@@ -166,9 +169,34 @@ def raycast_hits(verts: np.ndarray | torch.Tensor, faces: np.ndarray | torch.Ten
     if f.ndim != 2 or f.shape[1] != 3 or (f.size and int(f.max()) >= len(v)):
         raise ValueError(f"faces must have shape (F, 3) and index the {len(v)} vertices")
     rays, _, _ = camera_rays(camera, 0)
-    fid, bary, depth = _hit_arrays(*_cast(v, f, rays))
     h, w = camera.height, camera.width
+    pixels = _covered_pixels(v, camera)
+    if pixels is None:  # a vertex at or behind the camera's plane: every ray is cast
+        fid, bary, depth = _hit_arrays(*_cast(v, f, rays))
+        return Hits(fid.reshape(h, w), bary.reshape(h, w, 3), depth.reshape(h, w))
+    fid, bary, depth = np.full(h * w, -1, np.int64), np.zeros((h * w, 3)), np.zeros(h * w)
+    if len(pixels):
+        fid[pixels], bary[pixels], depth[pixels] = _hit_arrays(*_cast(v, f, rays[pixels]))
     return Hits(fid.reshape(h, w), bary.reshape(h, w, 3), depth.reshape(h, w))
+
+
+def _covered_pixels(verts: np.ndarray, camera: Camera) -> np.ndarray | None:
+    """(N,) the flat indices of the pixels in the bounding box, a pixel wider each side, of the
+    projected vertices (V, 3): no other pixel's ray can hit the mesh, since a triangle wholly in
+    front of the camera projects inside its corners' hull. None when a vertex lies less than
+    1e-6 in front of the camera (then a triangle's image is not bounded by its corners')."""
+    k = camera.intrinsics[0].detach().cpu().double().numpy()
+    w2c = camera.world_to_camera[0].detach().cpu().double().numpy()
+    p = verts.astype(np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
+    if len(p) == 0 or p[:, 2].min() <= 1e-6:
+        return None
+    u = k[0, 0] * p[:, 0] / p[:, 2] + k[0, 2]  # as the rays are made (camera_rays: no skew)
+    v = k[1, 1] * p[:, 1] / p[:, 2] + k[1, 2]
+    x0, x1 = max(int(np.floor(u.min())) - 1, 0), min(int(np.ceil(u.max())) + 2, camera.width)
+    y0, y1 = max(int(np.floor(v.min())) - 1, 0), min(int(np.ceil(v.max())) + 2, camera.height)
+    if x0 >= x1 or y0 >= y1:
+        return np.zeros(0, np.int64)
+    return (np.arange(y0, y1)[:, None] * camera.width + np.arange(x0, x1)[None, :]).ravel()
 
 
 def raycast(

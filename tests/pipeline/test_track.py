@@ -80,18 +80,21 @@ def test_the_best_overlapping_damping_is_refined(sheet):
     """With ``dampings``, the prediction whose silhouette overlaps the frame most is refined: the
     sheet sliding steadily is followed by the full last step, against a default of none."""
     from sft.pipeline.track import _choose_prediction
+    from sft.render.raycast import raycast_hits
 
     t, _, observe = sheet
     truth = [rigid(t, 3 * k) for k in range(3)]
     obs = observe(truth[2])
     s = QUICK.replace(damping=0.0, dampings=(0.5, 1.0))
-    prediction, share, overlap = _choose_prediction(obs, t, truth[1], truth[0], s)
+    prediction, share, overlap, hits = _choose_prediction(obs, t, truth[1], truth[0], s)
     assert share == 1.0 and torch.allclose(prediction, 2 * truth[1] - truth[0]) and overlap > 0.95
+    # the chosen prediction's own ray hits, which its refinement starts from
+    np.testing.assert_array_equal(hits.face_ids, raycast_hits(prediction, t.faces, obs.camera).face_ids)
     # a sheet that stopped: the default's (no step) wins
-    _, share, _ = _choose_prediction(observe(truth[1]), t, truth[1], truth[0], s)
+    _, share, _, _ = _choose_prediction(observe(truth[1]), t, truth[1], truth[0], s)
     assert share == 0.0
     # no velocity yet: the last estimate, no share
-    prediction, share, _ = _choose_prediction(obs, t, truth[1], None, s)
+    prediction, share, _, _ = _choose_prediction(obs, t, truth[1], None, s)
     assert share is None and torch.equal(prediction, truth[1])
     results = list(track([observe(v) for v in truth[1:]], t, s, previous=[truth[0]]))
     assert results[1].info["damping"] == 1.0
@@ -109,8 +112,8 @@ def test_warm_start_needs_fewer_steps_than_cold(sheet):
     cold = err(refine(obs, t, t.verts + torch.tensor([0.0, 0.0, 0.02]), s.replace(iterations=20)).vertices)
     assert warm < 0.015 and cold > warm  # 5 warm steps beat 20 cold ones
     # the Gauss-Newton solver likewise: 4 steps from the last frame against 12 from the flat sheet
-    warm = err(gauss_newton(obs, t, truth[0], GaussNewtonSettings(steps=4), prior=truth[0]).vertices)
-    cold = err(gauss_newton(obs, t, t.verts + torch.tensor([0.0, 0.0, 0.02]), GaussNewtonSettings(steps=12)).vertices)
+    warm = err(gauss_newton(obs, t, truth[0], GaussNewtonSettings(steps=4, max_steps=4), prior=truth[0]).vertices)
+    cold = err(gauss_newton(obs, t, t.verts + torch.tensor([0.0, 0.0, 0.02]), GaussNewtonSettings(steps=12, max_steps=12)).vertices)
     assert warm < 0.015 and cold > 2 * warm
 
 

@@ -146,11 +146,45 @@ def test_recovers_a_moved_and_bent_sheet(sheet, colour):
     obs = observe(truth)
     if not colour:
         obs = obs.without_rgb()
-    out = gauss_newton(obs, t, start, GaussNewtonSettings(steps=6))
+    out = gauss_newton(obs, t, start, GaussNewtonSettings(steps=6, max_steps=6))
     before, after = _error(start, truth), _error(out.vertices, truth)
     assert after < 0.35 * before, (before, after)
     assert out.evaluations == 6  # a ray cast a step (the flow shades the first step's)
     assert len(out.costs) == 6 and ("flow" in out.costs[0]) == colour
+
+
+def test_a_start_far_from_its_answer_gets_more_steps(sheet):
+    """The first step's mean move decides: from the truth it is tiny and ``steps`` are made;
+    from a start 0.1 units off (0.05 shorter sides) ``max_steps``, which end nearer the truth."""
+    t, observe = sheet
+    truth = t.verts + torch.tensor([0.0, 0.0, 0.02])
+    obs = observe(truth)
+    s = GaussNewtonSettings(steps=3, max_steps=8, far=0.005)
+    assert len(gauss_newton(obs, t, truth, s).costs) == 3
+    start = truth + torch.tensor([0.1, 0.0, 0.0])
+    more = gauss_newton(obs, t, start, s)
+    fewer = gauss_newton(obs, t, start, GaussNewtonSettings(steps=3, max_steps=3))
+    assert len(more.costs) == 8 and len(fewer.costs) == 3
+    assert _error(more.vertices, truth) < 0.9 * _error(fewer.vertices, truth)
+    # max_steps at most steps: always steps
+    assert len(gauss_newton(obs, t, start, GaussNewtonSettings(steps=4, max_steps=2)).costs) == 4
+
+
+def test_given_hits_replace_the_first_ray_cast(sheet):
+    """The start's ray hits, cast by the caller, give the same steps without the first cast."""
+    from sft.render.raycast import raycast_hits
+
+    t, observe = sheet
+    truth = t.verts + torch.tensor([0.0, 0.0, 0.02])
+    start = truth + torch.tensor([0.05, -0.03, 0.0])
+    obs = observe(truth)
+    s = GaussNewtonSettings(steps=3, max_steps=3)
+    plain = gauss_newton(obs, t, start, s)
+    given = gauss_newton(obs, t, start, s, hits=raycast_hits(start, t.faces, obs.camera))
+    assert torch.equal(plain.vertices, given.vertices)
+    assert given.evaluations == plain.evaluations - 1
+    with pytest.raises(ValueError, match="hits are of a"):
+        gauss_newton(obs, t, start, s, hits=raycast_hits(start, t.faces, obs.camera.scaled(0.5, width=32, height=32)))
 
 
 def test_the_depth_term_outweighs_the_temporal_prior(sheet):
@@ -174,7 +208,8 @@ def test_bad_input(sheet):
         gauss_newton(obs, t, t.verts, prior=t.verts[:3])
     with pytest.raises(sft.InputError, match="settings must be a GaussNewtonSettings"):
         gauss_newton(obs, t, t.verts, {"steps": 2})
-    for bad in ({"steps": 0}, {"depth": -1.0}, {"damping": 0.0}, {"max_points": 0}, {"associate_every": 0}):
+    for bad in ({"steps": 0}, {"depth": -1.0}, {"damping": 0.0}, {"max_points": 0}, {"associate_every": 0},
+                {"max_steps": 0}, {"far": 0.0}):
         with pytest.raises(sft.InputError):
             GaussNewtonSettings(**bad)
     s = GaussNewtonSettings(steps=3, bending=5.0)

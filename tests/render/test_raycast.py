@@ -242,6 +242,37 @@ def test_raycast_hits_are_the_renders_geometry():
         raycast_hits(v[:5], t.faces, camera)
 
 
+@pytest.mark.parametrize("where", ["small, in a corner", "partly out of the image", "through the camera's plane",
+                                   "out of view"])
+def test_raycast_hits_cast_only_where_the_mesh_can_be(where):
+    """Only the rays of the projected vertices' bounding box are cast (every ray where a vertex is
+    behind the camera): the hits equal the full render's wherever the mesh lies."""
+    from sft.render.raycast import _covered_pixels, raycast_hits
+
+    t = sft.Template.grid(1.0, 1.0, 6, 6, texture="plain", texture_px_per_unit=8)
+    camera = sft.Camera.look_at(eye=(0.0, -0.5, 4.0), target=(0.0, 0.0, 0.0), width=40, height=32, fov_deg=50.0)
+    v = t.verts.clone()
+    v[:, 2] = 0.1 * torch.cos(3.0 * v[:, 0])
+    if where == "small, in a corner":
+        v = 0.3 * v + torch.tensor([1.2, 0.9, 0.0])
+    elif where == "partly out of the image":
+        v = 2.0 * v + torch.tensor([1.6, 0.0, 0.0])
+    elif where == "through the camera's plane":  # a tall sheet reaching above the camera's eye
+        v = torch.stack([v[:, 0], 0.3 * torch.ones(len(v)), 3.0 + 6.0 * v[:, 1]], -1)
+    else:
+        v = v + torch.tensor([9.0, 0.0, 0.0])
+    pixels = _covered_pixels(v.numpy(), camera)
+    assert (pixels is None) == (where == "through the camera's plane")
+    if pixels is not None:
+        assert len(pixels) < 0.5 * 40 * 32
+    r = raycast(v, t.faces, camera, shade=False)
+    h = raycast_hits(v, t.faces, camera)
+    assert h.mask.any() == (where != "out of view")
+    np.testing.assert_array_equal(h.face_ids, r.face_ids[0, 0].numpy())
+    np.testing.assert_allclose(h.bary, r.bary[0].permute(1, 2, 0).numpy(), atol=1e-6)
+    np.testing.assert_array_equal(h.depth.astype(np.float32), r.depth[0, 0].numpy())
+
+
 def test_grey_image_against_the_renders_grey():
     """The NumPy grey image of the hits is the exact render's luminance within one grey level
     (the texture is quantised before it is sampled, not after), 0 off the cloth."""
