@@ -225,6 +225,7 @@ def analyse_scene(
     seed: int = 0,
     plane: np.ndarray | None = None,
     grabcut_within: np.ndarray | None = None,
+    grabcut_scale: float = 1.0,
 ) -> Scene:
     """Table plane, cloth mask and world frame of one registered RGB-D frame (steps 1-5 of the module notes).
 
@@ -246,6 +247,10 @@ def analyse_scene(
             by its motion): GrabCut runs only on the bounding box of it and of the pixels standing
             above the table, and no pixel outside is cloth (faster where the cloth covers a small
             part of the image); None: the whole image.
+        grabcut_scale: GrabCut runs on the image resized by this factor, in (0, 1] (its labels
+            brought back to full size, the sure cloth and background pixels kept as they are):
+            for a frame whose mask is wanted coarser than the camera's pixels (a sequence's
+            working image); 1: at full size.
 
     Raises:
         InputError: no valid depth, no table plane, no cloth found, several cloths in view; for a
@@ -272,7 +277,7 @@ def analyse_scene(
     else:
         seeds = _cloth_seeds(clusters, texture_threshold, valid.shape)
         mask = _grow_seeds(rgb, valid, near_table, valid & (heights < -3 * plane_distance * z_med), seeds, clusters, tex_hist,
-                           seed=seed, within=grabcut_within)
+                           seed=seed, within=grabcut_within, scale=grabcut_scale)
     info["clusters"] = [{k: v for k, v in c.items() if k != "mask"} for c in clusters]
     mask, info["pieces"] = _one_cloth(mask, valid)
     mask, info["holes_filled"] = _fill_depthless_holes(mask, valid)
@@ -381,7 +386,8 @@ def _depth_only_mask(clusters: list[dict], threshold_m: float) -> tuple[np.ndarr
 
 
 def _grow_seeds(rgb: np.ndarray, valid: np.ndarray, near_table: np.ndarray, below: np.ndarray, seeds: np.ndarray,
-                clusters: list[dict], tex_hist: np.ndarray, *, seed: int = 0, within: np.ndarray | None = None) -> np.ndarray:
+                clusters: list[dict], tex_hist: np.ndarray, *, seed: int = 0, within: np.ndarray | None = None,
+                scale: float = 1.0) -> np.ndarray:
     """Step 3: the (H, W) bool cloth mask.
 
     The pixels ``near_table`` whose colours are at least twice as likely on the cloth as on the
@@ -394,7 +400,9 @@ def _grow_seeds(rgb: np.ndarray, valid: np.ndarray, near_table: np.ndarray, belo
     with the probable pixels (GrabCut's smoothness cuts corners and strips of a many-coloured
     cloth lying flat, where its colour models are weakest), opened by a 3 x 3 ellipse. With
     ``within``, GrabCut sees only the bounding box of ``within`` and the seeds, and everything
-    outside it is background.
+    outside it is background. With ``scale`` < 1 GrabCut runs on that box resized by ``scale``
+    (area averaging; the labels by nearest pixel), and its cloth is resized back (bilinear,
+    thresholded at one half), the sure cloth and background kept from the full-size labels.
 
     Raises:
         InputError: no cloth pixel to start from, or no background pixel.
@@ -429,8 +437,21 @@ def _grow_seeds(rgb: np.ndarray, valid: np.ndarray, near_table: np.ndarray, belo
     cv2.setRNGSeed(seed)
     box = gc[y0:y1, x0:x1].copy()
     if ((box == cv2.GC_BGD) | (box == cv2.GC_PR_BGD)).any():
-        cv2.grabCut(cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2BGR), box, None, bgd, fgd, 4,
-                    cv2.GC_INIT_WITH_MASK)
+        image = cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2BGR)
+        size = (max(1, int(round(scale * (x1 - x0)))), max(1, int(round(scale * (y1 - y0)))))
+        if scale < 1.0 and size[0] >= 8 and size[1] >= 8:
+            small = cv2.resize(box, size, interpolation=cv2.INTER_NEAREST)
+            if ((small == cv2.GC_BGD) | (small == cv2.GC_PR_BGD)).any() and ((small == cv2.GC_FGD) | (small == cv2.GC_PR_FGD)).any():
+                cv2.grabCut(cv2.resize(image, size, interpolation=cv2.INTER_AREA), small, None, bgd, fgd, 4,
+                            cv2.GC_INIT_WITH_MASK)
+                sure = (box == cv2.GC_BGD) | (box == cv2.GC_FGD)
+                cloth = ((small == cv2.GC_FGD) | (small == cv2.GC_PR_FGD)).astype(np.float32)
+                grown = cv2.resize(cloth, (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR) >= 0.5
+                box = np.where(sure, box, np.where(grown, cv2.GC_PR_FGD, cv2.GC_PR_BGD)).astype(np.uint8)
+            else:  # the labels do not survive the resize: at full size
+                cv2.grabCut(image, box, None, bgd, fgd, 4, cv2.GC_INIT_WITH_MASK)
+        else:
+            cv2.grabCut(image, box, None, bgd, fgd, 4, cv2.GC_INIT_WITH_MASK)
     gc[:] = cv2.GC_BGD
     gc[y0:y1, x0:x1] = box
     mask = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD) | probable

@@ -65,6 +65,11 @@ class PrepareSettings(Settings):
         calibrate_focal: check the focal length against the texture on the first frame and apply
             its correction to every frame.
         working_size: side of the square working image, pixels (at least 16).
+        segmentation_resolution: every frame after the first finds the cloth (GrabCut) at this
+            many times the working image's resolution, at most the camera's own (>= 0; 0, the
+            default: at the camera's own). The observation is the crop brought down to
+            ``working_size``; 2 segments a 640 x 480 camera's frame at about half its size, in
+            well under the time, for a mask a little less exact at the cloth's border.
     """
 
     depth_scale: float = 1000.0
@@ -74,6 +79,7 @@ class PrepareSettings(Settings):
     align: bool = True
     calibrate_focal: bool = True
     working_size: int = 128
+    segmentation_resolution: float = 0.0
 
     def _check(self) -> None:
         check_positive("depth_scale", self.depth_scale)
@@ -81,6 +87,7 @@ class PrepareSettings(Settings):
         for name in ("fit_scale", "clean", "align", "calibrate_focal"):
             check_bool(name, getattr(self, name))
         check_int("working_size", self.working_size, minimum=16)
+        check_positive("segmentation_resolution", self.segmentation_resolution, allow_zero=True)
 
 
 @dataclass(frozen=True)
@@ -170,7 +177,7 @@ def sequence_camera(prepared: Prepared, frame: RGBD) -> SequenceCamera:
 
 
 def prepare_like(frame: RGBD, template: Template, camera: SequenceCamera, *, previous: np.ndarray | None = None,
-                 seed: int = 0) -> Prepared:
+                 seed: int = 0, segmentation_resolution: float = 0.0) -> Prepared:
     """Prepare a later frame of a sequence with the first frame's :class:`SequenceCamera`: the
     same cleaning, registration correction, table plane and frame, scale and crop.
 
@@ -178,6 +185,9 @@ def prepare_like(frame: RGBD, template: Template, camera: SequenceCamera, *, pre
         previous: (H, W) bool the cloth's mask in the frame before, when known: the cloth is
             looked for near it (within :data:`GRABCUT_MARGIN` of the image's size) and wherever it
             stands above the table (:func:`~sft.rgbd.scene.analyse_scene`'s ``grabcut_within``).
+        segmentation_resolution: GrabCut runs at this many times the resolution of the working
+            image (the crop at ``camera.size``), at most the camera's own; 0: at the camera's own
+            (:attr:`PrepareSettings.segmentation_resolution`).
 
     Returns:
         :class:`~sft.rgbd.prepare.Prepared`, its observation in the sequence's camera; ``info``
@@ -210,9 +220,10 @@ def prepare_like(frame: RGBD, template: Template, camera: SequenceCamera, *, pre
     if previous is not None and previous.shape == depth.shape and previous.any():
         r = max(1, int(round(GRABCUT_MARGIN * max(camera.width, camera.height))))
         within = cv2.dilate(previous.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_RECT, (2 * r + 1, 2 * r + 1))) > 0
-    scene = analyse_scene(frame.rgb, depth, cam, template, metres_per_unit=mpu, plane=np.asarray(camera.plane), seed=seed,
-                          grabcut_within=within)
     x0, y0, side = camera.window
+    scale = min(1.0, segmentation_resolution * camera.size / side) if segmentation_resolution > 0 else 1.0
+    scene = analyse_scene(frame.rgb, depth, cam, template, metres_per_unit=mpu, plane=np.asarray(camera.plane), seed=seed,
+                          grabcut_within=within, grabcut_scale=scale)
     inside = np.zeros_like(scene.mask)
     inside[max(y0, 0):max(y0 + side, 0), max(x0, 0):max(x0 + side, 0)] = True
     outside = float((scene.mask & ~inside).sum() / max(int(scene.mask.sum()), 1))
@@ -372,7 +383,8 @@ class RawSequence:
             prepared.info["outside_crop"] = 0.0
             prepared.info["first"] = True
         else:
-            prepared = prepare_like(frame, self.template, self.camera, previous=self._mask)
+            prepared = prepare_like(frame, self.template, self.camera, previous=self._mask,
+                                    segmentation_resolution=s.segmentation_resolution)
         self._mask = prepared.scene.mask
         prepared.info["seconds"] = time.perf_counter() - start
         self.info[files.name] = prepared.info

@@ -99,6 +99,28 @@ def test_later_frames_share_the_first_frames_camera(template, recording):
         assert _iou(drawn.numpy(), o.mask[0].numpy()) > 0.95
 
 
+def test_a_coarser_segmentation_finds_the_same_cloth(template, recording):
+    """GrabCut on the image brought down to the working image's resolution (0.79 of this small
+    camera's) against the camera's own: nearly the same mask, and the cloth's labels."""
+    assert PrepareSettings().segmentation_resolution == 0.0  # off unless asked
+    seq = RawSequence(raw_sequence_files(recording), template, PrepareSettings(metres_per_unit=MPU))
+    seq.prepare(raw_sequence_files(recording)[0])
+    x0, y0, side = seq.camera.window
+    assert seq.camera.size / side < 0.8
+    previous = None
+    for k in range(1, 4):
+        frame = _frame(recording / f"frame_{k:04d}")
+        full = prepare_like(frame, template, seq.camera, previous=previous)
+        coarse = prepare_like(frame, template, seq.camera, previous=previous, segmentation_resolution=1.0)
+        labels = cv2.imread(str(recording / f"frame_{k:04d}" / "labels.png"), cv2.IMREAD_UNCHANGED)
+        assert _iou(coarse.scene.mask, labels == LABELS["cloth"]) > 0.98
+        assert _iou(coarse.scene.mask, full.scene.mask) > 0.98
+        assert _iou(coarse.observation.mask[0].numpy(), full.observation.mask[0].numpy()) > 0.98
+        previous = full.scene.mask
+    with pytest.raises(sft.InputError, match="segmentation_resolution"):
+        PrepareSettings(segmentation_resolution=-1.0)
+
+
 def test_the_segmentation_near_the_previous_mask_matches_the_whole_image(template, recording):
     frame = _frame(recording / "frame_0002")
     whole = analyse_scene(frame.rgb, frame.depth, frame.camera, template, metres_per_unit=MPU)
