@@ -7,7 +7,8 @@ simulated sensor as a camera's files (640 x 480, the sample's pose, depth noise,
 holes, flying pixels, colour noise, a table and a box in view, no mask, no pose; 0.1 m per
 template unit). Both are tracked by :func:`sft.pipeline.track_folder.track_folder` with the same
 tracker settings. The camera's frames go through the raw-camera path (the first frame prepared as
-`sft fit` prepares one, the later ones with its table frame, scale and crop). Errors are mean
+`sft fit` prepares one, the later ones with its table frame, scale and crop; their segmentation's
+resolution is ``--segmentation-resolution``, :class:`sft.rgbd.sequence.PrepareSettings`). Errors are mean
 vertex errors in template units, each frame against its truth; the camera's in the camera frame.
 
 Per sequence: mean error both ways and their ratio, the time per frame (median over the frames
@@ -49,7 +50,7 @@ def _frame_stats(record: dict, errors: list[float]) -> dict:
             "still_share": float(np.mean(["still" in f["message"] for f in frames[1:]]))}
 
 
-def run_sequence(split_dir: Path, index: int, work: Path) -> dict:
+def run_sequence(split_dir: Path, index: int, work: Path, segmentation_resolution: float = 0.0) -> dict:
     from sft.data import export_sequence, load_split
     from sft.data.sensor import SensorProtocol
     from sft.pipeline.track_folder import track_folder
@@ -71,7 +72,7 @@ def run_sequence(split_dir: Path, index: int, work: Path) -> dict:
     out["exact"] = _frame_stats(rec, list(np.linalg.norm(verts - truth, axis=-1).mean(1)))
     out["exact"]["seconds"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    track_folder(camera, work / f"track-camera{index}", template=template, prepare=PrepareSettings(metres_per_unit=MPU),
+    track_folder(camera, work / f"track-camera{index}", template=template, prepare=PrepareSettings(metres_per_unit=MPU, segmentation_resolution=segmentation_resolution),
                  overwrite=True, overlay=False, progress=False)
     rec = json.loads((work / f"track-camera{index}" / "result.json").read_text())
     errors = [f["truth"]["mean_vertex_error_m"] / MPU if f.get("truth") else float("nan") for f in rec["frames"]]
@@ -113,6 +114,8 @@ def main() -> None:
     ap.add_argument("--sequences", type=int, default=10)
     ap.add_argument("--out", type=Path, default=Path("/tmp/track-sensor"))
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--segmentation-resolution", type=float, default=0.0,
+                    help="PrepareSettings.segmentation_resolution of the camera's frames (0: the camera's own)")
     args = ap.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     split_dir = protocol_data(get_protocol(args.protocol), limit=args.sequences)
@@ -123,7 +126,7 @@ def main() -> None:
     from tqdm import tqdm
 
     for index in tqdm([i for i in range(args.sequences) if i not in done], unit="sequence"):
-        rec = run_sequence(split_dir, index, args.out)
+        rec = run_sequence(split_dir, index, args.out, args.segmentation_resolution)
         records.append(rec)
         with log.open("a") as f:
             f.write(json.dumps(rec) + "\n")
@@ -136,6 +139,7 @@ def main() -> None:
     result = {"benchmark": "track_sensor", "git": _git_revision(), "command": " ".join(sys.argv), "protocol": args.protocol,
               "sensor": {"width": 640, "height": 480,
               "metres_per_unit": MPU, "noise": True, "distractor": True},
+              "segmentation_resolution": args.segmentation_resolution,
               "threads": torch.get_num_threads(), "machine": platform.machine(), "versions": library_versions(),
               "summary": summary, "sequences": records}
     print(json.dumps(summary, indent=1))
