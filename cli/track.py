@@ -35,10 +35,14 @@ _PATH = click.Path(path_type=Path)
 @click.option("--no-clean", is_flag=True, help="A camera's files: skip depth cleaning.")
 @click.option("--no-align", is_flag=True, help="A camera's files: trust the depth-to-colour registration as given.")
 @click.option("--no-focal-check", is_flag=True, help="A camera's files: trust the focal length as given.")
+@click.option("--segmentation-resolution", default=0.0, show_default=True, type=float,
+              help="A camera's files: segment each frame after the first at this many times the working image's "
+              "resolution (2: about half a 640 x 480 frame's size, about twice as fast, for a little more error); "
+              "0: at the camera's own.")
 @threads_option
 def track_command(sequence, template_path, out, skip_bad_frames, overwrite, no_overlay, assignments, settings_file,
                   show_settings, device, depth_scale, metres_per_unit, fit_scale, no_clean, no_align, no_focal_check,
-                  threads) -> None:
+                  segmentation_resolution, threads) -> None:
     """Track the cloth over SEQUENCE, seen by one fixed camera: a folder of observation folders
     numbered in time order (frame_0000, frame_0001, ...; each as `sft fit` takes it), or a
     camera's RGB-D files: color/ and depth/ folders of numbered images beside intrinsics.json
@@ -82,7 +86,8 @@ def track_command(sequence, template_path, out, skip_bad_frames, overwrite, no_o
         raise click.UsageError("give SEQUENCE, a folder of numbered observation folders or of a camera's files")
     apply_threads(threads)
     prepare = PrepareSettings(depth_scale=depth_scale, metres_per_unit=metres_per_unit, fit_scale=fit_scale,
-                              clean=not no_clean, align=not no_align, calibrate_focal=not no_focal_check)
+                              clean=not no_clean, align=not no_align, calibrate_focal=not no_focal_check,
+                              segmentation_resolution=segmentation_resolution)
     summary = track_folder(sequence, out, template=template_path, settings=settings, prepare=prepare,
                            skip_bad_frames=skip_bad_frames, overwrite=overwrite, overlay=not no_overlay)
     click.echo(summary)

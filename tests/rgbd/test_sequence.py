@@ -245,6 +245,10 @@ def test_track_a_cameras_files(template, recording, tmp_path):
         # another preparation: refused
         res = CliRunner().invoke(cli, args + ["--no-clean"])
         assert res.exit_code == 2 and "holds a track of other frames" in res.output
+        res = CliRunner().invoke(cli, args + ["--segmentation-resolution", "2"])
+        assert res.exit_code == 2 and "holds a track of other frames" in res.output
+        res = CliRunner().invoke(cli, args + ["--segmentation-resolution", "-1"])
+        assert res.exit_code == 2 and "segmentation_resolution" in res.output
     finally:
         shutil.rmtree(recording / "frame_0004")
 
