@@ -1,7 +1,7 @@
 """The tracker on a few chosen sequences under other settings: error, spread and jitter per sequence.
 
 A quick look before a full ``sft bench`` run: each of ``--sequences`` of a sequence protocol is
-tracked from its first frame with the default :class:`sft.pipeline.track.TrackSettings` and with
+tracked from its first frame, as ``sft bench`` tracks it (:mod:`sft.eval.track`), with the default :class:`sft.pipeline.track.TrackSettings` and with
 each ``--variant`` (comma-separated ``KEY=VALUE`` overrides of it, values as JSON, e.g.
 ``still=0,gauss_newton.temporal=1.0``). Per sequence and variant: the mean and largest frame
 error, the p95 frame error over the median (:func:`sft.eval.track.error_spread`) and the jitter
@@ -25,27 +25,22 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 
 
-def run_variant(split, sequences: list[int], overrides: list[str]) -> dict:
-    import torch
-
-    from sft.eval.metrics import vertex_errors
-    from sft.eval.track import error_spread, jitter
-    from sft.pipeline.track import TrackSettings, track
+def run_variant(split_dir: str, sequences: list[int], overrides: list[str]) -> dict:
+    from sft.eval.track import _SequenceRunner
+    from sft.pipeline.track import TrackSettings
 
     settings = TrackSettings().override(overrides) if overrides else TrackSettings()
+    runner = _SequenceRunner(split_dir, settings.to_dict(), {}, every=1)  # what sft bench runs per sequence
     rows, errors, ms = {}, [], []
     for i in sequences:
-        truth, estimates, errs = split.sequence_verts(i), [], []
-        for k, result in enumerate(track(split.sequence(i), split.template_at(i), settings)):
-            errs.append(float(vertex_errors(result.vertices, truth[k]).mean()))
-            estimates.append(result.vertices)
-            info = result.info
-            if k > 0 and not (info["reinitialised"] or info.get("still") or info.get("settled")):
-                ms.append(1000.0 * info["seconds"])
+        record = runner(i)
+        errs = [f["error"] for f in record["frames"]]
         rows[i] = {"mean_error": float(np.mean(errs)), "max_error": float(np.max(errs)),
-                   "p95_over_median": error_spread(errs),
-                   "jitter_ratio": jitter(torch.stack(estimates)) / max(jitter(truth), 1e-12)}
+                   "p95_over_median": record["p95_over_median"],
+                   "jitter_ratio": record["jitter"] / max(record["jitter_truth"], 1e-12)}
         errors += errs
+        ms += [1000.0 * f["seconds"] for f in record["frames"]
+               if f["frame"] > 0 and not (f["reinitialised"] or f["still"] or f["settled"])]
         print(i, json.dumps({k: round(v, 4) for k, v in rows[i].items()}), flush=True)
     return {"overrides": overrides, "mean_error": float(np.mean(errors)),
             "sequences_p95_over_median_above_3": sum(r["p95_over_median"] > 3 for r in rows.values()),
@@ -56,7 +51,6 @@ def run_variant(split, sequences: list[int], overrides: list[str]) -> dict:
 def main() -> None:
     import torch
 
-    from sft.data import load_split
     from sft.eval.protocols import get_protocol, protocol_data
     from sft.io import atomic_write_json
 
@@ -69,13 +63,13 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     sequences = [int(s) for s in a.sequences.split(",")]
-    split = load_split(protocol_data(get_protocol(a.protocol), a.data, limit=max(sequences) + 1), allow_incomplete=True)
+    split_dir = str(protocol_data(get_protocol(a.protocol), a.data, limit=max(sequences) + 1))
     variants = [[]] + [[kv for kv in v.split(",") if kv] for v in a.variant]
     out = {"what": "the tracker on chosen sequences under other settings (see benchmarks/track_sequences.py)",
            "protocol": a.protocol, "sequences": sequences, "threads": torch.get_num_threads(),
            "machine": platform.processor() or platform.machine(), "runs": []}
     for overrides in variants:
-        run = run_variant(split, sequences, overrides)
+        run = run_variant(split_dir, sequences, overrides)
         print("variant", overrides or "default", json.dumps({k: v for k, v in run.items() if k != "sequences"}), flush=True)
         out["runs"].append(run)
     out["command"] = "python benchmarks/track_sequences.py " + " ".join(os.sys.argv[1:])

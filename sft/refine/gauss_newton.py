@@ -170,11 +170,10 @@ class _Structure:
         self.rank[order] = np.arange(v)
         pairs = pattern.tocoo()
         self.width = int(np.abs(self.rank[pairs.row] - self.rank[pairs.col]).max())
-        coo = ltl
-        ra, rb = self.rank[coo.row], self.rank[coo.col]
+        ra, rb = self.rank[ltl.row], self.rank[ltl.col]
         lower = ra >= rb
         self.lap_band = np.zeros((self.width + 1, v))
-        np.add.at(self.lap_band, (ra[lower] - rb[lower], rb[lower]), coo.data[lower])
+        np.add.at(self.lap_band, (ra[lower] - rb[lower], rb[lower]), ltl.data[lower])
 
 
 _STRUCTURES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -370,7 +369,8 @@ def gauss_newton(obs: Observation, template: Template, init_vertices: torch.Tens
     flow = None
     use_flow = s.flow > 0 and obs.has_rgb
     costs = []
-    for step_index in range(max(s.steps, s.max_steps)):
+    most = max(s.steps, s.max_steps)
+    for step_index in range(most):
         system = _System(structure)
         associate = step_index % s.associate_every == 0
         if associate:  # which surface point each pixel sees, anew
@@ -385,11 +385,11 @@ def gauss_newton(obs: Observation, template: Template, init_vertices: torch.Tens
             d_bary = drawn.bary[d_ys, d_xs]
         if use_flow and (flow is None or (s.flow_every and step_index % s.flow_every == 0)):
             if associate:
-                hits = drawn
+                flow_hits = drawn
             else:
-                hits, evaluations = raycast_hits(verts, faces, obs.camera), evaluations + 1
+                flow_hits, evaluations = raycast_hits(verts, faces, obs.camera), evaluations + 1
             flow = flow_matches(obs, template, torch.from_numpy(verts).float(), max_matches=s.max_flow, seed=s.seed,
-                                hits=hits)
+                                hits=flow_hits)
             flow = flow.subset(flow.has_depth)
         d_points = np.einsum("nc,ncd->nd", d_bary, verts[d_corners])
 
@@ -456,7 +456,7 @@ def gauss_newton(obs: Observation, template: Template, init_vertices: torch.Tens
         verts = verts + step
         if step_index == 0:  # a start far from its answer moves far at once: it gets more steps
             far = float(np.linalg.norm(step, axis=1).mean()) > s.far * side
-        if step_index + 1 >= (max(s.steps, s.max_steps) if far else s.steps):
+        if step_index + 1 >= (most if far else s.steps):
             break
     out = torch.from_numpy(verts).to(dtype=v0.dtype if v0.is_floating_point() else torch.float32, device=v0.device)
     return GaussNewtonResult(out, evaluations, costs)

@@ -344,7 +344,7 @@ def grey_image(template, camera: Camera, verts: np.ndarray | torch.Tensor, hits:
     albedo = cv2.remap(grey_texture, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
     a, b, c = v[tri[:, 0]], v[tri[:, 1]], v[tri[:, 2]]
     normal = np.cross(b - a, c - a)
-    rot = camera.world_to_camera[0, :3, :3].detach().cpu().double().numpy()
+    _, _, rot = camera_rays(camera, 0)  # the world-to-camera rotation, kept with the camera's rays
     normal = normal @ rot.T
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-30)
     l = np.asarray(light, np.float64)

@@ -439,19 +439,21 @@ def _grow_seeds(rgb: np.ndarray, valid: np.ndarray, near_table: np.ndarray, belo
     if ((box == cv2.GC_BGD) | (box == cv2.GC_PR_BGD)).any():
         image = cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2BGR)
         size = (max(1, int(round(scale * (x1 - x0)))), max(1, int(round(scale * (y1 - y0)))))
+        small = None
         if scale < 1.0 and size[0] >= 8 and size[1] >= 8:
             small = cv2.resize(box, size, interpolation=cv2.INTER_NEAREST)
-            if ((small == cv2.GC_BGD) | (small == cv2.GC_PR_BGD)).any() and ((small == cv2.GC_FGD) | (small == cv2.GC_PR_FGD)).any():
-                cv2.grabCut(cv2.resize(image, size, interpolation=cv2.INTER_AREA), small, None, bgd, fgd, 4,
-                            cv2.GC_INIT_WITH_MASK)
-                sure = (box == cv2.GC_BGD) | (box == cv2.GC_FGD)
-                cloth = ((small == cv2.GC_FGD) | (small == cv2.GC_PR_FGD)).astype(np.float32)
-                grown = cv2.resize(cloth, (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR) >= 0.5
-                box = np.where(sure, box, np.where(grown, cv2.GC_PR_FGD, cv2.GC_PR_BGD)).astype(np.uint8)
-            else:  # the labels do not survive the resize: at full size
-                cv2.grabCut(image, box, None, bgd, fgd, 4, cv2.GC_INIT_WITH_MASK)
-        else:
+            if not (((small == cv2.GC_BGD) | (small == cv2.GC_PR_BGD)).any()
+                    and ((small == cv2.GC_FGD) | (small == cv2.GC_PR_FGD)).any()):
+                small = None  # the labels do not survive the resize: at full size
+        if small is None:
             cv2.grabCut(image, box, None, bgd, fgd, 4, cv2.GC_INIT_WITH_MASK)
+        else:
+            cv2.grabCut(cv2.resize(image, size, interpolation=cv2.INTER_AREA), small, None, bgd, fgd, 4,
+                        cv2.GC_INIT_WITH_MASK)
+            sure = (box == cv2.GC_BGD) | (box == cv2.GC_FGD)
+            cloth = ((small == cv2.GC_FGD) | (small == cv2.GC_PR_FGD)).astype(np.float32)
+            grown = cv2.resize(cloth, (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR) >= 0.5
+            box = np.where(sure, box, np.where(grown, cv2.GC_PR_FGD, cv2.GC_PR_BGD)).astype(np.uint8)
     gc[:] = cv2.GC_BGD
     gc[y0:y1, x0:x1] = box
     mask = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD) | probable
